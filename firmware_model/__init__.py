@@ -1,0 +1,1 @@
+"""Reference model of the module-board firmware: the follower agents of the TH-MAS."""

@@ -1,0 +1,61 @@
+"""Shared fixtures: example configs and a builder for small random systems."""
+
+import copy
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from thmas_hil import config
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = ROOT / "config"
+
+
+def example(name: str) -> dict[str, Any]:
+    """The raw data of ``config/<name>.yaml`` (a fresh copy each call)."""
+    data = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())
+    assert isinstance(data, dict)
+    return copy.deepcopy(data)
+
+
+def small_system(
+    N: int,
+    sigma: int,
+    x0: list[float],
+    x_leader: float,
+    k_fb: float,
+    *,
+    w: float = 1.0,
+    M: int = 1000,
+    steps: int = 1000,
+    quantised: bool = False,
+    topology: str = "ring",
+    scheduler: str = "paper",
+) -> config.Config:
+    """A single-integrator system with a constant leader (Assumption 1)."""
+    return config.parse(
+        {
+            "system": {"name": "t", "N": N, "Ts": 1.0, "M": M, "steps": steps},
+            "plant": {"kind": "integrator", "w": w},
+            "control": {
+                "k_fb": k_fb,
+                "quantised": quantised,
+                "topology": topology,
+                "scheduler": scheduler,
+            },
+            "initial": {"x": x0},
+            "supervisor": {"profile": [{"m": 0, "sigma": sigma, "x_L": x_leader}]},
+        }
+    )
+
+
+@pytest.fixture
+def mmc_data() -> dict[str, Any]:
+    return example("mmc")
+
+
+@pytest.fixture
+def pumps_data() -> dict[str, Any]:
+    return example("pumps")

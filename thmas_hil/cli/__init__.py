@@ -1,0 +1,1 @@
+"""The ``thmas-hil`` command line: one module per subcommand."""

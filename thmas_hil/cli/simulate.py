@@ -1,0 +1,66 @@
+"""``thmas-hil simulate CONFIG``: the closed loop in numpy, no bus."""
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from thmas_hil import config
+from thmas_hil.algorithm.schedulers import SCHEDULERS
+from thmas_hil.simulation.simulator import simulate
+from thmas_hil.system import resolve
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("simulate", help="simulate the closed loop (no bus)", description=__doc__)
+    p.add_argument("config", help="YAML config, e.g. config/mmc.yaml")
+    p.add_argument("--out", help="write the run to this .npz file")
+    p.add_argument("--steps", type=int, help="override system.steps (K)")
+    p.add_argument("--scheduler", choices=sorted(SCHEDULERS), help="override control.scheduler")
+    p.add_argument(
+        "--frames",
+        choices=["float64", "float32"],
+        default="float64",
+        help="precision agents hear each other with (float32 = as on the CAN bus)",
+    )
+    p.set_defaults(run=run)
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr for runs long enough to need one."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.t0 = time.perf_counter()
+
+    def __call__(self, k: int, total: int) -> None:
+        if not self.enabled:
+            return
+        frac = k / total if total else 1.0
+        bar = "#" * int(30 * frac)
+        rate = k / max(time.perf_counter() - self.t0, 1e-9)
+        sys.stderr.write(f"\r[{bar:<30}] {k}/{total} steps  {rate:,.0f} steps/s")
+        if k >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config.load(args.config)
+    if args.steps is not None and args.steps < 1:
+        raise config.ConfigError(f"--steps {args.steps}: expected a positive step count")
+    system = resolve(cfg, args.steps)
+    for w in system.warnings:
+        print(w, file=sys.stderr)
+    bar = ProgressBar(enabled=system.steps >= 200_000 or sys.stderr.isatty())
+    traj = simulate(system, scheduler_name=args.scheduler, heard=args.frames, progress=bar)
+    sched = args.scheduler or cfg.control.scheduler
+    print(
+        f"{cfg.system.name}: N = {system.N}, K = {system.steps}, scheduler {sched}, "
+        f"{'quantised' if cfg.control.quantised else 'continuous'} inputs, "
+        f"w = {traj.w:g}, k_fb = {cfg.control.k_fb:g}"
+    )
+    print(traj.summary_table(cfg.metrics.tolerance))
+    if args.out:
+        print(f"wrote {traj.save(args.out)}")
+    return 0

@@ -1,0 +1,195 @@
+"""Configuration: one YAML file per system, validated in full before anything runs.
+
+The paper's symbols map to keys as follows (see README): N -> ``system.N``, T_s ->
+``system.Ts``, M -> ``system.M`` (eq. 11), w -> ``plant.w`` or derived for an MMC
+(w = i N T_s / C, Sec. 4.1), k_fb -> ``control.k_fb`` (eq. 23), sigma(m) and u_L(m) ->
+``supervisor.profile`` (eq. 1), x_i(0) -> ``initial.x``.
+"""
+
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal, Self
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from thmas_hil.errors import ConfigError
+
+__all__ = ["Config", "ConfigError", "load", "parse"]
+
+MAX_FOLLOWERS = 512
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+class SystemConfig(_Strict):
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_-]+$")
+    N: int = Field(ge=1, le=MAX_FOLLOWERS)
+    Ts: PositiveFloat
+    M: int = Field(ge=1)
+    steps: int = Field(ge=1)
+
+
+class IntegratorPlant(_Strict):
+    """The paper's single integrator x(k+1) = x(k) + w q u (eq. 2)."""
+
+    kind: Literal["integrator"]
+    w: PositiveFloat
+
+
+class PumpPlant(_Strict):
+    """Pump flow Q driven by armature current, w = pump constant (Sec. 4.2, eq. 31)."""
+
+    kind: Literal["pump"]
+    w: PositiveFloat
+
+
+class MmcPlant(_Strict):
+    """Full-bridge submodule capacitor; w = |i_arm| N Ts / C (Sec. 4.1), i_arm = i_dc +
+    i_ac sin(2 pi f_ac t)."""
+
+    kind: Literal["mmc"]
+    C: PositiveFloat
+    i_arm: float
+    i_ac: float = 0.0
+    f_ac: PositiveFloat = 50.0
+
+    @model_validator(mode="after")
+    def _current_flows(self) -> Self:
+        if self.i_arm == 0.0 and self.i_ac == 0.0:
+            raise ValueError("i_arm and i_ac are both 0: the capacitors can never be balanced")
+        return self
+
+
+Plant = Annotated[IntegratorPlant | PumpPlant | MmcPlant, Field(discriminator="kind")]
+
+
+class ControlConfig(_Strict):
+    k_fb: PositiveFloat
+    quantised: bool
+    topology: Literal["ring", "bidirectional-ring", "star"] = "ring"
+    scheduler: Literal["paper", "rotating", "sorted"] = "paper"
+    allow_unstable_gain: bool = False
+
+
+class InitialConfig(_Strict):
+    x: list[float] = Field(min_length=1)
+
+
+class ProfileEntry(_Strict):
+    """One change of the higher layer: at period ``m`` (or the first boundary at or after
+    time ``t``), set sigma and/or the reference (``x_L``, or ``v_C_sum_ref`` for an MMC)."""
+
+    m: int | None = Field(default=None, ge=0)
+    t: float | None = Field(default=None, ge=0)
+    sigma: int | None = Field(default=None, ge=1)
+    x_L: float | None = None
+    v_C_sum_ref: float | None = None
+    k_fb: PositiveFloat | None = None
+
+    @model_validator(mode="after")
+    def _one_time(self) -> Self:
+        if (self.m is None) == (self.t is None):
+            raise ValueError("give exactly one of m (period index) or t (seconds)")
+        if self.x_L is not None and self.v_C_sum_ref is not None:
+            raise ValueError("give x_L or v_C_sum_ref, not both")
+        return self
+
+
+class SupervisorConfig(_Strict):
+    profile: list[ProfileEntry] = Field(min_length=1)
+
+
+class MetricsConfig(_Strict):
+    #: consensus band for the settling step, in state units (default: 1e-3 |x_L| continuous,
+    #: 1.5 w quantised).
+    tolerance: PositiveFloat | None = None
+
+
+class Config(_Strict):
+    system: SystemConfig
+    plant: Plant
+    control: ControlConfig
+    initial: InitialConfig
+    supervisor: SupervisorConfig
+    metrics: MetricsConfig = MetricsConfig()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        n = self.system.N
+        if len(self.initial.x) != n:
+            raise ValueError(f"initial.x has {len(self.initial.x)} values; expected N = {n}")
+        first = self.supervisor.profile[0]
+        if self.period_of(first) != 0 or first.sigma is None or self._reference(first) is None:
+            raise ValueError(
+                "supervisor.profile[0] must be at m = 0 (or t = 0) and set sigma "
+                "and a reference (x_L or v_C_sum_ref)"
+            )
+        for i, entry in enumerate(self.supervisor.profile):
+            if entry.sigma is not None and entry.sigma > n:
+                raise ValueError(f"supervisor.profile[{i}].sigma = {entry.sigma} exceeds N = {n}")
+            if entry.v_C_sum_ref is not None and self.plant.kind != "mmc":
+                raise ValueError(
+                    f"supervisor.profile[{i}].v_C_sum_ref is for plant kind mmc; use x_L"
+                )
+        return self
+
+    def period_of(self, entry: ProfileEntry) -> int:
+        """Period index m of a profile entry (the first boundary k = mM at or after t)."""
+        if entry.m is not None:
+            return entry.m
+        assert entry.t is not None
+        return math.ceil(entry.t / (self.system.M * self.system.Ts) - 1e-9)
+
+    def _reference(self, entry: ProfileEntry) -> float | None:
+        """u_L(m): x_L directly, or x_L = v_C_sum_ref / N for an MMC (eq. 29)."""
+        if entry.v_C_sum_ref is not None:
+            return entry.v_C_sum_ref / self.system.N
+        return entry.x_L
+
+    def reference_of(self, entry: ProfileEntry) -> float | None:
+        return self._reference(entry)
+
+
+def load(path: str | Path) -> Config:
+    """Read and validate a YAML config; every problem names the file and the key path."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read config: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML: {e}") from None
+    return parse(data, source=str(p))
+
+
+def parse(data: Any, source: str = "<config>") -> Config:
+    """Validate already-loaded data (a mapping) as a :class:`Config`."""
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{source}: expected a mapping at the top level, got {type(data).__name__}"
+        )
+    try:
+        return Config.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(f"{source}: " + "; ".join(_describe(err) for err in e.errors())) from None
+
+
+def _describe(err: Any) -> str:
+    path = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    kind = err["type"]
+    got = err.get("input")
+    if kind == "extra_forbidden":
+        return f"{path}: unknown key"
+    if kind == "missing":
+        return f"{path}: missing key"
+    if kind == "finite_number":
+        return f"{path}: expected a finite number, got {got!r}"
+    msg = err["msg"].removeprefix("Value error, ")
+    return f"{path}: {msg} (got {got!r})" if not isinstance(got, dict | list) else f"{path}: {msg}"

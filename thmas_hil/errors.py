@@ -1,0 +1,21 @@
+"""The exception tree of thmas-hil: every error the package raises on purpose derives from
+:class:`ThmasError`, so callers can catch one base class."""
+
+
+class ThmasError(Exception):
+    """Base class of every error raised by thmas-hil."""
+
+
+class ConfigError(ThmasError):
+    """A configuration file is missing, unreadable or does not match the schema.
+
+    The message names the file, the key path and what was expected.
+    """
+
+
+class GainBoundError(ConfigError):
+    """k_fb violates Theorem 1 (eq. 33): 0 < k_fb < 1 / (max_i d_i * w)."""
+
+
+class SchedulerError(ThmasError):
+    """A scheduler was asked for something it cannot do (e.g. sigma outside 1..N_available)."""

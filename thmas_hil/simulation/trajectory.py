@@ -1,0 +1,189 @@
+"""A run's data and metrics: the result object of the simulator and of the HIL gateway."""
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass
+class Trajectory:
+    """States, active sets and inputs of a K-step run.
+
+    Attributes
+    ----------
+    x : (K+1, N+1) float
+        x(k) of eq. (12), followers 0..N-1 then the leader (the paper's L = N+1) last.
+    active : (K, N) bool
+        q_i(k) of eq. (2).
+    u : (K, N) float
+        The applied input: n_i(k) in {-1, 0, 1} when quantised (eq. 30), u_i(k) (eq. 23)
+        otherwise; 0 for inactive followers.
+    sigma : (K,) int
+        sigma(m) in force at step k (eq. 6).
+    w : float
+        max_k |w(k)|, the size of one quantised step.
+    quantised : bool
+    M : int
+    config : dict
+        The resolved config, as JSON-compatible data.
+    warnings : list of str
+    """
+
+    x: NDArray[np.float64]
+    active: NDArray[np.bool_]
+    u: NDArray[np.float64]
+    sigma: NDArray[np.int64]
+    w: float
+    quantised: bool
+    M: int
+    config: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        return int(self.active.shape[0])
+
+    @property
+    def x_leader(self) -> NDArray[np.float64]:
+        return self.x[:, -1]
+
+    @property
+    def followers(self) -> NDArray[np.float64]:
+        return self.x[:, :-1]
+
+    def deviation(self) -> NDArray[np.float64]:
+        """x_i(k) - x_L(k), shape (K+1, N)."""
+        return self.followers - self.x_leader[:, None]
+
+    def consensus_error(self) -> NDArray[np.float64]:
+        """max_i |x_i(k) - x_L(k)| for k = 0..K (distance to eq. 26's consensus)."""
+        return np.asarray(np.max(np.abs(self.deviation()), axis=1), dtype=np.float64)
+
+    def rms_error(self) -> NDArray[np.float64]:
+        """sqrt(mean_i (x_i(k) - x_L(k))^2) for k = 0..K."""
+        return np.asarray(np.sqrt(np.mean(self.deviation() ** 2, axis=1)), dtype=np.float64)
+
+    def default_tolerance(self) -> float:
+        """1.5 w when quantised (the limit cycle is about w wide), else 1e-3 |x_L(K)|."""
+        if self.quantised:
+            return 1.5 * self.w
+        return 1e-3 * max(abs(float(self.x_leader[-1])), 1e-12)
+
+    def settling_step(self, tolerance: float | None = None) -> int | None:
+        """First k from which the consensus error stays within ``tolerance`` to the end."""
+        tol = self.default_tolerance() if tolerance is None else tolerance
+        outside = np.nonzero(self.consensus_error() > tol)[0]
+        if outside.size == 0:
+            return 0
+        last = int(outside[-1])
+        return None if last == self.steps else last + 1
+
+    def tail(self) -> slice:
+        """The final window over which limit cycles are measured: max(2M, K/10) steps."""
+        n = min(self.steps, max(2 * self.M, self.steps // 10))
+        return slice(self.steps + 1 - n, self.steps + 1)
+
+    def limit_cycle_amplitude(self) -> float:
+        """max_i |x_i - x_L| over the final window (quantised runs hold about w)."""
+        return float(np.max(self.consensus_error()[self.tail()]))
+
+    def duty(self) -> NDArray[np.float64]:
+        """Fraction of the K steps each follower was active."""
+        return np.asarray(self.active.mean(axis=0), dtype=np.float64)
+
+    def activations(self) -> NDArray[np.int64]:
+        """How often each follower entered the active set."""
+        a = self.active.astype(np.int8)
+        rises = np.diff(a, axis=0, prepend=np.zeros((1, a.shape[1]), dtype=np.int8)) > 0
+        return np.asarray(rises.sum(axis=0), dtype=np.int64)
+
+    def switches(self) -> NDArray[np.int64]:
+        """Changes of each follower's switching state sign(u_i) between consecutive steps."""
+        s = np.sign(self.u)
+        return np.asarray((np.diff(s, axis=0) != 0).sum(axis=0), dtype=np.int64)
+
+    def summary(self, tolerance: float | None = None) -> dict[str, float | int | None]:
+        """The headline figures of the run."""
+        duty = self.duty()
+        err = self.consensus_error()
+        sw = self.switches()
+        return {
+            "steps": self.steps,
+            "final_error": float(err[-1]),
+            "final_rms_error": float(self.rms_error()[-1]),
+            "tail_max_error": self.limit_cycle_amplitude(),
+            "tolerance": self.default_tolerance() if tolerance is None else tolerance,
+            "settling_step": self.settling_step(tolerance),
+            "duty_min": float(duty.min()),
+            "duty_max": float(duty.max()),
+            "switches_total": int(sw.sum()),
+            "switches_max": int(sw.max()),
+        }
+
+    def summary_table(self, tolerance: float | None = None) -> str:
+        """The summary as an aligned two-column text table."""
+        rows = self.summary(tolerance)
+        labels = {
+            "steps": "steps K",
+            "final_error": "final consensus error max|x_i - x_L|",
+            "final_rms_error": "final RMS error",
+            "tail_max_error": "max error over the last window (limit cycle)",
+            "tolerance": "settling band",
+            "settling_step": "settling step",
+            "duty_min": "duty min (time active / K)",
+            "duty_max": "duty max",
+            "switches_total": "switching events, all followers",
+            "switches_max": "switching events, busiest follower",
+        }
+        width = max(len(v) for v in labels.values())
+        lines = []
+        for key, value in rows.items():
+            if value is None:
+                text = "not settled"
+            elif isinstance(value, float):
+                text = f"{value:.6g}"
+            else:
+                text = str(value)
+            lines.append(f"{labels[key]:<{width}}  {text}")
+        return "\n".join(lines)
+
+    def save(self, path: str | Path) -> Path:
+        """Write ``x``, ``active``, ``u``, ``sigma`` and the resolved config (JSON) to .npz."""
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        meta = {
+            "w": self.w,
+            "quantised": self.quantised,
+            "M": self.M,
+            "config": self.config,
+            "warnings": self.warnings,
+        }
+        np.savez_compressed(
+            p,
+            x=self.x,
+            active=self.active,
+            u=self.u,
+            sigma=self.sigma,
+            meta=np.array(json.dumps(meta)),
+        )
+        return p if p.suffix == ".npz" else p.with_name(p.name + ".npz")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Trajectory":
+        with np.load(path) as z:
+            meta = json.loads(str(z["meta"]))
+            return cls(
+                x=z["x"],
+                active=z["active"],
+                u=z["u"],
+                sigma=z["sigma"],
+                w=meta["w"],
+                quantised=meta["quantised"],
+                M=meta["M"],
+                config=meta["config"],
+                warnings=meta["warnings"],
+            )
