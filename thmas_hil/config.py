@@ -110,6 +110,11 @@ class MetricsConfig(_Strict):
     tolerance: PositiveFloat | None = None
 
 
+class CanConfig(_Strict):
+    #: added to every frame ID, so systems sharing one bus never collide (0..0x1FF)
+    id_offset: int = Field(default=0, ge=0, le=0x1FF)
+
+
 class Config(_Strict):
     system: SystemConfig
     plant: Plant
@@ -117,6 +122,7 @@ class Config(_Strict):
     initial: InitialConfig
     supervisor: SupervisorConfig
     metrics: MetricsConfig = MetricsConfig()
+    can: CanConfig = CanConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:

@@ -19,3 +19,15 @@ class GainBoundError(ConfigError):
 
 class SchedulerError(ThmasError):
     """A scheduler was asked for something it cannot do (e.g. sigma outside 1..N_available)."""
+
+
+class ProtocolError(ThmasError):
+    """A frame could not be encoded from the given values (out of the DBC's range, not finite)."""
+
+
+class FrameError(ThmasError):
+    """A received frame was rejected; ``rejected`` says why, with its ID and data."""
+
+    def __init__(self, rejected: object) -> None:
+        super().__init__(str(rejected))
+        self.rejected = rejected

@@ -1,0 +1,91 @@
+/*
+ * Round-trip check of the generated packing code (thmas.c, from thmas.dbc) against frames
+ * encoded by the Python codec: reads lines "ID HEXDATA", unpacks each frame with the
+ * generated code, packs it again and prints "ID HEXDATA | decoded signals".
+ * Module frames use ID = base + module id (1..512), as the DBC's comments say.
+ */
+#include <stdio.h>
+#include <string.h>
+
+#include "thmas.h"
+
+static int parse_hex(const char *hex, uint8_t *out, size_t max) {
+    size_t n = strlen(hex);
+    if (n % 2 != 0 || n / 2 > max) {
+        return -1;
+    }
+    for (size_t i = 0; i < n / 2; i++) {
+        unsigned v;
+        if (sscanf(hex + 2 * i, "%2x", &v) != 1) {
+            return -1;
+        }
+        out[i] = (uint8_t)v;
+    }
+    return (int)(n / 2);
+}
+
+static void print_frame(unsigned id, const uint8_t *data, int len) {
+    printf("%03X ", id);
+    for (int i = 0; i < len; i++) {
+        printf("%02x", data[i]);
+    }
+}
+
+int main(void) {
+    char line[256];
+    char hex[64];
+    unsigned id;
+    while (fgets(line, sizeof line, stdin) != NULL) {
+        uint8_t in[8] = {0};
+        uint8_t out[8] = {0};
+        if (sscanf(line, "%x %63s", &id, hex) != 2) {
+            continue;
+        }
+        int len = parse_hex(hex, in, sizeof in);
+        int packed = -1;
+        char text[160] = "";
+        if (id == THMAS_SYNC_FRAME_ID) {
+            struct thmas_sync_t m;
+            thmas_sync_unpack(&m, in, (size_t)len);
+            packed = thmas_sync_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "segment=%u k=%u mask=%llu", m.segment, m.k,
+                     (unsigned long long)m.active_mask);
+        } else if (id == THMAS_NMT_FRAME_ID) {
+            struct thmas_nmt_t m;
+            thmas_nmt_unpack(&m, in, (size_t)len);
+            packed = thmas_nmt_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "command=%u node=%u", m.command, m.node);
+        } else if (id == THMAS_REF_FRAME_ID) {
+            struct thmas_ref_t m;
+            thmas_ref_unpack(&m, in, (size_t)len);
+            packed = thmas_ref_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "x_l=%.9g m=%u sigma=%u alive=%u", (double)m.x_l, m.m,
+                     m.sigma, m.alive);
+        } else if (id == THMAS_GAIN_FRAME_ID) {
+            struct thmas_gain_t m;
+            thmas_gain_unpack(&m, in, (size_t)len);
+            packed = thmas_gain_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "k_fb=%.9g n=%u topology=%u quantised=%u alive=%u",
+                     (double)m.k_fb, m.n_followers, m.topology, m.quantised, m.alive);
+        } else if (id > THMAS_STATUS_FRAME_ID && id <= THMAS_STATUS_FRAME_ID + 512u) {
+            struct thmas_status_t m;
+            thmas_status_unpack(&m, in, (size_t)len);
+            packed = thmas_status_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "state=%u fault=%u k=%u alive=%u", m.nmt_state,
+                     m.fault_code, m.k, m.alive);
+        } else if (id > THMAS_STATE_FRAME_ID && id <= THMAS_STATE_FRAME_ID + 512u) {
+            struct thmas_state_t m;
+            thmas_state_unpack(&m, in, (size_t)len);
+            packed = thmas_state_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "x=%.9g k=%u n=%d op=%u safe=%u fault=%u alive=%u",
+                     (double)m.x, m.k, m.n_applied, m.operational, m.safe, m.fault, m.alive);
+        }
+        if (packed < 0) {
+            printf("%03X error\n", id);
+            continue;
+        }
+        print_frame(id, out, packed);
+        printf(" | %s\n", text);
+    }
+    return 0;
+}

@@ -1,0 +1,62 @@
+"""Hypothesis strategies shared by the protocol tests."""
+
+from hypothesis import strategies as st
+
+from thmas_hil.protocol.frames import (
+    FaultCode,
+    Frame,
+    Gain,
+    Nmt,
+    NmtCommand,
+    NmtState,
+    Reference,
+    State,
+    Status,
+    Sync,
+    TopologyCode,
+)
+
+f32 = st.floats(-1e6, 1e6, width=32)
+counter12 = st.integers(0, 4095)
+alive = st.integers(0, 15)
+
+
+def frames(n_modules: int) -> st.SearchStrategy[Frame]:
+    """Any valid frame of a system of ``n_modules`` modules, edge values included."""
+    module = st.integers(1, n_modules)
+    return st.one_of(
+        st.builds(
+            Sync, segment=st.integers(0, 10), k=counter12, active_mask=st.integers(0, 2**48 - 1)
+        ),
+        st.builds(Nmt, command=st.sampled_from(NmtCommand), node=st.integers(0, 512)),
+        st.builds(
+            Reference, x_l=f32, m=st.integers(0, 65535), sigma=st.integers(1, 512), alive=alive
+        ),
+        st.builds(
+            Gain,
+            k_fb=st.floats(0, 1e6, width=32),
+            n_followers=st.integers(1, 512),
+            topology=st.sampled_from(TopologyCode),
+            quantised=st.booleans(),
+            alive=alive,
+        ),
+        st.builds(
+            Status,
+            module=module,
+            nmt_state=st.sampled_from(NmtState),
+            fault_code=st.sampled_from(FaultCode),
+            k=counter12,
+            alive=alive,
+        ),
+        st.builds(
+            State,
+            module=module,
+            x=f32,
+            k=counter12,
+            n_applied=st.integers(-1, 1),
+            operational=st.booleans(),
+            safe=st.booleans(),
+            fault=st.booleans(),
+            alive=alive,
+        ),
+    )

@@ -1,0 +1,188 @@
+"""The DBC, the codec and the receive guard (round trips, ID layout, every kind of bad frame)."""
+
+import math
+import struct
+from dataclasses import fields
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from tests.strategies import frames
+from thmas_hil.cli.main import main
+from thmas_hil.errors import ProtocolError
+from thmas_hil.protocol.codec import Codec, RejectReason, database
+from thmas_hil.protocol.frames import (
+    FRAME_TYPES,
+    PER_MODULE,
+    FaultCode,
+    Gain,
+    Nmt,
+    NmtCommand,
+    NmtState,
+    Reference,
+    State,
+    Status,
+    Sync,
+    TopologyCode,
+    active_ids,
+    sync_frames,
+)
+from thmas_hil.protocol.rx import RxGuard
+
+
+@pytest.mark.parametrize("n_modules", [1, 48, 49, 512])
+@given(data=st.data())
+def test_every_frame_round_trips(n_modules: int, data: st.DataObject) -> None:
+    codec = Codec(n_modules)
+    frame = data.draw(frames(n_modules))
+    msg = codec.encode(frame)
+    assert not msg.is_extended_id
+    assert len(msg.data) == (4 if isinstance(frame, Nmt) else 8)
+    assert codec.decode(msg) == frame
+
+
+@pytest.mark.parametrize("n_modules", [1, 48, 49, 512])
+@given(data=st.data())
+def test_active_set_round_trips_through_sync_segments(n_modules: int, data: st.DataObject) -> None:
+    ids = sorted(data.draw(st.sets(st.integers(1, n_modules), min_size=1)))
+    k = data.draw(st.integers(0, 10**6))
+    segs = sync_frames(k, ids, n_modules)
+    assert len(segs) == math.ceil(n_modules / 48)
+    codec = Codec(n_modules)
+    back = [codec.decode(codec.encode(s)) for s in segs]
+    assert all(isinstance(s, Sync) and s.k == k % 4096 for s in back)
+    assert active_ids(back) == ids  # type: ignore[arg-type]
+
+
+def test_edge_values_round_trip_exactly() -> None:
+    codec = Codec(512)
+    for x in (
+        -1e6,
+        1e6,
+        0.0,
+        -0.0,
+        float(np.float32(1e-38)),
+        float(np.nextafter(np.float32(100), np.float32(200))),
+    ):
+        s = State(512, x, 4095, -1, True, True, True, 15)
+        assert codec.decode(codec.encode(s)) == s
+    assert codec.frame_id(State, 512) == 0x600
+    assert codec.frame_id(Status, 1) == 0x101
+
+
+def test_dbc_is_the_source_of_the_typed_frames() -> None:
+    db = database()
+    for cls in FRAME_TYPES:
+        msg = db.get_message_by_name(cls.MESSAGE)
+        names = {f.name.upper() for f in fields(cls) if f.name != "module"}
+        assert names == {s.name for s in msg.signals}, cls
+    choices = {
+        ("NMT", "COMMAND"): NmtCommand,
+        ("STATUS", "NMT_STATE"): NmtState,
+        ("STATUS", "FAULT_CODE"): FaultCode,
+        ("GAIN", "TOPOLOGY"): TopologyCode,
+    }
+    for (message, signal), enum in choices.items():
+        sig = db.get_message_by_name(message).get_signal_by_name(signal)
+        assert {int(v): str(n) for v, n in sig.choices.items()} == {e.value: e.name for e in enum}
+    ids = [db.get_message_by_name(c.MESSAGE).frame_id for c in (Sync, Nmt, Reference, Gain)]
+    assert ids == sorted(ids) and ids[0] == min(m.frame_id for m in db.messages)
+    assert db.get_message_by_name("STATUS").frame_id < db.get_message_by_name("STATE").frame_id
+
+
+def test_id_offset_moves_every_frame_and_is_checked() -> None:
+    a, b = Codec(12), Codec(12, id_offset=0x20)
+    assert set(a.ids(*FRAME_TYPES)).isdisjoint(b.ids(*FRAME_TYPES))
+    assert b.frame_id(Sync) == 0x30 and b.frame_id(State, 3) == 0x423
+    with pytest.raises(ProtocolError, match="does not fit 11 bits"):
+        Codec(512, id_offset=0x200)
+
+
+def test_encoding_refuses_values_outside_the_dbc() -> None:
+    codec = Codec(4)
+    with pytest.raises(ProtocolError, match=r"STATE.X = nan outside"):
+        codec.encode(State(1, float("nan"), 0, 0, True, False, False, 0))
+    with pytest.raises(ProtocolError, match=r"REF.SIGMA = 0 outside the DBC range \[1, 512\]"):
+        codec.encode(Reference(1.0, 0, 0, 0))
+    assert (Status, State) == PER_MODULE
+
+
+def raw(arbitration_id: int, data: bytes, **kw: bool) -> can.Message:
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, **kw)
+
+
+def state_bytes(x: float, k: int = 1, alive: int = 1) -> bytes:
+    codec = Codec(4)
+    msg = codec.encode(State(2, 1.0, k, 0, True, False, False, alive))
+    data = bytearray(msg.data)
+    data[0:4] = struct.pack("<f", x)
+    return bytes(data)
+
+
+BAD = {
+    RejectReason.UNKNOWN_ID: (raw(0x7F0, bytes(8)), "id 0x7F0", "no frame of this system"),
+    RejectReason.WRONG_LENGTH: (raw(0x402, bytes(5)), "id 0x402", "STATE has 5 bytes"),
+    RejectReason.WRONG_FORMAT: (
+        can.Message(arbitration_id=0x402, data=bytes(8), is_fd=True, is_extended_id=False),
+        "id 0x402",
+        "CAN FD",
+    ),
+    RejectReason.NON_FINITE: (raw(0x402, state_bytes(float("nan"))), "STATE.X = nan", "id 0x402"),
+    RejectReason.OUT_OF_RANGE: (raw(0x402, state_bytes(3e7)), "STATE.X = 3e+07", "outside"),
+}
+
+
+@pytest.mark.parametrize("reason", list(BAD))
+def test_each_bad_frame_is_counted_reported_and_dropped(reason: RejectReason) -> None:
+    reports = []
+    guard = RxGuard(Codec(4), on_reject=reports.append)
+    msg, *expected = BAD[reason]
+    assert guard.accept(msg) is None
+    assert guard.counts == {reason: 1}
+    assert len(reports) == 1 and reports[0].data == bytes(msg.data)
+    for part in expected:
+        assert part in str(reports[0])
+    good = raw(0x402, state_bytes(5.0))
+    assert isinstance(guard.accept(good), State)
+    assert guard.accepted == 1 and guard.rejected == 1
+
+
+def test_out_of_range_integer_choice_is_rejected() -> None:
+    guard = RxGuard(Codec(4))
+    data = bytearray(Codec(4).encode(Status(1, NmtState.BOOT_UP, FaultCode.NONE, 0, 0)).data)
+    data[0] = 3  # NMT_STATE 3 is in 0..144 but not a defined state
+    assert guard.accept(raw(0x101, bytes(data))) is None
+    assert guard.counts == {RejectReason.OUT_OF_RANGE: 1}
+    assert "NmtState" in str(guard.recent[-1])
+
+
+def test_repeated_and_stale_alive_counters_are_dropped_gaps_counted() -> None:
+    guard = RxGuard(Codec(4))
+    seq = [3, 4, 4, 1, 7, 8]
+    results = [guard.accept(raw(0x402, state_bytes(1.0, alive=a))) for a in seq]
+    assert [r is not None for r in results] == [True, True, False, False, True, True]
+    assert guard.counts == {RejectReason.REPEATED_ALIVE: 1, RejectReason.STALE_ALIVE: 1}
+    assert guard.alive_gaps == 2  # 4 -> 7 lost two frames
+    guard.forget(State, 2)
+    assert guard.accept(raw(0x402, state_bytes(1.0, alive=0))) is not None
+
+
+def test_exported_dbc_decodes_every_module_frame_with_plain_cantools(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bus.dbc"
+    assert main(["dbc", "--modules", "5", "--offset", "0x20", "--export", str(out)]) == 0
+    db = cantools.database.load_file(str(out))
+    codec = Codec(5, id_offset=0x20)
+    msg = codec.encode(State(3, 101.5, 7, 1, True, False, False, 2))
+    decoded = db.decode_message(msg.arbitration_id, bytes(msg.data))
+    assert db.get_message_by_frame_id(msg.arbitration_id).name == "STATE_3"
+    assert decoded["X"] == 101.5 and decoded["K"] == 7 and decoded["N_APPLIED"] == 1
+    assert main(["dbc", "--config", "config/mmc.yaml"]) == 0
+    table = capsys.readouterr().out
+    assert "0x401-0x404  STATE" in table and "0x010        SYNC" in table

@@ -1,0 +1,56 @@
+"""``thmas-hil dbc``: the frame table of the protocol, or a bus-specific DBC for CAN tools."""
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from thmas_hil import config
+from thmas_hil.protocol import dbc_path
+from thmas_hil.protocol.export import expanded_dbc, frame_rows
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "dbc", help="print the CAN frame table or export the DBC", description=__doc__
+    )
+    p.add_argument("--config", help="take N and can.id_offset from this config")
+    p.add_argument("--modules", type=int, default=None, help="N (default 12, or the config's)")
+    p.add_argument(
+        "--offset",
+        type=lambda s: int(s, 0),
+        default=None,
+        help="ID offset (default 0, or the config's can.id_offset)",
+    )
+    p.add_argument(
+        "--export",
+        metavar="FILE",
+        help="write a DBC with one message per module, for candump | cantools "
+        "decode, SavvyCAN, CANalyzer",
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    n, offset = 12, 0
+    if args.config:
+        cfg = config.load(args.config)
+        n, offset = cfg.system.N, cfg.can.id_offset
+    n = args.modules if args.modules is not None else n
+    offset = args.offset if args.offset is not None else offset
+    if not 1 <= n <= 512:
+        raise config.ConfigError(f"--modules {n}: expected 1..512")
+    if args.export:
+        Path(args.export).write_text(expanded_dbc(n, offset))
+        print(f"wrote {args.export}: {n} modules, ID offset 0x{offset:X}")
+        return 0
+    rows = frame_rows(n, offset)
+    print(
+        f"source: {dbc_path()}  (N = {n}, ID offset 0x{offset:X}; all little-endian, "
+        "classic CAN, 11-bit IDs)"
+    )
+    head = ("ID", "frame", "sender", "sent", "DLC", "layout (signal@start:bits)")
+    table = [head] + [(r.ids, r.name, r.sender, r.period, str(r.length), r.layout) for r in rows]
+    widths = [max(len(row[i]) for row in table) for i in range(5)]
+    for row in table:
+        print("  ".join(c.ljust(w) for c, w in zip(row[:5], widths, strict=True)) + "  " + row[5])
+    return 0

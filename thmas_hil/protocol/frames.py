@@ -1,0 +1,153 @@
+"""Typed frames of ``thmas.dbc``: one dataclass per message, fields named after its signals
+(lower case) plus ``module`` for per-module messages, holding the values as on the wire
+(step counters mod 4096, alive counters mod 16)."""
+
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import ClassVar
+
+K_MODULO = 4096
+ALIVE_MODULO = 16
+MASK_BITS = 48
+
+
+class NmtCommand(IntEnum):
+    """NMT.COMMAND (as CANopen NMT)."""
+
+    START = 1
+    STOP = 2
+    ENTER_PREOPERATIONAL = 128
+    RESET = 129
+    ENTER_SAFE_STATE = 144
+
+
+class NmtState(IntEnum):
+    """STATUS.NMT_STATE (as a CANopen heartbeat)."""
+
+    BOOT_UP = 0
+    STOPPED = 4
+    OPERATIONAL = 5
+    PRE_OPERATIONAL = 127
+    SAFE = 144
+
+
+class FaultCode(IntEnum):
+    """STATUS.FAULT_CODE (as a CANopen EMCY code)."""
+
+    NONE = 0
+    SYNC_WATCHDOG = 1
+    NEIGHBOUR_MISSING = 2
+    BAD_FRAME = 3
+    PLANT_FAULT = 4
+
+
+class TopologyCode(IntEnum):
+    """GAIN.TOPOLOGY: the wiring of each active set."""
+
+    RING = 0
+    BIDIRECTIONAL_RING = 1
+    STAR = 2
+
+    @property
+    def topology_name(self) -> str:
+        return self.name.lower().replace("_", "-")
+
+    @classmethod
+    def of(cls, topology_name: str) -> "TopologyCode":
+        return cls[topology_name.upper().replace("-", "_")]
+
+
+@dataclass(frozen=True, slots=True)
+class Sync:
+    """Step k's active set, one 48-module segment of it."""
+
+    MESSAGE: ClassVar[str] = "SYNC"
+    segment: int
+    k: int
+    active_mask: int
+
+
+@dataclass(frozen=True, slots=True)
+class Nmt:
+    MESSAGE: ClassVar[str] = "NMT"
+    command: NmtCommand
+    node: int
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    """The higher layer's decisions in force: x_L (eq. 3), m and sigma(m) (eq. 6)."""
+
+    MESSAGE: ClassVar[str] = "REF"
+    x_l: float
+    m: int
+    sigma: int
+    alive: int
+
+
+@dataclass(frozen=True, slots=True)
+class Gain:
+    """Consensus protocol parameters (eq. 23)."""
+
+    MESSAGE: ClassVar[str] = "GAIN"
+    k_fb: float
+    n_followers: int
+    topology: TopologyCode
+    quantised: bool
+    alive: int
+
+
+@dataclass(frozen=True, slots=True)
+class Status:
+    """Boot-up, heartbeat and fault report of one module."""
+
+    MESSAGE: ClassVar[str] = "STATUS"
+    module: int
+    nmt_state: NmtState
+    fault_code: FaultCode
+    k: int
+    alive: int
+
+
+@dataclass(frozen=True, slots=True)
+class State:
+    """x_i(k) of one module, with the input it applied in step k-1."""
+
+    MESSAGE: ClassVar[str] = "STATE"
+    module: int
+    x: float
+    k: int
+    n_applied: int
+    operational: bool
+    safe: bool
+    fault: bool
+    alive: int
+
+
+Frame = Sync | Nmt | Reference | Gain | Status | State
+FRAME_TYPES: tuple[type[Frame], ...] = (Sync, Nmt, Reference, Gain, Status, State)
+PER_MODULE: tuple[type[Frame], ...] = (Status, State)
+
+
+def sync_frames(k: int, active_ids: list[int] | tuple[int, ...], n_modules: int) -> list[Sync]:
+    """The SYNC segments of step k for the active module ids (1-based)."""
+    segments = -(-n_modules // MASK_BITS)
+    masks = [0] * segments
+    for module in active_ids:
+        s, bit = divmod(module - 1, MASK_BITS)
+        masks[s] |= 1 << bit
+    kk = k % K_MODULO
+    return [Sync(segment=s, k=kk, active_mask=mask) for s, mask in enumerate(masks)]
+
+
+def active_ids(segments: list[Sync]) -> list[int]:
+    """Module ids (sorted) set in a step's SYNC segments."""
+    out = []
+    for seg in segments:
+        mask = seg.active_mask
+        base = seg.segment * MASK_BITS + 1
+        while mask:
+            low = mask & -mask
+            out.append(base + low.bit_length() - 1)
+            mask ^= low
+    return sorted(out)

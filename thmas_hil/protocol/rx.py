@@ -1,0 +1,77 @@
+"""The receive path's guard: decode, check alive counters, count and report what is dropped.
+
+Nothing raises out of :meth:`RxGuard.accept`: a bad frame is counted by reason, reported (with
+its ID and data) to the ``on_reject`` callback and kept in a short history, and dropped.
+"""
+
+from collections import Counter, deque
+from collections.abc import Callable
+
+import can
+
+from thmas_hil.errors import FrameError
+from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
+from thmas_hil.protocol.frames import ALIVE_MODULO, Frame
+
+#: A jump of the alive counter by more than this is taken as an old (stale) frame.
+MAX_ALIVE_GAP = ALIVE_MODULO // 2
+
+
+class RxGuard:
+    """Decodes received frames and drops the bad ones, counting each kind."""
+
+    def __init__(
+        self, codec: Codec, on_reject: Callable[[Rejected], None] | None = None, history: int = 64
+    ) -> None:
+        self.codec = codec
+        self.on_reject = on_reject
+        self.counts: Counter[RejectReason] = Counter()
+        self.accepted = 0
+        self.alive_gaps = 0
+        self.recent: deque[Rejected] = deque(maxlen=history)
+        self._alive: dict[tuple[type, int], int] = {}
+
+    def accept(self, msg: can.Message) -> Frame | None:
+        """The frame, or ``None`` when it was rejected (and counted)."""
+        try:
+            frame = self.codec.decode(msg)
+        except FrameError as e:
+            assert isinstance(e.rejected, Rejected)
+            self.reject(e.rejected)
+            return None
+        alive = getattr(frame, "alive", None)
+        if alive is not None:
+            key = (type(frame), getattr(frame, "module", 0))
+            last = self._alive.get(key)
+            if last is not None:
+                step = (alive - last) % ALIVE_MODULO
+                if step == 0 or step > MAX_ALIVE_GAP:
+                    reason = RejectReason.REPEATED_ALIVE if step == 0 else RejectReason.STALE_ALIVE
+                    self.reject(
+                        Rejected(
+                            reason,
+                            msg.arbitration_id,
+                            bytes(msg.data),
+                            f"{frame.MESSAGE} alive {alive} after {last}",
+                        )
+                    )
+                    return None
+                self.alive_gaps += step - 1
+            self._alive[key] = alive
+        self.accepted += 1
+        return frame
+
+    def reject(self, rejected: Rejected) -> None:
+        """Count and report a dropped frame (also for checks made by the caller)."""
+        self.counts[rejected.reason] += 1
+        self.recent.append(rejected)
+        if self.on_reject is not None:
+            self.on_reject(rejected)
+
+    def forget(self, cls: type, module: int) -> None:
+        """Restart alive tracking of one sender (e.g. after it rebooted)."""
+        self._alive.pop((cls, module), None)
+
+    @property
+    def rejected(self) -> int:
+        return sum(self.counts.values())
