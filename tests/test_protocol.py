@@ -172,6 +172,15 @@ def test_repeated_and_stale_alive_counters_are_dropped_gaps_counted() -> None:
     assert guard.accept(raw(0x402, state_bytes(1.0, alive=0))) is not None
 
 
+def test_alive_counter_resyncs_after_a_long_silence() -> None:
+    guard = RxGuard(Codec(4))
+    ok = [
+        guard.accept(raw(0x402, state_bytes(1.0, alive=a))) is not None for a in (0, 1, 12, 13, 14)
+    ]
+    assert ok == [True, True, False, True, True]
+    assert guard.counts == {RejectReason.STALE_ALIVE: 1}
+
+
 def test_exported_dbc_decodes_every_module_frame_with_plain_cantools(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

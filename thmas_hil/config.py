@@ -110,6 +110,37 @@ class MetricsConfig(_Strict):
     tolerance: PositiveFloat | None = None
 
 
+class FaultConfig(_Strict):
+    """One injected fault of one emulated module, active for steps [from_step, to_step).
+
+    kinds: ``dropout`` (sends nothing), ``late`` (frames delayed by ``delay`` s), ``stuck``
+    (measures and reports its state frozen at from_step), ``noise`` (Gaussian measurement
+    noise of std ``value``), ``offset`` (measurement offset ``value``), ``corrupt`` (each frame
+    sent is corrupted with probability ``probability``).
+    """
+
+    module: int = Field(ge=1)
+    kind: Literal["dropout", "late", "stuck", "noise", "offset", "corrupt"]
+    from_step: int = Field(default=0, ge=0)
+    to_step: int | None = Field(default=None, ge=1)
+    value: float = 0.0
+    delay: float = Field(default=0.0, ge=0)
+    probability: float = Field(default=1.0, ge=0, le=1)
+    seed: int = 0
+
+
+class ModulesConfig(_Strict):
+    """The emulated module boards (firmware_model)."""
+
+    #: no valid SYNC for this long (s) -> safe state (bypass, n = 0)
+    watchdog: PositiveFloat = 0.5
+    #: period (s) of STATUS heartbeats
+    heartbeat: PositiveFloat = 1.0
+    #: start operational without waiting for NMT START (a board with no gateway NMT)
+    autostart: bool = False
+    faults: list[FaultConfig] = Field(default_factory=list)
+
+
 class CanConfig(_Strict):
     #: added to every frame ID, so systems sharing one bus never collide (0..0x1FF)
     id_offset: int = Field(default=0, ge=0, le=0x1FF)
@@ -123,6 +154,7 @@ class Config(_Strict):
     supervisor: SupervisorConfig
     metrics: MetricsConfig = MetricsConfig()
     can: CanConfig = CanConfig()
+    modules: ModulesConfig = ModulesConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
@@ -142,6 +174,9 @@ class Config(_Strict):
                 raise ValueError(
                     f"supervisor.profile[{i}].v_C_sum_ref is for plant kind mmc; use x_L"
                 )
+        for i, fault in enumerate(self.modules.faults):
+            if fault.module > n:
+                raise ValueError(f"modules.faults[{i}].module = {fault.module} exceeds N = {n}")
         return self
 
     def period_of(self, entry: ProfileEntry) -> int:

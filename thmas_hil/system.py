@@ -13,7 +13,12 @@ from thmas_hil.config import Config, MmcPlant
 
 
 def plant_gain(cfg: Config, steps: int) -> NDArray[np.float64]:
-    """Signed input gain w(k) for k = 0..steps-1.
+    """Signed input gain w(k) for k = 0..steps-1 (see :func:`input_gain`)."""
+    return input_gain(cfg, np.arange(steps))
+
+
+def input_gain(cfg: Config, k: NDArray[np.int_]) -> NDArray[np.float64]:
+    """Signed input gain w(k) at steps ``k``.
 
     Integrator and pump: the constant w of eq. (2). MMC: w(k) = i_arm(k) N T_s / C (Sec. 4.1)
     with i_arm(k) = i_dc + i_ac sin(2 pi f_ac k T_s); the submodule picks its inserted polarity
@@ -21,9 +26,8 @@ def plant_gain(cfg: Config, steps: int) -> NDArray[np.float64]:
     """
     plant = cfg.plant
     if not isinstance(plant, MmcPlant):
-        return np.full(steps, plant.w)
-    t = np.arange(steps) * cfg.system.Ts
-    i_arm = plant.i_arm + plant.i_ac * np.sin(2 * math.pi * plant.f_ac * t)
+        return np.full(k.shape, plant.w)
+    i_arm = plant.i_arm + plant.i_ac * np.sin(2 * math.pi * plant.f_ac * (k * cfg.system.Ts))
     return np.asarray(i_arm * (cfg.system.N * cfg.system.Ts / plant.C), dtype=np.float64)
 
 

@@ -13,7 +13,8 @@ from thmas_hil.errors import FrameError
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import ALIVE_MODULO, Frame
 
-#: A jump of the alive counter by more than this is taken as an old (stale) frame.
+#: A jump of the alive counter by more than this is taken as an old (stale) frame, unless the
+#: next frame follows on from it (the sender was silent for a while, e.g. a dropout).
 MAX_ALIVE_GAP = ALIVE_MODULO // 2
 
 
@@ -30,6 +31,7 @@ class RxGuard:
         self.alive_gaps = 0
         self.recent: deque[Rejected] = deque(maxlen=history)
         self._alive: dict[tuple[type, int], int] = {}
+        self._candidate: dict[tuple[type, int], int] = {}
 
     def accept(self, msg: can.Message) -> Frame | None:
         """The frame, or ``None`` when it was rejected (and counted)."""
@@ -45,18 +47,18 @@ class RxGuard:
             last = self._alive.get(key)
             if last is not None:
                 step = (alive - last) % ALIVE_MODULO
-                if step == 0 or step > MAX_ALIVE_GAP:
-                    reason = RejectReason.REPEATED_ALIVE if step == 0 else RejectReason.STALE_ALIVE
-                    self.reject(
-                        Rejected(
-                            reason,
-                            msg.arbitration_id,
-                            bytes(msg.data),
-                            f"{frame.MESSAGE} alive {alive} after {last}",
-                        )
-                    )
+                resync = self._candidate.pop(key, None) == (alive - 1) % ALIVE_MODULO
+                if step == 0 or (step > MAX_ALIVE_GAP and not resync):
+                    if step == 0:
+                        reason = RejectReason.REPEATED_ALIVE
+                    else:
+                        reason = RejectReason.STALE_ALIVE
+                        self._candidate[key] = alive
+                    detail = f"{frame.MESSAGE} alive {alive} after {last}"
+                    self.reject(Rejected(reason, msg.arbitration_id, bytes(msg.data), detail))
                     return None
-                self.alive_gaps += step - 1
+                if not resync:
+                    self.alive_gaps += step - 1
             self._alive[key] = alive
         self.accepted += 1
         return frame
@@ -71,6 +73,16 @@ class RxGuard:
     def forget(self, cls: type, module: int) -> None:
         """Restart alive tracking of one sender (e.g. after it rebooted)."""
         self._alive.pop((cls, module), None)
+        self._candidate.pop((cls, module), None)
+
+    def describe(self) -> str:
+        """``accepted A, rejected R (reason n, ...)`` for reports."""
+        kinds = ", ".join(
+            f"{r.value} {n}" for r, n in sorted(self.counts.items(), key=lambda i: i[0].value)
+        )
+        return f"accepted {self.accepted}, rejected {self.rejected}" + (
+            f" ({kinds})" if kinds else ""
+        )
 
     @property
     def rejected(self) -> int:

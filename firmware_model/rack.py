@@ -1,0 +1,148 @@
+"""Any number of emulated module boards behind one bus handle.
+
+The rack decodes each received frame once (through the protocol's receive guard), hands it to
+the boards that need it, and sends what they answer. Its bus handle receives its own frames
+back, so boards in one rack hear each other exactly as boards on separate nodes would.
+"""
+
+import heapq
+import itertools
+import time
+from collections.abc import Callable, Iterable
+
+import can
+
+from firmware_model.board import ModuleBoard
+from firmware_model.faults import FaultInjector
+from firmware_model.plants import plant_for
+from thmas_hil.config import Config
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import Frame, Gain, Nmt, Reference, State, Sync
+from thmas_hil.protocol.rx import RxGuard
+
+Clock = Callable[[], float]
+#: how often (s) the rack runs the boards' timers (watchdog, heartbeat)
+TICK = 0.005
+
+
+def parse_ids(text: str, n_modules: int) -> list[int]:
+    """``"1-4,7"`` -> [1, 2, 3, 4, 7]; every id in 1..N."""
+    ids: set[int] = set()
+    for part in text.split(","):
+        lo, _, hi = part.strip().partition("-")
+        try:
+            a, b = int(lo), int(hi or lo)
+        except ValueError:
+            raise ValueError(f"--ids {text!r}: expected ids like 1-12 or 1,3,5") from None
+        if not 1 <= a <= b <= n_modules:
+            raise ValueError(f"--ids {text!r}: ids must be in 1..{n_modules}")
+        ids.update(range(a, b + 1))
+    return sorted(ids)
+
+
+def receive_ids(cfg: Config) -> list[int]:
+    """The frame IDs boards listen to (kernel filters): the gateway's frames and all STATEs."""
+    return Codec(cfg.system.N, cfg.can.id_offset).ids(Sync, Nmt, Reference, Gain, State)
+
+
+class ModuleRack:
+    """Emulated boards ``ids`` of the system ``cfg`` on ``bus``."""
+
+    def __init__(
+        self, cfg: Config, ids: Iterable[int], bus: can.BusABC, *, clock: Clock = time.monotonic
+    ) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.clock = clock
+        self.codec = Codec(cfg.system.N, cfg.can.id_offset)
+        self.guard = RxGuard(self.codec)
+        mc = cfg.modules
+        self.injectors: dict[int, FaultInjector] = {}
+        self.boards: dict[int, ModuleBoard] = {}
+        for i in ids:
+            faults = [f for f in mc.faults if f.module == i]
+            inj = FaultInjector(faults) if faults else None
+            if inj is not None:
+                self.injectors[i] = inj
+            self.boards[i] = ModuleBoard(
+                i,
+                cfg.system.N,
+                cfg.initial.x[i - 1],
+                plant_for(cfg),
+                watchdog=mc.watchdog,
+                heartbeat=mc.heartbeat,
+                autostart=mc.autostart,
+                measure=inj.measure if inj is not None else None,
+            )
+        self._listeners: dict[int, list[ModuleBoard]] = {}
+        self._delayed: list[tuple[float, int, can.Message]] = []
+        self._seq = itertools.count()
+        self._next_tick = 0.0
+        self.tx_errors = 0
+        self.sent = 0
+
+    def start(self) -> None:
+        """Power the boards on (boot-up frames)."""
+        now = self.clock()
+        for board in self.boards.values():
+            self._send(board, board.boot(now))
+
+    def handle(self, msg: can.Message) -> None:
+        """Process one received frame."""
+        frame = self.guard.accept(msg)
+        if frame is None:
+            return
+        now = self.clock()
+        if isinstance(frame, State):
+            for board in self._listeners.get(frame.module, ()):
+                board.on_frame(frame, now)
+            return
+        for board in self.boards.values():
+            self._send(board, board.on_frame(frame, now))
+        if isinstance(frame, Sync):
+            self._listeners = {}
+            for board in self.boards.values():
+                for j in board.needs():
+                    self._listeners.setdefault(j, []).append(board)
+
+    def poll(self, timeout: float) -> None:
+        """Wait up to ``timeout`` s for a frame, handle it, run due timers and late frames."""
+        now = self.clock()
+        if self._delayed:
+            timeout = max(0.0, min(timeout, self._delayed[0][0] - now))
+        msg = self.bus.recv(timeout=min(timeout, TICK))
+        if msg is not None:
+            self.handle(msg)
+        now = self.clock()
+        while self._delayed and self._delayed[0][0] <= now:
+            self._transmit(heapq.heappop(self._delayed)[2])
+        if now >= self._next_tick:
+            self._next_tick = now + TICK
+            for board in self.boards.values():
+                self._send(board, board.tick(now))
+
+    def run(self, until: Callable[[], bool], timeout: float = 0.05) -> None:
+        """Poll until ``until()`` is true."""
+        while not until():
+            self.poll(timeout)
+
+    def _send(self, board: ModuleBoard, frames: list[Frame]) -> None:
+        inj = self.injectors.get(board.module)
+        for frame in frames:
+            msg = self.codec.encode(frame)
+            if inj is not None:
+                out, delay = inj.outgoing(msg, board.steps_seen)
+                if out is None:
+                    continue
+                if delay > 0:
+                    heapq.heappush(self._delayed, (self.clock() + delay, next(self._seq), out))
+                    continue
+                msg = out
+            self._transmit(msg)
+
+    def _transmit(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+            self.sent += 1
+        except can.CanError:
+            self.tx_errors += 1

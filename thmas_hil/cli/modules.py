@@ -1,0 +1,59 @@
+"""``thmas-hil modules``: emulated module boards (firmware_model) on a CAN bus."""
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from firmware_model.rack import ModuleRack, parse_ids, receive_ids
+from thmas_hil import config
+from thmas_hil.cli.stopping import StopFlag
+from thmas_hil.transport.canbus import open_bus
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "modules", help="run emulated module boards on a CAN bus", description=__doc__
+    )
+    p.add_argument("--config", required=True, help="system YAML (plant, N, initial states)")
+    p.add_argument(
+        "--bus",
+        default="virtual:thmas",
+        help="INTERFACE:CHANNEL, e.g. socketcan:vcan0 (default virtual:thmas)",
+    )
+    p.add_argument("--ids", help="module ids to emulate, e.g. 1-12 or 1,3 (default all)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config.load(args.config)
+    n = cfg.system.N
+    try:
+        ids = parse_ids(args.ids, n) if args.ids else list(range(1, n + 1))
+    except ValueError as e:
+        raise config.ConfigError(str(e)) from None
+    stop = StopFlag().install()
+    bus = open_bus(args.bus, receive_own_messages=True, filters=receive_ids(cfg))
+    rack = ModuleRack(cfg, ids, bus)
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    print(
+        f"modules {ids[0]}..{ids[-1]} ({len(ids)}) of {cfg.system.name} on {args.bus}",
+        file=sys.stderr,
+    )
+    try:
+        rack.start()
+        rack.run(lambda: bool(stop) or (deadline is not None and time.monotonic() > deadline))
+    finally:
+        bus.shutdown()
+    for board in rack.boards.values():
+        c = board.counters
+        print(
+            f"module {board.module}: {board.nmt.name.lower()}, x = {board.x:.6g}, "
+            f"steps {c.steps}, active {c.active_steps}, neighbour missing "
+            f"{c.neighbour_missing}, watchdog trips {c.watchdog_trips}"
+        )
+    print(
+        f"frames sent {rack.sent}, send errors {rack.tx_errors}; received: {rack.guard.describe()}"
+    )
+    return 0

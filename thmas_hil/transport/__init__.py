@@ -1,0 +1,1 @@
+"""Transports: python-can buses and Zenoh sessions, each behind one seam."""

@@ -1,0 +1,77 @@
+"""Every CAN bus is opened here, through python-can's one seam ``can.Bus``.
+
+A bus is named ``INTERFACE:CHANNEL`` (``virtual:hil``, ``socketcan:vcan0``, ``pcan:PCAN_USBBUS1``
+...); a bare ``INTERFACE`` or nothing at all leaves the rest to python-can's usual config file
+and ``CAN_*`` environment variables. ``bitrate`` and ``fd`` are passed through.
+"""
+
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from thmas_hil.errors import ThmasError
+
+#: interfaces that would leave loopback or listen on every address: never opened here
+FORBIDDEN = {"udp_multicast"}
+#: more exact IDs than this and the kernel filter is left off (the receive guard still drops
+#: foreign frames); CAN_RAW_FILTER_MAX is 512
+MAX_KERNEL_FILTERS = 256
+
+
+class BusError(ThmasError):
+    """A bus could not be opened (bad name, missing driver, no such channel)."""
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    interface: str | None
+    channel: str | None
+
+    @classmethod
+    def parse(cls, text: str | None) -> "BusSpec":
+        if not text:
+            return cls(None, None)
+        interface, _, channel = text.partition(":")
+        return cls(interface or None, channel or None)
+
+    def __str__(self) -> str:
+        return f"{self.interface or '(config)'}:{self.channel or '(config)'}"
+
+
+def open_bus(
+    spec: str | BusSpec | None,
+    *,
+    receive_own_messages: bool = False,
+    filters: list[int] | None = None,
+    **kwargs: Any,
+) -> can.BusABC:
+    """Open a python-can bus.
+
+    Parameters
+    ----------
+    spec : str or BusSpec
+        ``INTERFACE:CHANNEL``.
+    receive_own_messages : bool
+        Deliver this handle's own frames back to it (how emulators in one process hear each
+        other on interfaces that do not echo).
+    filters : list of int, optional
+        Exact standard IDs this handle needs; installed as kernel filters where the interface
+        has them (SocketCAN), so a process only wakes for its own frames.
+    """
+    s = spec if isinstance(spec, BusSpec) else BusSpec.parse(spec)
+    if s.interface in FORBIDDEN:
+        raise BusError(f"interface {s.interface!r} is not allowed: it leaves loopback")
+    can_filters = None
+    if filters is not None and len(filters) <= MAX_KERNEL_FILTERS:
+        can_filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in filters]
+    try:
+        return can.Bus(
+            interface=s.interface,
+            channel=s.channel,
+            receive_own_messages=receive_own_messages,
+            can_filters=can_filters,
+            **kwargs,
+        )
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as e:
+        raise BusError(f"cannot open CAN bus {s}: {e}") from None
