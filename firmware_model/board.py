@@ -109,6 +109,7 @@ class ModuleBoard:
         self._measure = measure
         self._k_abs = 0  # steps applied to the plant (the plant's own time base)
         self._k_wire = 0  # K of the last SYNC
+        self._steps_begun = 0
         self._last_sync: float | None = None
         self._last_status = 0.0
         self._alive_state = 0
@@ -117,12 +118,13 @@ class ModuleBoard:
     # -- measurement (fault injection overrides it) -----------------------------------------
     def measured(self) -> float:
         """x_i as the board measures it: what it reports and uses in its own protocol."""
-        return self.x if self._measure is None else self._measure(self.x, self._k_abs)
+        return self.x if self._measure is None else self._measure(self.x, self.step_index)
 
     @property
-    def steps_seen(self) -> int:
-        """Steps this board has lived through since power-on (fault windows count these)."""
-        return self._k_abs
+    def step_index(self) -> int:
+        """Index of the step in progress, counting every SYNC since power-on from 0 (fault
+        windows count these; -1 before the first)."""
+        return self._steps_begun - 1
 
     def needs(self) -> tuple[int, ...]:
         """Module ids whose STATE of the current step this board still waits for."""
@@ -184,8 +186,10 @@ class ModuleBoard:
             NmtCommand.ENTER_PREOPERATIONAL: NmtState.PRE_OPERATIONAL,
             NmtCommand.ENTER_SAFE_STATE: NmtState.SAFE,
         }[command]
-        self._enter(target, FaultCode.NONE)
         self._last_sync = now
+        if target == self.nmt:
+            return []  # already there: a repeated command changes nothing mid-step
+        self._enter(target, FaultCode.NONE)
         return [self._status(self.nmt, now)]
 
     def _enter(self, state: NmtState, fault: FaultCode) -> None:
@@ -217,6 +221,7 @@ class ModuleBoard:
             self._pending = None
             self._apply(0.0)
         self._k_wire = k
+        self._steps_begun += 1
         if self.nmt not in (NmtState.OPERATIONAL, NmtState.SAFE):
             return []  # pre-operational and stopped boards send no process data
         self.counters.steps += 1
@@ -228,7 +233,7 @@ class ModuleBoard:
             and self.x_leader is not None
         ):
             pos = active.index(self.module)
-            heard = self.topology.in_neighbours(active, LEADER)[pos]
+            heard = self.topology.heard_by(active, pos, LEADER)
             self._pending = _Step(k, heard, {j: None for j in heard if j != LEADER})
             self.counters.active_steps += 1
             self._try_compute()

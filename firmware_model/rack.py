@@ -1,13 +1,15 @@
 """Any number of emulated module boards behind one bus handle.
 
 The rack decodes each received frame once (through the protocol's receive guard), hands it to
-the boards that need it, and sends what they answer. Its bus handle receives its own frames
-back, so boards in one rack hear each other exactly as boards on separate nodes would.
+the boards that need it, and sends what they answer. What it sends (as sent, faults included)
+it also hands to its own boards, after the frame that caused it, so boards in one rack hear
+each other as boards on separate nodes would; its bus handle must not echo its own frames.
 """
 
 import heapq
 import itertools
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 
 import can
@@ -76,6 +78,8 @@ class ModuleRack:
             )
         self._listeners: dict[int, list[ModuleBoard]] = {}
         self._delayed: list[tuple[float, int, can.Message]] = []
+        #: frames this rack sent, still to be heard by its other boards
+        self._loopback: deque[can.Message] = deque()
         self._seq = itertools.count()
         self._next_tick = 0.0
         self.tx_errors = 0
@@ -88,7 +92,16 @@ class ModuleRack:
             self._send(board, board.boot(now))
 
     def handle(self, msg: can.Message) -> None:
-        """Process one received frame."""
+        """Process one received frame, then the frames the rack's own boards sent meanwhile
+        (delivered here, as the bus would deliver them to other nodes)."""
+        self._dispatch(msg)
+        self._drain_loopback()
+
+    def _drain_loopback(self) -> None:
+        while self._loopback:
+            self._dispatch(self._loopback.popleft())
+
+    def _dispatch(self, msg: can.Message) -> None:
         frame = self.guard.accept(msg)
         if frame is None:
             return
@@ -120,6 +133,7 @@ class ModuleRack:
             self._next_tick = now + TICK
             for board in self.boards.values():
                 self._send(board, board.tick(now))
+        self._drain_loopback()
 
     def run(self, until: Callable[[], bool], timeout: float = 0.05) -> None:
         """Poll until ``until()`` is true."""
@@ -131,7 +145,7 @@ class ModuleRack:
         for frame in frames:
             msg = self.codec.encode(frame)
             if inj is not None:
-                out, delay = inj.outgoing(msg, board.steps_seen)
+                out, delay = inj.outgoing(msg, board.step_index)
                 if out is None:
                     continue
                 if delay > 0:
@@ -146,3 +160,5 @@ class ModuleRack:
             self.sent += 1
         except can.CanError:
             self.tx_errors += 1
+            return
+        self._loopback.append(msg)

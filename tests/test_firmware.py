@@ -48,7 +48,7 @@ class Stub:
         channel = f"fw-{next(_channels)}"
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.clock = FakeClock()
-        rack_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
+        rack_bus = can.Bus(interface="virtual", channel=channel)
         n = cfg.system.N
         self.rack = ModuleRack(cfg, ids or list(range(1, n + 1)), rack_bus, clock=self.clock)
         self.codec = Codec(n, cfg.can.id_offset)

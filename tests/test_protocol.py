@@ -195,3 +195,18 @@ def test_exported_dbc_decodes_every_module_frame_with_plain_cantools(
     assert main(["dbc", "--config", "config/mmc.yaml"]) == 0
     table = capsys.readouterr().out
     assert "0x401-0x404  STATE" in table and "0x010        SYNC" in table
+
+
+@pytest.mark.parametrize("n_modules", [1, 512])
+@given(data=st.data())
+def test_compiled_layouts_agree_with_cantools(n_modules: int, data: st.DataObject) -> None:
+    """The hot path packs with layouts compiled from the DBC; cantools itself must agree."""
+    codec = Codec(n_modules)
+    frame = data.draw(frames(n_modules))
+    msg = codec.encode(frame)
+    message = database().get_message_by_name(frame.MESSAGE)
+    values = message.decode(bytes(msg.data), decode_choices=False)
+    assert message.encode(values, strict=False) == bytes(msg.data)
+    for f in fields(frame):
+        if f.name != "module":
+            assert values[f.name.upper()] == getattr(frame, f.name), f.name

@@ -66,3 +66,12 @@ def test_pull_works_on_a_batch_of_scenarios(name: str) -> None:
     batch = topo.pull(own, own, leader)
     for b in range(5):
         np.testing.assert_array_equal(batch[:, b], topo.pull(own[:, b], own[:, b], leader[b]))
+
+
+@pytest.mark.parametrize("name", sorted(TOPOLOGIES))
+@given(ns=subsets)
+def test_heard_by_is_one_row_of_in_neighbours(name: str, ns: tuple[int, list[int]]) -> None:
+    n, active = ns
+    topo = topology(name)
+    rows = topo.in_neighbours(active, n)
+    assert [topo.heard_by(active, pos, n) for pos in range(len(active))] == rows

@@ -141,6 +141,23 @@ class ModulesConfig(_Strict):
     faults: list[FaultConfig] = Field(default_factory=list)
 
 
+class GatewayConfig(_Strict):
+    """The leader on the bus (thmas-hil gateway)."""
+
+    #: lockstep: next step as soon as every live module answered; realtime: fixed period
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    #: real-time step period (s); default system.Ts
+    period: PositiveFloat | None = None
+    #: lockstep: longest wait (s) for the states of a step
+    step_timeout: PositiveFloat = 0.05
+    #: a module missing its state this many steps in a row is lost (taken out of Phi)
+    lost_after: int = Field(default=3, ge=1)
+    #: a lost module answering this many steps in a row rejoins
+    rejoin_after: int = Field(default=5, ge=1)
+    #: attempts per frame when the bus refuses a send (ENOBUFS, bus-off), with backoff
+    send_attempts: int = Field(default=5, ge=1)
+
+
 class CanConfig(_Strict):
     #: added to every frame ID, so systems sharing one bus never collide (0..0x1FF)
     id_offset: int = Field(default=0, ge=0, le=0x1FF)
@@ -155,6 +172,7 @@ class Config(_Strict):
     metrics: MetricsConfig = MetricsConfig()
     can: CanConfig = CanConfig()
     modules: ModulesConfig = ModulesConfig()
+    gateway: GatewayConfig = GatewayConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:

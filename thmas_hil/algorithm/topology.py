@@ -43,6 +43,10 @@ class Topology(ABC):
         receive them (equal to ``own`` in simulation, rounded to the frame's float32 on a bus).
         """
 
+    def heard_by(self, active: Sequence[int], pos: int, leader: int) -> list[int]:
+        """The in-neighbours of position ``pos`` alone (what one board needs each step)."""
+        return self.in_neighbours(active, leader)[pos]
+
     def max_degree(self, sigma: int) -> int:
         """max_i d_i of the graph with ``sigma`` active followers (Theorem 1, eq. 33)."""
         return max(len(n) for n in self.in_neighbours(range(sigma), sigma))
@@ -60,6 +64,11 @@ class Ring(Topology):
         out = [[leader] + ([s[-1]] if len(s) >= 2 else [])]
         out += [[s[j - 1]] for j in range(1, len(s))]
         return out
+
+    def heard_by(self, active: Sequence[int], pos: int, leader: int) -> list[int]:
+        if pos == 0:
+            return [leader, active[-1]] if len(active) >= 2 else [leader]
+        return [active[pos - 1]]
 
     def pull(self, own: FloatArray, heard: FloatArray, x_leader: float | FloatArray) -> FloatArray:
         d = np.empty_like(own)

@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise config.ConfigError(str(e)) from None
     stop = StopFlag().install()
-    bus = open_bus(args.bus, receive_own_messages=True, filters=receive_ids(cfg))
+    bus = open_bus(args.bus, filters=receive_ids(cfg))
     rack = ModuleRack(cfg, ids, bus)
     deadline = None if args.duration is None else time.monotonic() + args.duration
     print(

@@ -18,6 +18,7 @@ import cantools
 from thmas_hil.errors import FrameError, ProtocolError
 from thmas_hil.protocol import dbc_path
 from thmas_hil.protocol.frames import FRAME_TYPES, PER_MODULE, Frame
+from thmas_hil.protocol.layout import MessageLayout
 
 MAX_MODULES = 512
 MAX_STANDARD_ID = 0x7FF
@@ -61,9 +62,10 @@ def database(path: Path | None = None) -> Any:
 @dataclass(frozen=True)
 class _Layout:
     cls: type[Frame]
-    message: Any
-    fields: tuple[tuple[str, str, Any], ...]  # (field, signal, converter)
-    limits: tuple[tuple[str, float, float, bool], ...]  # (signal, min, max, is_float)
+    layout: MessageLayout
+    frame_id: int
+    #: per dataclass field (in order): index of its signal (-1: the module id) and converter
+    fields: tuple[tuple[str, int, Any], ...]
 
 
 class Codec:
@@ -87,14 +89,18 @@ class Codec:
         self._by_id: dict[int, tuple[_Layout, int]] = {}
         for cls in FRAME_TYPES:
             msg = db.get_message_by_name(cls.MESSAGE)
+            compiled = MessageLayout(msg)
+            index = {sig.name: i for i, sig in enumerate(compiled.signals)}
             hints = get_type_hints(cls)
             flds = tuple(
-                (f.name, f.name.upper(), hints[f.name]) for f in fields(cls) if f.name != "module"
+                (
+                    f.name,
+                    index[f.name.upper()] if f.name != "module" else -1,
+                    hints[f.name] if hints[f.name] not in (int, float) else None,
+                )
+                for f in fields(cls)
             )
-            limits = tuple(
-                (s.name, float(s.minimum), float(s.maximum), bool(s.is_float)) for s in msg.signals
-            )
-            layout = _Layout(cls, msg, flds, limits)
+            layout = _Layout(cls, compiled, int(msg.frame_id), flds)
             self._layouts[cls] = layout
             modules = range(1, n_modules + 1) if cls in PER_MODULE else range(1)
             for module in modules:
@@ -111,7 +117,7 @@ class Codec:
 
     def frame_id(self, cls: type[Frame], module: int = 0) -> int:
         """The arbitration ID of ``cls`` (for ``module`` if per-module)."""
-        return int(self._layouts[cls].message.frame_id) + module + self.id_offset
+        return self._layouts[cls].frame_id + module + self.id_offset
 
     def ids(self, *classes: type[Frame]) -> list[int]:
         """Every arbitration ID the given frame types use in this system."""
@@ -120,21 +126,52 @@ class Codec:
     def encode(self, frame: Frame) -> can.Message:
         """``frame`` as a classic CAN data frame; values outside the DBC raise ProtocolError."""
         lay = self._layouts[type(frame)]
-        values: dict[str, float] = {}
-        for name, signal, _ in lay.fields:
-            values[signal] = getattr(frame, name)
-        for signal, lo, hi, is_float in lay.limits:
-            v = values[signal]
-            if (is_float and not math.isfinite(v)) or not lo <= v <= hi:
+        limits = lay.layout.limits
+        values: list[float] = [0.0] * len(limits)
+        module = 0
+        for name, i, _ in lay.fields:
+            v = getattr(frame, name)
+            if i < 0:
+                module = v
+            elif limits[i][0] <= v <= limits[i][1]:  # false for NaN too
+                values[i] = v
+            else:
+                s = lay.layout.signals[i]
                 raise ProtocolError(
-                    f"{lay.message.name}.{signal} = {v!r} outside the DBC range [{lo:g}, {hi:g}]"
+                    f"{lay.layout.name}.{s.name} = {v!r} outside the DBC range "
+                    f"[{s.minimum:g}, {s.maximum:g}]"
                 )
-        module = getattr(frame, "module", 0)
         return can.Message(
-            arbitration_id=self.frame_id(type(frame), module),
-            data=lay.message.encode(values, strict=False),
+            arbitration_id=lay.frame_id + module + self.id_offset,
+            data=lay.layout.pack(values),
             is_extended_id=False,
         )
+
+    @staticmethod
+    def _bad_value(
+        msg: can.Message, data: bytes, layout: MessageLayout, values: list[float]
+    ) -> FrameError:
+        """The rejection for the first value outside its signal's range (or not finite)."""
+        for s, v in zip(layout.signals, values, strict=True):
+            if s.is_float and not math.isfinite(v):
+                return FrameError(
+                    Rejected(
+                        RejectReason.NON_FINITE,
+                        msg.arbitration_id,
+                        data,
+                        f"{layout.name}.{s.name} = {v}",
+                    )
+                )
+            if not s.minimum <= v <= s.maximum:
+                return FrameError(
+                    Rejected(
+                        RejectReason.OUT_OF_RANGE,
+                        msg.arbitration_id,
+                        data,
+                        f"{layout.name}.{s.name} = {v:g} outside [{s.minimum:g}, {s.maximum:g}]",
+                    )
+                )
+        raise AssertionError("no value out of range")
 
     def decode(self, msg: can.Message) -> Frame:
         """The typed frame in ``msg``; raises :class:`FrameError` saying why it is rejected."""
@@ -168,44 +205,27 @@ class Codec:
                     "no frame of this system has this ID",
                 )
             ) from None
-        if len(data) != lay.message.length:
+        layout = lay.layout
+        if len(data) != layout.length:
             raise FrameError(
                 Rejected(
                     RejectReason.WRONG_LENGTH,
                     msg.arbitration_id,
                     data,
-                    f"{lay.message.name} has {len(data)} bytes; expected {lay.message.length}",
+                    f"{layout.name} has {len(data)} bytes; expected {layout.length}",
                 )
             )
-        values = lay.message.decode(data, decode_choices=False)
-        for signal, lo, hi, is_float in lay.limits:
-            v = values[signal]
-            if is_float and not math.isfinite(v):
-                raise FrameError(
-                    Rejected(
-                        RejectReason.NON_FINITE,
-                        msg.arbitration_id,
-                        data,
-                        f"{lay.message.name}.{signal} = {v}",
-                    )
-                )
-            if not lo <= v <= hi:
-                raise FrameError(
-                    Rejected(
-                        RejectReason.OUT_OF_RANGE,
-                        msg.arbitration_id,
-                        data,
-                        f"{lay.message.name}.{signal} = {v:g} outside [{lo:g}, {hi:g}]",
-                    )
-                )
+        values = layout.unpack(data)
+        for (lo, hi), v in zip(layout.limits, values, strict=True):
+            if not lo <= v <= hi:  # false for NaN too
+                raise self._bad_value(msg, data, layout, values)
         try:
-            kwargs = {name: conv(values[signal]) for name, signal, conv in lay.fields}
+            args = [
+                module if i < 0 else (values[i] if conv is None else conv(values[i]))
+                for _, i, conv in lay.fields
+            ]
         except ValueError as e:  # an integer that is in range but not a defined choice
             raise FrameError(
-                Rejected(
-                    RejectReason.OUT_OF_RANGE, msg.arbitration_id, data, f"{lay.message.name}: {e}"
-                )
+                Rejected(RejectReason.OUT_OF_RANGE, msg.arbitration_id, data, f"{layout.name}: {e}")
             ) from None
-        if lay.cls in PER_MODULE:
-            kwargs["module"] = module
-        return lay.cls(**kwargs)
+        return lay.cls(*args)  # type: ignore[arg-type]

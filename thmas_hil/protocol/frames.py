@@ -4,6 +4,7 @@
 
 from dataclasses import dataclass
 from enum import IntEnum
+from functools import lru_cache
 from typing import ClassVar
 
 K_MODULO = 4096
@@ -57,7 +58,7 @@ class TopologyCode(IntEnum):
         return cls[topology_name.upper().replace("-", "_")]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Sync:
     """Step k's active set, one 48-module segment of it."""
 
@@ -67,14 +68,14 @@ class Sync:
     active_mask: int
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Nmt:
     MESSAGE: ClassVar[str] = "NMT"
     command: NmtCommand
     node: int
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Reference:
     """The higher layer's decisions in force: x_L (eq. 3), m and sigma(m) (eq. 6)."""
 
@@ -85,7 +86,7 @@ class Reference:
     alive: int
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Gain:
     """Consensus protocol parameters (eq. 23)."""
 
@@ -97,7 +98,7 @@ class Gain:
     alive: int
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Status:
     """Boot-up, heartbeat and fault report of one module."""
 
@@ -109,7 +110,7 @@ class Status:
     alive: int
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class State:
     """x_i(k) of one module, with the input it applied in step k-1."""
 
@@ -142,12 +143,18 @@ def sync_frames(k: int, active_ids: list[int] | tuple[int, ...], n_modules: int)
 
 def active_ids(segments: list[Sync]) -> list[int]:
     """Module ids (sorted) set in a step's SYNC segments."""
+    return list(_ids_of(tuple((seg.segment, seg.active_mask) for seg in segments)))
+
+
+@lru_cache(maxsize=4096)
+def _ids_of(masks: tuple[tuple[int, int], ...]) -> tuple[int, ...]:
+    """Every board of a rack decodes the same SYNC: the set is worked out once."""
     out = []
-    for seg in segments:
-        mask = seg.active_mask
-        base = seg.segment * MASK_BITS + 1
+    for segment, segment_mask in masks:
+        base = segment * MASK_BITS + 1
+        mask = segment_mask
         while mask:
             low = mask & -mask
             out.append(base + low.bit_length() - 1)
             mask ^= low
-    return sorted(out)
+    return tuple(sorted(out))

@@ -1,6 +1,7 @@
 """A run's data and metrics: the result object of the simulator and of the HIL gateway."""
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -60,12 +61,17 @@ class Trajectory:
         return self.followers - self.x_leader[:, None]
 
     def consensus_error(self) -> NDArray[np.float64]:
-        """max_i |x_i(k) - x_L(k)| for k = 0..K (distance to eq. 26's consensus)."""
-        return np.asarray(np.max(np.abs(self.deviation()), axis=1), dtype=np.float64)
+        """max_i |x_i(k) - x_L(k)| for k = 0..K (distance to eq. 26's consensus); followers
+        with no data at a step (NaN, e.g. a lost module in a HIL run) are left out."""
+        with warnings.catch_warnings():  # a step where nobody answered is NaN, as it should
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.asarray(np.nanmax(np.abs(self.deviation()), axis=1), dtype=np.float64)
 
     def rms_error(self) -> NDArray[np.float64]:
         """sqrt(mean_i (x_i(k) - x_L(k))^2) for k = 0..K."""
-        return np.asarray(np.sqrt(np.mean(self.deviation() ** 2, axis=1)), dtype=np.float64)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.asarray(np.sqrt(np.nanmean(self.deviation() ** 2, axis=1)), dtype=np.float64)
 
     def default_tolerance(self) -> float:
         """1.5 w when quantised (the limit cycle is about w wide), else 1e-3 |x_L(K)|."""

@@ -42,7 +42,6 @@ class BusSpec:
 def open_bus(
     spec: str | BusSpec | None,
     *,
-    receive_own_messages: bool = False,
     filters: list[int] | None = None,
     **kwargs: Any,
 ) -> can.BusABC:
@@ -52,9 +51,6 @@ def open_bus(
     ----------
     spec : str or BusSpec
         ``INTERFACE:CHANNEL``.
-    receive_own_messages : bool
-        Deliver this handle's own frames back to it (how emulators in one process hear each
-        other on interfaces that do not echo).
     filters : list of int, optional
         Exact standard IDs this handle needs; installed as kernel filters where the interface
         has them (SocketCAN), so a process only wakes for its own frames.
@@ -69,7 +65,6 @@ def open_bus(
         return can.Bus(
             interface=s.interface,
             channel=s.channel,
-            receive_own_messages=receive_own_messages,
             can_filters=can_filters,
             **kwargs,
         )

@@ -1,0 +1,207 @@
+"""The gateway with emulated modules over a virtual bus: HIL equals simulation, faults,
+supervisor input checks."""
+
+import errno
+import time
+from collections.abc import Callable
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from tests.hil import rig
+from thmas_hil import config
+from thmas_hil.apps.commands import Command
+from thmas_hil.cli.main import main
+from thmas_hil.protocol.frames import NmtState
+from thmas_hil.simulation.simulator import simulate
+from thmas_hil.system import resolve
+
+
+class ListSource:
+    """Commands by period m, as a supervisor would send them."""
+
+    def __init__(self, by_m: dict[int, list[Command]]) -> None:
+        self.by_m = by_m
+
+    def take(self, m: int) -> list[Command]:
+        return self.by_m.pop(m, [])
+
+
+@pytest.mark.parametrize(("example", "steps"), [("mmc", 3200), ("pumps", 1500)])
+def test_hil_equals_simulation_in_lockstep(
+    example: str, steps: int, request: pytest.FixtureRequest
+) -> None:
+    """Both configs include a sigma change and a reference change at m boundaries."""
+    cfg = config.parse(request.getfixturevalue(f"{example}_data"))
+    system = resolve(cfg, steps)
+    sim = simulate(system, heard="float32")
+    with rig(cfg, system) as r:
+        hil = r.gateway.run(steps)
+    np.testing.assert_array_equal(hil.x.astype(np.float32), sim.x.astype(np.float32))
+    np.testing.assert_array_equal(hil.active, sim.active)
+    np.testing.assert_array_equal(hil.sigma, sim.sigma)
+    if cfg.control.quantised:
+        np.testing.assert_array_equal(hil.u, sim.u)
+    kinds = [e.kind for e in r.gateway.events]
+    assert "module_lost" not in kinds and r.gateway.guard.rejected == 0
+    assert r.gateway.counters.late_steps == 0 and r.gateway.counters.tx_failed == 0
+
+
+def test_killed_module_is_lost_the_rest_converge_and_it_rejoins(pumps_data: dict[str, Any]) -> None:
+    pumps_data["modules"] = {
+        "faults": [{"module": 2, "kind": "dropout", "from_step": 200, "to_step": 700}]
+    }
+    pumps_data["gateway"] = {"lost_after": 3, "rejoin_after": 5, "step_timeout": 0.02}
+    cfg = config.parse(pumps_data)
+    system = resolve(cfg)
+    with rig(cfg, system) as r:
+        traj = r.gateway.run(1500)
+    events = list(r.gateway.events)
+    lost = [e for e in events if e.kind == "module_lost"]
+    back = [e for e in events if e.kind == "module_rejoined"]
+    assert [(e.data["module"], e.k) for e in lost] == [(2, 202)]
+    assert [(e.data["module"], e.k) for e in back] == [(2, 704)]
+    # while it is lost, the schedule runs over modules 1, 3, 4 only
+    assert not traj.active[203:704, 1].any()
+    assert traj.active[203:704].sum(axis=1).max() <= 3
+    # the rest reach the reference of that phase (x_L = 14 from k = 501)
+    rest = traj.x[690, [0, 2, 3]]
+    np.testing.assert_allclose(rest, 14.0, atol=1e-3)
+    # after rejoining, everyone converges to x_L = 12 by the end
+    assert traj.consensus_error()[-1] < 1e-3
+    assert 2 in traj.active[704:].nonzero()[1] + 1
+
+
+def test_sigma_is_clipped_to_the_live_modules(pumps_data: dict[str, Any]) -> None:
+    pumps_data["modules"] = {"faults": [{"module": 4, "kind": "dropout", "from_step": 10}]}
+    pumps_data["gateway"] = {"step_timeout": 0.02}
+    cfg = config.parse(pumps_data)
+    with rig(cfg, resolve(cfg, 60)) as r:
+        traj = r.gateway.run(60)
+    assert traj.sigma[5] == 4 and traj.sigma[20] == 3
+    assert any(e.kind == "sigma_clipped" for e in r.gateway.events)
+
+
+@pytest.mark.parametrize(
+    ("command", "reason"),
+    [
+        (Command(sigma=0, id=1), "sigma = 0 outside 1..N_alive = 4"),
+        (Command(sigma=5, id=1), "sigma = 5 outside 1..N_alive = 4"),
+        (Command(x_leader=float("nan"), id=1), "reference x_L = nan is not a finite number"),
+        (Command(x_leader=float("inf"), id=1), "reference x_L = inf is not a finite number"),
+        (Command(k_fb=0.003, id=1), "k_fb = 0.003 is outside Theorem 1's bound"),
+        (Command(v_c_sum_ref=400.0, id=1), "v_C_sum_ref is for an MMC system"),
+    ],
+)
+def test_bad_supervisor_input_is_refused_and_changes_nothing(
+    pumps_data: dict[str, Any], command: Command, reason: str
+) -> None:
+    cfg = config.parse(pumps_data)
+    system = resolve(cfg, 300)
+    source = ListSource({1: [command]})
+    with rig(cfg, system, source=source) as r:
+        traj = r.gateway.run(300)
+    refused = [e for e in r.gateway.events if e.kind == "command_refused"]
+    assert len(refused) == 1 and reason in refused[0].text and refused[0].k == 100
+    sim = simulate(resolve(cfg, 300), heard="float32")
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
+
+
+def test_good_supervisor_input_applies_at_the_boundary(pumps_data: dict[str, Any]) -> None:
+    cfg = config.parse(pumps_data)
+    system = resolve(cfg, 300)
+    source = ListSource({1: [Command(sigma=2, x_leader=11.0, id=7, source="test")]})
+    with rig(cfg, system, source=source) as r:
+        traj = r.gateway.run(300)
+    assert traj.sigma[99] == 4 and traj.sigma[100] == 2
+    assert traj.x_leader[100] == 10.0 and traj.x_leader[101] == 11.0
+    applied = [e for e in r.gateway.events if e.kind == "command_applied"]
+    assert applied[0].data == {"id": 7, "k": 100, "source": "test"}
+
+
+class FlakyBus(can.BusABC):
+    """A virtual bus whose sends fail as the kernel's do when the transmit queue is full."""
+
+    def __init__(self, channel: str, fail: Callable[[int], bool]) -> None:
+        self.inner = can.Bus(interface="virtual", channel=channel)
+        self.fail = fail
+        self.calls = 0
+        super().__init__(channel=channel)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.calls += 1
+        if self.fail(self.calls):
+            raise can.CanOperationError("No buffer space available", error_code=errno.ENOBUFS)
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.inner.recv(timeout), False
+
+    def shutdown(self) -> None:
+        self.inner.shutdown()
+        super().shutdown()
+
+
+@pytest.mark.parametrize(
+    ("fail", "retries", "failed"),
+    [
+        (lambda n: n % 7 == 0, True, False),  # now and then: retried, nothing lost
+        (lambda n: 100 <= n < 120, True, True),  # a burst (bus-off): some frames given up
+    ],
+)
+def test_send_failures_are_retried_counted_and_survived(
+    pumps_data: dict[str, Any], fail: Callable[[int], bool], retries: bool, failed: bool
+) -> None:
+    pumps_data["gateway"] = {"step_timeout": 0.02, "send_attempts": 4}
+    cfg = config.parse(pumps_data)
+    system = resolve(cfg, 300)
+    with rig(cfg, system, bus=lambda channel: FlakyBus(channel, fail)) as r:
+        traj = r.gateway.run(300)
+    c = r.gateway.counters
+    assert (c.tx_retries > 0) == retries and (c.tx_failed > 0) == failed
+    assert traj.steps == 300
+    if failed:
+        assert any(e.kind == "bus_error" and "ENOBUFS" in e.text for e in r.gateway.events)
+    else:
+        sim = simulate(system, heard="float32")
+        np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
+
+
+def test_stop_commands_every_module_into_safe_state(pumps_data: dict[str, Any]) -> None:
+    cfg = config.parse(pumps_data)
+    with rig(cfg, resolve(cfg)) as r:
+        traj = r.gateway.run(10**6, stop=lambda: r.gateway.k >= 50)
+        deadline = time.monotonic() + 2
+        while time.monotonic() < deadline and any(
+            b.nmt != NmtState.SAFE for b in r.rack.boards.values()
+        ):
+            time.sleep(0.01)
+        assert traj.steps == 50
+        assert all(b.nmt == NmtState.SAFE for b in r.rack.boards.values())
+    assert any(e.kind == "safe_state" for e in r.gateway.events)
+
+
+def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
+    pumps_data["gateway"] = {"mode": "realtime", "period": 0.002}
+    cfg = config.parse(pumps_data)
+    with rig(cfg, resolve(cfg, 100)) as r:
+        t0 = time.perf_counter()
+        r.gateway.run(100)
+        elapsed = time.perf_counter() - t0
+    assert r.gateway.pacer is not None
+    assert elapsed >= 99 * 0.002
+    assert len(r.gateway.pacer.lateness) == 100
+
+
+def test_gateway_cli_runs_and_reports(capsys: pytest.CaptureFixture[str]) -> None:
+    assert (
+        main(
+            ["gateway", "--config", "config/pumps.yaml", "--bus", "virtual:gw-cli", "--steps", "12"]
+        )
+        == 0
+    )
+    out = capsys.readouterr()
+    assert "pumps: 12 steps on virtual:gw-cli (lockstep); alive 0/4" in out.out
+    assert "module_lost" in out.err

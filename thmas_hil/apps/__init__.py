@@ -1,0 +1,1 @@
+"""Applications: the gateway (the paper's leader on a bus), supervisor and recorder."""
