@@ -1,0 +1,269 @@
+"""The vcan lane: the real kernel SocketCAN path (run by tools/test on the host's vcan, or in
+the tools/vcan-vm guest where the host kernel has no CAN). Without SocketCAN these fail, loudly:
+they are never skipped."""
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+import yaml
+
+from tests.conftest import ROOT, example
+from thmas_hil import config
+from thmas_hil.apps.gateway import Gateway
+from thmas_hil.protocol.codec import Codec, RejectReason
+from thmas_hil.protocol.frames import NmtState, State, Status, Sync, active_ids
+from thmas_hil.simulation.simulator import simulate
+from thmas_hil.system import resolve
+from thmas_hil.transport.canbus import open_bus
+
+pytestmark = pytest.mark.vcan
+STEPS = 300
+
+
+def require_vcan(channel: str) -> None:
+    """Fail (never skip) unless ``channel`` is a kernel vcan interface."""
+    info = subprocess.run(
+        ["ip", "-details", "link", "show", channel], check=False, capture_output=True, text=True
+    )
+    assert info.returncode == 0 and "vcan" in info.stdout, (
+        f"{channel} is not a kernel vcan interface ({info.stderr.strip() or info.stdout}); run "
+        "the vcan lane through tools/test (it boots tools/vcan-vm where the kernel has no CAN)"
+    )
+
+
+@pytest.fixture
+def vcan0() -> str:
+    require_vcan("vcan0")
+    return "vcan0"
+
+
+def system_file(tmp_path: Path, name: str, **over: Any) -> Path:
+    data = example("pumps")
+    data["system"]["name"] = name
+    data["system"]["steps"] = STEPS
+    data["modules"] = {"watchdog": 5.0, "heartbeat": 1.0}
+    data["gateway"] = {"step_timeout": 1.0, "lost_after": 5}
+    data.update(over)
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+class Modules:
+    """``thmas-hil modules`` in a process of its own, on a SocketCAN channel."""
+
+    def __init__(self, cfg_path: Path, channel: str, log: Path) -> None:
+        self.log = log.open("w")
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "thmas_hil.cli.main",
+                "modules",
+                "--config",
+                str(cfg_path),
+                "--bus",
+                f"socketcan:{channel}",
+                "--duration",
+                "600",
+            ],
+            cwd=ROOT,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
+
+    def stop(self) -> str:
+        self.proc.terminate()
+        self.proc.wait(30)
+        self.log.close()
+        return Path(self.log.name).read_text()
+
+
+def wait_for_boot(bus: can.BusABC, codec: Codec, n: int, timeout: float = 60.0) -> None:
+    seen: set[int] = set()
+    deadline = time.monotonic() + timeout
+    while len(seen) < n and time.monotonic() < deadline:
+        msg = bus.recv(0.5)
+        if msg is None:
+            continue
+        try:
+            frame = codec.decode(msg)
+        except Exception:
+            continue
+        if isinstance(frame, Status) and frame.nmt_state == NmtState.PRE_OPERATIONAL:
+            seen.add(frame.module)
+    assert len(seen) == n, f"only modules {sorted(seen)} booted within {timeout} s"
+
+
+class Candump:
+    """can-utils ``candump -L`` on a channel, for what really was on the bus."""
+
+    def __init__(self, channel: str) -> None:
+        # a large receive buffer (-r): under emulation candump is not always scheduled in time;
+        # -d reports what the kernel dropped all the same
+        # to a file: a pipe would fill up and stall candump (closed in stop)
+        self.out = tempfile.TemporaryFile("w+")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            ["candump", "-L", "-d", "-r", "8388608", channel], stdout=self.out, text=True
+        )
+
+    def stop(self) -> list[can.Message]:
+        time.sleep(0.5)
+        self.proc.send_signal(signal.SIGINT)
+        self.proc.wait(10)
+        self.out.seek(0)
+        text = self.out.read()
+        self.out.close()
+        msgs = []
+        for line in text.splitlines():
+            if "#" not in line:
+                raise AssertionError(f"candump: {line}")  # e.g. frames dropped
+            _, _, frame = line.split()[:3]
+            ident, _, data = frame.partition("#")
+            msgs.append(
+                can.Message(
+                    arbitration_id=int(ident, 16),
+                    data=bytes.fromhex(data),
+                    is_extended_id=len(ident) > 3,
+                )
+            )
+        return msgs
+
+
+@pytest.fixture
+def gateway_of(tmp_path: Path) -> Iterator[Any]:
+    started: list[tuple[can.BusABC, Modules]] = []
+
+    def make(name: str, channel: str) -> tuple[Gateway, Modules, config.Config]:
+        require_vcan(channel)
+        path = system_file(tmp_path, name)
+        cfg = config.load(path)
+        codec = Codec(cfg.system.N, cfg.can.id_offset)
+        bus = open_bus(f"socketcan:{channel}", filters=codec.ids(State, Status))
+        assert type(bus).__name__ == "SocketcanBus"
+        modules = Modules(path, channel, tmp_path / f"{name}-modules.log")
+        started.append((bus, modules))
+        wait_for_boot(bus, codec, cfg.system.N)
+        return Gateway(resolve(cfg), bus), modules, cfg
+
+    yield make
+    for bus, modules in started:
+        if modules.proc.poll() is None:
+            modules.stop()
+        bus.shutdown()
+
+
+def test_gateway_and_module_process_reach_consensus_on_socketcan(
+    vcan0: str, gateway_of: Any
+) -> None:
+    dump = Candump(vcan0)
+    gateway, modules, cfg = gateway_of("lane", vcan0)
+    traj = gateway.run(STEPS)
+    frames = dump.stop()
+    log = modules.stop()
+    sim = simulate(resolve(cfg), heard="float32")
+    # the same trajectory as the simulator, bit for bit in float32
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
+    assert traj.consensus_error()[-1] < 1e-3
+    assert "module 4:" in log and gateway.guard.rejected == 0
+    # what candump saw, decoded with our DBC, is the schedule
+    codec = Codec(cfg.system.N)
+    syncs = [
+        f
+        for f in map(codec.decode, [m for m in frames if m.arbitration_id == 0x010])
+        if isinstance(f, Sync)
+    ]
+    assert len(syncs) == STEPS + 1  # every step, plus the final read of x(K)
+    for k, seg in enumerate(syncs[:STEPS]):
+        assert seg.k == k % 4096
+        assert active_ids([seg]) == [i + 1 for i in np.nonzero(traj.active[k])[0]]
+    states = [
+        f
+        for m in frames
+        if 0x401 <= m.arbitration_id <= 0x404 and isinstance(f := codec.decode(m), State)
+    ]
+    assert len(states) >= 4 * STEPS
+
+
+def test_injected_frames_are_counted_and_dropped(vcan0: str, gateway_of: Any) -> None:
+    gateway, modules, _ = gateway_of("inject", vcan0)
+    injected = [
+        "402#0000C07F01000200",  # STATE of module 2, x = NaN
+        "403#0000",  # STATE of module 3, two bytes
+        "7F0#DEADBEEF",
+    ]  # an ID of no frame (not even received: kernel filter)
+    done = threading.Event()
+
+    def inject() -> None:
+        while gateway.k < 50:
+            time.sleep(0.01)
+        for frame in injected:
+            subprocess.run(["cansend", vcan0, frame], check=True)
+        done.set()
+
+    thread = threading.Thread(target=inject)
+    thread.start()
+    traj = gateway.run(120)
+    thread.join(30)
+    modules.stop()
+    assert done.is_set()
+    counts = gateway.guard.counts
+    assert counts[RejectReason.NON_FINITE] == 1 and counts[RejectReason.WRONG_LENGTH] == 1
+    assert counts[RejectReason.UNKNOWN_ID] == 0  # the kernel filter kept 0x7F0 away
+    assert traj.steps == 120 and not any(e.kind == "module_lost" for e in gateway.events)
+
+
+def test_kernel_filters_keep_each_socket_to_its_frames(vcan0: str) -> None:
+    codec = Codec(4)
+    gw = open_bus(f"socketcan:{vcan0}", filters=codec.ids(State, Status))
+    other = open_bus(f"socketcan:{vcan0}")
+    try:
+        other.send(can.Message(arbitration_id=0x010, data=bytes(8), is_extended_id=False))
+        other.send(can.Message(arbitration_id=0x7F0, data=bytes(2), is_extended_id=False))
+        other.send(codec.encode(State(3, 1.0, 0, 0, True, False, False, 1)))
+        got = []
+        while (msg := gw.recv(1.0)) is not None:
+            got.append(msg.arbitration_id)
+        assert got == [0x403]
+    finally:
+        gw.shutdown()
+        other.shutdown()
+
+
+def test_two_gateways_on_two_buses(gateway_of: Any) -> None:
+    results: dict[str, Any] = {}
+    (g0, m0, cfg), (g1, m1, _) = gateway_of("arm0", "vcan0"), gateway_of("arm1", "vcan1")
+
+    def go(name: str, gw: Gateway) -> None:
+        results[name] = gw.run(STEPS)
+
+    threads = [threading.Thread(target=go, args=a) for a in (("arm0", g0), ("arm1", g1))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(600)
+    m0.stop()
+    m1.stop()
+    sim = simulate(resolve(cfg), heard="float32")
+    for name in ("arm0", "arm1"):
+        np.testing.assert_array_equal(results[name].x.astype(np.float32), sim.x.astype(np.float32))
+    assert g0.counters.stale_states == 0 and g1.counters.stale_states == 0
+
+
+def test_the_lane_runs_on_kernel_vcan() -> None:
+    """Say where the lane ran, for the CI log."""
+    require_vcan("vcan0")
+    require_vcan("vcan1")
+    where = "tools/vcan-vm guest" if os.environ.get("THMAS_VCAN_GUEST") else "host kernel"
+    print(f"vcan lane on {where}: kernel {os.uname().release}")
