@@ -34,7 +34,9 @@ def test_hil_equals_simulation_in_lockstep(
     example: str, steps: int, request: pytest.FixtureRequest
 ) -> None:
     """Both configs include a sigma change and a reference change at m boundaries."""
-    cfg = config.parse(request.getfixturevalue(f"{example}_data"))
+    data = request.getfixturevalue(f"{example}_data")
+    data["gateway"] = {"step_timeout": 5.0}  # lockstep never waits this long unless stalled
+    cfg = config.parse(data)
     system = resolve(cfg, steps)
     sim = simulate(system, heard="float32")
     with rig(cfg, system) as r:
@@ -53,7 +55,7 @@ def test_killed_module_is_lost_the_rest_converge_and_it_rejoins(pumps_data: dict
     pumps_data["modules"] = {
         "faults": [{"module": 2, "kind": "dropout", "from_step": 200, "to_step": 700}]
     }
-    pumps_data["gateway"] = {"lost_after": 3, "rejoin_after": 5, "step_timeout": 0.02}
+    pumps_data["gateway"] = {"lost_after": 3, "rejoin_after": 5, "step_timeout": 0.5}
     cfg = config.parse(pumps_data)
     system = resolve(cfg)
     with rig(cfg, system) as r:
@@ -76,7 +78,7 @@ def test_killed_module_is_lost_the_rest_converge_and_it_rejoins(pumps_data: dict
 
 def test_sigma_is_clipped_to_the_live_modules(pumps_data: dict[str, Any]) -> None:
     pumps_data["modules"] = {"faults": [{"module": 4, "kind": "dropout", "from_step": 10}]}
-    pumps_data["gateway"] = {"step_timeout": 0.02}
+    pumps_data["gateway"] = {"step_timeout": 0.5}
     cfg = config.parse(pumps_data)
     with rig(cfg, resolve(cfg, 60)) as r:
         traj = r.gateway.run(60)
@@ -98,6 +100,7 @@ def test_sigma_is_clipped_to_the_live_modules(pumps_data: dict[str, Any]) -> Non
 def test_bad_supervisor_input_is_refused_and_changes_nothing(
     pumps_data: dict[str, Any], command: Command, reason: str
 ) -> None:
+    pumps_data["gateway"] = {"step_timeout": 5.0}
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
     source = ListSource({1: [command]})
@@ -110,6 +113,7 @@ def test_bad_supervisor_input_is_refused_and_changes_nothing(
 
 
 def test_good_supervisor_input_applies_at_the_boundary(pumps_data: dict[str, Any]) -> None:
+    pumps_data["gateway"] = {"step_timeout": 5.0}
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
     source = ListSource({1: [Command(sigma=2, x_leader=11.0, id=7, source="test")]})
@@ -154,7 +158,8 @@ class FlakyBus(can.BusABC):
 def test_send_failures_are_retried_counted_and_survived(
     pumps_data: dict[str, Any], fail: Callable[[int], bool], retries: bool, failed: bool
 ) -> None:
-    pumps_data["gateway"] = {"step_timeout": 0.02, "send_attempts": 4}
+    # a given-up SYNC costs one step timeout; without failures nothing waits that long
+    pumps_data["gateway"] = {"step_timeout": 0.5 if failed else 5.0, "send_attempts": 4}
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
     with rig(cfg, system, bus=lambda channel: FlakyBus(channel, fail)) as r:

@@ -149,7 +149,7 @@ class GatewayConfig(_Strict):
     #: real-time step period (s); default system.Ts
     period: PositiveFloat | None = None
     #: lockstep: longest wait (s) for the states of a step
-    step_timeout: PositiveFloat = 0.05
+    step_timeout: PositiveFloat = 0.2
     #: a module missing its state this many steps in a row is lost (taken out of Phi)
     lost_after: int = Field(default=3, ge=1)
     #: a lost module answering this many steps in a row rejoins
