@@ -100,8 +100,32 @@ class ProfileEntry(_Strict):
         return self
 
 
+class DemandEntry(_Strict):
+    """The demand policy's total target (e.g. the pumps' total flow Q*) from period m (or
+    the first boundary at or after t) on."""
+
+    m: int | None = Field(default=None, ge=0)
+    t: float | None = Field(default=None, ge=0)
+    total: float
+
+    @model_validator(mode="after")
+    def _one_time(self) -> Self:
+        if (self.m is None) == (self.t is None):
+            raise ValueError("give exactly one of m (period index) or t (seconds)")
+        return self
+
+
 class SupervisorConfig(_Strict):
+    """The higher layer f(m) (eq. 1): ``profile`` replays the profile; ``demand`` sets
+    x_L = total / N and picks sigma = N while the error exceeds ``band`` (fast tracking),
+    ``sigma_min`` once it is inside (fewer switchings, the switching algorithm keeps the
+    working time balanced)."""
+
     profile: list[ProfileEntry] = Field(min_length=1)
+    policy: Literal["profile", "demand"] = "profile"
+    demand: list[DemandEntry] = Field(default_factory=list)
+    band: PositiveFloat | None = None
+    sigma_min: int = Field(default=1, ge=1)
 
 
 class MetricsConfig(_Strict):
@@ -158,6 +182,24 @@ class GatewayConfig(_Strict):
     send_attempts: int = Field(default=5, ge=1)
 
 
+class ZenohConfig(_Strict):
+    """Telemetry out and commands in (thmas-hil gateway --zenoh, supervisor, record)."""
+
+    #: gateway name -> the endpoint it listens on; the supervisor connects to each
+    gateways: dict[str, str] = Field(default_factory=lambda: {"gw0": "tcp/127.0.0.1:7447"})
+    #: more endpoints every session connects to (Zenoh routers)
+    connect: list[str] = Field(default_factory=list)
+    #: a Zenoh JSON5 config file every session starts from (scouting stays off)
+    config_file: str | None = None
+    #: ``user:password`` dictionary file (or THMAS_ZENOH_CREDENTIALS); none: no authentication
+    credentials: str | None = None
+    #: publish telemetry every n-th step, JSON telemetry every n-th published sample
+    telemetry_every: int = Field(default=1, ge=1)
+    json_every: int = Field(default=50, ge=1)
+    #: telemetry samples waiting for the link at most; more are dropped and counted
+    queue: int = Field(default=10000, ge=1)
+
+
 class CanConfig(_Strict):
     #: added to every frame ID, so systems sharing one bus never collide (0..0x1FF)
     id_offset: int = Field(default=0, ge=0, le=0x1FF)
@@ -173,6 +215,7 @@ class Config(_Strict):
     can: CanConfig = CanConfig()
     modules: ModulesConfig = ModulesConfig()
     gateway: GatewayConfig = GatewayConfig()
+    zenoh: ZenohConfig = ZenohConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:

@@ -6,35 +6,15 @@ from mM + 1), or refused with a reason; either way it is acknowledged with the s
 
 import math
 from dataclasses import dataclass
-from enum import Enum
 
 from thmas_hil.algorithm.consensus import check_gain
 from thmas_hil.algorithm.leader import Decision
 from thmas_hil.algorithm.topology import Topology
 from thmas_hil.errors import ThmasError
+from thmas_hil.protocol.messages import Command
 
 #: the DBC's range of X_L (REF frame)
 REFERENCE_LIMIT = 1e6
-
-
-class Action(Enum):
-    START = "start"
-    STOP = "stop"
-    SAFE = "safe"
-
-
-@dataclass(frozen=True)
-class Command:
-    """What the higher layer asks for (``None``: unchanged). ``x_leader`` is x_L directly;
-    ``v_c_sum_ref`` (MMC) is turned into x_L = v_C_sum_ref / N (eq. 29)."""
-
-    sigma: int | None = None
-    x_leader: float | None = None
-    v_c_sum_ref: float | None = None
-    k_fb: float | None = None
-    action: Action | None = None
-    id: int = 0
-    source: str = "profile"
 
 
 class CommandError(ThmasError):

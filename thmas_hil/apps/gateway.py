@@ -23,11 +23,10 @@ import numpy as np
 
 from thmas_hil.algorithm.leader import Decision, LeaderLayer
 from thmas_hil.algorithm.schedulers import scheduler
-from thmas_hil.apps.commands import Action, Command, CommandError, Limits, check, profile_commands
-from thmas_hil.apps.events import Event, Level
+from thmas_hil.apps.commands import CommandError, Limits, check, profile_commands
 from thmas_hil.apps.liveness import Liveness
 from thmas_hil.apps.pacing import Pacer
-from thmas_hil.apps.telemetry import Hook, StepTelemetry, TrajectoryRecorder
+from thmas_hil.apps.telemetry import Hook, TrajectoryRecorder
 from thmas_hil.config import MmcPlant
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import (
@@ -43,6 +42,7 @@ from thmas_hil.protocol.frames import (
     TopologyCode,
     sync_frames,
 )
+from thmas_hil.protocol.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.simulation.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
@@ -205,13 +205,17 @@ class Gateway:
 
     # -- the step -------------------------------------------------------------------------------
     def _boundary(self, k: int) -> Decision | None:
-        """At k = mM: check the commands that arrived since the last boundary, in order."""
-        self._queued.extend(self.source.take(k // self.M))
-        if not self._queued:
+        """At k = mM: check the commands due (those for this period or sooner, and those for
+        no particular one) that arrived since the last boundary, in order."""
+        m = k // self.M
+        self._queued.extend(self.source.take(m))
+        due = [c for c in self._queued if c.m is None or c.m <= m]
+        if not due:
             return None
+        self._queued = [c for c in self._queued if c.m is not None and c.m > m]
         sigma, k_fb = self.leader.sigma, self.leader.k_fb
         decision = Decision()
-        for cmd in self._queued:
+        for cmd in due:
             if cmd.action is not None:
                 self._act(cmd, k)
                 continue
@@ -244,15 +248,15 @@ class Gateway:
                 k=k,
                 source=cmd.source,
             )
-        self._queued.clear()
         return decision
 
     def _act(self, cmd: Command, k: int) -> None:
+        assert cmd.action is not None
         nmt = {
             Action.START: NmtCommand.START,
             Action.STOP: NmtCommand.STOP,
             Action.SAFE: NmtCommand.ENTER_SAFE_STATE,
-        }[cmd.action]  # type: ignore[index]
+        }[cmd.action]
         self.command_all(nmt)
         self.emit(
             Level.INFO,
@@ -324,6 +328,7 @@ class Gateway:
             n_prev=self.n_prev.copy(),
             active=active,
             alive=self._available,
+            wall=time.time(),
             counters=self.counters.as_dict() | {"rejected": self.guard.rejected},
         )
         for hook in self.hooks:
@@ -404,7 +409,7 @@ class Gateway:
         self.nmt[st.module] = st.nmt_state
         if st.nmt_state == NmtState.BOOT_UP:
             self.guard.forget(State, st.module)
-            self.emit(Level.WARNING, "module_boot", f"module {st.module} booted", module=st.module)
+            self.emit(Level.INFO, "module_boot", f"module {st.module} booted", module=st.module)
         if st.nmt_state in (NmtState.PRE_OPERATIONAL, NmtState.SAFE, NmtState.STOPPED):
             self._restart(st.module, k, st.nmt_state.name.lower())
 
@@ -415,7 +420,7 @@ class Gateway:
         self._restart_at[module] = k
         self.send(Nmt(NmtCommand.START, module))
         self.emit(
-            Level.WARNING,
+            Level.INFO,
             "module_restart",
             f"module {module} was {why}: NMT START sent",
             module=module,

@@ -2,38 +2,11 @@
 (Zenoh bridge, Rerun recorder, the run's own trajectory) at no cost when nobody listens."""
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
+from thmas_hil.protocol.messages import StepTelemetry
 from thmas_hil.simulation.trajectory import Trajectory
-
-
-@dataclass(frozen=True)
-class StepTelemetry:
-    """What the gateway knows at the end of step k.
-
-    ``x`` holds x_i(k) as the modules reported it (NaN: no answer), ``n_prev`` the inputs they
-    applied in step k-1 (carried by the same frames), ``active`` the module ids of q(k).
-    """
-
-    k: int
-    m: int
-    sigma: int
-    x_leader: float
-    x: NDArray[np.float64]
-    n_prev: NDArray[np.int8]
-    active: tuple[int, ...]
-    alive: tuple[int, ...]
-    counters: dict[str, int] = field(default_factory=dict)
-
-    @property
-    def error(self) -> float:
-        """max_i |x_i(k) - x_L(k)| over the modules that answered."""
-        d = np.abs(self.x - self.x_leader)
-        return float(np.nanmax(d)) if np.any(np.isfinite(d)) else float("nan")
-
 
 Hook = Callable[[StepTelemetry], None]
 

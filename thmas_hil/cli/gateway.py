@@ -1,17 +1,28 @@
-"""``thmas-hil gateway``: the leader scheduler on a CAN bus, driven by the config's profile."""
+"""``thmas-hil gateway``: the leader scheduler on a CAN bus, driven by the config's profile or,
+with ``--zenoh``, by a supervisor."""
 
 import argparse
 import sys
+import threading
+import time
+from contextlib import ExitStack
 from typing import Any
 
+import can
+
+from firmware_model.rack import ModuleRack
 from thmas_hil import config
-from thmas_hil.apps.events import Level
+from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.zenoh_roles import gateway_spec
 from thmas_hil.cli.stopping import StopFlag
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import State, Status
+from thmas_hil.protocol.keys import GatewayKeys, SystemKeys
+from thmas_hil.protocol.messages import Level
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import open_bus
+from thmas_hil.transport.zenoh_session import open_session
 
 
 def add_parser(sub: Any) -> None:
@@ -31,7 +42,37 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="override gateway.mode")
     p.add_argument("--steps", type=int, help="override system.steps (K)")
+    p.add_argument(
+        "--zenoh",
+        action="store_true",
+        help="publish telemetry and take commands from the supervisor over Zenoh",
+    )
+    p.add_argument(
+        "--name", default=None, help="this gateway's name in zenoh.gateways (default: the first)"
+    )
+    p.add_argument(
+        "--wait-supervisor",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --zenoh: wait up to S seconds for the supervisor before starting",
+    )
+    p.add_argument(
+        "--with-modules",
+        action="store_true",
+        help="also emulate every module in this process (on the same bus)",
+    )
     p.set_defaults(run=run)
+
+
+def wait_for_supervisor(session: Any, cfg: config.Config, timeout: float) -> bool:
+    key = SystemKeys(cfg.system.name).supervisor_alive
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            return True
+        time.sleep(0.05)
+    return False
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,16 +86,50 @@ def run(args: argparse.Namespace) -> int:
         extra["bitrate"] = args.bitrate
     if args.fd:
         extra["fd"] = True
-    bus = open_bus(args.bus, filters=codec.ids(State, Status), **extra)
     stop = StopFlag().install()
-    gateway = Gateway(system, bus, mode=args.mode)
-    gateway.event_hooks.append(
-        lambda e: print(e, file=sys.stderr) if e.level >= Level.WARNING else None
-    )
-    try:
+    name = args.name or next(iter(cfg.zenoh.gateways))
+    with ExitStack() as stack:
+        bus = open_bus(args.bus, filters=codec.ids(State, Status), **extra)
+        stack.callback(bus.shutdown)
+        if args.with_modules:
+            start_modules(stack, cfg, args.bus)
+        gateway = Gateway(system, bus, mode=args.mode)
+        gateway.event_hooks.append(
+            lambda e: print(e, file=sys.stderr) if e.level >= Level.WARNING else None
+        )
+        if args.zenoh:
+            spec = gateway_spec(cfg, name)
+            if spec.credentials is None:
+                print(
+                    f"gateway {name}: WARNING: Zenoh authentication is off (no "
+                    "zenoh.credentials / THMAS_ZENOH_CREDENTIALS): any peer that reaches "
+                    f"{cfg.zenoh.gateways[name]} can command this gateway",
+                    file=sys.stderr,
+                )
+            session = stack.enter_context(open_session(spec))
+            bridge = GatewayBridge(
+                session,
+                GatewayKeys(cfg.system.name, name),
+                telemetry_every=cfg.zenoh.telemetry_every,
+                json_every=cfg.zenoh.json_every,
+                queue=cfg.zenoh.queue,
+                status=lambda: {
+                    "gateway": name,
+                    "k": gateway.k,
+                    "alive": gateway.liveness.alive,
+                    "counters": gateway.counters.as_dict(),
+                    "config": cfg.model_dump(mode="json"),
+                },
+            )
+            stack.callback(bridge.close)
+            bridge.attach(gateway)
+            if args.wait_supervisor and not wait_for_supervisor(session, cfg, args.wait_supervisor):
+                print(
+                    f"gateway {name}: no supervisor after {args.wait_supervisor} s; "
+                    "running on the config's first decisions",
+                    file=sys.stderr,
+                )
         traj = gateway.run(system.steps, stop=lambda: bool(stop))
-    finally:
-        bus.shutdown()
     print(
         f"{cfg.system.name}: {traj.steps} steps on {args.bus} ({gateway.mode}); "
         f"alive {len(gateway.liveness.alive)}/{system.N}"
@@ -67,3 +142,22 @@ def run(args: argparse.Namespace) -> int:
         f"{c.overruns}; frames {gateway.guard.describe()}"
     )
     return 130 if stop else 0
+
+
+def start_modules(stack: ExitStack, cfg: config.Config, bus_spec: str) -> ModuleRack:
+    """Emulate all modules in a thread of this process, on their own handle of the bus."""
+    bus: can.BusABC = open_bus(bus_spec)
+    rack = ModuleRack(cfg, range(1, cfg.system.N + 1), bus)
+    done = threading.Event()
+    rack.start()
+    thread = threading.Thread(target=rack.run, args=(done.is_set, 0.01), daemon=True)
+    thread.start()
+
+    def stop() -> None:
+        time.sleep(0.05)  # let the boards take the gateway's last (safe state) command
+        done.set()
+        thread.join(5)
+        bus.shutdown()
+
+    stack.callback(stop)
+    return rack

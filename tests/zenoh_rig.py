@@ -1,0 +1,84 @@
+"""Helpers for Zenoh tests: free loopback ports, credentials, gateway processes."""
+
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from tests.conftest import ROOT, example
+
+USERS = {"supervisor": "sup-pw", "gateway": "gw-pw", "recorder": "rec-pw"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_system(tmp: Path, gateways: list[str], *, steps: int = 600, **over: Any) -> Path:
+    """The pumps example with Zenoh on loopback (fresh ports) and password authentication."""
+    users = tmp / "users"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
+    data = example("pumps")
+    data["system"]["steps"] = steps
+    data["gateway"] = {"step_timeout": 5.0}
+    data["zenoh"] = {
+        "gateways": {g: f"tcp/127.0.0.1:{free_port()}" for g in gateways},
+        "credentials": str(users),
+    }
+    data.update(over)
+    path = tmp / "system.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@contextmanager
+def gateway_process(cfg_path: Path, name: str, log: Path) -> Iterator[subprocess.Popen[str]]:
+    """``thmas-hil gateway --zenoh --with-modules`` in a process of its own."""
+    with log.open("w") as out:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "thmas_hil.cli.main",
+                "gateway",
+                "--config",
+                str(cfg_path),
+                "--name",
+                name,
+                "--bus",
+                f"virtual:{name}",
+                "--zenoh",
+                "--with-modules",
+                "--wait-supervisor",
+                "30",
+            ],
+            cwd=ROOT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                proc.terminate()
+            proc.wait(30)
+
+
+def wait(cond: Any, timeout: float, what: str, poll: Any = None) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if poll is not None:
+            poll()
+        if cond():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

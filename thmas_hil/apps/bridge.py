@@ -1,0 +1,175 @@
+"""The gateway's side of Zenoh: telemetry and events out, supervisor commands in.
+
+It plugs into the gateway's telemetry and event hooks and is its command source. It never
+blocks the control loop: telemetry goes through a bounded queue to a publishing thread, and
+what does not fit is counted (``telemetry_dropped``, in the telemetry itself) and reported.
+Events, acks and commands use ``CongestionControl.BLOCK``: they must arrive.
+"""
+
+import json
+import threading
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from thmas_hil.apps.gateway import Gateway
+from thmas_hil.protocol.keys import GatewayKeys
+from thmas_hil.protocol.messages import Command, Event, Level, StepTelemetry
+from thmas_hil.protocol.wire import (
+    WireError,
+    ack_json,
+    decode_command,
+    encode_telemetry,
+    event_json,
+    telemetry_json,
+)
+
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+class GatewayBridge:
+    """Publishes a gateway's telemetry and events; takes its supervisor's commands."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: GatewayKeys,
+        *,
+        telemetry_every: int = 1,
+        json_every: int = 50,
+        queue: int = 10000,
+        status: Callable[[], dict[str, Any]] = dict,
+    ) -> None:
+        self.keys = keys
+        self.every = telemetry_every
+        self.json_every = json_every
+        self.limit = queue
+        self.status = status
+        self.gateway: Gateway | None = None
+        self.dropped = 0
+        self.published = 0
+        self.malformed = 0
+        self._tel = session.declare_publisher(keys.telemetry)
+        self._json = session.declare_publisher(keys.telemetry_json)
+        self._events = session.declare_publisher(keys.events, congestion_control=BLOCK)
+        self._acks = session.declare_publisher(keys.ack, congestion_control=BLOCK)
+        self._cmds = session.declare_subscriber(keys.cmd, zenoh.handlers.FifoChannel(4096))
+        self._query = session.declare_queryable(keys.status, self._on_query)
+        self._token = session.liveliness().declare_token(keys.alive)
+        self._queue: deque[tuple[str, Any]] = deque()
+        self._queued_telemetry = 0
+        self._wake = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._publish, name="zenoh-bridge", daemon=True)
+        self._thread.start()
+
+    def attach(self, gateway: Gateway) -> None:
+        """Become ``gateway``'s command source and listen to its telemetry and events."""
+        self.gateway = gateway
+        gateway.source = self
+        gateway.hooks.append(self.on_telemetry)
+        gateway.event_hooks.append(self.on_event)
+
+    # -- in: commands ----------------------------------------------------------------------
+    def take(self, m: int) -> list[Command]:
+        """The commands that arrived; malformed ones are refused here, with an event."""
+        out = []
+        while (sample := self._cmds.try_recv()) is not None:
+            try:
+                out.append(decode_command(bytes(sample.payload.to_bytes()), source="zenoh"))
+            except WireError as e:
+                self.malformed += 1
+                if self.gateway is not None:
+                    self.gateway.emit(
+                        Level.WARNING,
+                        "command_refused",
+                        f"malformed command: {e}",
+                        id=None,
+                        source="zenoh",
+                    )
+        return out
+
+    # -- out: telemetry and events -------------------------------------------------------------
+    def on_telemetry(self, rec: StepTelemetry) -> None:
+        if rec.k % self.every:
+            return
+        with self._wake:
+            if self._queued_telemetry >= self.limit:
+                self.dropped += 1
+                if self.dropped == 1 or self.dropped % 1000 == 0:
+                    self._queue.append(
+                        (
+                            "e",
+                            Event(
+                                rec.k,
+                                Level.WARNING,
+                                "telemetry_dropped",
+                                f"{self.dropped} telemetry samples dropped: "
+                                "the Zenoh link is slower than the loop",
+                            ),
+                        )
+                    )
+            else:
+                self._queue.append(("t", rec))
+                self._queued_telemetry += 1
+            self._wake.notify()
+
+    def on_event(self, ev: Event) -> None:
+        with self._wake:
+            self._queue.append(("e", ev))
+            self._wake.notify()
+
+    def _publish(self) -> None:
+        while True:
+            with self._wake:
+                while not self._queue and not self._closing:
+                    self._wake.wait()
+                if not self._queue:
+                    return
+                kind, item = self._queue.popleft()
+                self._queued_telemetry -= kind == "t"
+            if kind == "t":
+                rec = StepTelemetry(
+                    **{
+                        **item.__dict__,
+                        "counters": item.counters | {"telemetry_dropped": self.dropped},
+                    }
+                )
+                self._tel.put(encode_telemetry(rec))
+                if self.published % self.json_every == 0:
+                    self._json.put(telemetry_json(rec))
+                self.published += 1
+            else:
+                self._events.put(event_json(item, self.keys.gateway))
+                cid = item.data.get("id")
+                if item.kind in ("command_applied", "command_refused") and cid is not None:
+                    self._acks.put(
+                        ack_json(
+                            cid,
+                            item.kind == "command_applied",
+                            int(item.data.get("k", item.k)),
+                            item.text,
+                        )
+                    )
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.status, json.dumps(self.status(), default=str).encode())
+
+    def close(self) -> None:
+        """Publish what is queued, then undeclare everything."""
+        with self._wake:
+            self._closing = True
+            self._wake.notify()
+        self._thread.join(10)
+        for entity in (
+            self._token,
+            self._query,
+            self._cmds,
+            self._tel,
+            self._json,
+            self._events,
+            self._acks,
+        ):
+            entity.undeclare()  # type: ignore[no-untyped-call]

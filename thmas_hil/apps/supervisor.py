@@ -1,0 +1,209 @@
+"""The supervisor: the higher layer's f(m) (eq. 1) on Zenoh, for one or more gateways.
+
+It watches the gateways' liveliness, telemetry, events and acknowledgements, and sends sigma(m)
+and reference commands for a period m ahead of it (the gateway applies each at k = mM).
+"""
+
+import itertools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import zenoh
+
+from thmas_hil.apps.commands import profile_commands
+from thmas_hil.config import Config
+from thmas_hil.protocol.keys import ROOT, SystemKeys
+from thmas_hil.protocol.messages import Command, Event, StepTelemetry
+from thmas_hil.protocol.wire import (
+    WireError,
+    command_json,
+    decode_ack,
+    decode_event,
+    decode_telemetry,
+)
+from thmas_hil.system import resolve
+
+BLOCK = zenoh.CongestionControl.BLOCK
+Report = Callable[[str], None]
+
+
+class Policy(Protocol):
+    """How the supervisor decides."""
+
+    def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
+        """A gateway came alive."""
+
+    def on_period(self, sup: "Supervisor", gateway: str, rec: StepTelemetry) -> None:
+        """Telemetry of a new period m arrived from ``gateway``."""
+
+
+class ProfilePolicy:
+    """Replay the config's ``supervisor.profile``: every command, each for its period."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.commands = profile_commands(resolve(cfg).decisions)
+
+    def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
+        for m, cmd in sorted(self.commands.items()):
+            sup.send(gateway, Command(sigma=cmd.sigma, x_leader=cmd.x_leader, k_fb=cmd.k_fb, m=m))
+
+    def on_period(self, sup: "Supervisor", gateway: str, rec: StepTelemetry) -> None:
+        return
+
+
+class DemandPolicy:
+    """Meet a total demand (e.g. the pumps' total flow Q*): x_L = total / N; all followers
+    active while the error is above ``band``, ``sigma_min`` once it is within."""
+
+    def __init__(self, cfg: Config) -> None:
+        sc = cfg.supervisor
+        self.N = cfg.system.N
+        self.band = sc.band if sc.band is not None else 0.01
+        self.sigma_min = min(sc.sigma_min, self.N)
+        self.demand = sorted((cfg.period_of(e), e.total) for e in sc.demand)  # type: ignore[arg-type]
+
+    def total_at(self, m: int) -> float | None:
+        total = None
+        for start, value in self.demand:
+            if start <= m:
+                total = value
+        return total
+
+    def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
+        return
+
+    def on_period(self, sup: "Supervisor", gateway: str, rec: StepTelemetry) -> None:
+        total = self.total_at(rec.m + 1)
+        x_leader = total / self.N if total is not None else rec.x_leader
+        moving = abs(x_leader - rec.x_leader) > self.band or rec.error > self.band
+        sigma = min(self.N, len(rec.alive)) if moving else self.sigma_min
+        sup.send(gateway, Command(sigma=sigma, x_leader=x_leader, m=rec.m + 1))
+
+
+def policy_for(cfg: Config) -> Policy:
+    return DemandPolicy(cfg) if cfg.supervisor.policy == "demand" else ProfilePolicy(cfg)
+
+
+@dataclass
+class GatewayView:
+    """What the supervisor knows of one gateway."""
+
+    alive: bool = False
+    latest: StepTelemetry | None = None
+    samples: int = 0
+    acks: list[dict[str, object]] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
+
+
+class Supervisor:
+    """The higher layer for the gateways of one system."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        cfg: Config,
+        gateways: list[str],
+        policy: Policy | None = None,
+        report: Report = print,
+    ) -> None:
+        self.keys = SystemKeys(cfg.system.name)
+        self.policy = policy if policy is not None else policy_for(cfg)
+        self.report = report
+        self.view = {g: GatewayView() for g in gateways}
+        self._ids = itertools.count(1)
+        base = f"{ROOT}/{cfg.system.name}/gw"
+        fifo = zenoh.handlers.FifoChannel
+        self._tel = session.declare_subscriber(self.keys.all_telemetry, fifo(100_000))
+        self._acks = session.declare_subscriber(f"{base}/*/ack", fifo(10_000))
+        self._events = session.declare_subscriber(f"{base}/*/events", fifo(10_000))
+        self._alive = session.liveliness().declare_subscriber(
+            self.keys.gateways_alive, fifo(1000), history=True
+        )
+        self._token = session.liveliness().declare_token(self.keys.supervisor_alive)
+        self._pubs = {
+            g: session.declare_publisher(self.keys.gateway(g).cmd, congestion_control=BLOCK)
+            for g in gateways
+        }
+        self.sent: list[tuple[str, Command]] = []
+
+    def send(self, gateway: str, cmd: Command) -> Command:
+        """Send ``cmd`` (given a fresh id) to ``gateway``."""
+        cmd = Command(
+            sigma=cmd.sigma,
+            x_leader=cmd.x_leader,
+            v_c_sum_ref=cmd.v_c_sum_ref,
+            k_fb=cmd.k_fb,
+            action=cmd.action,
+            m=cmd.m,
+            id=next(self._ids),
+            source="supervisor",
+        )
+        self._pubs[gateway].put(command_json(cmd))
+        self.sent.append((gateway, cmd))
+        return cmd
+
+    def poll(self) -> None:
+        """Take in everything that arrived."""
+        while (s := self._alive.try_recv()) is not None:
+            g = SystemKeys.gateway_of(str(s.key_expr))
+            if g not in self.view:
+                continue
+            alive = s.kind == zenoh.SampleKind.PUT
+            self.view[g].alive = alive
+            self.report(f"gateway {g} {'alive' if alive else 'gone'}")
+            if alive:
+                self.policy.on_gateway(self, g)
+        while (s := self._tel.try_recv()) is not None:
+            g = SystemKeys.gateway_of(str(s.key_expr))
+            if g not in self.view:
+                continue
+            try:
+                rec = decode_telemetry(s.payload.to_bytes())
+            except WireError as e:
+                self.report(f"gateway {g}: bad telemetry: {e}")
+                continue
+            v = self.view[g]
+            new_period = v.latest is None or rec.m != v.latest.m
+            v.latest = rec
+            v.samples += 1
+            if new_period:
+                self.policy.on_period(self, g, rec)
+        for sub, kind in ((self._acks, "ack"), (self._events, "event")):
+            while (s := sub.try_recv()) is not None:
+                g = SystemKeys.gateway_of(str(s.key_expr))
+                if g not in self.view:
+                    continue
+                try:
+                    if kind == "ack":
+                        ack = decode_ack(s.payload.to_bytes())
+                        self.view[g].acks.append(ack)
+                        self.report(
+                            f"gateway {g}: command {ack['id']} {ack['status']} at "
+                            f"k = {ack['k']} {ack.get('reason', '')}".rstrip()
+                        )
+                    else:
+                        ev = decode_event(s.payload.to_bytes())
+                        self.view[g].events.append(ev)
+                        self.report(f"gateway {g}: {ev}")
+                except (WireError, KeyError, ValueError) as e:
+                    self.report(f"gateway {g}: bad {kind}: {e}")
+
+    def run(self, until: Callable[[], bool], period: float = 0.002) -> None:
+        while not until():
+            self.poll()
+            time.sleep(period)
+        self.poll()
+
+    def close(self) -> None:
+        entities: list[Any] = [
+            self._token,
+            self._alive,
+            self._tel,
+            self._acks,
+            self._events,
+            *self._pubs.values(),
+        ]
+        for entity in entities:
+            entity.undeclare()
