@@ -8,9 +8,11 @@ each other as boards on separate nodes would; its bus handle must not echo its o
 
 import heapq
 import itertools
+import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 
 import can
 
@@ -21,6 +23,7 @@ from thmas_hil.config import Config
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Frame, Gain, Nmt, Reference, State, Sync
 from thmas_hil.protocol.rx import RxGuard
+from thmas_hil.transport.canbus import open_bus
 
 Clock = Callable[[], float]
 #: how often (s) the rack runs the boards' timers (watchdog, heartbeat)
@@ -162,3 +165,26 @@ class ModuleRack:
             self.tx_errors += 1
             return
         self._loopback.append(msg)
+
+
+@contextmanager
+def rack_thread(
+    cfg: Config, bus_spec: str, ids: Iterable[int] | None = None
+) -> Iterator["ModuleRack"]:
+    """Emulated boards (all of them by default) in a thread of this process, on a bus handle
+    of their own; stopped (after the gateway's last command) when the block ends."""
+    bus = open_bus(bus_spec, filters=receive_ids(cfg))
+    rack = ModuleRack(cfg, ids if ids is not None else range(1, cfg.system.N + 1), bus)
+    done = threading.Event()
+    rack.start()
+    thread = threading.Thread(
+        target=rack.run, args=(done.is_set, 0.01), name="modules", daemon=True
+    )
+    thread.start()
+    try:
+        yield rack
+    finally:
+        time.sleep(0.05)  # let the boards take the gateway's last (safe state) command
+        done.set()
+        thread.join(5)
+        bus.shutdown()

@@ -104,7 +104,7 @@ def test_supervisor_changes_sigma_and_reference_at_the_boundary(
     with gateway_process(path, "gw0", tmp_path / "gw0.log") as proc:
         rec = supervise(path, ["gw0"], commands)
         wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
-        wait(lambda: len(rec.records["gw0"]) == 600, 10, "all telemetry", rec.poll)
+        wait(lambda: len(rec.records["gw0"]) == 601, 10, "all telemetry", rec.poll)
     assert proc.returncode == 0, (tmp_path / "gw0.log").read_text()
     acks = sorted(rec.sup.view["gw0"].acks, key=lambda a: a["id"])
     assert [(a["id"], a["status"], a["k"]) for a in acks] == [
@@ -112,7 +112,7 @@ def test_supervisor_changes_sigma_and_reference_at_the_boundary(
         (2, "applied", 400),
     ]
     tel = {r.k: r for r in rec.records["gw0"]}
-    assert sorted(tel) == list(range(600))
+    assert sorted(tel) == list(range(601))  # x(K) too, after the last step
     assert (tel[299].sigma, tel[300].sigma, tel[400].sigma) == (4, 2, 3)
     assert tel[300].x_leader == 10.0 and tel[301].x_leader == 11.0
     assert len(tel[350].active) == 2 and len(tel[450].active) == 3
@@ -136,7 +136,7 @@ def test_two_gateways_one_supervisor(tmp_path: Path, supervise: Any) -> None:
             "both gateways to finish",
             rec.poll,
         )
-        wait(lambda: all(len(r) == 400 for r in rec.records.values()), 10, "telemetry", rec.poll)
+        wait(lambda: all(len(r) == 401 for r in rec.records.values()), 10, "telemetry", rec.poll)
     for g in ("arm0", "arm1"):
         acks = rec.sup.view[g].acks
         assert [(a["status"], a["k"]) for a in acks] == [("applied", 200)], g
@@ -175,7 +175,7 @@ def test_only_the_supervisor_steers(tmp_path: Path, supervise: Any) -> None:
             for who, c in forged.items()
         }
         wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
-        wait(lambda: len(rec.records["gw0"]) == 500, 10, "telemetry", rec.poll)
+        wait(lambda: len(rec.records["gw0"]) == 501, 10, "telemetry", rec.poll)
     acks = rec.sup.view["gw0"].acks
     assert [(a["id"], a["status"], a["k"]) for a in acks] == [(1, "applied", 400)]
     tel = {r.k: r for r in rec.records["gw0"]}
@@ -213,12 +213,12 @@ def test_malformed_commands_are_refused_and_change_nothing(
         wait(lambda: rec.sup.view["gw0"].alive, 30, "the gateway", rec.poll)
         rec.sup._pubs["gw0"].put(payload)
         wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
-        wait(lambda: len(rec.records["gw0"]) == 300, 10, "telemetry", rec.poll)
+        wait(lambda: len(rec.records["gw0"]) == 301, 10, "telemetry", rec.poll)
     events = [e for e in rec.sup.view["gw0"].events if e.kind == "command_refused"]
     assert len(events) == 1 and reason in events[0].text, [str(e) for e in events]
     sim = simulate(resolve(cfg, 300), heard="float32")
     got = np.array([r.x for r in sorted(rec.records["gw0"], key=lambda r: r.k)])
-    np.testing.assert_array_equal(got.astype(np.float32), sim.followers[:300].astype(np.float32))
+    np.testing.assert_array_equal(got.astype(np.float32), sim.followers.astype(np.float32))
 
 
 def test_telemetry_encoding_round_trips() -> None:

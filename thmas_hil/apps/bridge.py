@@ -59,6 +59,7 @@ class GatewayBridge:
         self._query = session.declare_queryable(keys.status, self._on_query)
         self._token = session.liveliness().declare_token(keys.alive)
         self._queue: deque[tuple[str, Any]] = deque()
+        self._inbox: list[Command] = []
         self._queued_telemetry = 0
         self._wake = threading.Condition()
         self._closing = False
@@ -73,12 +74,12 @@ class GatewayBridge:
         gateway.event_hooks.append(self.on_event)
 
     # -- in: commands ----------------------------------------------------------------------
-    def take(self, m: int) -> list[Command]:
-        """The commands that arrived; malformed ones are refused here, with an event."""
-        out = []
+    def poll(self) -> int:
+        """Take in the commands that arrived (malformed ones are refused here, with an
+        event); returns how many valid ones wait for the gateway."""
         while (sample := self._cmds.try_recv()) is not None:
             try:
-                out.append(decode_command(bytes(sample.payload.to_bytes()), source="zenoh"))
+                self._inbox.append(decode_command(sample.payload.to_bytes(), source="zenoh"))
             except WireError as e:
                 self.malformed += 1
                 if self.gateway is not None:
@@ -89,7 +90,17 @@ class GatewayBridge:
                         id=None,
                         source="zenoh",
                     )
+        return len(self._inbox)
+
+    def take(self, m: int) -> list[Command]:
+        """The commands that arrived since the last boundary (the gateway checks them)."""
+        self.poll()
+        out, self._inbox = self._inbox, []
         return out
+
+    def subscribed(self) -> bool:
+        """Whether some subscriber receives this gateway's telemetry."""
+        return bool(self._tel.matching_status)
 
     # -- out: telemetry and events -------------------------------------------------------------
     def on_telemetry(self, rec: StepTelemetry) -> None:

@@ -442,7 +442,12 @@ class Gateway:
             n_prev=self.n_prev.copy(),
             active=(),
             alive=self._available,
+            wall=time.time(),
+            counters=self.counters.as_dict() | {"rejected": self.guard.rejected},
         )
+        for hook in self.hooks:
+            if hook is not self.recorder:
+                hook(final)
         traj = self.recorder.trajectory(final)
         traj.config = self.cfg.model_dump(mode="json")
         traj.warnings = list(self.system.warnings)

@@ -3,14 +3,11 @@ with ``--zenoh``, by a supervisor."""
 
 import argparse
 import sys
-import threading
 import time
 from contextlib import ExitStack
 from typing import Any
 
-import can
-
-from firmware_model.rack import ModuleRack
+from firmware_model.rack import rack_thread
 from thmas_hil import config
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.gateway import Gateway
@@ -92,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         bus = open_bus(args.bus, filters=codec.ids(State, Status), **extra)
         stack.callback(bus.shutdown)
         if args.with_modules:
-            start_modules(stack, cfg, args.bus)
+            stack.enter_context(rack_thread(cfg, args.bus))
         gateway = Gateway(system, bus, mode=args.mode)
         gateway.event_hooks.append(
             lambda e: print(e, file=sys.stderr) if e.level >= Level.WARNING else None
@@ -142,22 +139,3 @@ def run(args: argparse.Namespace) -> int:
         f"{c.overruns}; frames {gateway.guard.describe()}"
     )
     return 130 if stop else 0
-
-
-def start_modules(stack: ExitStack, cfg: config.Config, bus_spec: str) -> ModuleRack:
-    """Emulate all modules in a thread of this process, on their own handle of the bus."""
-    bus: can.BusABC = open_bus(bus_spec)
-    rack = ModuleRack(cfg, range(1, cfg.system.N + 1), bus)
-    done = threading.Event()
-    rack.start()
-    thread = threading.Thread(target=rack.run, args=(done.is_set, 0.01), daemon=True)
-    thread.start()
-
-    def stop() -> None:
-        time.sleep(0.05)  # let the boards take the gateway's last (safe state) command
-        done.set()
-        thread.join(5)
-        bus.shutdown()
-
-    stack.callback(stop)
-    return rack

@@ -5,10 +5,10 @@ import sys
 from collections.abc import Sequence
 
 from thmas_hil import __version__
-from thmas_hil.cli import dbc, gateway, modules, simulate, supervisor
+from thmas_hil.cli import dbc, gateway, modules, record, run, simulate, supervisor
 from thmas_hil.errors import ThmasError
 
-SUBCOMMANDS = (simulate, gateway, modules, supervisor, dbc)
+SUBCOMMANDS = (run, simulate, gateway, modules, supervisor, record, dbc)
 
 
 def build_parser() -> argparse.ArgumentParser:

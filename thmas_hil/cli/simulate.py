@@ -2,11 +2,13 @@
 
 import argparse
 import sys
-import time
+from pathlib import Path
 from typing import Any
 
 from thmas_hil import config
 from thmas_hil.algorithm.schedulers import SCHEDULERS
+from thmas_hil.apps.recorder import Recorder, open_stream
+from thmas_hil.cli.progress import ProgressBar
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 
@@ -15,6 +17,7 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser("simulate", help="simulate the closed loop (no bus)", description=__doc__)
     p.add_argument("config", help="YAML config, e.g. config/mmc.yaml")
     p.add_argument("--out", help="write the run to this .npz file")
+    p.add_argument("--rrd", help="also write a Rerun recording of the run to this file")
     p.add_argument("--steps", type=int, help="override system.steps (K)")
     p.add_argument("--scheduler", choices=sorted(SCHEDULERS), help="override control.scheduler")
     p.add_argument(
@@ -24,25 +27,6 @@ def add_parser(sub: Any) -> None:
         help="precision agents hear each other with (float32 = as on the CAN bus)",
     )
     p.set_defaults(run=run)
-
-
-class ProgressBar:
-    """A one-line progress bar on stderr for runs long enough to need one."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self.t0 = time.perf_counter()
-
-    def __call__(self, k: int, total: int) -> None:
-        if not self.enabled:
-            return
-        frac = k / total if total else 1.0
-        bar = "#" * int(30 * frac)
-        rate = k / max(time.perf_counter() - self.t0, 1e-9)
-        sys.stderr.write(f"\r[{bar:<30}] {k}/{total} steps  {rate:,.0f} steps/s")
-        if k >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,4 +47,9 @@ def run(args: argparse.Namespace) -> int:
     print(traj.summary_table(cfg.metrics.tolerance))
     if args.out:
         print(f"wrote {traj.save(args.out)}")
+    if args.rrd:
+        stream = open_stream(Path(args.rrd), n_modules=cfg.system.N)
+        Recorder(stream, cfg.system.N, cfg.system.Ts).log_trajectory(traj)
+        stream.disconnect()
+        print(f"wrote {args.rrd} (open it with: rerun {args.rrd})")
     return 0

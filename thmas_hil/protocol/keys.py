@@ -12,6 +12,7 @@ key                                       what
 ``thmas/<system>/gw/<gw>/alive``          liveliness token of a gateway
 ``thmas/<system>/supervisor/alive``       liveliness token of the supervisor
 ``thmas/<system>/supervisor/events``      what the supervisor sees and decides
+``thmas/<system>/recorder/alive``         liveliness token of a recorder
 ========================================  =============================================
 """
 
@@ -81,6 +82,10 @@ class SystemKeys:
     @property
     def supervisor_alive(self) -> str:
         return f"{ROOT}/{self.system}/supervisor/alive"
+
+    @property
+    def recorder_alive(self) -> str:
+        return f"{ROOT}/{self.system}/recorder/alive"
 
     @property
     def supervisor_events(self) -> str:

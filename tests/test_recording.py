@@ -1,0 +1,140 @@
+"""Rerun: every signal of every step in the .rrd, equal to the telemetry; ``thmas-hil run`` on
+both examples against the simulator; ``simulate --rrd``; stopping mid-run."""
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from tests.hil import rig
+from thmas_hil import config
+from thmas_hil.apps.launch import run_system
+from thmas_hil.apps.recorder import Recorder, open_stream
+from thmas_hil.cli.main import main
+from thmas_hil.protocol.messages import StepTelemetry
+from thmas_hil.simulation.simulator import simulate
+from thmas_hil.system import resolve
+
+
+def read_rrd(path: Path) -> dict[str, dict[int, Any]]:
+    """entity path -> {k: value} for every non-static row of the recording."""
+    out: dict[str, dict[int, Any]] = {}
+    chunks = rr.chunk.RrdReader(str(path)).stream().filter(content="/**", is_static=False)
+    for chunk in chunks.to_chunks():
+        batch = chunk.to_record_batch()
+        name = next(c for c in batch.schema.names if c.endswith((":scalars", ":text")))
+        rows = out.setdefault(str(chunk.entity_path), {})
+        ks = batch.column("k").to_pylist()
+        for k, v in zip(ks, batch.column(name).to_pylist(), strict=True):
+            rows.setdefault(int(k), v if not isinstance(v, list) or len(v) > 1 else v[0])
+    return out
+
+
+SIGNALS = [
+    "/x",
+    "/x_active",
+    "/q",
+    "/sigma",
+    "/m",
+    "/n",
+    "/error/max",
+    "/error/rms",
+    "/duty",
+    "/switches",
+    "/bus/tx_frames",
+    "/bus/rx_frames",
+    "/bus/rejected",
+]
+
+
+def test_every_step_of_every_signal_is_in_the_recording(
+    tmp_path: Path, pumps_data: dict[str, Any]
+) -> None:
+    pumps_data["gateway"] = {"step_timeout": 5.0}
+    cfg = config.parse(pumps_data)
+    K = 400
+    path = tmp_path / "run.rrd"
+    stream = open_stream(path, n_modules=4)
+    recorder = Recorder(stream, 4, cfg.system.Ts, batch=64)
+    seen: list[StepTelemetry] = []
+    with rig(cfg, resolve(cfg, K)) as r:
+        r.gateway.hooks += [seen.append, recorder.on_telemetry]
+        r.gateway.event_hooks.append(recorder.on_event)
+        r.gateway.run(K)
+    recorder.flush()
+    stream.disconnect()
+    data = read_rrd(path)
+    for signal in SIGNALS:
+        steps = sorted(data[signal])
+        assert steps == list(range(K + 1 if signal not in ("/n", "/switches") else K)), signal
+    by_k = {t.k: t for t in seen}
+    for k in range(K + 1):
+        t = by_k[k]
+        np.testing.assert_array_equal(data["/x"][k], [*t.x, t.x_leader])
+        assert data["/sigma"][k] == t.sigma and data["/m"][k] == t.m
+        assert data["/q"][k] == [1.0 if i + 1 in t.active else 0.0 for i in range(4)]
+        assert data["/error/max"][k] == pytest.approx(t.error)
+        assert data["/bus/tx_frames"][k] == t.counters["tx_frames"]
+        if k:
+            assert data["/n"][k - 1] == list(t.n_prev.astype(float))
+    assert any(
+        "command_applied" in str(v) or "safe_state" in str(v) for v in data["/events"].values()
+    )
+    assert recorder.lost == 0 and recorder.logged == K + 1
+
+
+@pytest.mark.parametrize("example", ["mmc", "pumps"])
+def test_run_on_each_example_matches_the_simulator(
+    example: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    assert main(["run", f"config/{example}.yaml", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    sim = simulate(resolve(config.load(f"config/{example}.yaml")), heard="float32").summary()
+    for key in ("steps", "settling_step", "duty_min", "duty_max", "switches_total", "switches_max"):
+        assert summary[key] == sim[key], key
+    for key in ("final_error", "final_rms_error", "tail_max_error"):
+        assert summary[key] == pytest.approx(sim[key], rel=1e-5, abs=1e-6), key
+    assert summary["recorded_steps"] == sim["steps"] + 1 and summary["lost_by_recorder"] == 0
+    assert f"recording: {out / 'recording.rrd'}" in text
+    data = read_rrd(out / "recording.rrd")
+    assert sorted(data["/x"]) == list(range(sim["steps"] + 1))
+    assert (out / "zenoh-users").stat().st_mode & 0o077 == 0
+
+
+def test_stopping_mid_run_leaves_safe_modules_and_a_complete_recording(
+    tmp_path: Path, pumps_data: dict[str, Any]
+) -> None:
+    cfg = config.parse(pumps_data)
+    result: Any = None
+    holder: dict[str, int] = {"k": 0}
+
+    def progress(t: StepTelemetry) -> None:
+        holder["k"] = t.k
+
+    result = run_system(
+        cfg,
+        tmp_path / "run",
+        bus="virtual:stop-test",
+        progress=progress,
+        stop=lambda: holder["k"] >= 120,
+    )
+    assert result.stopped and result.trajectory.steps == 121
+    assert any(e.kind == "safe_state" and "stopped" in e.text for e in result.events)
+    data = read_rrd(result.recording)
+    assert sorted(data["/x"]) == list(range(122))
+
+
+def test_simulate_writes_the_same_signals(tmp_path: Path) -> None:
+    path = tmp_path / "sim.rrd"
+    assert main(["simulate", "config/pumps.yaml", "--steps", "300", "--rrd", str(path)]) == 0
+    data = read_rrd(path)
+    traj = simulate(resolve(config.load("config/pumps.yaml"), 300))
+    for signal in SIGNALS[:10]:
+        assert len(data[signal]) in (300, 301), signal
+    np.testing.assert_allclose(data["/x"][150], traj.x[150])
+    assert data["/n"][10] == list(traj.u[10])

@@ -1,0 +1,291 @@
+"""Rerun recorder: every signal of a run, batched with ``send_columns`` so it keeps up with the
+gateway's step rate.
+
+Entities (timelines ``k`` step, ``t`` simulated time k T_s and ``wall`` clock):
+
+==================  ============================================================
+``/x``              x_1..x_N and x_L (one plot; series named)
+``/x_active``       x_i at the steps follower i is active (markers over ``/x``)
+``/q``              q_i(k), the active set (0 / 1 per follower)
+``/sigma``, ``/m``  sigma(m) and the supervisor period
+``/n``              applied input (n_i(k) quantised, u_i(k) continuous), per follower
+``/error/max``      max_i |x_i - x_L|; ``/error/rms`` its RMS
+``/duty``           time active / steps so far, per follower
+``/switches``       switching events so far, per follower
+``/bus/<counter>``  frames sent / received, retries, failures, rejected, dropped telemetry
+``/recorder/lost``  telemetry steps that never reached the recorder (gaps in k)
+``/events``         text log with levels
+==================  ============================================================
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from numpy.typing import NDArray
+
+from thmas_hil.protocol.messages import Event, Level, StepTelemetry
+from thmas_hil.simulation.trajectory import Trajectory
+
+APP_ID = "thmas-hil"
+LEVELS = {
+    Level.DEBUG: rr.TextLogLevel.DEBUG,
+    Level.INFO: rr.TextLogLevel.INFO,
+    Level.WARNING: rr.TextLogLevel.WARN,
+    Level.ERROR: rr.TextLogLevel.ERROR,
+}
+
+
+def blueprint(n: int) -> rrb.Blueprint:
+    """States and reference on top, sigma and error below, the active-set map, events."""
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin="/", contents=["/x", "/x_active"], name="states x_i, x_L"),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin="/", contents=["/sigma", "/m"], name="sigma(m)"),
+                rrb.TimeSeriesView(origin="/error", name="consensus error"),
+            ),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin="/q", name="active set q_i(k)"),
+                rrb.TimeSeriesView(origin="/n", name="applied input"),
+            ),
+            rrb.Horizontal(
+                rrb.TimeSeriesView(origin="/bus", name="bus and faults"),
+                rrb.TextLogView(origin="/events", name="events"),
+            ),
+            row_shares=[3, 2, 2, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+@dataclass
+class _Block:
+    k: list[int] = field(default_factory=list)
+    wall: list[float] = field(default_factory=list)
+    x: list[NDArray[np.float64]] = field(default_factory=list)
+    x_leader: list[float] = field(default_factory=list)
+    active: list[NDArray[np.bool_]] = field(default_factory=list)
+    n: list[NDArray[np.float64]] = field(default_factory=list)
+    sigma: list[int] = field(default_factory=list)
+    m: list[int] = field(default_factory=list)
+    counters: list[dict[str, int]] = field(default_factory=list)
+
+
+class Recorder:
+    """Logs runs of one system to a Rerun recording stream.
+
+    Parameters
+    ----------
+    stream : rr.RecordingStream
+        Where to log (a file sink, a viewer, or both).
+    n_modules : int
+        N.
+    Ts : float
+        Sampling time, for the ``t`` timeline.
+    batch : int
+        Steps buffered per ``send_columns`` call.
+    """
+
+    def __init__(
+        self,
+        stream: rr.RecordingStream,
+        n_modules: int,
+        Ts: float,
+        batch: int = 1000,
+        prefix: str = "",
+    ) -> None:
+        self.rec = stream
+        self.n = n_modules
+        self.Ts = Ts
+        self.batch = batch
+        self.prefix = prefix
+        self.logged = 0
+        self.lost = 0
+        self.scalars = 0
+        self._last_k: int | None = None
+        self._block = _Block()
+        self._active_count = np.zeros(n_modules)
+        self._switches = np.zeros(n_modules)
+        self._last_sign: NDArray[np.float64] | None = None
+        names = [f"x_{i}" for i in range(1, n_modules + 1)]
+        stream.log(prefix + "/x", rr.SeriesLines(names=[*names, "x_L"]), static=True)
+        stream.log(
+            prefix + "/x_active",
+            rr.SeriesPoints(names=names, marker_sizes=[3.0] * n_modules),
+            static=True,
+        )
+        for path, symbol in (
+            ("/q", "q"),
+            ("/n", "n"),
+            ("/duty", "duty"),
+            ("/switches", "switches"),
+        ):
+            stream.log(
+                prefix + path,
+                rr.SeriesLines(names=[f"{symbol}_{i}" for i in range(1, n_modules + 1)]),
+                static=True,
+            )
+
+    # -- input --------------------------------------------------------------------------------
+    def on_telemetry(self, t: StepTelemetry) -> None:
+        """Buffer one step (from the gateway's hook or from Zenoh); gaps in k are counted."""
+        if self._last_k is not None and t.k > self._last_k + 1:
+            gap = t.k - self._last_k - 1
+            self.lost += gap
+            self.on_event(
+                Event(
+                    t.k,
+                    Level.WARNING,
+                    "telemetry_lost",
+                    f"{gap} steps of telemetry never reached the recorder "
+                    f"(k = {self._last_k + 1}..{t.k - 1})",
+                )
+            )
+        self._last_k = t.k
+        b = self._block
+        b.k.append(t.k)
+        b.wall.append(t.wall)
+        b.x.append(t.x)
+        b.x_leader.append(t.x_leader)
+        mask = np.zeros(self.n, dtype=bool)
+        mask[[i - 1 for i in t.active]] = True
+        b.active.append(mask)
+        b.n.append(t.n_prev.astype(np.float64))
+        b.sigma.append(t.sigma)
+        b.m.append(t.m)
+        b.counters.append(t.counters | {"lost_by_recorder": self.lost})
+        if len(b.k) >= self.batch:
+            self.flush()
+
+    def on_event(self, e: Event) -> None:
+        self.rec.set_time("k", sequence=e.k)
+        self.rec.set_time("t", duration=e.k * self.Ts)
+        self.rec.log(
+            self.prefix + "/events", rr.TextLog(f"{e.kind}: {e.text}", level=LEVELS[e.level])
+        )
+
+    def log_trajectory(self, traj: Trajectory, wall0: float = 0.0) -> None:
+        """A whole simulated (or recorded) run at once: the same entities as telemetry."""
+        rows = traj.steps + 1
+        k = np.arange(rows)
+        sigma = np.append(traj.sigma, 0)
+        active = np.vstack([traj.active, np.zeros((1, self.n), dtype=bool)])
+        self._send(
+            k,
+            wall=np.full(rows, wall0),
+            x=traj.followers,
+            x_leader=traj.x_leader,
+            active=active,
+            sigma=sigma,
+            m=k // traj.M,
+            counters=None,
+        )
+        self._send_inputs(k[:-1], traj.u)
+
+    def flush(self) -> None:
+        """Send what is buffered."""
+        b = self._block
+        if not b.k:
+            return
+        k = np.array(b.k)
+        self._send(
+            k,
+            wall=np.array(b.wall),
+            x=np.vstack(b.x),
+            x_leader=np.array(b.x_leader),
+            active=np.vstack(b.active),
+            sigma=np.array(b.sigma),
+            m=np.array(b.m),
+            counters=b.counters,
+        )
+        # the inputs reported with x(k) were applied in step k-1
+        keep = k > 0
+        self._send_inputs(k[keep] - 1, np.vstack(b.n)[keep])
+        self._block = _Block()
+
+    # -- output -------------------------------------------------------------------------------
+    def _index(self, k: NDArray[np.int_], wall: NDArray[np.float64] | None) -> list[rr.TimeColumn]:
+        idx = [rr.TimeColumn("k", sequence=k), rr.TimeColumn("t", duration=k * self.Ts)]
+        if wall is not None:
+            idx.append(rr.TimeColumn("wall", timestamp=wall))
+        return idx
+
+    def _series(self, path: str, idx: list[rr.TimeColumn], values: NDArray[np.float64]) -> None:
+        rows = values.shape[0]
+        width = values.shape[1] if values.ndim == 2 else 1
+        cols = rr.Scalars.columns(scalars=np.ascontiguousarray(values, np.float64).ravel())
+        self.rec.send_columns(
+            path, indexes=idx, columns=cols.partition([width] * rows) if width > 1 else cols
+        )
+        self.scalars += values.size
+
+    def _send(
+        self,
+        k: NDArray[np.int_],
+        *,
+        wall: NDArray[np.float64],
+        x: NDArray[np.float64],
+        x_leader: NDArray[np.float64],
+        active: NDArray[np.bool_],
+        sigma: NDArray[np.int_],
+        m: NDArray[np.int_],
+        counters: list[dict[str, int]] | None,
+    ) -> None:
+        idx = self._index(k, wall)
+        self._series(self.prefix + "/x", idx, np.column_stack([x, x_leader]))
+        self._series(self.prefix + "/x_active", idx, np.where(active, x, np.nan))
+        self._series(self.prefix + "/q", idx, active.astype(np.float64))
+        self._series(self.prefix + "/sigma", idx, sigma.astype(np.float64))
+        self._series(self.prefix + "/m", idx, m.astype(np.float64))
+        dev = np.abs(x - x_leader[:, None])
+        ok = np.isfinite(dev)
+        count = ok.sum(axis=1)
+        worst = np.where(ok, dev, -np.inf).max(axis=1)
+        self._series(self.prefix + "/error/max", idx, np.where(count > 0, worst, np.nan))
+        rms = np.sqrt((np.where(ok, dev, 0.0) ** 2).sum(axis=1) / np.maximum(count, 1))
+        self._series(self.prefix + "/error/rms", idx, np.where(count > 0, rms, np.nan))
+        done = self._active_count + np.cumsum(active, axis=0)
+        self._series(self.prefix + "/duty", idx, done / (k + 1)[:, None])
+        self._active_count = done[-1]
+        if counters:
+            for name in counters[0]:
+                self._series(
+                    f"/bus/{name}",
+                    idx,
+                    np.array([c.get(name, 0) for c in counters], dtype=np.float64),
+                )
+        self.logged += k.shape[0]
+
+    def _send_inputs(self, k: NDArray[np.int_], applied: NDArray[np.float64]) -> None:
+        if k.shape[0] == 0:
+            return
+        idx = self._index(k, None)
+        self._series(self.prefix + "/n", idx, applied)
+        sign = np.sign(applied)
+        prev = sign[:1] if self._last_sign is None else self._last_sign
+        changes = np.cumsum(np.diff(np.vstack([prev, sign]), axis=0) != 0, axis=0)
+        self._series(self.prefix + "/switches", idx, self._switches + changes)
+        self._switches = self._switches + changes[-1]
+        self._last_sign = sign[-1:]
+
+
+def open_stream(
+    path: Path | None,
+    *,
+    connect: str | None = None,
+    recording_id: str | None = None,
+    n_modules: int = 1,
+) -> rr.RecordingStream:
+    """A recording stream to an .rrd file and/or a viewer at ``connect`` (a gRPC URL)."""
+    stream = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    sinks: list[rr.FileSink | rr.GrpcSink] = []
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(path)))
+    if connect is not None:
+        sinks.append(rr.GrpcSink(connect))
+    stream.set_sinks(*sinks, default_blueprint=blueprint(n_modules))
+    return stream

@@ -1,0 +1,32 @@
+"""A live Rerun viewer on loopback: the viewer binary started with ``--bind 127.0.0.1`` (never
+``rr.serve_grpc`` or ``rr.spawn``, whose servers listen on every interface), usage analytics
+off in its environment."""
+
+import os
+import socket
+import subprocess
+from pathlib import Path
+
+import rerun_cli
+
+
+def viewer_binary() -> Path:
+    """The native ``rerun`` binary shipped in rerun-sdk (not the Python wrapper script, whose
+    SIGTERM would orphan it)."""
+    return Path(rerun_cli.__file__).with_name("rerun")
+
+
+def spawn_viewer(port: int | None = None) -> tuple[subprocess.Popen[bytes], str]:
+    """Start a viewer listening on 127.0.0.1; returns it and the URL to stream to."""
+    if port is None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+    env = os.environ | {"RERUN_ANALYTICS": "0"}
+    proc = subprocess.Popen(
+        [str(viewer_binary()), "--bind", "127.0.0.1", "--port", str(port)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    return proc, f"rerun+http://127.0.0.1:{port}/proxy"

@@ -1,0 +1,58 @@
+"""``thmas-hil record``: subscribe to the gateways' telemetry over Zenoh and record it to Rerun
+(may run on another host than the gateways)."""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from thmas_hil import config
+from thmas_hil.apps.link_recorder import LinkRecorder
+from thmas_hil.apps.recorder import open_stream
+from thmas_hil.apps.viewer import spawn_viewer
+from thmas_hil.apps.zenoh_roles import client_spec
+from thmas_hil.cli.stopping import StopFlag
+from thmas_hil.transport.zenoh_session import open_session
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser(
+        "record", help="record gateways' telemetry (Zenoh) to Rerun", description=__doc__
+    )
+    p.add_argument("--config", required=True, help="system YAML (zenoh.*)")
+    p.add_argument("--gateways", help="comma-separated names from zenoh.gateways (default all)")
+    p.add_argument("--out", default="recording.rrd", help=".rrd file to write")
+    view = p.add_mutually_exclusive_group()
+    view.add_argument("--viewer", action="store_true", help="also stream to a viewer on 127.0.0.1")
+    view.add_argument("--connect", metavar="URL", help="also stream to a running viewer")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config.load(args.config)
+    names = args.gateways.split(",") if args.gateways else sorted(cfg.zenoh.gateways)
+    connect = args.connect
+    if args.viewer:
+        _, connect = spawn_viewer()
+    stop = StopFlag().install()
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    stream = open_stream(Path(args.out), connect=connect, n_modules=cfg.system.N)
+    try:
+        with open_session(client_spec(cfg, "recorder", names)) as session:
+            link = LinkRecorder(
+                session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts
+            )
+            link.start()
+            while not stop and (deadline is None or time.monotonic() < deadline):
+                time.sleep(0.05)
+            link.close()
+    finally:
+        stream.disconnect()
+    for g, rec in link.recorders.items():
+        print(
+            f"gateway {g}: {rec.logged} steps recorded, {rec.lost} lost on the way", file=sys.stderr
+        )
+    print(f"wrote {args.out}")
+    return 0
