@@ -19,6 +19,7 @@ from thmas_hil.algorithm.consensus import protocol_input, quantise
 from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
+    K_MODULO,
     MASK_BITS,
     FaultCode,
     Frame,
@@ -47,6 +48,7 @@ class BoardCounters:
     ignored_states: int = 0
     watchdog_trips: int = 0
     segments_out_of_order: int = 0
+    sync_rejected: int = 0
 
 
 @dataclass
@@ -110,6 +112,8 @@ class ModuleBoard:
         self._k_abs = 0  # steps applied to the plant (the plant's own time base)
         self._k_wire = 0  # K of the last SYNC
         self._steps_begun = 0
+        self._expect_k: int | None = None  # K of the next SYNC
+        self._sync_candidate: int | None = None
         self._last_sync: float | None = None
         self._last_status = 0.0
         self._alive_state = 0
@@ -136,6 +140,7 @@ class ModuleBoard:
         """Power-on: send boot-up, enter pre-operational (or operational with autostart)."""
         self._segments.clear()
         self._pending = None
+        self._expect_k = None
         self._last_sync = now
         out: list[Frame] = [self._status(NmtState.BOOT_UP, now)]
         self.nmt = NmtState.OPERATIONAL if self.autostart else NmtState.PRE_OPERATIONAL
@@ -180,6 +185,8 @@ class ModuleBoard:
     def _on_nmt(self, command: NmtCommand, now: float) -> list[Frame]:
         if command == NmtCommand.RESET:
             return self.boot(now)
+        if command == NmtCommand.START:
+            self._expect_k = None  # a (re)started gateway may count from anywhere
         target = {
             NmtCommand.START: NmtState.OPERATIONAL,
             NmtCommand.STOP: NmtState.STOPPED,
@@ -212,6 +219,15 @@ class ModuleBoard:
         if [s.segment for s in segments] != list(range(n_segments)):
             self.counters.segments_out_of_order += 1
             return []
+        resync = self._sync_candidate is not None and seg.k == (self._sync_candidate + 1) % K_MODULO
+        if self._expect_k is not None and seg.k != self._expect_k and not resync:
+            # not the next step: a forged or stray SYNC, unless the next one follows on from it
+            # (the gateway restarted its count)
+            self._sync_candidate = seg.k
+            self.counters.sync_rejected += 1
+            return []
+        self._sync_candidate = None
+        self._expect_k = (seg.k + 1) % K_MODULO
         self._last_sync = now
         return self._begin_step(seg.k, active_ids(segments))
 

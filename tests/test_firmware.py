@@ -336,3 +336,28 @@ def test_modules_cli_boots_the_requested_boards(capsys: pytest.CaptureFixture[st
     assert "module 2: pre_operational, x = 4" in out and "module 3:" in out
     assert "module 1:" not in out and "frames sent 4" in out
     assert main(["modules", "--config", "config/pumps.yaml", "--ids", "0-9"]) == 2
+
+
+def test_a_sync_that_does_not_follow_on_is_rejected_until_two_agree(
+    mmc_data: dict[str, Any],
+) -> None:
+    cfg = config.parse(mmc_data)
+    stub = Stub(cfg, [1])
+    try:
+        stub.rack.start()
+        stub.send(
+            Nmt(NmtCommand.START, 0),
+            Gain(0.2, 4, TopologyCode.RING, True, 1),
+            Reference(100.0, 0, 1, 1),
+        )
+        stub.pump()
+        seq = [0, 1, 2, 3000, 3, 4, 7, 8, 9]
+        answered = []
+        for k in seq:
+            stub.send(*sync_frames(k, [1], 4))
+            answered.append(bool(stub.pump()))
+        # 3000 is a stray SYNC; 7 does not follow 4 and is rejected, 8 follows on from it
+        assert answered == [True, True, True, False, True, True, False, True, True]
+        assert stub.rack.boards[1].counters.sync_rejected == 2
+    finally:
+        stub.close()
