@@ -48,10 +48,10 @@ def vcan0() -> str:
     return "vcan0"
 
 
-def system_file(tmp_path: Path, name: str, **over: Any) -> Path:
+def system_file(tmp_path: Path, name: str, steps: int = STEPS, **over: Any) -> Path:
     data = example("pumps")
     data["system"]["name"] = name
-    data["system"]["steps"] = STEPS
+    data["system"]["steps"] = steps
     data["modules"] = {"watchdog": 5.0, "heartbeat": 1.0}
     data["gateway"] = {"step_timeout": 1.0, "lost_after": 5}
     data.update(over)
@@ -267,3 +267,63 @@ def test_the_lane_runs_on_kernel_vcan() -> None:
     require_vcan("vcan1")
     where = "tools/vcan-vm guest" if os.environ.get("THMAS_VCAN_GUEST") else "host kernel"
     print(f"vcan lane on {where}: kernel {os.uname().release}")
+
+
+def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
+    vcan0: str, tmp_path: Path
+) -> None:
+    """The gateway process is killed with SIGKILL (no safe-state command): the module process
+    sees no SYNC and every board reports safe state (STATUS, fault SYNC_WATCHDOG) within its
+    watchdog time; the wide margin is for the emulated guest."""
+    watchdog = 1.0
+    path = system_file(
+        tmp_path, "kill", steps=10**6, modules={"watchdog": watchdog, "heartbeat": 1.0}
+    )
+    cfg = config.load(path)
+    codec = Codec(cfg.system.N)
+    bus = open_bus(f"socketcan:{vcan0}", filters=codec.ids(Status, State))
+    modules = Modules(path, vcan0, tmp_path / "kill-modules.log")
+    try:
+        wait_for_boot(bus, codec, cfg.system.N)
+        gw = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "thmas_hil.cli.main",
+                "gateway",
+                "--config",
+                str(path),
+                "--bus",
+                f"socketcan:{vcan0}",
+            ],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        # wait until the modules are operational and answering
+        deadline = time.monotonic() + 60
+        answering: set[int] = set()
+        while len(answering) < cfg.system.N and time.monotonic() < deadline:
+            msg = bus.recv(0.5)
+            if msg is not None and isinstance(f := codec.decode(msg), State) and f.operational:
+                answering.add(f.module)
+        assert len(answering) == cfg.system.N, "the gateway never got the modules running"
+        gw.send_signal(signal.SIGKILL)
+        gw.wait(10)
+        killed = time.monotonic()
+        safe: dict[int, float] = {}
+        while len(safe) < cfg.system.N and time.monotonic() - killed < 10 * watchdog:
+            msg = bus.recv(0.1)
+            if msg is None:
+                continue
+            f = codec.decode(msg)
+            if isinstance(f, Status) and f.nmt_state == NmtState.SAFE:
+                safe.setdefault(f.module, time.monotonic() - killed)
+        assert sorted(safe) == list(range(1, cfg.system.N + 1)), safe
+        print(
+            f"after SIGKILL: modules safe after {sorted(safe.values())} s (watchdog {watchdog} s)"
+        )
+        assert max(safe.values()) < watchdog + 2.0
+    finally:
+        modules.stop()
+        bus.shutdown()

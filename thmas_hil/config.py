@@ -178,6 +178,11 @@ class GatewayConfig(_Strict):
     lost_after: int = Field(default=3, ge=1)
     #: a lost module answering this many steps in a row rejoins
     rejoin_after: int = Field(default=5, ge=1)
+    #: keep the run's trajectory in memory ((5N + 8) bytes a step) for its summary; off for
+    #: unbounded runs (telemetry and the recorder still see every step)
+    keep_trajectory: bool = True
+    #: after the live modules answered, how long (s) to wait for lost ones (to rejoin)
+    rejoin_grace: PositiveFloat = 0.002
     #: attempts per frame when the bus refuses a send (ENOBUFS, bus-off), with backoff
     send_attempts: int = Field(default=5, ge=1)
 

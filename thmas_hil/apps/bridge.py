@@ -32,6 +32,8 @@ BLOCK = zenoh.CongestionControl.BLOCK
 class GatewayBridge:
     """Publishes a gateway's telemetry and events; takes its supervisor's commands."""
 
+    BLOCK = BLOCK
+
     def __init__(
         self,
         session: zenoh.Session,
@@ -169,7 +171,9 @@ class GatewayBridge:
         query.reply(self.keys.status, json.dumps(self.status(), default=str).encode())
 
     def close(self) -> None:
-        """Publish what is queued, then undeclare everything."""
+        """Publish what is queued, then undeclare everything (once)."""
+        if self._closing:
+            return
         with self._wake:
             self._closing = True
             self._wake.notify()

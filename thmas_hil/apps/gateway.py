@@ -148,7 +148,8 @@ class Gateway:
         period = self.gw.period or cfg.system.Ts
         self.pacer = Pacer(period) if self.mode == "realtime" else None
         self.recorder = TrajectoryRecorder(self.N, self.M, self.w_max, cfg.control.quantised)
-        self.hooks.append(self.recorder)
+        if self.gw.keep_trajectory:
+            self.hooks.append(self.recorder)
         self.running = True
 
     # -- events -------------------------------------------------------------------------------
@@ -359,13 +360,20 @@ class Gateway:
         """Receive until every live module sent its STATE of step k (or time is up)."""
         k_wire = k % K_MODULO
         answered: set[int] = set()
-        waiting = set(self._available)
+        waiting = set(self.liveness.alive)  # (when every module is lost, nobody is waited for)
         if self.pacer is not None:
             deadline = time.perf_counter() + max(self.pacer.remaining(), 0.0)
         else:
             deadline = time.perf_counter() + self.gw.step_timeout
-        while waiting:
+        # lost modules are not waited for, but their answers are taken for a short grace after
+        # the live ones (else a lost module whose frame comes last could never rejoin)
+        lost = set(range(1, self.N + 1)) - waiting
+        while True:
             left = deadline - time.perf_counter()
+            if not waiting:
+                if not lost - answered:
+                    break
+                left = min(left, self.gw.rejoin_grace)
             if left <= 0:
                 break
             msg = self.bus.recv(timeout=left)
@@ -374,7 +382,13 @@ class Gateway:
             self.counters.rx_frames += 1
             if msg.is_error_frame:
                 self.counters.error_frames += 1
-                self.emit(Level.ERROR, "bus_error", f"error frame: {msg}")
+                if self.counters.error_frames == 1 or k % self.M == 0:
+                    self.emit(
+                        Level.ERROR,
+                        "bus_error",
+                        f"error frame (bus-off / error-passive / ...): {msg}; "
+                        f"{self.counters.error_frames} so far",
+                    )
                 continue
             frame = self.guard.accept(msg)
             if isinstance(frame, State):
@@ -414,17 +428,18 @@ class Gateway:
             self._restart(st.module, k, st.nmt_state.name.lower())
 
     def _restart(self, module: int, k: int, why: str) -> None:
-        """Bring a module that is not operational back, at most once per M steps."""
+        """Bring a module that is not operational back, at most once per M steps (a START the
+        bus refused is tried again at the next step)."""
         if not self.running or k - self._restart_at.get(module, -self.M) < self.M:
             return
-        self._restart_at[module] = k
-        self.send(Nmt(NmtCommand.START, module))
-        self.emit(
-            Level.INFO,
-            "module_restart",
-            f"module {module} was {why}: NMT START sent",
-            module=module,
-        )
+        if self.send(Nmt(NmtCommand.START, module)):
+            self._restart_at[module] = k
+            self.emit(
+                Level.INFO,
+                "module_restart",
+                f"module {module} was {why}: NMT START sent",
+                module=module,
+            )
 
     def finish(self) -> Trajectory:
         """Read x(K) with one more SYNC (nobody active) and return the run's trajectory."""

@@ -15,7 +15,8 @@ from thmas_hil.protocol.wire import WireError, decode_event, decode_telemetry
 
 class LinkRecorder:
     """One :class:`Recorder` per gateway (entity prefix ``/<gateway>`` when there are several),
-    fed from Zenoh by a polling thread (channels, not callbacks: no exit hang)."""
+    fed from Zenoh by a polling thread (channels, not callbacks: no exit hang). Pass the
+    ``recorders`` of an earlier link to carry on after a restart (gaps are then counted)."""
 
     def __init__(
         self,
@@ -25,6 +26,7 @@ class LinkRecorder:
         stream: rr.RecordingStream,
         n_modules: int,
         Ts: float,
+        recorders: dict[str, Recorder] | None = None,
     ) -> None:
         fifo = zenoh.handlers.FifoChannel
         self.recorders: dict[str, Recorder] = {}
@@ -32,7 +34,9 @@ class LinkRecorder:
         for g in gateways:
             keys = GatewayKeys(system, g)
             prefix = f"/{g}" if len(gateways) > 1 else ""
-            self.recorders[g] = Recorder(stream, n_modules, Ts, prefix=prefix)
+            self.recorders[g] = (
+                recorders[g] if recorders else Recorder(stream, n_modules, Ts, prefix=prefix)
+            )
             self._subs.append((g, "t", session.declare_subscriber(keys.telemetry, fifo(1_000_000))))
             self._subs.append((g, "e", session.declare_subscriber(keys.events, fifo(100_000))))
         self._token = session.liveliness().declare_token(SystemKeys(system).recorder_alive)

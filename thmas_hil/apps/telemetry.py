@@ -12,34 +12,53 @@ Hook = Callable[[StepTelemetry], None]
 
 
 class TrajectoryRecorder:
-    """Collects telemetry into a :class:`Trajectory` (x(k), q(k), n(k), sigma(k))."""
+    """Collects telemetry into a :class:`Trajectory` (x(k), q(k), n(k), sigma(k)), compactly:
+    (5N + 8) bytes a step in arrays that double when full (the frames carry float32, so x
+    is kept as float32 without loss)."""
 
     def __init__(self, n_modules: int, M: int, w: float, quantised: bool) -> None:
         self.n = n_modules
         self.M = M
         self.w = w
         self.quantised = quantised
-        self.records: list[StepTelemetry] = []
+        self.steps = 0
+        self._x = np.empty((1024, n_modules + 1), dtype=np.float32)
+        self._active = np.zeros((1024, n_modules), dtype=bool)
+        self._n = np.zeros((1024, n_modules), dtype=np.int8)
+        self._sigma = np.zeros(1024, dtype=np.int32)
 
     def __call__(self, rec: StepTelemetry) -> None:
-        self.records.append(rec)
+        i = self.steps
+        if i == self._sigma.shape[0]:
+            self._x, self._active, self._n, self._sigma = (
+                np.concatenate([a, np.zeros_like(a)])
+                for a in (self._x, self._active, self._n, self._sigma)
+            )
+        self._x[i, : self.n] = rec.x
+        self._x[i, self.n] = rec.x_leader
+        self._active[i, [a - 1 for a in rec.active]] = True
+        self._n[i] = rec.n_prev
+        self._sigma[i] = rec.sigma
+        self.steps += 1
 
     def trajectory(self, final: StepTelemetry | None = None) -> Trajectory:
         """The run so far; ``final`` supplies x(K) (the states after the last step)."""
-        recs = self.records + ([final] if final is not None else [])
-        steps = len(self.records)
-        x = np.empty((len(recs), self.n + 1))
-        for i, r in enumerate(recs):
-            x[i, : self.n] = r.x
-            x[i, self.n] = r.x_leader
-        active = np.zeros((steps, self.n), dtype=bool)
-        for i, r in enumerate(self.records):
-            active[i, [a - 1 for a in r.active]] = True
-        u = np.zeros((steps, self.n))
-        for i in range(1, len(recs)):
-            u[i - 1] = recs[i].n_prev
+        k = self.steps
+        x = self._x[:k].astype(np.float64)
+        n = self._n[:k].astype(np.float64)
+        if final is not None:
+            x = np.vstack([x, [*final.x, final.x_leader]])
+            n = np.vstack([n, final.n_prev.astype(np.float64)[None]])
+        active = self._active[:k].copy()
+        u = np.zeros((k, self.n))
+        u[: n.shape[0] - 1] = n[1:]
         u[~active] = 0.0
-        sigma = np.array([r.sigma for r in self.records], dtype=np.int64)
         return Trajectory(
-            x=x, active=active, u=u, sigma=sigma, w=self.w, quantised=self.quantised, M=self.M
+            x=x,
+            active=active,
+            u=u,
+            sigma=self._sigma[:k].astype(np.int64),
+            w=self.w,
+            quantised=self.quantised,
+            M=self.M,
         )
