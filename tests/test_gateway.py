@@ -1,7 +1,6 @@
 """The gateway with emulated modules over a virtual bus: HIL equals simulation, faults,
 supervisor input checks."""
 
-import errno
 import time
 from collections.abc import Callable
 from typing import Any
@@ -12,6 +11,7 @@ import pytest
 
 from tests.hil import rig
 from thmas_hil import config
+from thmas_hil.campaign import FlakyBus
 from thmas_hil.cli.main import main
 from thmas_hil.protocol.frames import NmtState
 from thmas_hil.protocol.messages import Command
@@ -126,29 +126,6 @@ def test_good_supervisor_input_applies_at_the_boundary(pumps_data: dict[str, Any
     assert applied[0].data == {"id": 7, "k": 100, "source": "test"}
 
 
-class FlakyBus(can.BusABC):
-    """A virtual bus whose sends fail as the kernel's do when the transmit queue is full."""
-
-    def __init__(self, channel: str, fail: Callable[[int], bool]) -> None:
-        self.inner = can.Bus(interface="virtual", channel=channel)
-        self.fail = fail
-        self.calls = 0
-        super().__init__(channel=channel)
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.calls += 1
-        if self.fail(self.calls):
-            raise can.CanOperationError("No buffer space available", error_code=errno.ENOBUFS)
-        self.inner.send(msg, timeout)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self.inner.recv(timeout), False
-
-    def shutdown(self) -> None:
-        self.inner.shutdown()
-        super().shutdown()
-
-
 @pytest.mark.parametrize(
     ("fail", "retries", "failed"),
     [
@@ -163,7 +140,9 @@ def test_send_failures_are_retried_counted_and_survived(
     pumps_data["gateway"] = {"step_timeout": 0.5 if failed else 5.0, "send_attempts": 4}
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
-    with rig(cfg, system, bus=lambda channel: FlakyBus(channel, fail)) as r:
+    with rig(
+        cfg, system, bus=lambda ch: FlakyBus(can.Bus(interface="virtual", channel=ch), fail)
+    ) as r:
         traj = r.gateway.run(300)
     c = r.gateway.counters
     assert (c.tx_retries > 0) == retries and (c.tx_failed > 0) == failed

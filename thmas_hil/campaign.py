@@ -363,6 +363,7 @@ class FlakyBus(can.BusABC):
         return self.inner.recv(timeout), False
 
     def shutdown(self) -> None:
+        self.inner.shutdown()
         super().shutdown()
 
 
