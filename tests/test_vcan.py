@@ -2,6 +2,7 @@
 the tools/vcan-vm guest where the host kernel has no CAN). Without SocketCAN these fail, loudly:
 they are never skipped."""
 
+import json
 import os
 import signal
 import subprocess
@@ -327,3 +328,35 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
     finally:
         modules.stop()
         bus.shutdown()
+
+
+def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
+    """``thmas-hil run --bus socketcan:vcan0``: the whole system over the kernel's SocketCAN,
+    with the same figures as the simulator."""
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "thmas_hil.cli.main",
+            "run",
+            "config/pumps.yaml",
+            "--bus",
+            f"socketcan:{vcan0}",
+            "--steps",
+            "300",
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    sim = simulate(resolve(config.load(ROOT / "config/pumps.yaml"), 300), heard="float32")
+    assert summary["steps"] == 300 and summary["lost_by_recorder"] == 0
+    assert summary["switches_total"] == sim.summary()["switches_total"]
+    assert summary["final_error"] == pytest.approx(sim.summary()["final_error"], abs=1e-6)
