@@ -44,7 +44,7 @@ def blueprint(n: int) -> rrb.Blueprint:
         rrb.Vertical(
             rrb.TimeSeriesView(origin="/", contents=["/x", "/x_active"], name="states x_i, x_L"),
             rrb.Horizontal(
-                rrb.TimeSeriesView(origin="/", contents=["/sigma", "/m"], name="sigma(m)"),
+                rrb.TimeSeriesView(origin="/", contents=["/sigma"], name="sigma(m)"),
                 rrb.TimeSeriesView(origin="/error", name="consensus error"),
             ),
             rrb.Horizontal(
