@@ -15,9 +15,10 @@ import zenoh
 
 from tests.conftest import example
 from tests.zenoh_rig import USERS, gateway_process, wait, write_system
-from thmas_hil import config
+from thmas_hil import campaign, config
+from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.supervisor import Supervisor
-from thmas_hil.apps.zenoh_roles import client_spec
+from thmas_hil.apps.zenoh_roles import client_spec, gateway_spec
 from thmas_hil.protocol.keys import GatewayKeys
 from thmas_hil.protocol.messages import Command, StepTelemetry
 from thmas_hil.protocol.wire import (
@@ -274,3 +275,22 @@ def test_every_session_listens_on_loopback_with_scouting_off(
     assert all(e.startswith("tcp/127.0.0.1:") for e in client_spec(cfg, "supervisor").connect)
     with pytest.raises(ZenohError, match="not every interface"):
         build_config(SessionSpec(listen=("tcp/[::]:7447",)))
+
+
+def test_status_queryable_answers_with_the_gateways_state(tmp_path: Path) -> None:
+    cfg = config.load(write_system(tmp_path, ["gw0"], steps=50))
+    with (
+        campaign.hil(cfg, 50) as r,
+        open_session(gateway_spec(cfg, "gw0")) as gw,
+        open_session(client_spec(cfg, "supervisor")) as sup,
+    ):
+        bridge = GatewayBridge.from_config(gw, cfg, "gw0")
+        bridge.attach(r.gateway)
+        r.gateway.run(50)
+        time.sleep(0.3)
+        replies = list(sup.get(GatewayKeys(cfg.system.name, "gw0").status, timeout=5))
+        bridge.close()
+    status = json.loads(replies[0].ok.payload.to_bytes())
+    assert status["gateway"] == "gw0" and status["k"] == 50
+    assert status["alive"] == [1, 2, 3, 4] and status["config"]["system"]["N"] == 4
+    assert status["counters"]["tx_frames"] > 50

@@ -473,7 +473,7 @@ def _command_run(
     with ExitStack() as stack, hil(cfg, 10 * steps) as r:
         gw = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
         sup = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
-        bridge = GatewayBridge(gw, GatewayKeys(cfg.system.name, GATEWAY))
+        bridge = GatewayBridge.from_config(gw, cfg, GATEWAY)
         stack.callback(bridge.close)
         bridge.attach(r.gateway)
         refusals: list[Any] = []
@@ -601,7 +601,7 @@ def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
     stream = open_stream(path, n_modules=cfg.system.N)
     with ExitStack() as stack, hil(cfg, steps) as r:
         gw = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
-        bridge = GatewayBridge(gw, GatewayKeys(cfg.system.name, GATEWAY))
+        bridge = GatewayBridge.from_config(gw, cfg, GATEWAY)
         stack.callback(bridge.close)
         bridge.attach(r.gateway)
         links: list[Any] = []
@@ -683,7 +683,7 @@ def load(cfg: Config, folder: Path, seconds: float) -> Figures:
     with ExitStack() as stack, hil(cfg, 10**6) as r:
         gw = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
         rec_s = stack.enter_context(open_session(client_spec(cfg, "recorder")))
-        bridge = GatewayBridge(gw, GatewayKeys(cfg.system.name, GATEWAY))
+        bridge = GatewayBridge.from_config(gw, cfg, GATEWAY)
         stack.callback(bridge.close)
         bridge.attach(r.gateway)
         link = LinkRecorder(rec_s, cfg.system.name, [GATEWAY], stream, cfg.system.N, cfg.system.Ts)

@@ -9,12 +9,12 @@ Events, acks and commands use ``CongestionControl.BLOCK``: they must arrive.
 import json
 import threading
 from collections import deque
-from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
 from thmas_hil.apps.gateway import Gateway
+from thmas_hil.config import Config
 from thmas_hil.protocol.keys import GatewayKeys
 from thmas_hil.protocol.messages import Command, Event, Level, StepTelemetry
 from thmas_hil.protocol.wire import (
@@ -42,13 +42,11 @@ class GatewayBridge:
         telemetry_every: int = 1,
         json_every: int = 50,
         queue: int = 10000,
-        status: Callable[[], dict[str, Any]] = dict,
     ) -> None:
         self.keys = keys
         self.every = telemetry_every
         self.json_every = json_every
         self.limit = queue
-        self.status = status
         self.gateway: Gateway | None = None
         self.dropped = 0
         self.published = 0
@@ -166,6 +164,32 @@ class GatewayBridge:
                             item.text,
                         )
                     )
+
+    @classmethod
+    def from_config(cls, session: zenoh.Session, cfg: Config, name: str) -> "GatewayBridge":
+        """The bridge of gateway ``name`` with the config's ``zenoh.*`` settings."""
+        z = cfg.zenoh
+        return cls(
+            session,
+            GatewayKeys(cfg.system.name, name),
+            telemetry_every=z.telemetry_every,
+            json_every=z.json_every,
+            queue=z.queue,
+        )
+
+    def status(self) -> dict[str, Any]:
+        """What the status queryable answers: the attached gateway's step, live modules,
+        counters and resolved config."""
+        gw = self.gateway
+        if gw is None:
+            return {"gateway": self.keys.gateway, "attached": False}
+        return {
+            "gateway": self.keys.gateway,
+            "k": gw.k,
+            "alive": gw.liveness.alive,
+            "counters": gw.counters.as_dict() | {"telemetry_dropped": self.dropped},
+            "config": gw.cfg.model_dump(mode="json"),
+        }
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.status, json.dumps(self.status(), default=str).encode())

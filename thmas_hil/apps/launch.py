@@ -26,7 +26,6 @@ from thmas_hil.config import Config
 from thmas_hil.errors import ThmasError
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import State, Status
-from thmas_hil.protocol.keys import GatewayKeys
 from thmas_hil.protocol.messages import Event, StepTelemetry
 from thmas_hil.simulation.trajectory import Trajectory
 from thmas_hil.system import resolve
@@ -112,14 +111,7 @@ def run_system(
         stack.callback(can_bus.shutdown)
         stack.enter_context(rack_thread(cfg, bus))
         gateway = Gateway(system, can_bus)
-        bridge = GatewayBridge(
-            gw_session,
-            GatewayKeys(cfg.system.name, GATEWAY),
-            telemetry_every=cfg.zenoh.telemetry_every,
-            json_every=cfg.zenoh.json_every,
-            queue=cfg.zenoh.queue,
-            status=lambda: {"k": gateway.k, "counters": gateway.counters.as_dict()},
-        )
+        bridge = GatewayBridge.from_config(gw_session, cfg, GATEWAY)
         bridge.attach(gateway)
         if progress is not None:
             gateway.hooks.append(progress)

@@ -15,7 +15,7 @@ from thmas_hil.apps.zenoh_roles import gateway_spec
 from thmas_hil.cli.stopping import StopFlag
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import State, Status
-from thmas_hil.protocol.keys import GatewayKeys, SystemKeys
+from thmas_hil.protocol.keys import SystemKeys
 from thmas_hil.protocol.messages import Level
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import open_bus
@@ -104,20 +104,7 @@ def run(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
             session = stack.enter_context(open_session(spec))
-            bridge = GatewayBridge(
-                session,
-                GatewayKeys(cfg.system.name, name),
-                telemetry_every=cfg.zenoh.telemetry_every,
-                json_every=cfg.zenoh.json_every,
-                queue=cfg.zenoh.queue,
-                status=lambda: {
-                    "gateway": name,
-                    "k": gateway.k,
-                    "alive": gateway.liveness.alive,
-                    "counters": gateway.counters.as_dict(),
-                    "config": cfg.model_dump(mode="json"),
-                },
-            )
+            bridge = GatewayBridge.from_config(session, cfg, name)
             stack.callback(bridge.close)
             bridge.attach(gateway)
             if args.wait_supervisor and not wait_for_supervisor(session, cfg, args.wait_supervisor):
