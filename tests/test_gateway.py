@@ -5,13 +5,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import can
 import numpy as np
 import pytest
 
-from tests.hil import rig
 from thmas_hil import config
-from thmas_hil.campaign import FlakyBus
+from thmas_hil.campaign import FlakyBus, hil
 from thmas_hil.cli.main import main
 from thmas_hil.protocol.frames import NmtState
 from thmas_hil.protocol.messages import Command
@@ -39,13 +37,13 @@ def test_hil_equals_simulation_in_lockstep(
     cfg = config.parse(data)
     system = resolve(cfg, steps)
     sim = simulate(system, heard="float32")
-    with rig(cfg, system) as r:
-        hil = r.gateway.run(steps)
-    np.testing.assert_array_equal(hil.x.astype(np.float32), sim.x.astype(np.float32))
-    np.testing.assert_array_equal(hil.active, sim.active)
-    np.testing.assert_array_equal(hil.sigma, sim.sigma)
+    with hil(cfg, system.steps) as r:
+        got = r.gateway.run(steps)
+    np.testing.assert_array_equal(got.x.astype(np.float32), sim.x.astype(np.float32))
+    np.testing.assert_array_equal(got.active, sim.active)
+    np.testing.assert_array_equal(got.sigma, sim.sigma)
     if cfg.control.quantised:
-        np.testing.assert_array_equal(hil.u, sim.u)
+        np.testing.assert_array_equal(got.u, sim.u)
     kinds = [e.kind for e in r.gateway.events]
     assert "module_lost" not in kinds and r.gateway.guard.rejected == 0
     assert r.gateway.counters.late_steps == 0 and r.gateway.counters.tx_failed == 0
@@ -58,7 +56,7 @@ def test_killed_module_is_lost_the_rest_converge_and_it_rejoins(pumps_data: dict
     pumps_data["gateway"] = {"lost_after": 3, "rejoin_after": 5, "step_timeout": 0.5}
     cfg = config.parse(pumps_data)
     system = resolve(cfg)
-    with rig(cfg, system) as r:
+    with hil(cfg, system.steps) as r:
         traj = r.gateway.run(1500)
     events = list(r.gateway.events)
     lost = [e for e in events if e.kind == "module_lost"]
@@ -81,7 +79,7 @@ def test_sigma_is_clipped_to_the_live_modules(pumps_data: dict[str, Any]) -> Non
     pumps_data["modules"] = {"faults": [{"module": 4, "kind": "dropout", "from_step": 10}]}
     pumps_data["gateway"] = {"step_timeout": 0.5}
     cfg = config.parse(pumps_data)
-    with rig(cfg, resolve(cfg, 60)) as r:
+    with hil(cfg, 60) as r:
         traj = r.gateway.run(60)
     assert traj.sigma[5] == 4 and traj.sigma[20] == 3
     assert any(e.kind == "sigma_clipped" for e in r.gateway.events)
@@ -105,7 +103,7 @@ def test_bad_supervisor_input_is_refused_and_changes_nothing(
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
     source = ListSource({1: [command]})
-    with rig(cfg, system, source=source) as r:
+    with hil(cfg, system.steps, source=source) as r:
         traj = r.gateway.run(300)
     refused = [e for e in r.gateway.events if e.kind == "command_refused"]
     assert len(refused) == 1 and reason in refused[0].text and refused[0].k == 100
@@ -118,7 +116,7 @@ def test_good_supervisor_input_applies_at_the_boundary(pumps_data: dict[str, Any
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
     source = ListSource({1: [Command(sigma=2, x_leader=11.0, id=7, source="test")]})
-    with rig(cfg, system, source=source) as r:
+    with hil(cfg, system.steps, source=source) as r:
         traj = r.gateway.run(300)
     assert traj.sigma[99] == 4 and traj.sigma[100] == 2
     assert traj.x_leader[100] == 10.0 and traj.x_leader[101] == 11.0
@@ -140,9 +138,7 @@ def test_send_failures_are_retried_counted_and_survived(
     pumps_data["gateway"] = {"step_timeout": 0.5 if failed else 5.0, "send_attempts": 4}
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
-    with rig(
-        cfg, system, bus=lambda ch: FlakyBus(can.Bus(interface="virtual", channel=ch), fail)
-    ) as r:
+    with hil(cfg, system.steps, wrap=lambda bus: FlakyBus(bus, fail)) as r:
         traj = r.gateway.run(300)
     c = r.gateway.counters
     assert (c.tx_retries > 0) == retries and (c.tx_failed > 0) == failed
@@ -156,7 +152,7 @@ def test_send_failures_are_retried_counted_and_survived(
 
 def test_stop_commands_every_module_into_safe_state(pumps_data: dict[str, Any]) -> None:
     cfg = config.parse(pumps_data)
-    with rig(cfg, resolve(cfg)) as r:
+    with hil(cfg, cfg.system.steps) as r:
         traj = r.gateway.run(10**6, stop=lambda: r.gateway.k >= 50)
         deadline = time.monotonic() + 2
         while time.monotonic() < deadline and any(
@@ -171,7 +167,7 @@ def test_stop_commands_every_module_into_safe_state(pumps_data: dict[str, Any]) 
 def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
     pumps_data["gateway"] = {"mode": "realtime", "period": 0.002}
     cfg = config.parse(pumps_data)
-    with rig(cfg, resolve(cfg, 100)) as r:
+    with hil(cfg, 100) as r:
         t0 = time.perf_counter()
         r.gateway.run(100)
         elapsed = time.perf_counter() - t0

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import rerun as rr
 
-from tests.hil import rig
 from thmas_hil import config
 from thmas_hil.apps.launch import run_system
 from thmas_hil.apps.recorder import Recorder, open_stream
+from thmas_hil.campaign import hil
 from thmas_hil.cli.main import main
 from thmas_hil.protocol.messages import StepTelemetry
 from thmas_hil.simulation.simulator import simulate
@@ -60,7 +60,7 @@ def test_every_step_of_every_signal_is_in_the_recording(
     stream = open_stream(path, n_modules=4)
     recorder = Recorder(stream, 4, cfg.system.Ts, batch=64)
     seen: list[StepTelemetry] = []
-    with rig(cfg, resolve(cfg, K)) as r:
+    with hil(cfg, K) as r:
         r.gateway.hooks += [seen.append, recorder.on_telemetry]
         r.gateway.event_hooks.append(recorder.on_event)
         r.gateway.run(K)

@@ -25,7 +25,7 @@ import zenoh
 
 from firmware_model.rack import ModuleRack, rack_thread, receive_ids
 from thmas_hil.apps.bridge import GatewayBridge
-from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.gateway import CommandSource, Gateway
 from thmas_hil.apps.launch import GATEWAY, embedded
 from thmas_hil.apps.link_recorder import LinkRecorder
 from thmas_hil.apps.recorder import open_stream
@@ -65,8 +65,10 @@ def hil(
     steps: int,
     wrap: Callable[[can.BusABC], can.BusABC] | None = None,
     filtered: bool = True,
+    source: CommandSource | None = None,
 ) -> Iterator[Rig]:
-    """Gateway (this thread) and every emulated board (a thread) on a fresh virtual bus."""
+    """Gateway (this thread) and every emulated board (a thread) on a fresh virtual bus;
+    ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's profile."""
     channel = f"campaign-{next(_runs)}"
     codec = Codec(cfg.system.N, cfg.can.id_offset)
     with ExitStack() as stack:
@@ -77,7 +79,7 @@ def hil(
         if wrap is not None:
             bus = wrap(bus)
             stack.callback(bus.shutdown)
-        gateway = Gateway(resolve(cfg, steps), bus)
+        gateway = Gateway(resolve(cfg, steps), bus, source)
         yield Rig(gateway, rack, channel)
 
 
