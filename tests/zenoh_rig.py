@@ -1,6 +1,5 @@
 """Helpers for Zenoh tests: free loopback ports, credentials, gateway processes."""
 
-import socket
 import subprocess
 import sys
 import time
@@ -12,14 +11,9 @@ from typing import Any
 import yaml
 
 from tests.conftest import ROOT, example
+from thmas_hil.transport.loopback import zenoh_endpoint
 
 USERS = {"supervisor": "sup-pw", "gateway": "gw-pw", "recorder": "rec-pw"}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def write_system(tmp: Path, gateways: list[str], *, steps: int = 600, **over: Any) -> Path:
@@ -30,7 +24,7 @@ def write_system(tmp: Path, gateways: list[str], *, steps: int = 600, **over: An
     data["system"]["steps"] = steps
     data["gateway"] = {"step_timeout": 5.0}
     data["zenoh"] = {
-        "gateways": {g: f"tcp/127.0.0.1:{free_port()}" for g in gateways},
+        "gateways": {g: zenoh_endpoint() for g in gateways},
         "credentials": str(users),
     }
     data.update(over)

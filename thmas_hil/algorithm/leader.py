@@ -66,8 +66,3 @@ class LeaderLayer:
     @property
     def k_fb(self) -> float:
         return self._k_fb
-
-    @property
-    def pending_x_leader(self) -> float | None:
-        """The reference u_L(m) decided at k = mM, seen from step mM + 1."""
-        return self._next_x_leader

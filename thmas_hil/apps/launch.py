@@ -7,7 +7,6 @@ would across hosts; the recording goes to ``<run folder>/recording.rrd``.
 
 import json
 import secrets
-import socket
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -30,6 +29,7 @@ from thmas_hil.protocol.messages import Event, StepTelemetry
 from thmas_hil.simulation.trajectory import Trajectory
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import open_bus
+from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.zenoh_session import open_session
 
 GATEWAY = "gw0"
@@ -60,19 +60,13 @@ class RunResult:
         }
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def embedded(cfg: Config, folder: Path) -> Config:
     """``cfg`` with a fresh loopback endpoint and fresh credentials in ``folder`` (0600)."""
     creds = folder / "zenoh-users"
     creds.write_text("".join(f"{u}:{secrets.token_urlsafe(18)}\n" for u in ROLES))
     creds.chmod(0o600)
     zenoh = cfg.zenoh.model_copy(
-        update={"gateways": {GATEWAY: f"tcp/127.0.0.1:{_free_port()}"}, "credentials": str(creds)}
+        update={"gateways": {GATEWAY: zenoh_endpoint()}, "credentials": str(creds)}
     )
     return cfg.model_copy(update={"zenoh": zenoh})
 

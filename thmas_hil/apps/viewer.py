@@ -3,11 +3,12 @@
 off in its environment."""
 
 import os
-import socket
 import subprocess
 from pathlib import Path
 
 import rerun_cli
+
+from thmas_hil.transport.loopback import free_port
 
 
 def viewer_binary() -> Path:
@@ -19,9 +20,7 @@ def viewer_binary() -> Path:
 def spawn_viewer(port: int | None = None) -> tuple[subprocess.Popen[bytes], str]:
     """Start a viewer listening on 127.0.0.1; returns it and the URL to stream to."""
     if port is None:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = int(s.getsockname()[1])
+        port = free_port()
     env = os.environ | {"RERUN_ANALYTICS": "0"}
     proc = subprocess.Popen(
         [str(viewer_binary()), "--bind", "127.0.0.1", "--port", str(port)],

@@ -11,7 +11,6 @@ key                                       what
 ``thmas/<system>/gw/<gw>/status``         queryable: status and the resolved config
 ``thmas/<system>/gw/<gw>/alive``          liveliness token of a gateway
 ``thmas/<system>/supervisor/alive``       liveliness token of the supervisor
-``thmas/<system>/supervisor/events``      what the supervisor sees and decides
 ``thmas/<system>/recorder/alive``         liveliness token of a recorder
 ========================================  =============================================
 """
@@ -86,10 +85,6 @@ class SystemKeys:
     @property
     def recorder_alive(self) -> str:
         return f"{ROOT}/{self.system}/recorder/alive"
-
-    @property
-    def supervisor_events(self) -> str:
-        return f"{ROOT}/{self.system}/supervisor/events"
 
     @staticmethod
     def gateway_of(key: str) -> str:
