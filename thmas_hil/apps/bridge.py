@@ -142,15 +142,10 @@ class GatewayBridge:
                 kind, item = self._queue.popleft()
                 self._queued_telemetry -= kind == "t"
             if kind == "t":
-                rec = StepTelemetry(
-                    **{
-                        **item.__dict__,
-                        "counters": item.counters | {"telemetry_dropped": self.dropped},
-                    }
-                )
-                self._tel.put(encode_telemetry(rec))
+                extra = {"telemetry_dropped": self.dropped}
+                self._tel.put(encode_telemetry(item, extra))
                 if self.published % self.json_every == 0:
-                    self._json.put(telemetry_json(rec))
+                    self._json.put(telemetry_json(item, extra))
                 self.published += 1
             else:
                 self._events.put(event_json(item, self.keys.gateway))

@@ -84,7 +84,10 @@ class BusCounters:
     overruns: int = 0
 
     def as_dict(self) -> dict[str, int]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return {name: getattr(self, name) for name in _COUNTER_NAMES}
+
+
+_COUNTER_NAMES = tuple(f.name for f in fields(BusCounters))
 
 
 class Gateway:
@@ -325,7 +328,7 @@ class Gateway:
             m=k // self.M,
             sigma=sigma,
             x_leader=float(np.float32(ctx.x_leader)),
-            x=np.where([i + 1 in answered for i in range(self.N)], self.x, np.nan),
+            x=self._reported(answered),
             n_prev=self.n_prev.copy(),
             active=active,
             alive=self._available,
@@ -412,6 +415,13 @@ class Gateway:
             self.counters.late_steps += 1
         return answered
 
+    def _reported(self, answered: set[int]) -> np.ndarray:
+        """x_i as heard this step; NaN for the modules that did not answer."""
+        x = np.full(self.N, np.nan)
+        idx = [i - 1 for i in answered]
+        x[idx] = self.x[idx]
+        return x
+
     def _on_state(self, st: State, k: int) -> None:
         i = st.module - 1
         self.x[i] = st.x
@@ -453,7 +463,7 @@ class Gateway:
             m=k // self.M,
             sigma=0,
             x_leader=float(np.float32(x_leader)),
-            x=np.where([i + 1 in answered for i in range(self.N)], self.x, np.nan),
+            x=self._reported(answered),
             n_prev=self.n_prev.copy(),
             active=(),
             alive=self._available,

@@ -58,9 +58,11 @@ def _ids(raw: bytes, n: int) -> tuple[int, ...]:
     return tuple(int(i) + 1 for i in np.nonzero(bits)[0])
 
 
-def encode_telemetry(t: StepTelemetry) -> bytes:
+def encode_telemetry(t: StepTelemetry, extra: dict[str, int] | None = None) -> bytes:
+    """The binary form; ``extra`` counters (the publisher's own) override ``t.counters``."""
     n = t.x.shape[0]
-    counters = [min(int(t.counters.get(c, 0)), 2**32 - 1) for c in COUNTERS]
+    given = t.counters if extra is None else t.counters | extra
+    counters = [min(int(given.get(c, 0)), 2**32 - 1) for c in COUNTERS]
     return b"".join(
         (
             _HEAD.pack(
@@ -112,7 +114,7 @@ def _finite_or_none(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def telemetry_json(t: StepTelemetry) -> bytes:
+def telemetry_json(t: StepTelemetry, extra: dict[str, int] | None = None) -> bytes:
     return json.dumps(
         {
             "schema": SCHEMA,
@@ -126,7 +128,7 @@ def telemetry_json(t: StepTelemetry) -> bytes:
             "alive": list(t.alive),
             "error": _finite_or_none(t.error),
             "wall": t.wall,
-            "counters": t.counters,
+            "counters": t.counters if extra is None else t.counters | extra,
         }
     ).encode()
 
