@@ -14,8 +14,10 @@ when told to (eq. 30), and applies it to its plant. Inactive boards hold (bypass
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from firmware_model.plants import Plant
-from thmas_hil.algorithm.consensus import protocol_input, quantise
+import numpy as np
+
+from thmas_hil.algorithm.follower import follower_input, quantise
+from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
@@ -171,6 +173,7 @@ class ModuleBoard:
             return self._on_sync(frame, now)
         if isinstance(frame, Reference):
             self.x_leader = frame.x_l
+            self._last_sync = now  # the gateway is alive (it repeats REF while it waits)
             return []
         if isinstance(frame, Gain):
             self.k_fb = frame.k_fb
@@ -275,14 +278,14 @@ class ModuleBoard:
         assert p is not None and self.k_fb is not None and self.x_leader is not None
         if any(v is None for v in p.needed.values()):
             return
-        heard = [self.x_leader if j == LEADER else p.needed[j] for j in p.order]
-        u = protocol_input(self.measured(), heard, self.k_fb)  # type: ignore[arg-type]
+        heard = [[self.x_leader if j == LEADER else p.needed[j] or 0.0] for j in p.order]
+        applied = follower_input(np.array([self.measured()]), heard, self.k_fb, self.quantised)
         self._pending = None
-        self._apply(float(quantise(u)) if self.quantised else u)
+        self._apply(float(applied[0]))
 
     def _apply(self, applied: float) -> None:
-        self.x = self.plant.step(self.x, applied, self._k_abs)
-        self.n_applied = quantise(applied)
+        self.x = float(self.plant.step(self.x, applied, self._k_abs))
+        self.n_applied = int(quantise(applied))
         self._k_abs += 1
 
     # -- frames out ------------------------------------------------------------------------------

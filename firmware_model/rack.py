@@ -8,6 +8,7 @@ each other as boards on separate nodes would; its bus handle must not echo its o
 
 import heapq
 import itertools
+import math
 import threading
 import time
 from collections import deque
@@ -18,12 +19,11 @@ import can
 
 from firmware_model.board import ModuleBoard
 from firmware_model.faults import FaultInjector
-from firmware_model.plants import plant_for
+from thmas_hil.algorithm.plant import plant_for
 from thmas_hil.config import Config
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Frame, Gain, Nmt, Reference, State, Sync
 from thmas_hil.protocol.rx import RxGuard
-from thmas_hil.transport.canbus import open_bus
 
 Clock = Callable[[], float]
 #: how often (s) the rack runs the boards' timers (watchdog, heartbeat)
@@ -45,23 +45,30 @@ def parse_ids(text: str, n_modules: int) -> list[int]:
     return sorted(ids)
 
 
-def receive_ids(cfg: Config) -> list[int]:
+def receive_ids(codec: Codec) -> list[int]:
     """The frame IDs boards listen to (kernel filters): the gateway's frames and all STATEs."""
-    return Codec(cfg.system.N, cfg.can.id_offset).ids(Sync, Nmt, Reference, Gain, State)
+    return codec.ids(Sync, Nmt, Reference, Gain, State)
 
 
 class ModuleRack:
     """Emulated boards ``ids`` of the system ``cfg`` on ``bus``."""
 
     def __init__(
-        self, cfg: Config, ids: Iterable[int], bus: can.BusABC, *, clock: Clock = time.monotonic
+        self,
+        cfg: Config,
+        ids: Iterable[int],
+        bus: can.BusABC,
+        *,
+        codec: Codec | None = None,
+        clock: Clock = time.monotonic,
     ) -> None:
         self.cfg = cfg
         self.bus = bus
         self.clock = clock
-        self.codec = Codec(cfg.system.N, cfg.can.id_offset)
+        self.codec = codec if codec is not None else Codec(cfg.system.N, cfg.can.id_offset)
         self.guard = RxGuard(self.codec)
         mc = cfg.modules
+        plant = plant_for(cfg)
         self.injectors: dict[int, FaultInjector] = {}
         self.boards: dict[int, ModuleBoard] = {}
         for i in ids:
@@ -73,7 +80,7 @@ class ModuleRack:
                 i,
                 cfg.system.N,
                 cfg.initial.x[i - 1],
-                plant_for(cfg),
+                plant,
                 watchdog=mc.watchdog,
                 heartbeat=mc.heartbeat,
                 autostart=mc.autostart,
@@ -87,6 +94,11 @@ class ModuleRack:
         self._next_tick = 0.0
         self.tx_errors = 0
         self.sent = 0
+        #: frames that waited in the receive queue longer than the watchdog (the boards did
+        #: not run: a stopped or starved process), dropped instead of replayed
+        self.stale_frames = 0
+        self._k: int | None = None  # step of the last SYNC (STATEs of other steps are stale)
+        self._max_age = min((b.watchdog for b in self.boards.values()), default=math.inf)
 
     def start(self) -> None:
         """Power the boards on (boot-up frames)."""
@@ -105,9 +117,11 @@ class ModuleRack:
             self._dispatch(self._loopback.popleft())
 
     def _dispatch(self, msg: can.Message) -> None:
-        frame = self.guard.accept(msg)
+        frame = self.guard.accept(msg, step=self._k)
         if frame is None:
             return
+        if isinstance(frame, Sync):
+            self._k = frame.k
         now = self.clock()
         if isinstance(frame, State):
             for board in self._listeners.get(frame.module, ()):
@@ -127,7 +141,12 @@ class ModuleRack:
         if self._delayed:
             timeout = max(0.0, min(timeout, self._delayed[0][0] - now))
         msg = self.bus.recv(timeout=min(timeout, TICK))
-        if msg is not None:
+        if msg is not None and msg.timestamp and time.time() - msg.timestamp > self._max_age:
+            # received before a stall longer than the watchdog: the boards' timers run first
+            # (the watchdog trips, as on a board that did not run), the frame is not replayed
+            self.stale_frames += 1
+            self._next_tick = 0.0
+        elif msg is not None:
             self.handle(msg)
         now = self.clock()
         while self._delayed and self._delayed[0][0] <= now:
@@ -168,13 +187,10 @@ class ModuleRack:
 
 
 @contextmanager
-def rack_thread(
-    cfg: Config, bus_spec: str, ids: Iterable[int] | None = None
-) -> Iterator["ModuleRack"]:
-    """Emulated boards (all of them by default) in a thread of this process, on a bus handle
-    of their own; stopped (after the gateway's last command) when the block ends."""
-    bus = open_bus(bus_spec, filters=receive_ids(cfg))
-    rack = ModuleRack(cfg, ids if ids is not None else range(1, cfg.system.N + 1), bus)
+def rack_thread(rack: ModuleRack) -> Iterator[ModuleRack]:
+    """Run ``rack``'s boards in a thread of this process; stopped (after the gateway's last
+    command) and its bus shut down when the block ends."""
+    bus = rack.bus
     done = threading.Event()
     rack.start()
     thread = threading.Thread(

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from thmas_hil import campaign, config
+from thmas_hil import config
+from thmas_hil.testing import campaign
 
 
 @pytest.fixture
@@ -27,7 +28,7 @@ def test_dropout_detected_rejoined_and_the_rest_agree(
 
 def test_frame_flood_every_bad_frame_dropped_and_nothing_changed(cfg: config.Config) -> None:
     f = campaign.frame_flood(cfg, n_frames=10_000, seed=7)
-    assert f["injected"] == 10_000 and not f["crashed"]
+    assert f["injected"] == 10_000 and f["steps"] >= 600  # the loop ran every step it was given
     assert f["gateway_rejected"] == f["reached_gateway"] > 0
     assert f["boards_rejected"] == f["reached_boards"] > 0
     assert f["each_board_dropped_syncs"] == [f["forged_syncs"]]

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from firmware_model.board import ModuleBoard
-from firmware_model.plants import Integrator
 from firmware_model.rack import ModuleRack, parse_ids
 from thmas_hil import config
+from thmas_hil.algorithm.plant import Plant
 from thmas_hil.cli.main import main
 from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import (
@@ -26,8 +26,8 @@ from thmas_hil.protocol.frames import (
     sync_frames,
 )
 from thmas_hil.protocol.rx import RxGuard
+from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.simulation.simulator import simulate
-from thmas_hil.simulation.trajectory import Trajectory
 from thmas_hil.system import resolve
 
 _channels = itertools.count()
@@ -309,7 +309,7 @@ def test_parse_ids() -> None:
 
 
 def test_board_without_gain_holds() -> None:
-    board = ModuleBoard(1, 1, 5.0, Integrator(1.0), watchdog=1, heartbeat=1, autostart=True)
+    board = ModuleBoard(1, 1, 5.0, Plant(1.0), watchdog=1, heartbeat=1, autostart=True)
     board.boot(0.0)
     out = board.on_frame(sync_frames(0, [1], 1)[0], 0.0)
     assert isinstance(out[0], State) and board.x == 5.0

@@ -7,14 +7,17 @@ from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 
 from thmas_hil import config
-from thmas_hil.campaign import FlakyBus, hil
+from thmas_hil.algorithm.topology import topology
+from thmas_hil.apps.commands import HORIZON, MAX_PENDING, CommandDesk, Limits
 from thmas_hil.cli.main import main
+from thmas_hil.link.messages import Command
 from thmas_hil.protocol.frames import NmtState
-from thmas_hil.protocol.messages import Command
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
+from thmas_hil.testing.campaign import FlakyBus, hil
 
 
 class ListSource:
@@ -44,9 +47,51 @@ def test_hil_equals_simulation_in_lockstep(
     np.testing.assert_array_equal(got.sigma, sim.sigma)
     if cfg.control.quantised:
         np.testing.assert_array_equal(got.u, sim.u)
+    else:  # the same quantity, derived from the float32 states the frames carry
+        np.testing.assert_allclose(got.u, sim.u, rtol=0, atol=1e-5 * np.abs(sim.u).max())
+    np.testing.assert_array_equal(got.switches(), sim.switches())
     kinds = [e.kind for e in r.gateway.events]
     assert "module_lost" not in kinds and r.gateway.guard.rejected == 0
     assert r.gateway.counters.late_steps == 0 and r.gateway.counters.tx_failed == 0
+
+
+def test_allow_unstable_gain_holds_for_the_gateway_as_for_the_simulator(
+    pumps_data: dict[str, Any], capsys: pytest.CaptureFixture[str], tmp_path: Any
+) -> None:
+    """k_fb past Theorem 1 with allow_unstable_gain: the gateway applies the profile's later
+    decisions as the simulator does (it used to refuse them), with the warning, and ``run``
+    prints the warning as ``simulate`` does."""
+    pumps_data["control"] |= {"k_fb": 0.00255, "allow_unstable_gain": True}
+    pumps_data["gateway"] = {"step_timeout": 5.0}
+    cfg = config.parse(pumps_data)
+    system = resolve(cfg, 1200)
+    assert system.warnings and "Theorem 1" in system.warnings[0]
+    sim = simulate(system, heard="float32")
+    with hil(cfg, system.steps) as r:
+        got = r.gateway.run(system.steps)
+    np.testing.assert_array_equal(got.x.astype(np.float32), sim.x.astype(np.float32))
+    kinds = [e.kind for e in r.gateway.events]
+    assert "command_refused" not in kinds and kinds.count("command_applied") == 2
+    path = tmp_path / "unstable.yaml"
+    path.write_text(yaml.safe_dump(pumps_data))
+    assert main(["run", str(path), "--steps", "20", "--out", str(tmp_path / "run")]) == 0
+    assert "WARNING: k_fb = 0.00255 is outside Theorem 1" in capsys.readouterr().err
+
+
+def test_switches_mean_something_physical(pumps_data: dict[str, Any]) -> None:
+    """Continuous runs: a switching event is a reversal of the input beyond the band, so the
+    float64 and the float32 (bus) runs of one config count the same; quantised runs count
+    changes of the insertion state."""
+    cfg = config.parse(pumps_data)
+    system = resolve(cfg)
+    f64, f32 = simulate(system), simulate(system, heard="float32")
+    assert f64.switches().tolist() == f32.switches().tolist()
+    raw = np.sign(f64.u)  # counting every sign flip of rounding noise gives far more
+    assert int((np.diff(raw, axis=0) != 0).sum()) > 2 * int(f64.switches().sum())
+    t = f64
+    t.quantised = True
+    t.u = np.array([[1.0, 0.0], [-1.0, 0.0], [-1.0, 1.0], [0.0, 1.0]])
+    assert t.switches().tolist() == [2, 1]
 
 
 def test_killed_module_is_lost_the_rest_converge_and_it_rejoins(pumps_data: dict[str, Any]) -> None:
@@ -177,12 +222,38 @@ def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
 
 
 def test_gateway_cli_runs_and_reports(capsys: pytest.CaptureFixture[str]) -> None:
-    assert (
-        main(
-            ["gateway", "--config", "config/pumps.yaml", "--bus", "virtual:gw-cli", "--steps", "12"]
-        )
-        == 0
-    )
+    """With no board on the bus the run is a failure, said in one line; with them, a success."""
+    args = ["gateway", "--config", "config/pumps.yaml", "--bus", "virtual:gw-cli", "--steps", "12"]
+    assert main(args) == 1
     out = capsys.readouterr()
     assert "pumps: 12 steps on virtual:gw-cli (lockstep); alive 0/4" in out.out
-    assert "module_lost" in out.err
+    assert "module_lost" in out.err and "no_module_alive" in out.err
+    assert out.err.rstrip().splitlines()[-1] == (
+        "thmas-hil gateway: error: no module answered in 12 steps "
+        "(are the boards on the bus and running?)"
+    )
+    assert main([*args, "--with-modules"]) == 0
+    assert "alive 4/4" in capsys.readouterr().out
+
+
+def test_commands_for_the_past_beyond_the_horizon_or_too_many_are_refused() -> None:
+    """Each command gets exactly one answer: applied at its boundary, or refused there."""
+    events: list[tuple[str, Any]] = []
+    incoming = [
+        Command(sigma=2, m=3, id=1),
+        Command(sigma=2, m=1, id=2),
+        Command(sigma=2, m=2 + HORIZON + 1, id=3),
+        *[Command(sigma=3, m=5, id=10 + i) for i in range(MAX_PENDING + 1)],
+    ]
+    source = ListSource({2: incoming})
+    desk = CommandDesk(source, lambda level, kind, text, **d: events.append((kind, d["id"])))
+    lim = Limits(4, 4, 4, 0.001, 1.0, topology("ring"), False)
+    assert desk.boundary(200, 2, lim) == (None, [])
+    refused = [i for kind, i in events if kind == "command_refused"]
+    assert refused == [2, 3, 10 + MAX_PENDING - 1, 10 + MAX_PENDING]  # id 1 waits too
+    decision, _ = desk.boundary(300, 3, lim)
+    assert decision is not None and decision.sigma == 2
+    assert events[-1] == ("command_applied", 1)
+    desk.boundary(500, 5, lim)
+    answered = [i for _, i in events]
+    assert sorted(answered) == sorted(c.id for c in incoming)

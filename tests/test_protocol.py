@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from tests.strategies import frames
 from thmas_hil.cli.main import main
 from thmas_hil.errors import ProtocolError
-from thmas_hil.protocol.codec import Codec, RejectReason, database
+from thmas_hil.protocol.codec import Codec, Rejected, RejectReason, database
 from thmas_hil.protocol.frames import (
     FRAME_TYPES,
     PER_MODULE,
@@ -139,7 +139,7 @@ BAD = {
 
 @pytest.mark.parametrize("reason", list(BAD))
 def test_each_bad_frame_is_counted_reported_and_dropped(reason: RejectReason) -> None:
-    reports = []
+    reports: list[Rejected] = []
     guard = RxGuard(Codec(4), on_reject=reports.append)
     msg, *expected = BAD[reason]
     assert guard.accept(msg) is None
@@ -187,10 +187,12 @@ def test_exported_dbc_decodes_every_module_frame_with_plain_cantools(
     out = tmp_path / "bus.dbc"
     assert main(["dbc", "--modules", "5", "--offset", "0x20", "--export", str(out)]) == 0
     db = cantools.database.load_file(str(out))
+    assert isinstance(db, cantools.database.can.Database)
     codec = Codec(5, id_offset=0x20)
     msg = codec.encode(State(3, 101.5, 7, 1, True, False, False, 2))
     decoded = db.decode_message(msg.arbitration_id, bytes(msg.data))
     assert db.get_message_by_frame_id(msg.arbitration_id).name == "STATE_3"
+    assert isinstance(decoded, dict)
     assert decoded["X"] == 101.5 and decoded["K"] == 7 and decoded["N_APPLIED"] == 1
     assert main(["dbc", "--config", "config/mmc.yaml"]) == 0
     table = capsys.readouterr().out

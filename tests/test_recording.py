@@ -10,13 +10,13 @@ import pytest
 import rerun as rr
 
 from thmas_hil import config
-from thmas_hil.apps.launch import run_system
-from thmas_hil.apps.recorder import Recorder, open_stream
-from thmas_hil.campaign import hil
+from thmas_hil.assembly import run_system
 from thmas_hil.cli.main import main
-from thmas_hil.protocol.messages import StepTelemetry
+from thmas_hil.link.messages import StepTelemetry
+from thmas_hil.results.rerun_recorder import Recorder, open_stream
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
+from thmas_hil.testing.campaign import hil
 
 
 def read_rrd(path: Path) -> dict[str, dict[int, Any]]:
@@ -99,10 +99,12 @@ def test_run_on_each_example_matches_the_simulator(
         assert summary[key] == sim[key], key
     for key in ("final_error", "final_rms_error", "tail_max_error"):
         assert summary[key] == pytest.approx(sim[key], rel=1e-5, abs=1e-6), key
-    assert summary["recorded_steps"] == sim["steps"] + 1 and summary["lost_by_recorder"] == 0
+    steps = sim["steps"]
+    assert isinstance(steps, int)
+    assert summary["recorded_steps"] == steps + 1 and summary["lost_by_recorder"] == 0
     assert f"recording: {out / 'recording.rrd'}" in text
     data = read_rrd(out / "recording.rrd")
-    assert sorted(data["/x"]) == list(range(sim["steps"] + 1))
+    assert sorted(data["/x"]) == list(range(steps + 1))
     assert (out / "zenoh-users").stat().st_mode & 0o077 == 0
 
 

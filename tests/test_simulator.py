@@ -10,9 +10,9 @@ import pytest
 from tests.conftest import small_system
 from thmas_hil import config
 from thmas_hil.cli.main import main
+from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.simulation.reference import simulate_dense
 from thmas_hil.simulation.simulator import simulate
-from thmas_hil.simulation.trajectory import Trajectory
 from thmas_hil.system import resolve
 
 

@@ -1,11 +1,13 @@
-"""Topologies: the vectorised row sums equal the dense Laplacian (eq. 1) and eq. (23)."""
+"""Topologies and the follower law: what the active followers hear, summed by eq. (23) for all of
+them at once, equals the dense Laplacian (eq. 1) and one board's own sum, bit for bit."""
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from thmas_hil.algorithm.consensus import protocol_input, quantise, transition_matrix
+from thmas_hil.algorithm.consensus import transition_matrix
+from thmas_hil.algorithm.follower import disagreement, follower_input, quantise
 from thmas_hil.algorithm.topology import TOPOLOGIES, laplacian, topology
 
 subsets = st.integers(1, 12).flatmap(
@@ -22,14 +24,14 @@ def test_vectorised_rows_equal_dense_laplacian_and_scalar_protocol(
     topo = topology(name)
     x = np.random.default_rng(seed).normal(size=n + 1)
     a = np.array(active)
-    fast = topo.pull(x[a], x[a], float(x[n]))
+    fast = disagreement(x[a], topo.columns(x[a], float(x[n])))
     dense = laplacian(active, n, topo) @ x
     np.testing.assert_allclose(fast, -dense[a], atol=1e-12)
     assert np.all(dense[np.setdiff1d(np.arange(n + 1), a)] == 0)
+    together = follower_input(x[a], topo.columns(x[a], float(x[n])), 0.5, False)
     for pos, heard in enumerate(topo.in_neighbours(active, n)):
-        assert (
-            protocol_input(float(x[a[pos]]), [float(x[j]) for j in heard], 0.5) == 0.5 * fast[pos]
-        )
+        alone = follower_input(np.array([x[a[pos]]]), [[x[j]] for j in heard], 0.5, False)
+        assert alone[0] == together[pos]
 
 
 def test_ring_is_the_papers_ring_with_the_leader_feeding_the_first() -> None:
@@ -54,18 +56,20 @@ def test_closed_loop_matrix_is_row_stochastic_inside_the_bound() -> None:
 
 
 def test_quantiser_is_sign() -> None:
-    assert [quantise(u) for u in (-3.0, -1e-300, 0.0, 2e-9)] == [-1, -1, 0, 1]
+    assert quantise([-3.0, -1e-300, 0.0, 2e-9]).tolist() == [-1, -1, 0, 1]
+    assert follower_input(np.array([1.0]), [[0.5]], 0.2, True).tolist() == [-1.0]
 
 
 @pytest.mark.parametrize("name", sorted(TOPOLOGIES))
-def test_pull_works_on_a_batch_of_scenarios(name: str) -> None:
+def test_the_law_works_on_a_batch_of_scenarios(name: str) -> None:
     topo = topology(name)
     rng = np.random.default_rng(3)
     own = rng.normal(size=(4, 5))
     leader = rng.normal(size=5)
-    batch = topo.pull(own, own, leader)
+    batch = disagreement(own, topo.columns(own, leader))
     for b in range(5):
-        np.testing.assert_array_equal(batch[:, b], topo.pull(own[:, b], own[:, b], leader[b]))
+        one = disagreement(own[:, b], topo.columns(own[:, b], leader[b]))
+        np.testing.assert_array_equal(batch[:, b], one)
 
 
 @pytest.mark.parametrize("name", sorted(TOPOLOGIES))

@@ -22,6 +22,7 @@ import yaml
 from tests.conftest import ROOT, example
 from thmas_hil import config
 from thmas_hil.apps.gateway import Gateway
+from thmas_hil.assembly import codec_for, open_gateway_bus
 from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import NmtState, State, Status, Sync, active_ids
 from thmas_hil.simulation.simulator import simulate
@@ -150,13 +151,13 @@ def gateway_of(tmp_path: Path) -> Iterator[Any]:
         require_vcan(channel)
         path = system_file(tmp_path, name)
         cfg = config.load(path)
-        codec = Codec(cfg.system.N, cfg.can.id_offset)
-        bus = open_bus(f"socketcan:{channel}", filters=codec.ids(State, Status))
+        codec = codec_for(cfg)
+        bus = open_gateway_bus(f"socketcan:{channel}", codec)
         assert type(bus).__name__ == "SocketcanBus"
         modules = Modules(path, channel, tmp_path / f"{name}-modules.log")
         started.append((bus, modules))
         wait_for_boot(bus, codec, cfg.system.N)
-        return Gateway(resolve(cfg), bus), modules, cfg
+        return Gateway(resolve(cfg), bus, codec=codec), modules, cfg
 
     yield make
     for bus, modules in started:

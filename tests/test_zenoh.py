@@ -15,13 +15,14 @@ import zenoh
 
 from tests.conftest import example
 from tests.zenoh_rig import USERS, gateway_process, wait, write_system
-from thmas_hil import campaign, config
+from thmas_hil import config
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.supervisor import Supervisor
 from thmas_hil.apps.zenoh_roles import client_spec, gateway_spec
-from thmas_hil.protocol.keys import GatewayKeys
-from thmas_hil.protocol.messages import Command, StepTelemetry
-from thmas_hil.protocol.wire import (
+from thmas_hil.errors import ZenohError
+from thmas_hil.link.keys import GatewayKeys
+from thmas_hil.link.messages import Command, StepTelemetry
+from thmas_hil.link.wire import (
     command_json,
     decode_command,
     decode_telemetry,
@@ -29,10 +30,10 @@ from thmas_hil.protocol.wire import (
 )
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
+from thmas_hil.testing import campaign
 from thmas_hil.transport.zenoh_session import (
     Credentials,
     SessionSpec,
-    ZenohError,
     build_config,
     open_session,
 )
@@ -89,7 +90,7 @@ def supervise(tmp_path: Path) -> Iterator[Any]:
         session = ctx.__enter__()
         sup = Supervisor(session, cfg, gateways, policy=Scripted(commands), report=lambda s: None)
         rec = Recorder(sup, session, gateways, cfg.system.name)
-        closers.append(lambda: (rec.close(), sup.close(), ctx.__exit__(None, None, None)))
+        closers.extend([rec.close, sup.close, lambda: ctx.__exit__(None, None, None)])
         return rec
 
     yield make
@@ -194,13 +195,21 @@ def test_only_the_supervisor_steers(tmp_path: Path, supervise: Any) -> None:
         (json.dumps({"schema": 2, "id": 5, "sigma": 2}).encode(), "command schema 2, expected 1"),
         (
             json.dumps({"schema": 1, "id": 5, "sigma": 0, "m": 2}).encode(),
-            "sigma = 0 outside 1..N_alive = 4",
+            "command sigma = 0: expected an integer in 1..512",
         ),
         (
             json.dumps({"schema": 1, "id": 5, "sigma": 9, "m": 2}).encode(),
             "sigma = 9 outside 1..N_alive = 4",
         ),
-        (b'{"schema": 1, "id": 5, "x_L": NaN, "m": 2}', "reference x_L = nan is not a finite"),
+        (b'{"schema": 1, "id": 5, "x_L": NaN, "m": 2}', "command x_L = nan: expected a number"),
+        (b'{"schema": 1, "id": 5, "x_L": 1e400, "m": 2}', "command x_L = inf: expected a number"),
+        (
+            b'{"schema": 1, "id": 5, "x_L": 1' + b"0" * 400 + b', "m": 2}',
+            "command x_L = 1" + "0" * 36 + "...: expected a number",
+        ),
+        (b'{"schema": 1, "id": 5, "sigma": 2, "sigma": 3}', "has the key 'sigma' twice"),
+        (b'{"schema": true, "id": 5, "sigma": 2}', "command schema True, expected 1"),
+        (b'{"schema": 1, "id": 5, "action": "safe", "x_L": 3}', "an action (safe) carries no"),
         (json.dumps({"schema": 1, "id": 5, "sigma": "two"}).encode(), "expected an integer"),
     ],
 )
@@ -217,6 +226,12 @@ def test_malformed_commands_are_refused_and_change_nothing(
         wait(lambda: len(rec.records["gw0"]) == 301, 10, "telemetry", rec.poll)
     events = [e for e in rec.sup.view["gw0"].events if e.kind == "command_refused"]
     assert len(events) == 1 and reason in events[0].text, [str(e) for e in events]
+    acks = rec.sup.view["gw0"].acks
+    if b'"id": 5' in payload:  # a readable id: exactly one ack, a refusal with the reason
+        assert len(acks) == 1 and acks[0]["id"] == 5 and acks[0]["status"] == "refused"
+        assert reason in str(acks[0]["reason"])
+    else:
+        assert acks == []
     sim = simulate(resolve(cfg, 300), heard="float32")
     got = np.array([r.x for r in sorted(rec.records["gw0"], key=lambda r: r.k)])
     np.testing.assert_array_equal(got.astype(np.float32), sim.followers.astype(np.float32))
@@ -290,7 +305,9 @@ def test_status_queryable_answers_with_the_gateways_state(tmp_path: Path) -> Non
         time.sleep(0.3)
         replies = list(sup.get(GatewayKeys(cfg.system.name, "gw0").status, timeout=5))
         bridge.close()
-    status = json.loads(replies[0].ok.payload.to_bytes())
+    reply = replies[0].ok
+    assert reply is not None
+    status = json.loads(reply.payload.to_bytes())
     assert status["gateway"] == "gw0" and status["k"] == 50
     assert status["alive"] == [1, 2, 3, 4] and status["config"]["system"]["N"] == 4
     assert status["counters"]["tx_frames"] > 50

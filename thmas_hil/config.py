@@ -11,13 +11,23 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    model_validator,
+)
 
+from thmas_hil.algorithm.leader import leader_reference
+from thmas_hil.algorithm.schedulers import SCHEDULERS
+from thmas_hil.algorithm.topology import TOPOLOGIES
 from thmas_hil.errors import ConfigError
+from thmas_hil.protocol.frames import MAX_MODULES
 
 __all__ = ["Config", "ConfigError", "load", "parse"]
 
-MAX_FOLLOWERS = 512
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 
@@ -28,7 +38,7 @@ class _Strict(BaseModel):
 
 class SystemConfig(_Strict):
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_-]+$")
-    N: int = Field(ge=1, le=MAX_FOLLOWERS)
+    N: int = Field(ge=1, le=MAX_MODULES)
     Ts: PositiveFloat
     M: int = Field(ge=1)
     steps: int = Field(ge=1)
@@ -50,13 +60,15 @@ class PumpPlant(_Strict):
 
 class MmcPlant(_Strict):
     """Full-bridge submodule capacitor; w = |i_arm| N Ts / C (Sec. 4.1), i_arm = i_dc +
-    i_ac sin(2 pi f_ac t)."""
+    i_ac sin(2 pi f_ac t + phase)."""
 
     kind: Literal["mmc"]
     C: PositiveFloat
     i_arm: float
     i_ac: float = 0.0
     f_ac: PositiveFloat = 50.0
+    #: phase of the AC arm current (degrees), e.g. 0 / -120 / 120 for phases a, b, c
+    phase: float = 0.0
 
     @model_validator(mode="after")
     def _current_flows(self) -> Self:
@@ -68,11 +80,25 @@ class MmcPlant(_Strict):
 Plant = Annotated[IntegratorPlant | PumpPlant | MmcPlant, Field(discriminator="kind")]
 
 
+def _one_of(registry: dict[str, Any], what: str) -> AfterValidator:
+    def check(name: str) -> str:
+        if name not in registry:
+            raise ValueError(f"unknown {what} {name!r}; expected one of {sorted(registry)}")
+        return name
+
+    return AfterValidator(check)
+
+
+#: the choices are the registries' keys (schedulers.SCHEDULERS, topology.TOPOLOGIES)
+TopologyName = Annotated[str, _one_of(TOPOLOGIES, "topology")]
+SchedulerName = Annotated[str, _one_of(SCHEDULERS, "scheduler")]
+
+
 class ControlConfig(_Strict):
     k_fb: PositiveFloat
     quantised: bool
-    topology: Literal["ring", "bidirectional-ring", "star"] = "ring"
-    scheduler: Literal["paper", "rotating", "sorted"] = "paper"
+    topology: TopologyName = "ring"
+    scheduler: SchedulerName = "paper"
     allow_unstable_gain: bool = False
 
 
@@ -255,7 +281,7 @@ class Config(_Strict):
     def _reference(self, entry: ProfileEntry) -> float | None:
         """u_L(m): x_L directly, or x_L = v_C_sum_ref / N for an MMC (eq. 29)."""
         if entry.v_C_sum_ref is not None:
-            return entry.v_C_sum_ref / self.system.N
+            return leader_reference(entry.v_C_sum_ref, self.system.N)
         return entry.x_L
 
     def reference_of(self, entry: ProfileEntry) -> float | None:

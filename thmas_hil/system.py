@@ -2,33 +2,22 @@
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
 
 from thmas_hil.algorithm.consensus import GainCheck, check_gain, require_gain
-from thmas_hil.algorithm.leader import Decision
+from thmas_hil.algorithm.leader import Decision, Leader
+from thmas_hil.algorithm.plant import Plant, plant_for
+from thmas_hil.algorithm.schedulers import scheduler
 from thmas_hil.algorithm.topology import Topology, topology
-from thmas_hil.config import Config, MmcPlant
+from thmas_hil.config import Config
 
 
-def plant_gain(cfg: Config, steps: int) -> NDArray[np.float64]:
-    """Signed input gain w(k) for k = 0..steps-1 (see :func:`input_gain`)."""
-    return input_gain(cfg, np.arange(steps))
-
-
-def input_gain(cfg: Config, k: NDArray[np.int_]) -> NDArray[np.float64]:
-    """Signed input gain w(k) at steps ``k``.
-
-    Integrator and pump: the constant w of eq. (2). MMC: w(k) = i_arm(k) N T_s / C (Sec. 4.1)
-    with i_arm(k) = i_dc + i_ac sin(2 pi f_ac k T_s); the submodule picks its inserted polarity
-    from the sign of i_arm, so the state moves by |w(k)| n_i.
-    """
-    plant = cfg.plant
-    if not isinstance(plant, MmcPlant):
-        return np.full(k.shape, plant.w)
-    i_arm = plant.i_arm + plant.i_ac * np.sin(2 * math.pi * plant.f_ac * (k * cfg.system.Ts))
-    return np.asarray(i_arm * (cfg.system.N * cfg.system.Ts / plant.C), dtype=np.float64)
+def readable_count(n: int) -> str:
+    """A count as people read it: exact up to 10^6, else in scientific notation."""
+    return str(n) if n < 10**6 else f"{n:.3e}".replace("e+", "e")
 
 
 @dataclass(frozen=True)
@@ -53,6 +42,10 @@ class ResolvedSystem:
     def topology(self) -> Topology:
         return topology(self.config.control.topology)
 
+    @cached_property
+    def plant(self) -> Plant:
+        return plant_for(self.config)
+
     @property
     def x0(self) -> NDArray[np.float64]:
         """x(0) of eq. (12), leader last with x_L(0) = u_L(0)."""
@@ -61,7 +54,23 @@ class ResolvedSystem:
         return np.array([*self.config.initial.x, first.x_leader], dtype=np.float64)
 
     def w(self) -> NDArray[np.float64]:
-        return plant_gain(self.config, self.steps)
+        """Signed w(k) for k = 0..K-1."""
+        return self.plant.gain(np.arange(self.steps))
+
+    @cached_property
+    def w_max(self) -> float:
+        """max_k |w(k)|: Theorem 1's w and the size of one quantised step."""
+        return float(np.max(np.abs(self.w())))
+
+    def leader(
+        self, scheduler_name: str | None = None, *, float32: bool, unheard: bool = False
+    ) -> Leader:
+        """The leader of this system (the simulator's and the gateway's)."""
+        cfg = self.config
+        sched = scheduler(scheduler_name or cfg.control.scheduler, self.N)
+        return Leader(
+            self.M, self.decisions[0], cfg.control.k_fb, sched, float32=float32, unheard=unheard
+        )
 
 
 def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
@@ -70,18 +79,13 @@ def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
     decisions: dict[int, Decision] = {}
     for entry in cfg.supervisor.profile:
         m = cfg.period_of(entry)
-        prev = decisions.get(m, Decision())
-        ref = cfg.reference_of(entry)
-        decisions[m] = Decision(
-            sigma=entry.sigma if entry.sigma is not None else prev.sigma,
-            x_leader=ref if ref is not None else prev.x_leader,
-            k_fb=entry.k_fb if entry.k_fb is not None else prev.k_fb,
-        )
+        later = Decision(sigma=entry.sigma, x_leader=cfg.reference_of(entry), k_fb=entry.k_fb)
+        decisions[m] = decisions.get(m, Decision()).then(later)
     last_m = (k_steps - 1) // cfg.system.M
     used = {m: d for m, d in sorted(decisions.items()) if m <= last_m}
     sigmas = {d.sigma for d in used.values() if d.sigma is not None}
     gains = {cfg.control.k_fb} | {d.k_fb for d in used.values() if d.k_fb is not None}
-    w_max = float(np.max(np.abs(plant_gain(cfg, k_steps))))
+    w_max = float(np.max(np.abs(plant_for(cfg).gain(np.arange(k_steps)))))
     topo = topology(cfg.control.topology)
     checks = [check_gain(g, w_max, topo, sigmas) for g in sorted(gains)]
     worst = max(checks, key=lambda c: c.k_fb * c.max_degree)
@@ -94,9 +98,9 @@ def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
             p = math.comb(n, s)
             if p > cfg.system.M:
                 warnings.append(
-                    f"p(m) = C({n}, {s}) = {p} > M = {cfg.system.M}: Phi(m) is not traversed even "
-                    "once per supervisor period (Remark 2 asks for several); consider "
-                    "control.scheduler: rotating or sorted"
+                    f"p(m) = C({n}, {s}) = {readable_count(p)} > M = {cfg.system.M}: Phi(m) is "
+                    "not traversed even once per supervisor period (Remark 2 asks for several); "
+                    "consider control.scheduler: rotating or sorted"
                 )
     return ResolvedSystem(
         config=cfg, steps=k_steps, decisions=used, gain_check=worst, warnings=tuple(warnings)

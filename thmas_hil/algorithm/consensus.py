@@ -1,6 +1,7 @@
-"""Consensus protocol (eq. 23), quantised input (eq. 30) and Theorem 1's gain bound (eq. 33)."""
+"""The closed loop's matrix form (eq. 25) and Theorem 1's gain bound (eq. 33); the follower's
+law itself (eqs. 23, 30) is :mod:`thmas_hil.algorithm.follower`."""
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -8,23 +9,6 @@ from numpy.typing import NDArray
 
 from thmas_hil.algorithm.topology import Topology
 from thmas_hil.errors import GainBoundError
-
-
-def protocol_input(x_own: float, heard: Sequence[float], k_fb: float) -> float:
-    """u_i(k) = -k_fb * sum_j a_ij (x_i(k) - x_j(k)), eq. (23), for one follower.
-
-    ``heard`` lists x_j for the in-neighbours in the order of :meth:`Topology.in_neighbours`.
-    Computed as k_fb * sum_j (x_j - x_i), which is the same number bit for bit.
-    """
-    pull = 0.0
-    for x_j in heard:
-        pull += x_j - x_own
-    return k_fb * pull
-
-
-def quantise(u: float) -> int:
-    """n_i = sign(u_i) in {-1, 0, 1}, eq. (30) (full-bridge submodule insertion)."""
-    return (u > 0) - (u < 0)
 
 
 def transition_matrix(lap: NDArray[np.float64], w: float, k_fb: float) -> NDArray[np.float64]:
@@ -70,6 +54,7 @@ def require_gain(check: GainCheck, *, allow_violation: bool) -> str | None:
         return None
     if not allow_violation:
         raise GainBoundError(
-            check.message() + "; set control.allow_unstable_gain: true to run it anyway"
+            check.message() + "; set control.allow_unstable_gain: true to run it anyway",
+            bound=check.bound,
         )
     return "WARNING: " + check.message() + " (allowed by control.allow_unstable_gain)"

@@ -1,12 +1,12 @@
 """Communication graph of one active set (the edges E'_i of each graph in Phi(m), Sec. 3.1).
 
 For an active set s_0 < s_1 < ... < s_(sigma-1) and the leader L (index N, the paper's N+1),
-``a_ij = 1`` means follower i hears agent j. Each topology gives the same answer two ways:
+``a_ij = 1`` means follower i hears agent j. This module is the one place that says who hears
+whom; it gives the same answer two ways:
 
 * :meth:`Topology.in_neighbours`, the per-node list a firmware board needs (scalar, any set);
-* :meth:`Topology.pull`, the vectorised sums sum_j a_ij (x_j - x_i) over all active followers
-  at once (eq. 23 is u_i = k_fb * pull_i), adding the terms in the same order (so both round
-  alike, bit for bit).
+* :meth:`Topology.columns`, what every active follower hears at once, as the columns that
+  :func:`thmas_hil.algorithm.follower.follower_input` sums (eq. 23) in the same order.
 """
 
 from abc import ABC, abstractmethod
@@ -33,14 +33,14 @@ class Topology(ABC):
         """For each position of ``active`` (sorted), the agents it hears, in summation order."""
 
     @abstractmethod
-    def pull(self, own: FloatArray, heard: FloatArray, x_leader: float | FloatArray) -> FloatArray:
-        """sum_j a_ij (x_j - x_i) for every active follower, i.e. -(L(k) x(k))_i (eq. 23).
+    def columns(self, heard: FloatArray, x_leader: float | FloatArray) -> list[FloatArray]:
+        """What the active followers hear, column c = each one's c-th in-neighbour in
+        :meth:`in_neighbours` order (see :mod:`thmas_hil.algorithm.follower`).
 
-        The active followers are the first axis, so a batch of B scenarios sharing the active
-        set, shape (sigma, B) with ``x_leader`` of shape (B,), works as well.
-
-        ``own`` are the followers' own states, ``heard`` the same states as their neighbours
-        receive them (equal to ``own`` in simulation, rounded to the frame's float32 on a bus).
+        ``heard`` are the active followers' states as their neighbours receive them (equal
+        to the states in simulation, rounded to the frame's float32 on a bus); a batch of B
+        scenarios sharing the active set, shape (sigma, B) with ``x_leader`` of shape (B,),
+        works as well.
         """
 
     def heard_by(self, active: Sequence[int], pos: int, leader: int) -> list[int]:
@@ -70,13 +70,9 @@ class Ring(Topology):
             return [leader, active[-1]] if len(active) >= 2 else [leader]
         return [active[pos - 1]]
 
-    def pull(self, own: FloatArray, heard: FloatArray, x_leader: float | FloatArray) -> FloatArray:
-        d = np.empty_like(own)
-        d[0] = x_leader - own[0]
-        np.subtract(heard[:-1], own[1:], out=d[1:])
-        if own.shape[0] >= 2:
-            d[0] += heard[-1] - own[0]
-        return d
+    def columns(self, heard: FloatArray, x_leader: float | FloatArray) -> list[FloatArray]:
+        first = np.concatenate((np.asarray(x_leader, dtype=np.float64)[None], heard[:-1]))
+        return [first, heard[-1:]] if heard.shape[0] >= 2 else [first]
 
 
 class BidirectionalRing(Topology):
@@ -97,22 +93,14 @@ class BidirectionalRing(Topology):
         out += [[s[j - 1], s[(j + 1) % n]] for j in range(1, n)]
         return out
 
-    def pull(self, own: FloatArray, heard: FloatArray, x_leader: float | FloatArray) -> FloatArray:
-        n = own.shape[0]
-        d = np.empty_like(own)
-        d[0] = x_leader - own[0]
+    def columns(self, heard: FloatArray, x_leader: float | FloatArray) -> list[FloatArray]:
+        n = heard.shape[0]
+        first = np.concatenate((np.asarray(x_leader, dtype=np.float64)[None], heard[:-1]))
         if n == 1:
-            return d
+            return [first]
         if n == 2:
-            d[0] += heard[1] - own[0]
-            d[1] = heard[0] - own[1]
-            return d
-        d[0] += heard[1] - own[0]
-        d[0] += heard[-1] - own[0]
-        np.subtract(heard[:-1], own[1:], out=d[1:])
-        d[1:-1] += heard[2:] - own[1:-1]
-        d[-1] += heard[0] - own[-1]
-        return d
+            return [first, heard[1:]]
+        return [first, np.roll(heard, -1, axis=0), heard[-1:]]
 
 
 class Star(Topology):
@@ -125,8 +113,8 @@ class Star(Topology):
     ) -> list[list[int]]:
         return [[leader] for _ in active]
 
-    def pull(self, own: FloatArray, heard: FloatArray, x_leader: float | FloatArray) -> FloatArray:
-        return np.subtract(x_leader, own)
+    def columns(self, heard: FloatArray, x_leader: float | FloatArray) -> list[FloatArray]:
+        return [np.asarray(x_leader, dtype=np.float64)]
 
 
 TOPOLOGIES: dict[str, type[Topology]] = {t.name: t for t in (Ring, BidirectionalRing, Star)}

@@ -13,18 +13,21 @@ from typing import Any
 
 import zenoh
 
+from thmas_hil.apps.commands import MAX_PENDING
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.config import Config
-from thmas_hil.protocol.keys import GatewayKeys
-from thmas_hil.protocol.messages import Command, Event, Level, StepTelemetry
-from thmas_hil.protocol.wire import (
-    WireError,
+from thmas_hil.errors import WireError
+from thmas_hil.link.keys import GatewayKeys
+from thmas_hil.link.messages import Command, Event, Level, StepTelemetry
+from thmas_hil.link.wire import (
+    MAX_COMMAND_BYTES,
     ack_json,
     decode_command,
     encode_telemetry,
     event_json,
     telemetry_json,
 )
+from thmas_hil.transport.zenoh_session import matched
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -51,15 +54,19 @@ class GatewayBridge:
         self.dropped = 0
         self.published = 0
         self.malformed = 0
+        #: samples on keys other than exactly this gateway's command key, dropped
+        self.foreign = 0
         self._tel = session.declare_publisher(keys.telemetry)
         self._json = session.declare_publisher(keys.telemetry_json)
         self._events = session.declare_publisher(keys.events, congestion_control=BLOCK)
         self._acks = session.declare_publisher(keys.ack, congestion_control=BLOCK)
-        self._cmds = session.declare_subscriber(keys.cmd, zenoh.handlers.FifoChannel(4096))
+        self._inbox: list[Command] = []
+        self._inbox_lock = threading.Lock()
+        self._reported_malformed = 0
+        self._cmds = session.declare_subscriber(keys.cmd, self._on_command)
         self._query = session.declare_queryable(keys.status, self._on_query)
         self._token = session.liveliness().declare_token(keys.alive)
         self._queue: deque[tuple[str, Any]] = deque()
-        self._inbox: list[Command] = []
         self._queued_telemetry = 0
         self._wake = threading.Condition()
         self._closing = False
@@ -74,36 +81,72 @@ class GatewayBridge:
         gateway.event_hooks.append(self.on_event)
 
     # -- in: commands ----------------------------------------------------------------------
-    def poll(self) -> int:
-        """Take in the commands that arrived (malformed ones are refused here, with an
-        event); returns how many valid ones wait for the gateway."""
-        while (sample := self._cmds.try_recv()) is not None:
-            try:
-                self._inbox.append(decode_command(sample.payload.to_bytes(), source="zenoh"))
-            except WireError as e:
-                self.malformed += 1
-                if self.gateway is not None:
-                    self.gateway.emit(
-                        Level.WARNING,
-                        "command_refused",
-                        f"malformed command: {e}",
-                        id=None,
-                        source="zenoh",
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        """Zenoh's receive thread: every command is decoded as it arrives. A valid one waits
+        for the gateway (at most MAX_PENDING); any other is refused and answered right here,
+        so a flood is paced by the answers (BLOCK) and never piles up in memory."""
+        if str(sample.key_expr) != self.keys.cmd:
+            # defence in depth: a put on an overlapping or wildcard key (``**``) that the
+            # access control let through is no command for this gateway
+            self.foreign += 1
+            return
+        try:
+            payload = sample.payload
+            if len(payload) > MAX_COMMAND_BYTES:  # refused before it is even copied
+                raise WireError(f"command of {len(payload)} bytes is longer than allowed")
+            cmd = decode_command(payload.to_bytes(), source="zenoh")
+            with self._inbox_lock:
+                if len(self._inbox) >= MAX_PENDING:
+                    raise WireError(
+                        f"command {cmd.id}: {MAX_PENDING} commands already wait for the "
+                        "next boundary",
+                        cmd.id,
                     )
-        return len(self._inbox)
+                self._inbox.append(cmd)
+        except WireError as e:
+            self.malformed += 1
+            k = self.gateway.k if self.gateway is not None else 0
+            text = f"malformed command: {e}"
+            ev = Event(k, Level.WARNING, "command_refused", text, {"id": e.command_id})
+            self._events.put(event_json(ev, self.keys.gateway))
+            if e.command_id is not None:
+                self._acks.put(ack_json(e.command_id, False, k, text))
+
+    def poll(self) -> int:
+        """How many valid commands wait for the gateway's next boundary."""
+        with self._inbox_lock:
+            return len(self._inbox)
+
+    def _report_refusals(self, k: int) -> None:
+        """Loop thread: the refusals made on the receive thread, as one event per M steps."""
+        new = self.malformed - self._reported_malformed
+        if new and self.gateway is not None and (self._reported_malformed == 0 or k % 100 == 0):
+            self._reported_malformed = self.malformed
+            self.gateway.emit(
+                Level.WARNING,
+                "commands_refused",
+                f"{new} malformed command(s) refused and answered (ack) since the last report; "
+                f"{self.malformed} in all",
+                count=new,
+            )
 
     def take(self, m: int) -> list[Command]:
         """The commands that arrived since the last boundary (the gateway checks them)."""
-        self.poll()
-        out, self._inbox = self._inbox, []
+        with self._inbox_lock:
+            out, self._inbox = self._inbox, []
         return out
+
+    def acks_heard(self) -> bool:
+        """Whether some subscriber receives this gateway's acks."""
+        return matched(self._acks)
 
     def subscribed(self) -> bool:
         """Whether some subscriber receives this gateway's telemetry."""
-        return bool(self._tel.matching_status)
+        return matched(self._tel)
 
     # -- out: telemetry and events -------------------------------------------------------------
     def on_telemetry(self, rec: StepTelemetry) -> None:
+        self._report_refusals(rec.k)
         if rec.k % self.every:
             return
         with self._wake:

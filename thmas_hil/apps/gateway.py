@@ -11,23 +11,21 @@ with backoff, lost modules taken out of Phi(m) and let back in when they answer 
 every module is commanded into safe state.
 """
 
-import errno
+import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, fields
-from typing import Literal, Protocol
+from typing import Literal
 
 import can
 import numpy as np
 
-from thmas_hil.algorithm.leader import Decision, LeaderLayer
-from thmas_hil.algorithm.schedulers import scheduler
-from thmas_hil.apps.commands import CommandError, Limits, check, profile_commands
+from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
 from thmas_hil.apps.liveness import Liveness
 from thmas_hil.apps.pacing import Pacer
-from thmas_hil.apps.telemetry import Hook, TrajectoryRecorder
+from thmas_hil.apps.sender import BusCounters, Sender
 from thmas_hil.config import MmcPlant
+from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import (
     K_MODULO,
@@ -42,52 +40,14 @@ from thmas_hil.protocol.frames import (
     TopologyCode,
     sync_frames,
 )
-from thmas_hil.protocol.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.protocol.rx import RxGuard
-from thmas_hil.simulation.trajectory import Trajectory
+from thmas_hil.results.collect import Hook, TrajectoryRecorder
+from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
 
 EventHook = Callable[[Event], None]
-#: first wait after a refused send (s); doubles each attempt
-BACKOFF = 100e-6
 
-
-class CommandSource(Protocol):
-    """Where the higher layer's commands come from (YAML profile, Zenoh supervisor)."""
-
-    def take(self, m: int) -> list[Command]:
-        """Commands to apply at the boundary of period m, oldest first."""
-
-
-class ProfileSource:
-    """The config's ``supervisor.profile``, one command per listed period."""
-
-    def __init__(self, system: ResolvedSystem) -> None:
-        self._by_m = profile_commands(system.decisions)
-
-    def take(self, m: int) -> list[Command]:
-        cmd = self._by_m.get(m)
-        return [cmd] if cmd is not None else []
-
-
-@dataclass
-class BusCounters:
-    """Traffic and trouble on the gateway's bus handle."""
-
-    tx_frames: int = 0
-    tx_retries: int = 0
-    tx_failed: int = 0
-    rx_frames: int = 0
-    error_frames: int = 0
-    stale_states: int = 0
-    late_steps: int = 0
-    overruns: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return {name: getattr(self, name) for name in _COUNTER_NAMES}
-
-
-_COUNTER_NAMES = tuple(f.name for f in fields(BusCounters))
+__all__ = ["BusCounters", "CommandSource", "Gateway", "ProfileSource"]
 
 
 class Gateway:
@@ -103,6 +63,8 @@ class Gateway:
         The higher layer (default: the config's profile).
     mode : {"lockstep", "realtime"}, optional
         Override ``gateway.mode``.
+    codec : Codec, optional
+        The rig's codec (default: one for this system).
     """
 
     def __init__(
@@ -111,49 +73,64 @@ class Gateway:
         bus: can.BusABC,
         source: CommandSource | None = None,
         mode: Literal["lockstep", "realtime"] | None = None,
+        codec: Codec | None = None,
     ) -> None:
         cfg = system.config
         self.system = system
         self.cfg = cfg
         self.gw = cfg.gateway
         self.bus = bus
-        self.source = source if source is not None else ProfileSource(system)
         self.mode = mode or self.gw.mode
         self.N = system.N
         self.M = system.M
-        self.codec = Codec(self.N, cfg.can.id_offset)
+        self.codec = codec if codec is not None else Codec(self.N, cfg.can.id_offset)
         self.counters = BusCounters()
         self.events: deque[Event] = deque(maxlen=1000)
         self.event_hooks: list[EventHook] = []
         self.hooks: list[Hook] = []
         self.guard = RxGuard(self.codec, on_reject=self._on_reject)
+        self.sender = Sender(bus, self.codec, self.gw.send_attempts, self.counters, self.emit)
+        self.desk = CommandDesk(
+            source if source is not None else ProfileSource(system.decisions), self.emit
+        )
         self.topology = system.topology
-        self.scheduler = scheduler(cfg.control.scheduler, self.N)
-        self.w_max = float(np.max(np.abs(system.w())))
-        first = system.decisions[0]
-        assert first.sigma is not None and first.x_leader is not None
-        self.leader = LeaderLayer(self.M, first.sigma, first.x_leader, cfg.control.k_fb)
+        self.w_max = system.w_max
+        self.leader = system.leader(float32=True, unheard=True)
         self.liveness = Liveness(
             list(range(1, self.N + 1)), self.gw.lost_after, self.gw.rejoin_after
         )
-        self._available = tuple(range(1, self.N + 1))
         self.x = np.full(self.N, np.nan)  # last heard x_i (float32 values)
         self.n_prev = np.zeros(self.N, dtype=np.int8)
         self.nmt: dict[int, NmtState] = {}
-        self._queued: list[Command] = []
         self._last_ref: tuple[float, int] | None = None
         self._last_gain: float | None = None
         self._ref_alive = 0
         self._gain_alive = 0
         self._clipped = False
         self._restart_at: dict[int, int] = {}
+        #: an operator's stop / safe command holds until a start command: no automatic START
+        self.held: Action | None = None
+        self._nobody = False
+        #: STATE frames of operational modules taken, over the run
+        self.answers = 0
         self.k = 0
         period = self.gw.period or cfg.system.Ts
         self.pacer = Pacer(period) if self.mode == "realtime" else None
-        self.recorder = TrajectoryRecorder(self.N, self.M, self.w_max, cfg.control.quantised)
+        self.recorder = TrajectoryRecorder(
+            self.N, self.M, self.w_max, cfg.control.quantised, system.plant
+        )
         if self.gw.keep_trajectory:
             self.hooks.append(self.recorder)
         self.running = True
+
+    @property
+    def source(self) -> CommandSource:
+        """Where the commands come from."""
+        return self.desk.source
+
+    @source.setter
+    def source(self, source: CommandSource) -> None:
+        self.desk.source = source
 
     # -- events -------------------------------------------------------------------------------
     def emit(self, level: Level, kind: str, text: str, **data: object) -> None:
@@ -172,27 +149,7 @@ class Gateway:
     # -- sending ------------------------------------------------------------------------------
     def send(self, frame: Frame) -> bool:
         """Send one frame, retrying with backoff when the bus refuses it; never raises."""
-        msg = self.codec.encode(frame)
-        delay = BACKOFF
-        for attempt in range(self.gw.send_attempts):
-            try:
-                self.bus.send(msg)
-                self.counters.tx_frames += 1
-                return True
-            except (can.CanError, OSError) as e:
-                self.counters.tx_retries += attempt < self.gw.send_attempts - 1
-                last = e
-                time.sleep(delay)
-                delay *= 2
-        self.counters.tx_failed += 1
-        code = getattr(last, "errno", None) or getattr(last, "error_code", None)
-        why = "transmit buffer full (ENOBUFS)" if code == errno.ENOBUFS else str(last)
-        self.emit(
-            Level.ERROR,
-            "bus_error",
-            f"{frame.MESSAGE} not sent after {self.gw.send_attempts} attempts: {why}",
-        )
-        return False
+        return self.sender.send(frame)
 
     def command_all(self, command: NmtCommand) -> None:
         self.send(Nmt(command, 0))
@@ -208,51 +165,17 @@ class Gateway:
         self.emit(Level.INFO, "safe_state", f"all modules commanded to safe state: {reason}")
 
     # -- the step -------------------------------------------------------------------------------
-    def _boundary(self, k: int) -> Decision | None:
-        """At k = mM: check the commands due (those for this period or sooner, and those for
-        no particular one) that arrived since the last boundary, in order."""
-        m = k // self.M
-        self._queued.extend(self.source.take(m))
-        due = [c for c in self._queued if c.m is None or c.m <= m]
-        if not due:
-            return None
-        self._queued = [c for c in self._queued if c.m is not None and c.m > m]
-        sigma, k_fb = self.leader.sigma, self.leader.k_fb
-        decision = Decision()
-        for cmd in due:
-            if cmd.action is not None:
-                self._act(cmd, k)
-                continue
-            lim = Limits(
-                self.N,
-                len(self._available),
-                sigma,
-                k_fb,
-                self.w_max,
-                self.topology,
-                isinstance(self.cfg.plant, MmcPlant),
-            )
-            try:
-                d = check(cmd, lim)
-            except CommandError as e:
-                self.emit(Level.WARNING, "command_refused", str(e), id=cmd.id, source=cmd.source)
-                continue
-            decision = Decision(
-                sigma=d.sigma if d.sigma is not None else decision.sigma,
-                x_leader=d.x_leader if d.x_leader is not None else decision.x_leader,
-                k_fb=d.k_fb if d.k_fb is not None else decision.k_fb,
-            )
-            sigma = d.sigma if d.sigma is not None else sigma
-            k_fb = d.k_fb if d.k_fb is not None else k_fb
-            self.emit(
-                Level.INFO,
-                "command_applied",
-                f"command {cmd.id} from {cmd.source} applied at k = {k}",
-                id=cmd.id,
-                k=k,
-                source=cmd.source,
-            )
-        return decision
+    def _limits(self) -> Limits:
+        return Limits(
+            self.N,
+            len(self.leader.available),
+            self.leader.layer.sigma,
+            self.leader.layer.k_fb,
+            self.w_max,
+            self.topology,
+            isinstance(self.cfg.plant, MmcPlant),
+            self.cfg.control.allow_unstable_gain,
+        )
 
     def _act(self, cmd: Command, k: int) -> None:
         assert cmd.action is not None
@@ -261,6 +184,7 @@ class Gateway:
             Action.STOP: NmtCommand.STOP,
             Action.SAFE: NmtCommand.ENTER_SAFE_STATE,
         }[cmd.action]
+        self.held = None if cmd.action == Action.START else cmd.action
         self.command_all(nmt)
         self.emit(
             Level.INFO,
@@ -271,39 +195,39 @@ class Gateway:
             source=cmd.source,
         )
 
-    def _update_available(self) -> None:
-        alive = tuple(self.liveness.alive)
-        if alive != self._available and alive:
-            self._available = alive
-            self.scheduler.set_available([i - 1 for i in alive])
-
     def step(self) -> StepTelemetry:
         """Run step k; returns its telemetry."""
         k = self.k
-        decision = self._boundary(k) if k % self.M == 0 else None
-        ctx = self.leader.begin_step(k, decision)
-        self._update_available()
-        n_alive = len(self._available)
-        sigma = min(ctx.sigma, n_alive)
-        if sigma < ctx.sigma and not self._clipped:
+        decision = None
+        if k % self.M == 0:
+            decision, actions = self.desk.boundary(k, k // self.M, self._limits())
+            for cmd in actions:
+                self._act(cmd, k)
+        self.leader.set_available([i - 1 for i in self.liveness.alive])
+        st = self.leader.step(k, decision, self.x)
+        ctx, sigma = st.ctx, st.sigma
+        if not self.leader.available and not self._nobody:
+            self.emit(
+                Level.ERROR,
+                "no_module_alive",
+                "no module is alive: scheduling nobody until one answers again",
+            )
+        self._nobody = not self.leader.available
+        if st.clipped and not self._clipped and self.leader.available:
             self.emit(
                 Level.WARNING,
                 "sigma_clipped",
-                f"sigma = {ctx.sigma} clipped to N_alive = {n_alive}",
+                f"sigma = {ctx.sigma} clipped to N_alive = {sigma}",
                 sigma=sigma,
             )
-        self._clipped = sigma < ctx.sigma
-        heard = np.append(
-            np.nan_to_num(self.x, nan=float(np.float32(ctx.x_leader))),
-            float(np.float32(ctx.x_leader)),
-        )
-        active = tuple(int(i) + 1 for i in self.scheduler.next(sigma, heard))
+        self._clipped = st.clipped
+        active = tuple(int(i) + 1 for i in st.active)
         if self.pacer is not None:
             late = self.pacer.wait()
             self.counters.overruns = self.pacer.overruns
             if late > self.pacer.period:
                 self.counters.late_steps += 1
-        self._send_parameters(k, ctx.x_leader, sigma, ctx.k_fb)
+        self._send_parameters(k, ctx.x_leader, sigma or ctx.sigma, ctx.k_fb)
         for seg in sync_frames(k, active, self.N):
             self.send(seg)
         answered = self._collect(k)
@@ -323,29 +247,37 @@ class Gateway:
                 f"module {i} answered {self.gw.rejoin_after} steps: back in Phi",
                 module=i,
             )
-        rec = StepTelemetry(
-            k=k,
-            m=k // self.M,
-            sigma=sigma,
-            x_leader=float(np.float32(ctx.x_leader)),
-            x=self._reported(answered),
-            n_prev=self.n_prev.copy(),
-            active=active,
-            alive=self._available,
-            wall=time.time(),
-            counters=self.counters.as_dict() | {"rejected": self.guard.rejected},
-        )
+        rec = self._telemetry(k, sigma, st.x_leader_heard, answered, active)
         for hook in self.hooks:
             hook(rec)
         self.k += 1
         return rec
 
+    def _telemetry(
+        self, k: int, sigma: int, x_leader: float, answered: set[int], active: tuple[int, ...]
+    ) -> StepTelemetry:
+        return StepTelemetry(
+            k=k,
+            m=k // self.M,
+            sigma=sigma,
+            x_leader=x_leader,
+            x=self._reported(answered),
+            n_prev=self.n_prev.copy(),
+            active=active,
+            alive=tuple(i + 1 for i in self.leader.available),
+            wall=time.time(),
+            counters=self.counters.as_dict() | {"rejected": self.guard.rejected},
+        )
+
+    def _send_reference(self, k: int, x_leader: float, sigma: int) -> None:
+        self._ref_alive = (self._ref_alive + 1) % 16
+        self.send(Reference(x_leader, (k // self.M) % 65536, sigma, self._ref_alive))
+        self._last_ref = (x_leader, sigma)
+
     def _send_parameters(self, k: int, x_leader: float, sigma: int, k_fb: float) -> None:
         periodic = k % self.M == 0
         if periodic or self._last_ref != (x_leader, sigma):
-            self._ref_alive = (self._ref_alive + 1) % 16
-            self.send(Reference(x_leader, (k // self.M) % 65536, sigma, self._ref_alive))
-            self._last_ref = (x_leader, sigma)
+            self._send_reference(k, x_leader, sigma)
         if periodic or self._last_gain != k_fb:
             self._gain_alive = (self._gain_alive + 1) % 16
             self.send(
@@ -371,17 +303,29 @@ class Gateway:
         # lost modules are not waited for, but their answers are taken for a short grace after
         # the live ones (else a lost module whose frame comes last could never rejoin)
         lost = set(range(1, self.N + 1)) - waiting
+        # lockstep: while it waits longer than a quarter of the boards' watchdog, the gateway
+        # repeats REF (same values), which tells the boards it is alive: a slow step or a host
+        # stall never trips them; a gateway that is gone stops repeating and they do trip
+        keepalive = self.cfg.modules.watchdog / 4 if self.pacer is None else math.inf
+        refresh = time.perf_counter() + keepalive
+        grace = False
         while True:
-            left = deadline - time.perf_counter()
+            now = time.perf_counter()
             if not waiting:
                 if not lost - answered:
                     break
-                left = min(left, self.gw.rejoin_grace)
+                if not grace:
+                    deadline, grace = min(deadline, now + self.gw.rejoin_grace), True
+            left = deadline - now
             if left <= 0:
                 break
-            msg = self.bus.recv(timeout=left)
+            if now >= refresh and self._last_ref is not None:
+                self._send_reference(k, *self._last_ref)
+                self.counters.keepalives += 1
+                refresh = now + keepalive
+            msg = self.bus.recv(timeout=min(left, max(refresh - now, 0.0)))
             if msg is None:
-                break
+                continue
             self.counters.rx_frames += 1
             if msg.is_error_frame:
                 self.counters.error_frames += 1
@@ -393,20 +337,11 @@ class Gateway:
                         f"{self.counters.error_frames} so far",
                     )
                 continue
-            frame = self.guard.accept(msg)
+            frame = self.guard.accept(msg, step=k_wire)
             if isinstance(frame, State):
-                if frame.k != k_wire:
-                    self.guard.reject(
-                        Rejected(
-                            RejectReason.STALE_STEP,
-                            msg.arbitration_id,
-                            bytes(msg.data),
-                            f"STATE of module {frame.module} for step {frame.k}, expected {k_wire}",
-                        )
-                    )
-                    continue
                 self._on_state(frame, k)
                 if frame.operational:
+                    self.answers += 1
                     answered.add(frame.module)
                     waiting.discard(frame.module)
             elif isinstance(frame, Status):
@@ -440,7 +375,11 @@ class Gateway:
     def _restart(self, module: int, k: int, why: str) -> None:
         """Bring a module that is not operational back, at most once per M steps (a START the
         bus refused is tried again at the next step)."""
-        if not self.running or k - self._restart_at.get(module, -self.M) < self.M:
+        if (
+            not self.running
+            or self.held is not None
+            or k - self._restart_at.get(module, -self.M) < self.M
+        ):
             return
         if self.send(Nmt(NmtCommand.START, module)):
             self._restart_at[module] = k
@@ -454,22 +393,10 @@ class Gateway:
     def finish(self) -> Trajectory:
         """Read x(K) with one more SYNC (nobody active) and return the run's trajectory."""
         k = self.k
-        x_leader = self.leader.begin_step(k).x_leader
+        x_leader = float(np.float32(self.leader.final(k).x_leader))
         for seg in sync_frames(k, [], self.N):
             self.send(seg)
-        answered = self._collect(k)
-        final = StepTelemetry(
-            k=k,
-            m=k // self.M,
-            sigma=0,
-            x_leader=float(np.float32(x_leader)),
-            x=self._reported(answered),
-            n_prev=self.n_prev.copy(),
-            active=(),
-            alive=self._available,
-            wall=time.time(),
-            counters=self.counters.as_dict() | {"rejected": self.guard.rejected},
-        )
+        final = self._telemetry(k, 0, x_leader, self._collect(k), ())
         for hook in self.hooks:
             if hook is not self.recorder:
                 hook(final)
@@ -477,6 +404,15 @@ class Gateway:
         traj.config = self.cfg.model_dump(mode="json")
         traj.warnings = list(self.system.warnings)
         return traj
+
+    def verdict(self) -> str | None:
+        """Why the run cannot be called a success (``None`` when it can): no module ever
+        answered, or none was alive at the end."""
+        if self.answers == 0:
+            return f"no module answered in {self.k} steps (are the boards on the bus and running?)"
+        if not self.liveness.alive:
+            return f"every module was lost by the end (k = {self.k}); see the events"
+        return None
 
     def run(self, steps: int, stop: Callable[[], bool] = lambda: False) -> Trajectory:
         """start, ``steps`` steps (or until ``stop()``), finish, safe state; never leaves the

@@ -14,10 +14,10 @@ import zenoh
 
 from thmas_hil.apps.commands import profile_commands
 from thmas_hil.config import Config
-from thmas_hil.protocol.keys import ROOT, SystemKeys
-from thmas_hil.protocol.messages import Command, Event, StepTelemetry
-from thmas_hil.protocol.wire import (
-    WireError,
+from thmas_hil.errors import WireError
+from thmas_hil.link.keys import ROOT, SystemKeys
+from thmas_hil.link.messages import Command, Event, StepTelemetry
+from thmas_hil.link.wire import (
     command_json,
     decode_ack,
     decode_event,

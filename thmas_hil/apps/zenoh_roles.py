@@ -1,18 +1,112 @@
 """The Zenoh session each app opens, from the system config: who it logs in as, where it
-listens and connects, and (for gateways) that only the supervisor may command."""
+listens and connects, and what each account may do (deny by default, allow per role).
+
+Roles and what the listening sessions (gateways, the router) let them do, for one system:
+
+==========  ==========================================================================
+supervisor  put / delete on ``.../gw/*/cmd``; its token ``.../supervisor/alive``; subscribe
+            to and query the gateways' keys; receives telemetry, events, acks, status
+recorder    subscribe to and query the gateways' keys; its token ``.../recorder/alive``;
+            receives telemetry, events, acks, status
+gateway     put its telemetry, events and acks; answer status; its token ``.../gw/*/alive``
+==========  ==========================================================================
+
+Anything else from anyone (a put on ``**`` or ``thmas/<system>/**``, a supervisor token
+declared by the recorder, forged telemetry from the supervisor's account) is denied; the
+gateway also takes a command only when its key is literally its own command key.
+"""
 
 from pathlib import Path
+from typing import Any
 
 from thmas_hil.config import Config
 from thmas_hil.errors import ConfigError
-from thmas_hil.protocol.keys import SystemKeys
-from thmas_hil.transport.zenoh_session import (
-    SessionSpec,
-    commands_only_from,
-    credentials_for,
-)
+from thmas_hil.link.keys import ROOT, SystemKeys
+from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, credentials_for
 
 SUPERVISOR_USER = "supervisor"
+RECORDER_USER = "recorder"
+GATEWAY_USER = "gateway"
+ROLES = (SUPERVISOR_USER, GATEWAY_USER, RECORDER_USER)
+
+
+def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
+    return {
+        "id": rid,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": messages,
+        "key_exprs": keys,
+    }
+
+
+def role_acl(system: str, creds: Credentials) -> dict[str, Any]:
+    """Access control for a listening session of ``system``: deny by default; each role may
+    do what it needs and nothing more (see the module's table)."""
+    k = SystemKeys(system)
+    gw = f"{ROOT}/{system}/gw/*"
+    out_keys = [f"{gw}/telemetry", f"{gw}/telemetry/json", f"{gw}/events", f"{gw}/ack"]
+    everything = [f"{ROOT}/{system}/**"]
+    watch = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+    rules = [
+        _rule("watch", "ingress", watch, everything),
+        _rule("ask-status", "ingress", ["query"], [f"{gw}/status"]),
+        _rule("hear", "egress", ["put", "delete"], out_keys),
+        _rule("hear-status", "egress", ["reply", "declare_queryable"], [f"{gw}/status"]),
+        _rule("hear-tokens", "egress", ["liveliness_token"], everything),
+        _rule("command", "ingress", ["put", "delete"], [k.all_commands]),
+        # the gateway's command subscriber must be declared to the supervisor, or its puts
+        # would never be sent
+        _rule("command-subscriber", "egress", ["declare_subscriber"], [k.all_commands]),
+        _rule("supervisor-token", "ingress", ["liveliness_token"], [k.supervisor_alive]),
+        _rule("recorder-token", "ingress", ["liveliness_token"], [k.recorder_alive]),
+        _rule("publish", "ingress", ["put", "delete"], out_keys),
+        _rule("answer-status", "ingress", ["reply"], [f"{gw}/status"]),
+        _rule("gateway-token", "ingress", ["liveliness_token"], [k.gateways_alive]),
+        _rule("take-commands", "egress", ["put", "delete"], [k.all_commands]),
+    ]
+    users = set(creds.users())
+    roles = [role for role in ROLES if role in users]
+    grants = {
+        SUPERVISOR_USER: [
+            "command-subscriber",
+            "watch",
+            "ask-status",
+            "hear",
+            "hear-status",
+            "hear-tokens",
+            "command",
+            "supervisor-token",
+        ],
+        RECORDER_USER: [
+            "watch",
+            "ask-status",
+            "hear",
+            "hear-status",
+            "hear-tokens",
+            "recorder-token",
+        ],
+        GATEWAY_USER: [
+            "watch",
+            "ask-status",
+            "hear",
+            "hear-status",
+            "hear-tokens",
+            "publish",
+            "answer-status",
+            "gateway-token",
+            "take-commands",
+        ],
+    }
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": role, "usernames": [role]} for role in roles],
+        "policies": [
+            {"id": f"{role}-role", "rules": grants[role], "subjects": [role]} for role in roles
+        ],
+    }
 
 
 def gateway_spec(cfg: Config, name: str) -> SessionSpec:
@@ -20,10 +114,10 @@ def gateway_spec(cfg: Config, name: str) -> SessionSpec:
     z = cfg.zenoh
     if name not in z.gateways:
         raise ConfigError(f"zenoh.gateways has no gateway {name!r} (it has {sorted(z.gateways)})")
-    creds = credentials_for("gateway", z.credentials)
+    creds = credentials_for(GATEWAY_USER, z.credentials)
     acl = None
     if creds is not None and creds.dictionary_file is not None:
-        acl = commands_only_from(SUPERVISOR_USER, creds, SystemKeys(cfg.system.name).all_commands)
+        acl = role_acl(cfg.system.name, creds)
     return SessionSpec(
         listen=(z.gateways[name],),
         connect=tuple(z.connect),

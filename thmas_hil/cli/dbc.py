@@ -4,10 +4,6 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from thmas_hil import config
-from thmas_hil.protocol import dbc_path
-from thmas_hil.protocol.export import expanded_dbc, frame_rows
-
 
 def add_parser(sub: Any) -> None:
     p = sub.add_parser(
@@ -31,14 +27,19 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from thmas_hil import config
+    from thmas_hil.protocol import dbc_path
+    from thmas_hil.protocol.export import expanded_dbc, frame_rows
+    from thmas_hil.protocol.frames import MAX_MODULES
+
     n, offset = 12, 0
     if args.config:
         cfg = config.load(args.config)
         n, offset = cfg.system.N, cfg.can.id_offset
     n = args.modules if args.modules is not None else n
     offset = args.offset if args.offset is not None else offset
-    if not 1 <= n <= 512:
-        raise config.ConfigError(f"--modules {n}: expected 1..512")
+    if not 1 <= n <= MAX_MODULES:
+        raise config.ConfigError(f"--modules {n}: expected 1..{MAX_MODULES}")
     if args.export:
         Path(args.export).write_text(expanded_dbc(n, offset))
         print(f"wrote {args.export}: {n} modules, ID offset 0x{offset:X}")

@@ -7,19 +7,7 @@ import time
 from contextlib import ExitStack
 from typing import Any
 
-from firmware_model.rack import rack_thread
-from thmas_hil import config
-from thmas_hil.apps.bridge import GatewayBridge
-from thmas_hil.apps.gateway import Gateway
-from thmas_hil.apps.zenoh_roles import gateway_spec
 from thmas_hil.cli.stopping import StopFlag
-from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import State, Status
-from thmas_hil.protocol.keys import SystemKeys
-from thmas_hil.protocol.messages import Level
-from thmas_hil.system import resolve
-from thmas_hil.transport.canbus import open_bus
-from thmas_hil.transport.zenoh_session import open_session
 
 
 def add_parser(sub: Any) -> None:
@@ -62,8 +50,10 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
-def wait_for_supervisor(session: Any, cfg: config.Config, timeout: float) -> bool:
-    key = SystemKeys(cfg.system.name).supervisor_alive
+def wait_for_supervisor(session: Any, system_name: str, timeout: float) -> bool:
+    from thmas_hil.link.keys import SystemKeys
+
+    key = SystemKeys(system_name).supervisor_alive
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
@@ -73,11 +63,19 @@ def wait_for_supervisor(session: Any, cfg: config.Config, timeout: float) -> boo
 
 
 def run(args: argparse.Namespace) -> int:
+    from thmas_hil import config
+    from thmas_hil.apps.bridge import GatewayBridge
+    from thmas_hil.apps.zenoh_roles import gateway_spec
+    from thmas_hil.assembly import hil_rig
+    from thmas_hil.link.messages import Level
+    from thmas_hil.system import resolve
+    from thmas_hil.transport.zenoh_session import open_session
+
     cfg = config.load(args.config)
     system = resolve(cfg, args.steps)
     for w in system.warnings:
         print(w, file=sys.stderr)
-    codec = Codec(cfg.system.N, cfg.can.id_offset)
+
     extra: dict[str, Any] = {}
     if args.bitrate:
         extra["bitrate"] = args.bitrate
@@ -86,11 +84,10 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     name = args.name or next(iter(cfg.zenoh.gateways))
     with ExitStack() as stack:
-        bus = open_bus(args.bus, filters=codec.ids(State, Status), **extra)
-        stack.callback(bus.shutdown)
-        if args.with_modules:
-            stack.enter_context(rack_thread(cfg, args.bus))
-        gateway = Gateway(system, bus, mode=args.mode)
+        rig = stack.enter_context(
+            hil_rig(system, args.bus, modules=args.with_modules, mode=args.mode, **extra)
+        )
+        gateway = rig.gateway
         gateway.event_hooks.append(
             lambda e: print(e, file=sys.stderr) if e.level >= Level.WARNING else None
         )
@@ -107,7 +104,9 @@ def run(args: argparse.Namespace) -> int:
             bridge = GatewayBridge.from_config(session, cfg, name)
             stack.callback(bridge.close)
             bridge.attach(gateway)
-            if args.wait_supervisor and not wait_for_supervisor(session, cfg, args.wait_supervisor):
+            if args.wait_supervisor and not wait_for_supervisor(
+                session, cfg.system.name, args.wait_supervisor
+            ):
                 print(
                     f"gateway {name}: no supervisor after {args.wait_supervisor} s; "
                     "running on the config's first decisions",
@@ -125,4 +124,7 @@ def run(args: argparse.Namespace) -> int:
         f"{c.rx_frames}, error frames {c.error_frames}, late steps {c.late_steps}, overruns "
         f"{c.overruns}; frames {gateway.guard.describe()}"
     )
+    if (failure := gateway.verdict()) is not None:
+        print(f"thmas-hil gateway: error: {failure}", file=sys.stderr)
+        return 1
     return 130 if stop else 0

@@ -5,10 +5,7 @@ import sys
 import time
 from typing import Any
 
-from firmware_model.rack import ModuleRack, parse_ids, receive_ids
-from thmas_hil import config
 from thmas_hil.cli.stopping import StopFlag
-from thmas_hil.transport.canbus import open_bus
 
 
 def add_parser(sub: Any) -> None:
@@ -27,6 +24,9 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from thmas_hil import config
+    from thmas_hil.assembly import codec_for, module_rack, parse_ids
+
     cfg = config.load(args.config)
     n = cfg.system.N
     try:
@@ -34,8 +34,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise config.ConfigError(str(e)) from None
     stop = StopFlag().install()
-    bus = open_bus(args.bus, filters=receive_ids(cfg))
-    rack = ModuleRack(cfg, ids, bus)
+    rack = module_rack(cfg, args.bus, codec_for(cfg), ids)
+    bus = rack.bus
     deadline = None if args.duration is None else time.monotonic() + args.duration
     print(
         f"modules {ids[0]}..{ids[-1]} ({len(ids)}) of {cfg.system.name} on {args.bus}",

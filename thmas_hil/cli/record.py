@@ -7,13 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from thmas_hil import config
-from thmas_hil.apps.link_recorder import LinkRecorder
-from thmas_hil.apps.recorder import open_stream
-from thmas_hil.apps.viewer import spawn_viewer
-from thmas_hil.apps.zenoh_roles import client_spec
 from thmas_hil.cli.stopping import StopFlag
-from thmas_hil.transport.zenoh_session import open_session
 
 
 def add_parser(sub: Any) -> None:
@@ -31,6 +25,13 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from thmas_hil import config
+    from thmas_hil.apps.viewer import spawn_viewer
+    from thmas_hil.apps.zenoh_roles import client_spec
+    from thmas_hil.results.link_recorder import LinkRecorder
+    from thmas_hil.results.rerun_recorder import open_stream
+    from thmas_hil.transport.zenoh_session import open_session
+
     cfg = config.load(args.config)
     names = args.gateways.split(",") if args.gateways else sorted(cfg.zenoh.gateways)
     connect = args.connect

@@ -7,12 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from thmas_hil import config
-from thmas_hil.apps.launch import run_system
-from thmas_hil.apps.viewer import spawn_viewer
 from thmas_hil.cli.progress import ProgressBar
 from thmas_hil.cli.stopping import StopFlag
-from thmas_hil.protocol.messages import Level, StepTelemetry
 
 
 def add_parser(sub: Any) -> None:
@@ -42,6 +38,11 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from thmas_hil import config
+    from thmas_hil.apps.viewer import spawn_viewer
+    from thmas_hil.assembly import run_system
+    from thmas_hil.link.messages import Level, StepTelemetry
+
     cfg = config.load(args.config)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     folder = Path(args.out) if args.out else Path("runs") / f"{cfg.system.name}-{stamp}"
@@ -69,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
         connect=connect,
         progress=progress,
         stop=lambda: bool(stop),
+        warn=lambda w: print(w, file=sys.stderr),
     )
     traj = result.trajectory
     print(
@@ -84,4 +86,7 @@ def run(args: argparse.Namespace) -> int:
         f"{c['telemetry_dropped']}, lost by the recorder {result.lost_by_recorder}"
     )
     print(f"recording: {result.recording}  (open it with: rerun {result.recording})")
+    if result.failure is not None:
+        print(f"thmas-hil run: error: {result.failure}", file=sys.stderr)
+        return 1
     return 130 if result.stopped else 0

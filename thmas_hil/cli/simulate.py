@@ -5,12 +5,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from thmas_hil import config
-from thmas_hil.algorithm.schedulers import SCHEDULERS
-from thmas_hil.apps.recorder import Recorder, open_stream
 from thmas_hil.cli.progress import ProgressBar
-from thmas_hil.simulation.simulator import simulate
-from thmas_hil.system import resolve
 
 
 def add_parser(sub: Any) -> None:
@@ -19,7 +14,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--out", help="write the run to this .npz file")
     p.add_argument("--rrd", help="also write a Rerun recording of the run to this file")
     p.add_argument("--steps", type=int, help="override system.steps (K)")
-    p.add_argument("--scheduler", choices=sorted(SCHEDULERS), help="override control.scheduler")
+    p.add_argument("--scheduler", help="override control.scheduler (paper, rotating, sorted, ...)")
     p.add_argument(
         "--frames",
         choices=["float64", "float32"],
@@ -30,6 +25,11 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from thmas_hil import config
+    from thmas_hil.results.rerun_recorder import Recorder, open_stream
+    from thmas_hil.simulation.simulator import simulate
+    from thmas_hil.system import resolve
+
     cfg = config.load(args.config)
     if args.steps is not None and args.steps < 1:
         raise config.ConfigError(f"--steps {args.steps}: expected a positive step count")

@@ -6,11 +6,7 @@ import sys
 import time
 from typing import Any
 
-from thmas_hil import config
-from thmas_hil.apps.supervisor import Supervisor
-from thmas_hil.apps.zenoh_roles import SUPERVISOR_USER, client_spec
 from thmas_hil.cli.stopping import StopFlag
-from thmas_hil.transport.zenoh_session import open_session
 
 
 def add_parser(sub: Any) -> None:
@@ -25,6 +21,11 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from thmas_hil import config
+    from thmas_hil.apps.supervisor import Supervisor
+    from thmas_hil.apps.zenoh_roles import SUPERVISOR_USER, client_spec
+    from thmas_hil.transport.zenoh_session import open_session
+
     cfg = config.load(args.config)
     names = args.gateways.split(",") if args.gateways else sorted(cfg.zenoh.gateways)
     stop = StopFlag().install()

@@ -17,10 +17,9 @@ import cantools
 
 from thmas_hil.errors import FrameError, ProtocolError
 from thmas_hil.protocol import dbc_path
-from thmas_hil.protocol.frames import FRAME_TYPES, PER_MODULE, Frame
+from thmas_hil.protocol.frames import FRAME_TYPES, MAX_MODULES, PER_MODULE, Frame
 from thmas_hil.protocol.layout import MessageLayout
 
-MAX_MODULES = 512
 MAX_STANDARD_ID = 0x7FF
 
 

@@ -7,6 +7,8 @@ from enum import IntEnum
 from functools import lru_cache
 from typing import ClassVar
 
+#: the most modules one system has (STATE IDs 0x401..0x600, ceil(512 / 48) SYNC segments)
+MAX_MODULES = 512
 K_MODULO = 4096
 ALIVE_MODULO = 16
 MASK_BITS = 48

@@ -11,7 +11,7 @@ import can
 
 from thmas_hil.errors import FrameError
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
-from thmas_hil.protocol.frames import ALIVE_MODULO, Frame
+from thmas_hil.protocol.frames import ALIVE_MODULO, Frame, State
 
 #: A jump of the alive counter by more than this is taken as an old (stale) frame, unless the
 #: next frame follows on from it (the sender was silent for a while, e.g. a dropout).
@@ -33,13 +33,27 @@ class RxGuard:
         self._alive: dict[tuple[type, int], int] = {}
         self._candidate: dict[tuple[type, int], int] = {}
 
-    def accept(self, msg: can.Message) -> Frame | None:
-        """The frame, or ``None`` when it was rejected (and counted)."""
+    def accept(self, msg: can.Message, step: int | None = None) -> Frame | None:
+        """The frame, or ``None`` when it was rejected (and counted). With ``step`` (the
+        step on the wire, k mod 4096) a STATE of another step is rejected as stale.
+
+        Every check comes first; only a frame that passes them all updates the sender's
+        alive-counter tracking, so a rejected frame never costs the genuine one after it."""
         try:
             frame = self.codec.decode(msg)
         except FrameError as e:
             assert isinstance(e.rejected, Rejected)
             self.reject(e.rejected)
+            return None
+        if step is not None and isinstance(frame, State) and frame.k != step:
+            self.reject(
+                Rejected(
+                    RejectReason.STALE_STEP,
+                    msg.arbitration_id,
+                    bytes(msg.data),
+                    f"STATE of module {frame.module} for step {frame.k}, expected {step}",
+                )
+            )
             return None
         alive = getattr(frame, "alive", None)
         if alive is not None:

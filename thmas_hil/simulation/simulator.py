@@ -1,8 +1,9 @@
 """Vectorised closed loop x(k+1) = x(k) + w(k) q(k) u(k) (eqs. 2, 24) with O(sigma) work a step.
 
 Each step touches only the sigma active followers: the scheduler updates its active set in
-place (amortised O(1) for the paper's algorithm) and the topology computes the row sums of
-L(k) x(k) for the active rows directly, so L(k) is never formed.
+place (amortised O(1) for the paper's algorithm), the topology says what each active follower
+hears and the follower law (:mod:`thmas_hil.algorithm.follower`) sums it, so L(k) is never
+formed. The leader's sequence is the gateway's own (:class:`thmas_hil.algorithm.leader.Leader`).
 """
 
 from collections.abc import Callable
@@ -10,9 +11,8 @@ from typing import Literal
 
 import numpy as np
 
-from thmas_hil.algorithm.leader import LeaderLayer
-from thmas_hil.algorithm.schedulers import scheduler
-from thmas_hil.simulation.trajectory import Trajectory
+from thmas_hil.algorithm.follower import follower_input
+from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
 
 Heard = Literal["float64", "float32"]
@@ -44,46 +44,37 @@ def simulate(
     N, M, K = system.N, system.M, system.steps
     quantised = cfg.control.quantised
     topo = system.topology
-    sched = scheduler(scheduler_name or cfg.control.scheduler, N)
-    gain = np.abs(system.w())
-    x0 = system.x0
-    first = system.decisions[0]
-    assert first.sigma is not None and first.x_leader is not None
-    leader = LeaderLayer(M, first.sigma, first.x_leader, cfg.control.k_fb)
+    plant = system.plant
+    rounding = heard == "float32"
+    leader = system.leader(scheduler_name, float32=rounding)
 
     X = np.empty((K + 1, N + 1))
-    X[0] = x0
+    X[0] = system.x0
     active = np.zeros((K, N), dtype=bool)
     U = np.zeros((K, N))
     sigma = np.empty(K, dtype=np.int64)
-    rounding = heard == "float32"
     every = max(1, K // 100)
 
-    gains = gain.tolist()
     for k in range(K):
-        ctx = leader.begin_step(k, system.decisions.get(k // M) if k % M == 0 else None)
         xk = X[k]
-        xk[N] = ctx.x_leader
-        xh = xk.astype(np.float32).astype(np.float64) if rounding else xk
-        a = sched.next(ctx.sigma, xh)
-        own = xk[a]
-        pull = topo.pull(own, xh[a] if rounding else own, float(xh[N]))
-        if quantised:
-            applied = np.sign(pull)  # n_i = sign(k_fb * pull_i) = sign(pull_i), k_fb > 0
-        else:
-            applied = pull
-            applied *= float(np.float32(ctx.k_fb)) if rounding else ctx.k_fb
+        xf = xk[:N]
+        xh = xf.astype(np.float32).astype(np.float64) if rounding else xf
+        st = leader.step(k, system.decisions.get(k // M) if k % M == 0 else None, xh)
+        xk[N] = st.ctx.x_leader
+        a = st.active
+        own = xf[a]
+        applied = follower_input(
+            own, topo.columns(xh[a], st.x_leader_heard), st.k_fb_heard, quantised
+        )
         U[k][a] = applied
         active[k][a] = True
-        sigma[k] = ctx.sigma
-        applied *= gains[k]
-        applied += own
+        sigma[k] = st.sigma
         nxt = X[k + 1]
         nxt[:] = xk
-        nxt[a] = applied
+        nxt[a] = plant.step(own, applied, k)
         if progress is not None and k % every == 0:
             progress(k, K)
-    X[K, N] = leader.begin_step(K).x_leader
+    X[K, N] = leader.final(K).x_leader
     if progress is not None:
         progress(K, K)
     return Trajectory(
@@ -91,7 +82,7 @@ def simulate(
         active=active,
         u=U,
         sigma=sigma,
-        w=float(gain.max()),
+        w=system.w_max,
         quantised=quantised,
         M=M,
         config=cfg.model_dump(mode="json"),

@@ -10,17 +10,13 @@ from typing import Any
 
 import can
 
-from thmas_hil.errors import ThmasError
+from thmas_hil.errors import BusError
 
 #: interfaces that would leave loopback or listen on every address: never opened here
 FORBIDDEN = {"udp_multicast"}
 #: more exact IDs than this and the kernel filter is left off (the receive guard still drops
 #: foreign frames); CAN_RAW_FILTER_MAX is 512
 MAX_KERNEL_FILTERS = 256
-
-
-class BusError(ThmasError):
-    """A bus could not be opened (bad name, missing driver, no such channel)."""
 
 
 @dataclass(frozen=True)

@@ -14,13 +14,13 @@ from typing import Any
 
 import zenoh
 
-from thmas_hil.errors import ThmasError
+from thmas_hil.errors import ZenohError
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
-
-
-class ZenohError(ThmasError):
-    """A Zenoh session could not be configured or opened."""
+#: the largest message a session reassembles (Zenoh's default is 1 GiB): the apps' messages
+#: are a few KB (telemetry of 512 modules 3 KB, its JSON form 20 KB), so a 10 MB payload
+#: from a peer is dropped by the transport before it costs any memory
+MAX_MESSAGE_SIZE = 256 * 1024
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,7 @@ def build_config(spec: SessionSpec) -> zenoh.Config:
             "scouting/multicast/enabled": False,
             "scouting/gossip/enabled": False,
             "connect/endpoints": list(spec.connect),
+            "transport/link/rx/max_message_size": MAX_MESSAGE_SIZE,
         }
         for endpoint in spec.listen:
             if _every_interface(endpoint):
@@ -135,30 +136,21 @@ def credentials_for(user: str, dictionary: str | None) -> Credentials | None:
     name = os.environ.get("THMAS_ZENOH_USER", user)
     password = os.environ.get("THMAS_ZENOH_PASSWORD")
     if path is None:
-        return Credentials(name, password) if password is not None else None
+        if password is not None:
+            raise ZenohError(
+                "THMAS_ZENOH_PASSWORD is set but no credentials file names the accounts "
+                "(zenoh.credentials or THMAS_ZENOH_CREDENTIALS): a listening session could "
+                "check nobody, so nobody could connect; give the user:password file"
+            )
+        return None
     if password is not None:
         return Credentials(name, password, Path(path))
     return Credentials.from_file(Path(path), name)
 
 
-def commands_only_from(supervisor: str, creds: Credentials, command_keys: str) -> dict[str, Any]:
-    """Access control for a listening session: every account but ``supervisor`` is denied
-    put / delete on ``command_keys`` (unauthenticated peers cannot connect at all)."""
-    others = [u for u in creds.users() if u != supervisor]
-    if not others:
-        return {"enabled": False}
-    return {
-        "enabled": True,
-        "default_permission": "allow",
-        "rules": [
-            {
-                "id": "commands",
-                "messages": ["put", "delete"],
-                "flows": ["ingress"],
-                "permission": "deny",
-                "key_exprs": [command_keys],
-            }
-        ],
-        "subjects": [{"id": "not-supervisor", "usernames": others}],
-        "policies": [{"rules": ["commands"], "subjects": ["not-supervisor"]}],
-    }
+def matched(publisher: zenoh.Publisher) -> bool:
+    """Whether some subscriber receives ``publisher``'s samples now. (The ``MatchingStatus``
+    object itself is always true; its ``matching`` field is the answer, which the package's
+    type stubs do not know.)"""
+    status: Any = publisher.matching_status
+    return bool(status.matching)

@@ -22,7 +22,9 @@ class Trajectory:
         q_i(k) of eq. (2).
     u : (K, N) float
         The applied input: n_i(k) in {-1, 0, 1} when quantised (eq. 30), u_i(k) (eq. 23)
-        otherwise; 0 for inactive followers.
+        otherwise; 0 for inactive followers. The same quantity in simulation and HIL (a HIL
+        run derives continuous u_i from the reported states, see
+        :class:`thmas_hil.results.collect.TrajectoryRecorder`).
     sigma : (K,) int
         sigma(m) in force at step k (eq. 6).
     w : float
@@ -107,10 +109,27 @@ class Trajectory:
         rises = np.diff(a, axis=0, prepend=np.zeros((1, a.shape[1]), dtype=np.int8)) > 0
         return np.asarray(rises.sum(axis=0), dtype=np.int64)
 
+    def switch_band(self) -> float:
+        """Continuous runs: a step that moves a state by at most this (state units; 1e-5 of
+        max |x_L|, well above the float32 rounding of the frames) is no switching event."""
+        return 1e-5 * max(float(np.max(np.abs(self.x_leader))), 1e-12)
+
     def switches(self) -> NDArray[np.int64]:
-        """Changes of each follower's switching state sign(u_i) between consecutive steps."""
-        s = np.sign(self.u)
-        return np.asarray((np.diff(s, axis=0) != 0).sum(axis=0), dtype=np.int64)
+        """Switching events per follower.
+
+        Quantised: changes of the applied insertion state n_i in {-1, 0, 1} between
+        consecutive steps (inserted / bypassed / reversed). Continuous: reversals of the
+        applied input's direction, counting only steps that move the state by more than
+        :meth:`switch_band` (a sign change of rounding noise is no event).
+        """
+        if self.quantised:
+            return np.asarray((np.diff(self.u, axis=0) != 0).sum(axis=0), dtype=np.int64)
+        s = np.sign(self.u) * (np.abs(self.u) * self.w > self.switch_band())
+        out = np.zeros(s.shape[1], dtype=np.int64)
+        for i in range(s.shape[1]):
+            d = s[:, i][s[:, i] != 0]
+            out[i] = int(np.count_nonzero(np.diff(d)))
+        return out
 
     def summary(self, tolerance: float | None = None) -> dict[str, float | int | None]:
         """The headline figures of the run."""

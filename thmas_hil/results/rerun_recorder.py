@@ -26,8 +26,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
-from thmas_hil.protocol.messages import Event, Level, StepTelemetry
-from thmas_hil.simulation.trajectory import Trajectory
+from thmas_hil.link.messages import Event, Level, StepTelemetry
+from thmas_hil.results.trajectory import Trajectory
 
 APP_ID = "thmas-hil"
 LEVELS = {

@@ -23,22 +23,23 @@ import numpy as np
 import rerun as rr
 import zenoh
 
-from firmware_model.rack import ModuleRack, rack_thread, receive_ids
 from thmas_hil.apps.bridge import GatewayBridge
-from thmas_hil.apps.gateway import CommandSource, Gateway
-from thmas_hil.apps.launch import GATEWAY, embedded
-from thmas_hil.apps.link_recorder import LinkRecorder
-from thmas_hil.apps.recorder import open_stream
-from thmas_hil.apps.zenoh_roles import SUPERVISOR_USER, client_spec, gateway_spec
+from thmas_hil.apps.commands import CommandSource
+from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.zenoh_roles import RECORDER_USER, SUPERVISOR_USER, client_spec, gateway_spec
+from thmas_hil.assembly import GATEWAY, ModuleRack, embedded, hil_rig, receive_ids
 from thmas_hil.config import Config
+from thmas_hil.errors import ZenohError
+from thmas_hil.link.keys import GatewayKeys
+from thmas_hil.link.messages import Command
+from thmas_hil.link.wire import command_json
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import FRAME_TYPES, NmtState, Reference, State, Status, Sync
-from thmas_hil.protocol.keys import GatewayKeys
-from thmas_hil.protocol.messages import Command
-from thmas_hil.protocol.wire import command_json
+from thmas_hil.results.link_recorder import LinkRecorder
+from thmas_hil.results.rerun_recorder import open_stream
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import open_bus
-from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, ZenohError, open_session
+from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, open_session
 
 Figures = dict[str, Any]
 _runs = iter(range(10**9))
@@ -53,10 +54,11 @@ def with_(cfg: Config, **sections: dict[str, Any]) -> Config:
 
 
 @dataclass
-class Rig:
+class CampaignRig:
     gateway: Gateway
     rack: ModuleRack
-    channel: str
+    bus: str
+    codec: Codec
 
 
 @contextmanager
@@ -66,21 +68,18 @@ def hil(
     wrap: Callable[[can.BusABC], can.BusABC] | None = None,
     filtered: bool = True,
     source: CommandSource | None = None,
-) -> Iterator[Rig]:
+) -> Iterator[CampaignRig]:
     """Gateway (this thread) and every emulated board (a thread) on a fresh virtual bus;
     ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's profile."""
-    channel = f"campaign-{next(_runs)}"
-    codec = Codec(cfg.system.N, cfg.can.id_offset)
-    with ExitStack() as stack:
-        # unfiltered: error frames pass (python-can filters them out in software otherwise)
-        bus = open_bus(f"virtual:{channel}", filters=codec.ids(State, Status) if filtered else None)
-        stack.callback(bus.shutdown)
-        rack = stack.enter_context(rack_thread(cfg, f"virtual:{channel}"))
-        if wrap is not None:
-            bus = wrap(bus)
-            stack.callback(bus.shutdown)
-        gateway = Gateway(resolve(cfg, steps), bus, source)
-        yield Rig(gateway, rack, channel)
+    with hil_rig(
+        resolve(cfg, steps),
+        f"virtual:campaign-{next(_runs)}",
+        wrap=wrap,
+        filtered=filtered,
+        source=source,
+    ) as rig:
+        assert rig.rack is not None
+        yield CampaignRig(rig.gateway, rig.rack, rig.bus, rig.codec)
 
 
 def rss_mb() -> float:
@@ -136,7 +135,6 @@ def dropout(cfg: Config, n_drop: int, seed: int, steps: int = 1200) -> Figures:
         "rest_error_at_return": rest_error,
         "final_error": float(traj.consensus_error()[-1]),
         "steps": traj.steps,
-        "crashed": False,
     }
 
 
@@ -157,14 +155,14 @@ class Injector:
         "forged_sync",
     )
 
-    def __init__(self, cfg: Config, channel: str, seed: int) -> None:
+    def __init__(self, cfg: Config, codec: Codec, bus: str, seed: int) -> None:
         self.rng = random.Random(seed)
-        self.codec = Codec(cfg.system.N, cfg.can.id_offset)
+        self.codec = codec
         self.n = cfg.system.N
-        self.bus = open_bus(f"virtual:{channel}")
+        self.bus = open_bus(bus)
         self.system_ids = set(self.codec.ids(*FRAME_TYPES))
         self.gateway_ids = set(self.codec.ids(State, Status))
-        self.rack_ids = set(receive_ids(cfg))
+        self.rack_ids = set(receive_ids(codec))
         self.last: dict[int, bytes] = {}
         self.last_k = 0
         self.last_forged = -10
@@ -231,7 +229,7 @@ def frame_flood(cfg: Config, n_frames: int, seed: int, steps: int = 600) -> Figu
     with hil(cfg, steps) as r:
         clean = r.gateway.run(steps)
     with hil(cfg, steps) as r:
-        inj = Injector(cfg, r.channel, seed)
+        inj = Injector(cfg, r.codec, r.bus, seed)
         done = threading.Event()
         per_step = max(1, n_frames // steps)
 
@@ -267,7 +265,6 @@ def frame_flood(cfg: Config, n_frames: int, seed: int, steps: int = 600) -> Figu
             "each_board_dropped_syncs": sorted(sync_rejected),
             "steps": faulty.steps,
             "seconds": elapsed,
-            "crashed": False,
         }
     n = min(clean.steps, steps)
     figures["trajectory_unchanged"] = bool(
@@ -284,10 +281,10 @@ def forged_states(cfg: Config, count: int, seed: int, steps: int = 600) -> Figur
     cfg = with_(cfg, gateway={"step_timeout": 5.0})
     with hil(cfg, steps) as r:
         clean = r.gateway.run(steps)
-    codec = Codec(cfg.system.N, cfg.can.id_offset)
     rng = random.Random(seed)
     with hil(cfg, steps) as r:
-        tap = open_bus(f"virtual:{r.channel}")
+        codec = r.codec
+        tap = open_bus(r.bus)
         forged = 0
         stop = threading.Event()
 
@@ -340,7 +337,6 @@ def forged_states(cfg: Config, count: int, seed: int, steps: int = 600) -> Figur
         "max_state_deviation": float(np.nanmax(diff)),
         "steps_with_a_difference": int(np.sum(np.nanmax(diff, axis=1) > 1e-6)),
         "final_error": float(faulty.consensus_error()[-1]),
-        "crashed": False,
     }
 
 
@@ -380,7 +376,7 @@ def bus_errors(cfg: Config, seed: int, steps: int = 800) -> Figures:
         return n % 37 == 0 or burst <= n < burst + 30
 
     with hil(cfg, steps, wrap=lambda b: FlakyBus(b, fail), filtered=False) as r:
-        tap = open_bus(f"virtual:{r.channel}")
+        tap = open_bus(r.bus)
         errors = 0
 
         def hook(t: Any) -> None:
@@ -403,7 +399,6 @@ def bus_errors(cfg: Config, seed: int, steps: int = 800) -> Figures:
         "error_frames_counted": c.error_frames,
         "bus_error_events": sum(1 for e in r.gateway.events if e.kind == "bus_error"),
         "final_error": float(traj.consensus_error()[-1]),
-        "crashed": False,
     }
 
 
@@ -451,7 +446,9 @@ def bad_commands(cfg: Config, folder: Path, flood: int, seed: int, steps: int = 
     applied = [e for e in events if e.kind == "command_applied"]
     return {
         "bad_sent": loud["sent"],
-        "bad_refused": sum(1 for e in refused if e.data.get("id") not in good_ids),
+        # refused unread as they arrived (malformed), or at their boundary
+        "bad_refused": loud["malformed"]
+        + sum(1 for e in refused if e.data.get("id") not in good_ids),
         "refusals_counted": loud["refused"],
         "valid_applied_at": sorted(
             int(e.data["k"]) for e in applied if e.data.get("id") in good_ids
@@ -465,7 +462,6 @@ def bad_commands(cfg: Config, folder: Path, flood: int, seed: int, steps: int = 
         ),
         "steps_per_s_quiet": quiet["pace"],
         "steps_per_s_flooded": loud["pace"],
-        "crashed": False,
     }
 
 
@@ -529,7 +525,8 @@ def _command_run(
             "traj": traj,
             "pace": pace,
             "sent": sent,
-            "refused": len(refusals),
+            "refused": len(refusals) + bridge.malformed,
+            "malformed": bridge.malformed,
             "events": refusals + applied,
         }
 
@@ -609,7 +606,7 @@ def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
         links: list[Any] = []
 
         def open_link() -> None:
-            ctx = open_session(client_spec(cfg, "recorder"))
+            ctx = open_session(client_spec(cfg, RECORDER_USER))
             session = ctx.__enter__()
             link = LinkRecorder(
                 session,
@@ -684,7 +681,7 @@ def load(cfg: Config, folder: Path, seconds: float) -> Figures:
     samples: list[tuple[float, float]] = []
     with ExitStack() as stack, hil(cfg, 10**6) as r:
         gw = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
-        rec_s = stack.enter_context(open_session(client_spec(cfg, "recorder")))
+        rec_s = stack.enter_context(open_session(client_spec(cfg, RECORDER_USER)))
         bridge = GatewayBridge.from_config(gw, cfg, GATEWAY)
         stack.callback(bridge.close)
         bridge.attach(r.gateway)

@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from thmas_hil.errors import ThmasError
-from thmas_hil.protocol.messages import Action, Command, Event, Level, StepTelemetry
+from thmas_hil.errors import WireError
+from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 
 SCHEMA = 1
 COUNTERS = (
@@ -41,10 +41,6 @@ COUNTERS = (
     "telemetry_dropped",
 )
 _HEAD = struct.Struct("<BBHIIHHddH")
-
-
-class WireError(ThmasError):
-    """A payload that is not a valid message of the expected kind and schema."""
 
 
 def _bits(ids: tuple[int, ...], n: int) -> bytes:
@@ -176,40 +172,89 @@ def command_json(cmd: Command) -> bytes:
 
 
 _COMMAND_KEYS = {"schema", "id", "m", "sigma", "x_L", "v_C_sum_ref", "k_fb", "action"}
+#: a command is a small flat JSON object: anything longer is refused before it is parsed
+MAX_COMMAND_BYTES = 4096
+#: ids and periods are unsigned 32-bit numbers; sigma is at most the protocol's 512 modules
+MAX_ID = 2**32 - 1
+MAX_SIGMA = 512
+#: numbers beyond this are refused before any conversion (x_L, k_fb are checked again later)
+MAX_MAGNITUDE = 1e15
+
+
+def _quote(v: object) -> str:
+    """At most a short prefix of a bad value, for events and logs."""
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+_TWICE = "\0twice"  # not a JSON key anyone can send in a valid command
+
+
+def _pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    d: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in d:
+            d.setdefault(_TWICE, key)
+        d[key] = value
+    return d
 
 
 def decode_command(data: bytes, source: str) -> Command:
-    """A command from its JSON, or :class:`WireError` naming what is wrong."""
-    d = _json_object(data, "command")
+    """A command from its JSON, or :class:`WireError` naming what is wrong (with the
+    command's id when it could be read, so the refusal is acknowledged). Never raises
+    anything else, whatever the payload."""
+    if len(data) > MAX_COMMAND_BYTES:
+        raise WireError(f"command of {len(data)} bytes is longer than {MAX_COMMAND_BYTES}")
+    try:
+        d = json.loads(data.decode("utf-8"), object_pairs_hook=_pairs)
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise WireError(f"command is not UTF-8 JSON: {_quote(str(e))}") from None
+    if not isinstance(d, dict):
+        raise WireError("command is not a JSON object")
+    cid = d.get("id")
+    readable = cid if type(cid) is int and 0 <= cid <= MAX_ID and d.get(_TWICE) != "id" else None
+    try:
+        return _command(d, source, readable)
+    except WireError as e:
+        raise WireError(str(e), readable) from None
+
+
+def _command(d: dict[str, Any], source: str, cid: int | None) -> Command:
+    if _TWICE in d:
+        raise WireError(f"command has the key {_quote(d[_TWICE])} twice")
+    schema = d.get("schema")
+    if type(schema) is not int or schema != SCHEMA:
+        raise WireError(f"command schema {_quote(schema)}, expected {SCHEMA}")
     unknown = set(d) - _COMMAND_KEYS
     if unknown:
-        raise WireError(f"command has unknown keys {sorted(unknown)}")
+        raise WireError(f"command has unknown keys {_quote(sorted(unknown))}")
 
-    def integer(key: str) -> int | None:
+    def integer(key: str, lo: int, hi: int) -> int | None:
         v = d.get(key)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
-            raise WireError(f"command {key} = {v!r}: expected an integer")
+        if v is not None and (type(v) is not int or not lo <= v <= hi):
+            raise WireError(f"command {key} = {_quote(v)}: expected an integer in {lo}..{hi}")
         return v
 
     def number(key: str) -> float | None:
         v = d.get(key)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)):
-            raise WireError(f"command {key} = {v!r}: expected a number")
-        return None if v is None else float(v)
+        if v is None:
+            return None
+        if type(v) not in (int, float) or not abs(v) <= MAX_MAGNITUDE:
+            raise WireError(f"command {key} = {_quote(v)}: expected a number")
+        return float(v)
 
-    cid = integer("id")
     if cid is None:
-        raise WireError("command has no id")
+        raise WireError(f"command id {_quote(d.get('id'))}: expected an integer in 0..{MAX_ID}")
     action = d.get("action")
     if action is not None and action not in {a.value for a in Action}:
-        raise WireError(f"command action {action!r}: expected start, stop or safe")
+        raise WireError(f"command action {_quote(action)}: expected start, stop or safe")
     return Command(
-        sigma=integer("sigma"),
+        sigma=integer("sigma", 1, MAX_SIGMA),
         x_leader=number("x_L"),
         v_c_sum_ref=number("v_C_sum_ref"),
         k_fb=number("k_fb"),
         action=Action(action) if action is not None else None,
-        m=integer("m"),
+        m=integer("m", 0, MAX_ID),
         id=cid,
         source=source,
     )
@@ -233,10 +278,12 @@ def decode_ack(data: bytes) -> dict[str, Any]:
 
 
 def _json_object(data: bytes, what: str) -> dict[str, Any]:
+    if len(data) > 1 << 20:
+        raise WireError(f"{what} of {len(data)} bytes is too long")
     try:
         d = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise WireError(f"{what} is not UTF-8 JSON: {e}") from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise WireError(f"{what} is not UTF-8 JSON: {_quote(str(e))}") from None
     if not isinstance(d, dict):
         raise WireError(f"{what} is not a JSON object")
     if d.get("schema") != SCHEMA:

@@ -8,9 +8,10 @@ from collections.abc import Callable
 import rerun as rr
 import zenoh
 
-from thmas_hil.apps.recorder import Recorder
-from thmas_hil.protocol.keys import GatewayKeys, SystemKeys
-from thmas_hil.protocol.wire import WireError, decode_event, decode_telemetry
+from thmas_hil.errors import WireError
+from thmas_hil.link.keys import GatewayKeys, SystemKeys
+from thmas_hil.link.wire import decode_event, decode_telemetry
+from thmas_hil.results.rerun_recorder import Recorder
 
 
 class LinkRecorder:

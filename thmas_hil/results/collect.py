@@ -5,8 +5,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from thmas_hil.protocol.messages import StepTelemetry
-from thmas_hil.simulation.trajectory import Trajectory
+from thmas_hil.algorithm.plant import Plant
+from thmas_hil.link.messages import StepTelemetry
+from thmas_hil.results.trajectory import Trajectory
 
 Hook = Callable[[StepTelemetry], None]
 
@@ -14,13 +15,19 @@ Hook = Callable[[StepTelemetry], None]
 class TrajectoryRecorder:
     """Collects telemetry into a :class:`Trajectory` (x(k), q(k), n(k), sigma(k)), compactly:
     (5N + 8) bytes a step in arrays that double when full (the frames carry float32, so x
-    is kept as float32 without loss)."""
+    is kept as float32 without loss).
 
-    def __init__(self, n_modules: int, M: int, w: float, quantised: bool) -> None:
+    The applied input ``u`` is the simulator's quantity: n_i(k) as the STATE frames report it
+    for quantised runs (exact); for continuous runs, whose frames carry only sign(u_i), it is
+    u_i(k) = (x_i(k+1) - x_i(k)) / |w(k)| of eq. (2) from the reported states (equal to the
+    board's u_i within the float32 rounding of x)."""
+
+    def __init__(self, n_modules: int, M: int, w: float, quantised: bool, plant: Plant) -> None:
         self.n = n_modules
         self.M = M
         self.w = w
         self.quantised = quantised
+        self.plant = plant
         self.steps = 0
         self._x = np.empty((1024, n_modules + 1), dtype=np.float32)
         self._active = np.zeros((1024, n_modules), dtype=bool)
@@ -51,7 +58,12 @@ class TrajectoryRecorder:
             n = np.vstack([n, final.n_prev.astype(np.float64)[None]])
         active = self._active[:k].copy()
         u = np.zeros((k, self.n))
-        u[: n.shape[0] - 1] = n[1:]
+        if self.quantised:
+            u[: n.shape[0] - 1] = n[1:]
+        else:
+            gain = np.abs(self.plant.gain(np.arange(k)))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u[: x.shape[0] - 1] = np.diff(x[:, : self.n], axis=0) / gain[: x.shape[0] - 1, None]
         u[~active] = 0.0
         return Trajectory(
             x=x,

@@ -1,5 +1,5 @@
 """The messages the apps exchange (over Zenoh, or in one process): per-step telemetry, events
-and supervisor commands. Plain data; their wire encodings are in :mod:`thmas_hil.protocol.wire`.
+and supervisor commands. Plain data; their wire encodings are in :mod:`thmas_hil.link.wire`.
 """
 
 from dataclasses import dataclass, field

@@ -1,0 +1,81 @@
+"""The gateway's sending side: one frame at a time onto the bus, retried with backoff when the
+bus refuses it (ENOBUFS, bus-off), counted, never raising."""
+
+import errno
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+
+import can
+
+from thmas_hil.link.messages import Level
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import Frame
+
+#: first wait after a refused send (s); doubles each attempt
+BACKOFF = 100e-6
+
+
+@dataclass
+class BusCounters:
+    """Traffic and trouble on the gateway's bus handle."""
+
+    tx_frames: int = 0
+    tx_retries: int = 0
+    tx_failed: int = 0
+    rx_frames: int = 0
+    error_frames: int = 0
+    stale_states: int = 0
+    late_steps: int = 0
+    overruns: int = 0
+    #: REF repeated while a lockstep step waited (keeps the boards' watchdog fed)
+    keepalives: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in _COUNTER_NAMES}
+
+
+_COUNTER_NAMES = tuple(f.name for f in fields(BusCounters))
+
+
+class Sender:
+    """Sends frames on ``bus`` with up to ``attempts`` tries each, counting in ``counters``."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        codec: Codec,
+        attempts: int,
+        counters: BusCounters,
+        emit: Callable[..., None],
+    ) -> None:
+        self.bus = bus
+        self.codec = codec
+        self.attempts = attempts
+        self.counters = counters
+        self.emit = emit
+
+    def send(self, frame: Frame) -> bool:
+        """Send one frame; ``False`` (counted and reported) when every attempt failed."""
+        msg = self.codec.encode(frame)
+        delay = BACKOFF
+        last: Exception | None = None
+        for attempt in range(self.attempts):
+            try:
+                self.bus.send(msg)
+                self.counters.tx_frames += 1
+                return True
+            except (can.CanError, OSError) as e:
+                self.counters.tx_retries += attempt < self.attempts - 1
+                last = e
+                time.sleep(delay)
+                delay *= 2
+        self.counters.tx_failed += 1
+        code = getattr(last, "errno", None) or getattr(last, "error_code", None)
+        why = "transmit buffer full (ENOBUFS)" if code == errno.ENOBUFS else str(last)
+        self.emit(
+            Level.ERROR,
+            "bus_error",
+            f"{frame.MESSAGE} not sent after {self.attempts} attempts: {why}",
+        )
+        return False

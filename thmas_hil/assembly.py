@@ -1,0 +1,257 @@
+"""The one place that wires the system: bus, codec, rack of boards, gateway, Zenoh bridge,
+supervisor and recorder, built from a resolved config.
+
+``thmas-hil run``, ``gateway``, ``modules``, the fault campaign and the tests all build their
+rigs here (and only here does :mod:`thmas_hil` import :mod:`firmware_model`, the boards).
+:func:`run_system` is the whole HIL system on embedded defaults: gateway (with the emulated
+modules on its bus), supervisor (the config's profile) and recorder, each on its own Zenoh
+session on loopback with fresh per-run credentials, exactly as they would be across hosts; the
+recording goes to ``<run folder>/recording.rrd``.
+"""
+
+import json
+import os
+import secrets
+import time
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import can
+
+from firmware_model.rack import ModuleRack, parse_ids, rack_thread, receive_ids
+from thmas_hil.apps.bridge import GatewayBridge
+from thmas_hil.apps.commands import CommandSource
+from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.supervisor import ProfilePolicy, Supervisor
+from thmas_hil.apps.zenoh_roles import (
+    RECORDER_USER,
+    ROLES,
+    SUPERVISOR_USER,
+    client_spec,
+    gateway_spec,
+)
+from thmas_hil.config import Config
+from thmas_hil.errors import ThmasError
+from thmas_hil.link.messages import Event, StepTelemetry
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import State, Status
+from thmas_hil.results.link_recorder import LinkRecorder
+from thmas_hil.results.rerun_recorder import open_stream
+from thmas_hil.results.trajectory import Trajectory
+from thmas_hil.system import ResolvedSystem, resolve
+from thmas_hil.transport.canbus import open_bus
+from thmas_hil.transport.loopback import zenoh_endpoint
+from thmas_hil.transport.zenoh_session import open_session
+
+__all__ = [
+    "GATEWAY",
+    "ModuleRack",
+    "Rig",
+    "RunResult",
+    "codec_for",
+    "embedded",
+    "hil_rig",
+    "module_rack",
+    "open_gateway_bus",
+    "parse_ids",
+    "rack_thread",
+    "receive_ids",
+    "run_system",
+]
+
+GATEWAY = "gw0"
+
+
+def codec_for(cfg: Config) -> Codec:
+    """The rig's one codec (frame layouts compiled once)."""
+    return Codec(cfg.system.N, cfg.can.id_offset)
+
+
+def open_gateway_bus(
+    bus: str | None, codec: Codec, *, filtered: bool = True, **kwargs: Any
+) -> can.BusABC:
+    """The gateway's bus handle: only STATE and STATUS frames wake it (unfiltered: error
+    frames pass too, which python-can otherwise filters out in software)."""
+    return open_bus(bus, filters=codec.ids(State, Status) if filtered else None, **kwargs)
+
+
+def module_rack(
+    cfg: Config, bus: str | None, codec: Codec, ids: Iterable[int] | None = None, **kwargs: Any
+) -> ModuleRack:
+    """Emulated boards (all of them by default) on a bus handle of their own."""
+    handle = open_bus(bus, filters=receive_ids(codec), **kwargs)
+    return ModuleRack(
+        cfg, ids if ids is not None else range(1, cfg.system.N + 1), handle, codec=codec
+    )
+
+
+@dataclass
+class Rig:
+    """A gateway and (optionally) the emulated boards on one bus, sharing one codec."""
+
+    system: ResolvedSystem
+    codec: Codec
+    gateway: Gateway
+    rack: ModuleRack | None
+    bus: str
+
+
+@contextmanager
+def hil_rig(
+    system: ResolvedSystem,
+    bus: str,
+    *,
+    modules: bool = True,
+    wrap: Callable[[can.BusABC], can.BusABC] | None = None,
+    filtered: bool = True,
+    source: CommandSource | None = None,
+    mode: Literal["lockstep", "realtime"] | None = None,
+    **bus_kwargs: Any,
+) -> Iterator[Rig]:
+    """Gateway (the caller's thread) and, with ``modules``, every emulated board (a thread)
+    on ``bus``; ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's
+    profile. Everything is shut down when the block ends."""
+    cfg = system.config
+    codec = codec_for(cfg)
+    with ExitStack() as stack:
+        handle = open_gateway_bus(bus, codec, filtered=filtered, **bus_kwargs)
+        stack.callback(handle.shutdown)
+        rack = None
+        if modules:
+            rack = stack.enter_context(rack_thread(module_rack(cfg, bus, codec, **bus_kwargs)))
+        if wrap is not None:
+            handle = wrap(handle)
+            stack.callback(handle.shutdown)
+        gateway = Gateway(system, handle, source, mode=mode, codec=codec)
+        yield Rig(system, codec, gateway, rack, bus)
+
+
+@dataclass
+class RunResult:
+    """What a run leaves behind."""
+
+    folder: Path
+    recording: Path
+    trajectory: Trajectory
+    events: list[Event]
+    counters: dict[str, int]
+    recorded_steps: int
+    lost_by_recorder: int
+    stopped: bool
+    #: why the run failed (no module answered, all lost at the end), or None
+    failure: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "failure": self.failure,
+            **self.trajectory.summary(),
+            "counters": self.counters,
+            "recorded_steps": self.recorded_steps,
+            "lost_by_recorder": self.lost_by_recorder,
+            "stopped": self.stopped,
+            "recording": str(self.recording),
+        }
+
+
+def private_folder(folder: Path) -> Path:
+    """``folder`` created if needed and made readable by its owner only (0700): it holds
+    the run's credentials."""
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(folder, 0o700)
+    return folder
+
+
+def write_secret(path: Path, text: str) -> None:
+    """Write ``text`` to a new file that is 0600 from its first byte (never readable by
+    anyone else, not even for a moment); an old file of that name is replaced."""
+    path.unlink(missing_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
+def embedded(cfg: Config, folder: Path) -> Config:
+    """``cfg`` with a fresh loopback endpoint and fresh credentials in ``folder`` (0600)."""
+    creds = private_folder(folder) / "zenoh-users"
+    write_secret(creds, "".join(f"{u}:{secrets.token_urlsafe(18)}\n" for u in ROLES))
+    zenoh = cfg.zenoh.model_copy(
+        update={"gateways": {GATEWAY: zenoh_endpoint()}, "credentials": str(creds)}
+    )
+    return cfg.model_copy(update={"zenoh": zenoh})
+
+
+def run_system(
+    cfg: Config,
+    folder: Path,
+    *,
+    bus: str,
+    steps: int | None = None,
+    connect: str | None = None,
+    progress: Callable[[StepTelemetry], None] | None = None,
+    stop: Callable[[], bool] = lambda: False,
+    warn: Callable[[str], None] = lambda w: None,
+) -> RunResult:
+    """Run gateway, modules, supervisor and recorder; returns when the run ended or stopped.
+    ``warn`` gets the resolved config's warnings (Theorem 1, Remark 2) before step 0."""
+    cfg = embedded(cfg, folder)
+    system = resolve(cfg, steps)
+    for w in system.warnings:
+        warn(w)
+    (folder / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    recording = folder / "recording.rrd"
+    stream = open_stream(
+        recording, connect=connect, recording_id=folder.name, n_modules=cfg.system.N
+    )
+    with ExitStack() as stack:
+        stack.callback(stream.disconnect)
+        gw_session = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
+        sup_session = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
+        rec_session = stack.enter_context(open_session(client_spec(cfg, RECORDER_USER)))
+        link = LinkRecorder(
+            rec_session, cfg.system.name, [GATEWAY], stream, cfg.system.N, cfg.system.Ts
+        )
+        stack.callback(link.close)
+        link.start()
+        gateway = stack.enter_context(hil_rig(system, bus)).gateway
+        bridge = GatewayBridge.from_config(gw_session, cfg, GATEWAY)
+        bridge.attach(gateway)
+        if progress is not None:
+            gateway.hooks.append(progress)
+        policy = ProfilePolicy(cfg)
+        supervisor = Supervisor(sup_session, cfg, [GATEWAY], policy=policy, report=lambda s: None)
+        stack.callback(supervisor.close)
+        # before step 0: the recorder listens and every profile command has arrived
+        deadline = time.monotonic() + 30
+        while not (bridge.subscribed() and bridge.poll() >= len(policy.commands)):
+            supervisor.poll()
+            if time.monotonic() > deadline:
+                raise ThmasError(
+                    "the supervisor and recorder did not come up within 30 s on loopback Zenoh"
+                )
+            time.sleep(0.01)
+        try:
+            traj = gateway.run(system.steps, stop=stop)
+        finally:
+            bridge.close()
+        final_k = gateway.k
+        link.wait_for(lambda: link.last_k.get(GATEWAY, -1) >= final_k, 30)
+        supervisor.poll()
+    rec = link.recorders[GATEWAY]
+    result = RunResult(
+        folder=folder,
+        recording=recording,
+        trajectory=traj,
+        events=list(gateway.events),
+        counters=gateway.counters.as_dict()
+        | {"rejected": gateway.guard.rejected, "telemetry_dropped": bridge.dropped},
+        recorded_steps=rec.logged,
+        lost_by_recorder=rec.lost,
+        stopped=traj.steps < system.steps,
+        failure=gateway.verdict(),
+    )
+    (folder / "summary.json").write_text(json.dumps(result.summary(), indent=2, default=str))
+    (folder / "events.log").write_text("".join(f"{e}\n" for e in result.events))
+    return result

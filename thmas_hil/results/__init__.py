@@ -1,0 +1,1 @@
+"""Results: the Trajectory result object and the recorders that write runs down."""
