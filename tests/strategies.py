@@ -26,11 +26,11 @@ def frames(n_modules: int) -> st.SearchStrategy[Frame]:
     module = st.integers(1, n_modules)
     return st.one_of(
         st.builds(
-            Sync, segment=st.integers(0, 10), k=counter12, active_mask=st.integers(0, 2**48 - 1)
+            Sync, segment=st.integers(0, 12), k=counter12, active_mask=st.integers(0, 2**40 - 1)
         ),
         st.builds(Nmt, command=st.sampled_from(NmtCommand), node=st.integers(0, 512)),
         st.builds(
-            Reference, x_l=f32, m=st.integers(0, 65535), sigma=st.integers(1, 512), alive=alive
+            Reference, x_l=f32, m=st.integers(0, 255), sigma=st.integers(1, 512), alive=alive
         ),
         st.builds(
             Gain,

@@ -271,6 +271,7 @@ def test_fault_corrupt_frames_are_rejected_by_receivers(pumps_data: dict[str, An
     assert corrupted > 5
     assert guard.rejected == corrupted
     assert set(guard.counts) <= {
+        RejectReason.BAD_CRC,
         RejectReason.WRONG_LENGTH,
         RejectReason.NON_FINITE,
         RejectReason.REPEATED_ALIVE,

@@ -69,6 +69,7 @@ def test_c_decodes_and_reencodes_python_frames_byte_for_byte(
         wire, decoded = line.split(" | ")
         assert wire == f"{msg.arbitration_id:03X} {bytes(msg.data).hex()}"
         fields = dict(kv.split("=") for kv in decoded.split())
+        assert fields["crc_ok"] == "1"  # the C side computes the same E2E CRC
         if isinstance(frame, State):
             assert np.float32(fields["x"]) == np.float32(frame.x)
             assert int(fields["k"]) == frame.k and int(fields["n"]) == frame.n_applied

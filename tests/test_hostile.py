@@ -5,6 +5,7 @@ command only on its literal command key; commands are parsed defensively and eve
 id can be read gets exactly one ack; an operator's safe state holds until start; credentials
 are never readable by anyone else."""
 
+import itertools
 import json
 import os
 import subprocess
@@ -22,13 +23,14 @@ import zenoh
 from tests.zenoh_rig import USERS, gateway_process, wait, write_system
 from thmas_hil import config
 from thmas_hil.apps.bridge import GatewayBridge
-from thmas_hil.apps.zenoh_roles import client_spec, gateway_spec
+from thmas_hil.apps.zenoh_roles import client_spec, gateway_spec, router_spec
 from thmas_hil.errors import WireError
 from thmas_hil.link.keys import GatewayKeys, SystemKeys
 from thmas_hil.link.messages import Action, Command
 from thmas_hil.link.wire import decode_command
 from thmas_hil.protocol.frames import NmtState
 from thmas_hil.testing.campaign import hil
+from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, matched, open_session
 
 CRASHERS = [
@@ -200,20 +202,18 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
                 pub.put(c)
             pub.put(b'{"schema":1,"id":%d,"sigma":999}' % (first - 1))  # its last answer
 
-        # warm-up: three batteries fill Zenoh's buffers and the allocator's per-thread arenas
-        # (they grow in steps, then stay); what one more adds is what the gateway keeps
-        for w in (2, 3, 4):
+        # warm-up: two batteries fill Zenoh's buffers (the gateway bounds glibc's per-thread
+        # arenas, which otherwise grow in steps); what one more adds is what it keeps
+        rss = [_rss_mb(proc.pid)]
+        for w in range(2, 7):
             battery(w * 10**6)
             last = w * 10**6 - 1
-            wait(lambda last=last: last in acks, 120, "the warm-up battery's acks")
-        time.sleep(1.0)
-        before = _rss_mb(proc.pid)
-        battery(10**6)
+            wait(lambda last=last: last in acks, 120, "the battery's acks")
+            time.sleep(0.5)
+            rss.append(_rss_mb(proc.pid))
         pub.put(b'{"schema":1,"id":424242,"sigma":2}')
         wait(lambda: 424242 in acks, 120, "the good command's ack")
-        time.sleep(1.0)
-        after = _rss_mb(proc.pid)
-        print(f"gateway RSS {before:.1f} -> {after:.1f} MB over {n} bad commands")
+        print("gateway RSS (MB) after each battery:", " ".join(f"{r:.1f}" for r in rss))
         assert proc.poll() is None  # still running
         proc.terminate()
         proc.wait(30)
@@ -221,11 +221,15 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
         token.undeclare()  # type: ignore[no-untyped-call]
     # one ack for each readable id; 903..905 are longer than a command may be, so they are
     # refused unread, with no id to answer (902 is sent once a battery)
-    assert acks.pop(902) == ["refused"] * 4
-    assert len(acks) == 4 * n + 6 and all(len(v) == 1 for v in acks.values())
+    assert acks.pop(902) == ["refused"] * 5
+    assert len(acks) == 5 * n + 7 and all(len(v) == 1 for v in acks.values())
     assert acks[424242] == ["applied"]
-    assert all(acks[10**6 + i] == ["refused"] for i in range(n))
-    assert after - before < 5, (before, after)
+    assert all(acks[6 * 10**6 + i] == ["refused"] for i in range(n))
+    # memory: Zenoh's receive buffers grow for the first oversize payloads and the allocator
+    # in steps; a leak would grow with every battery. After two batteries of warm-up, the
+    # median growth a battery of 100,000 is under 5 MB.
+    growth = sorted(b - a for a, b in itertools.pairwise(rss[2:]))
+    assert growth[len(growth) // 2] < 5, rss
 
 
 def test_operator_safe_state_holds_until_start(pumps_data: dict[str, Any]) -> None:
@@ -321,3 +325,46 @@ def test_credentials_are_never_readable_by_another_user(tmp_path: Path) -> None:
         cwd=Path(__file__).resolve().parent.parent,
     )
     assert proc.returncode == 2 and "THMAS_ZENOH_PASSWORD is set but no credentials" in proc.stderr
+
+
+def test_through_a_router_only_the_supervisor_steers_and_the_telemetry_flows(
+    tmp_path: Path,
+) -> None:
+    """The same access control in a deployment with ``thmas-hil router``: the gateway
+    connects to it as a client; the supervisor's command is applied, the recorder gets the
+    telemetry, and wildcard or exact puts from the other accounts reach nobody."""
+    router = zenoh_endpoint()
+    cfg = config.load(write_system(tmp_path, ["gw0"], steps=400))
+    cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"router": router})})
+    gk = GatewayKeys(cfg.system.name, "gw0")
+    spec = router_spec(cfg)
+    assert spec.mode == "router" and spec.access_control is not None
+    assert gateway_spec(cfg, "gw0").mode == "client"
+    payload = json.dumps({"schema": 1, "id": 7002, "sigma": 1, "x_L": 99}).encode()
+    with (
+        open_session(spec),
+        open_session(gateway_spec(cfg, "gw0")) as gw,
+        open_session(client_spec(cfg, "recorder")) as rec,
+    ):
+        bridge = GatewayBridge.from_config(gw, cfg, "gw0")
+        try:
+            seen = rec.declare_subscriber(gk.telemetry, zenoh.handlers.FifoChannel(10))
+            for user in ("recorder", "gateway"):
+                with open_session(client_spec(cfg, user)) as s:
+                    time.sleep(0.3)
+                    for key in [*WILDCARDS, gk.cmd]:
+                        s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                    time.sleep(0.3)
+                assert bridge.poll() == 0 and bridge.foreign == 0, user
+            with open_session(client_spec(cfg, "supervisor")) as s:
+                time.sleep(0.3)
+                s.put(gk.cmd, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                wait(lambda: bridge.poll() == 1, 10, "the supervisor's command")
+            wait(bridge.subscribed, 10, "the recorder's subscription through the router")
+            with hil(cfg, 5, source=bridge) as r:
+                bridge.attach(r.gateway)
+                r.gateway.run(5)
+            wait(lambda: seen.try_recv() is not None, 10, "telemetry through the router")
+            seen.undeclare()  # type: ignore[no-untyped-call]
+        finally:
+            bridge.close()

@@ -1,6 +1,7 @@
 """The DBC, the codec and the receive guard (round trips, ID layout, every kind of bad frame)."""
 
 import math
+import random
 import struct
 from dataclasses import fields
 from pathlib import Path
@@ -9,17 +10,21 @@ import can
 import cantools
 import numpy as np
 import pytest
+from crccheck.crc import Crc8SaeJ1850
 from hypothesis import given
 from hypothesis import strategies as st
 
 from tests.strategies import frames
 from thmas_hil.cli.main import main
-from thmas_hil.errors import ProtocolError
+from thmas_hil.errors import FrameError, ProtocolError
+from thmas_hil.protocol import e2e
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason, database
 from thmas_hil.protocol.frames import (
     FRAME_TYPES,
+    MASK_BITS,
     PER_MODULE,
     FaultCode,
+    Frame,
     Gain,
     Nmt,
     NmtCommand,
@@ -35,7 +40,7 @@ from thmas_hil.protocol.frames import (
 from thmas_hil.protocol.rx import RxGuard
 
 
-@pytest.mark.parametrize("n_modules", [1, 48, 49, 512])
+@pytest.mark.parametrize("n_modules", [1, MASK_BITS, MASK_BITS + 1, 512])
 @given(data=st.data())
 def test_every_frame_round_trips(n_modules: int, data: st.DataObject) -> None:
     codec = Codec(n_modules)
@@ -46,13 +51,13 @@ def test_every_frame_round_trips(n_modules: int, data: st.DataObject) -> None:
     assert codec.decode(msg) == frame
 
 
-@pytest.mark.parametrize("n_modules", [1, 48, 49, 512])
+@pytest.mark.parametrize("n_modules", [1, MASK_BITS, MASK_BITS + 1, 512])
 @given(data=st.data())
 def test_active_set_round_trips_through_sync_segments(n_modules: int, data: st.DataObject) -> None:
     ids = sorted(data.draw(st.sets(st.integers(1, n_modules), min_size=1)))
     k = data.draw(st.integers(0, 10**6))
     segs = sync_frames(k, ids, n_modules)
-    assert len(segs) == math.ceil(n_modules / 48)
+    assert len(segs) == math.ceil(n_modules / MASK_BITS)
     codec = Codec(n_modules)
     back = [codec.decode(codec.encode(s)) for s in segs]
     assert all(isinstance(s, Sync) and s.k == k % 4096 for s in back)
@@ -80,7 +85,7 @@ def test_dbc_is_the_source_of_the_typed_frames() -> None:
     for cls in FRAME_TYPES:
         msg = db.get_message_by_name(cls.MESSAGE)
         names = {f.name.upper() for f in fields(cls) if f.name != "module"}
-        assert names == {s.name for s in msg.signals}, cls
+        assert names | {"CRC"} == {s.name for s in msg.signals}, cls  # the codec fills CRC
     choices = {
         ("NMT", "COMMAND"): NmtCommand,
         ("STATUS", "NMT_STATE"): NmtState,
@@ -121,7 +126,7 @@ def state_bytes(x: float, k: int = 1, alive: int = 1) -> bytes:
     msg = codec.encode(State(2, 1.0, k, 0, True, False, False, alive))
     data = bytearray(msg.data)
     data[0:4] = struct.pack("<f", x)
-    return bytes(data)
+    return codec.seal(msg.arbitration_id, bytes(data))  # a valid CRC: the later checks run
 
 
 BAD = {
@@ -131,6 +136,11 @@ BAD = {
         can.Message(arbitration_id=0x402, data=bytes(8), is_fd=True, is_extended_id=False),
         "id 0x402",
         "CAN FD",
+    ),
+    RejectReason.BAD_CRC: (
+        raw(0x402, state_bytes(5.0)[:7] + b"\x00"),
+        "STATE CRC 0x00",
+        "expected 0x",
     ),
     RejectReason.NON_FINITE: (raw(0x402, state_bytes(float("nan"))), "STATE.X = nan", "id 0x402"),
     RejectReason.OUT_OF_RANGE: (raw(0x402, state_bytes(3e7)), "STATE.X = 3e+07", "outside"),
@@ -156,7 +166,7 @@ def test_out_of_range_integer_choice_is_rejected() -> None:
     guard = RxGuard(Codec(4))
     data = bytearray(Codec(4).encode(Status(1, NmtState.BOOT_UP, FaultCode.NONE, 0, 0)).data)
     data[0] = 3  # NMT_STATE 3 is in 0..144 but not a defined state
-    assert guard.accept(raw(0x101, bytes(data))) is None
+    assert guard.accept(raw(0x101, Codec(4).seal(0x101, bytes(data)))) is None
     assert guard.counts == {RejectReason.OUT_OF_RANGE: 1}
     assert "NmtState" in str(guard.recent[-1])
 
@@ -212,3 +222,53 @@ def test_compiled_layouts_agree_with_cantools(n_modules: int, data: st.DataObjec
     for f in fields(frame):
         if f.name != "module":
             assert values[f.name.upper()] == getattr(frame, f.name), f.name
+
+
+def test_e2e_crc_is_crc8_sae_j1850_over_the_id_and_the_other_bytes() -> None:
+    """The table-driven CRC equals crccheck's CRC-8 SAE J1850 on every frame type."""
+    codec = Codec(512, id_offset=0x20)
+    for frame in (
+        Sync(3, 77, 2**40 - 1),
+        Reference(-12.5, 255, 512, 15),
+        Status(512, NmtState.SAFE, FaultCode.BAD_FRAME, 4095, 7),
+        State(512, 1e6, 4095, -1, True, True, True, 15),
+    ):
+        msg = codec.encode(frame)
+        data = bytes(msg.data)
+        body = msg.arbitration_id.to_bytes(2, "little") + data[:-1]
+        assert data[-1] == Crc8SaeJ1850.calc(body) == e2e.crc8(body)
+        assert codec.decode(msg) == frame
+    assert e2e.crc8(b"123456789") == 0x4B  # the standard check value
+
+
+@given(frame=frames(64), bit=st.integers(0, 63))
+def test_every_single_bit_error_is_caught(frame: Frame, bit: int) -> None:
+    codec = Codec(64)
+    msg = codec.encode(frame)
+    data = bytearray(msg.data)
+    if bit >= 8 * len(data):
+        return
+    data[bit // 8] ^= 1 << (bit % 8)
+    with pytest.raises(FrameError) as e:
+        codec.decode(raw(msg.arbitration_id, bytes(data)))
+    assert e.value.rejected.reason == RejectReason.BAD_CRC
+
+
+def test_random_frames_in_the_protocols_ids_pass_the_crc_once_in_256() -> None:
+    """100,000 random 8-byte payloads on STATE and REF IDs: about 1/256 pass the CRC (and far
+    fewer every other check)."""
+    codec = Codec(4)
+    rng = random.Random(5)
+    passed_crc = accepted = 0
+    n = 100_000
+    for i in range(n):
+        ident = (0x402, 0x012)[i % 2]
+        msg = raw(ident, rng.randbytes(8))
+        try:
+            codec.decode(msg)
+            accepted += 1
+            passed_crc += 1
+        except FrameError as e:
+            passed_crc += e.rejected.reason != RejectReason.BAD_CRC
+    assert 0.6 * n / 256 < passed_crc < 1.4 * n / 256
+    assert accepted < passed_crc

@@ -4,6 +4,7 @@ they are never skipped."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -147,9 +148,9 @@ class Candump:
 def gateway_of(tmp_path: Path) -> Iterator[Any]:
     started: list[tuple[can.BusABC, Modules]] = []
 
-    def make(name: str, channel: str) -> tuple[Gateway, Modules, config.Config]:
+    def make(name: str, channel: str, **over: Any) -> tuple[Gateway, Modules, config.Config]:
         require_vcan(channel)
-        path = system_file(tmp_path, name)
+        path = system_file(tmp_path, name, **over)
         cfg = config.load(path)
         codec = codec_for(cfg)
         bus = open_gateway_bus(f"socketcan:{channel}", codec)
@@ -200,8 +201,10 @@ def test_gateway_and_module_process_reach_consensus_on_socketcan(
 
 def test_injected_frames_are_counted_and_dropped(vcan0: str, gateway_of: Any) -> None:
     gateway, modules, _ = gateway_of("inject", vcan0)
+    nan_state = Codec(4).seal(0x402, bytes.fromhex("0000C07F01000200")).hex().upper()
     injected = [
-        "402#0000C07F01000200",  # STATE of module 2, x = NaN
+        f"402#{nan_state}",  # STATE of module 2, x = NaN, with a valid CRC
+        "402#0000A04001400200",  # a STATE whose CRC is wrong
         "403#0000",  # STATE of module 3, two bytes
         "7F0#DEADBEEF",
     ]  # an ID of no frame (not even received: kernel filter)
@@ -222,8 +225,93 @@ def test_injected_frames_are_counted_and_dropped(vcan0: str, gateway_of: Any) ->
     assert done.is_set()
     counts = gateway.guard.counts
     assert counts[RejectReason.NON_FINITE] == 1 and counts[RejectReason.WRONG_LENGTH] == 1
+    assert counts[RejectReason.BAD_CRC] == 1
     assert counts[RejectReason.UNKNOWN_ID] == 0  # the kernel filter kept 0x7F0 away
     assert traj.steps == 120 and not any(e.kind == "module_lost" for e in gateway.events)
+
+
+def test_a_random_frame_flood_leaves_the_trajectory_as_the_simulators(
+    vcan0: str, gateway_of: Any
+) -> None:
+    """cangen floods the bus alongside the schedule, from processes of their own: random IDs,
+    lengths and data over the whole ID space at 200 Hz, and random 8-byte payloads on the
+    modules' STATE and STATUS IDs at 50 Hz each (600 frames/s in all: what the emulated
+    guest's processes carry beside the schedule; a real bus carries far more). Every frame
+    must fail the E2E CRC (1 in 256 passes it) or the step, alive or range checks behind it;
+    the trajectory stays the simulator's, bit for bit. (On STATE IDs a frame that passes the
+    CRC must also carry the step in progress, 1 in 4096: far below one such frame a run. On
+    the gateway's own REF, GAIN and SYNC IDs a CRC-8 leaves 1 in 256 random frames to the
+    alive and range checks, which is why this flood keeps them to what random IDs put
+    there.)"""
+    # the emulated guest's modules process works through the flood too: lockstep waits for it
+    gateway, modules, cfg = gateway_of(
+        "flood", vcan0, gateway={"step_timeout": 30.0, "lost_after": 5}
+    )
+    floods = [
+        ["cangen", vcan0, "-g", "5", "-I", "r", "-L", "r", "-D", "r"],
+        *(
+            ["cangen", vcan0, "-g", "20", "-I", ident, "-L", "8", "-D", "r"]
+            for ident in ("401", "402", "403", "404", "101", "102", "103", "104")
+        ),
+    ]
+    gens = [subprocess.Popen(cmd) for cmd in floods]
+    try:
+        traj = gateway.run(STEPS)
+    finally:
+        for g in gens:
+            g.terminate()
+            g.wait(10)
+    log = modules.stop()
+    sim = simulate(resolve(cfg), heard="float32")
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
+    counts = gateway.guard.counts
+    assert counts[RejectReason.BAD_CRC] > 20, counts  # the flood did reach the gateway
+    assert not any(e.kind == "module_lost" for e in gateway.events)
+    assert "bad_crc" in log  # and the boards
+
+
+def test_stopped_boards_trip_their_watchdog_and_replay_nothing(vcan0: str, tmp_path: Path) -> None:
+    """The module process is stopped (SIGSTOP) for 2 s, four times its watchdog, and resumed:
+    it trips the watchdog on resume and drops the frames that waited in its socket instead of
+    working through them as fresh steps; the gateway brings the boards back and the run
+    finishes with every module alive."""
+    path = system_file(
+        tmp_path,
+        "stop",
+        steps=600,
+        modules={"watchdog": 0.5, "heartbeat": 1.0},
+        gateway={"step_timeout": 5.0, "lost_after": 3, "rejoin_after": 3},
+    )
+    cfg = config.load(path)
+    codec = codec_for(cfg)
+    bus = open_gateway_bus(f"socketcan:{vcan0}", codec)
+    modules = Modules(path, vcan0, tmp_path / "stop-modules.log")
+    try:
+        wait_for_boot(bus, codec, cfg.system.N)
+        gateway = Gateway(resolve(cfg), bus, codec=codec)
+
+        def pause() -> None:
+            while gateway.k < 100:
+                time.sleep(0.01)
+            os.kill(modules.proc.pid, signal.SIGSTOP)
+            time.sleep(2.0)
+            os.kill(modules.proc.pid, signal.SIGCONT)
+
+        thread = threading.Thread(target=pause)
+        thread.start()
+        traj = gateway.run(600)
+        thread.join(30)
+    finally:
+        log = modules.stop()
+        bus.shutdown()
+    trips = [int(t) for t in re.findall(r"watchdog trips (\d+)", log)]
+    stale = int(re.search(r"not replayed\) (\d+)", log).group(1))  # type: ignore[union-attr]
+    assert len(trips) == 4 and min(trips) >= 1, log
+    assert stale > 0, log
+    # nothing replayed: the states of steps long gone never came back on the bus
+    assert gateway.counters.stale_states < 4 * cfg.system.N, gateway.counters
+    assert traj.steps == 600 and len(gateway.liveness.alive) == 4
+    assert any(e.kind == "module_restart" and e.k > 100 for e in gateway.events)
 
 
 def test_kernel_filters_keep_each_socket_to_its_frames(vcan0: str) -> None:

@@ -220,6 +220,9 @@ class ZenohConfig(_Strict):
     gateways: dict[str, str] = Field(default_factory=lambda: {"gw0": "tcp/127.0.0.1:7447"})
     #: more endpoints every session connects to (Zenoh routers)
     connect: list[str] = Field(default_factory=list)
+    #: a ``thmas-hil router`` every app goes through: it listens here (with the access
+    #: control), gateways, supervisor and recorder connect to it as clients
+    router: str | None = None
     #: a Zenoh JSON5 config file every session starts from (scouting stays off)
     config_file: str | None = None
     #: ``user:password`` dictionary file (or THMAS_ZENOH_CREDENTIALS); none: no authentication

@@ -1,7 +1,8 @@
 /*
  * Round-trip check of the generated packing code (thmas.c, from thmas.dbc) against frames
  * encoded by the Python codec: reads lines "ID HEXDATA", unpacks each frame with the
- * generated code, packs it again and prints "ID HEXDATA | decoded signals".
+ * generated code, packs it again and prints "ID HEXDATA | decoded signals crc_ok=0|1", the
+ * last checking the frame's E2E CRC (CRC-8 SAE J1850 over the ID and the other bytes).
  * Module frames use ID = base + module id (1..512), as the DBC's comments say.
  */
 #include <stdio.h>
@@ -22,6 +23,27 @@ static int parse_hex(const char *hex, uint8_t *out, size_t max) {
         out[i] = (uint8_t)v;
     }
     return (int)(n / 2);
+}
+
+/* CRC-8 SAE J1850 (poly 0x1D, init 0xFF, final xor 0xFF) over the 11-bit ID (2 bytes,
+ * little-endian) and every data byte but the CRC itself (the last one). */
+static uint8_t e2e_crc(unsigned id, const uint8_t *data, int len) {
+    uint8_t crc = 0xFFu;
+    uint8_t bytes[10];
+    int n = 0;
+    bytes[n++] = (uint8_t)(id & 0xFFu);
+    bytes[n++] = (uint8_t)(id >> 8);
+    for (int i = 0; i < len - 1; i++) {
+        bytes[n++] = data[i];
+    }
+    for (int i = 0; i < n; i++) {
+        crc ^= bytes[i];
+        for (int b = 0; b < 8; b++) {
+            unsigned shifted = (unsigned)crc << 1;
+            crc = (uint8_t)((crc & 0x80u) ? (shifted ^ 0x1Du) : shifted);
+        }
+    }
+    return (uint8_t)(crc ^ 0xFFu);
 }
 
 static void print_frame(unsigned id, const uint8_t *data, int len) {
@@ -85,7 +107,7 @@ int main(void) {
             continue;
         }
         print_frame(id, out, packed);
-        printf(" | %s\n", text);
+        printf(" | %s crc_ok=%d\n", text, e2e_crc(id, in, len) == in[len - 1]);
     }
     return 0;
 }

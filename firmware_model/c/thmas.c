@@ -189,7 +189,7 @@ int thmas_sync_pack(
     dst_p[4] |= pack_right_shift_u64(src_p->active_mask, 16u, 0xffu);
     dst_p[5] |= pack_right_shift_u64(src_p->active_mask, 24u, 0xffu);
     dst_p[6] |= pack_right_shift_u64(src_p->active_mask, 32u, 0xffu);
-    dst_p[7] |= pack_right_shift_u64(src_p->active_mask, 40u, 0xffu);
+    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
 
     return (8);
 }
@@ -211,7 +211,7 @@ int thmas_sync_unpack(
     dst_p->active_mask |= unpack_left_shift_u64(src_p[4], 16u, 0xffu);
     dst_p->active_mask |= unpack_left_shift_u64(src_p[5], 24u, 0xffu);
     dst_p->active_mask |= unpack_left_shift_u64(src_p[6], 32u, 0xffu);
-    dst_p->active_mask |= unpack_left_shift_u64(src_p[7], 40u, 0xffu);
+    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
 
     return (0);
 }
@@ -237,12 +237,12 @@ float thmas_sync_segment_decode(uint8_t value)
 
 bool thmas_sync_segment_is_in_range(uint8_t value)
 {
-    return (value <= 10u);
+    return (value <= 12u);
 }
 
 bool thmas_sync_segment_is_in_phys_range(float value)
 {
-    return ((value >= 0.0f) && (value <= 10.0f));
+    return ((value >= 0.0f) && (value <= 12.0f));
 }
 
 uint16_t thmas_sync_k_encode(float value)
@@ -277,12 +277,34 @@ float thmas_sync_active_mask_decode(uint64_t value)
 
 bool thmas_sync_active_mask_is_in_range(uint64_t value)
 {
-    return (value <= 281474976710655ull);
+    return (value <= 1099511627775ull);
 }
 
 bool thmas_sync_active_mask_is_in_phys_range(float value)
 {
-    return ((value >= 0.0f) && (value <= 281474976710655.0f));
+    return ((value >= 0.0f) && (value <= 1099511627775.0f));
+}
+
+uint8_t thmas_sync_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_sync_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_sync_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_sync_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
 }
 
 int thmas_nmt_pack(
@@ -299,6 +321,7 @@ int thmas_nmt_pack(
     dst_p[0] |= pack_left_shift_u8(src_p->command, 0u, 0xffu);
     dst_p[1] |= pack_left_shift_u16(src_p->node, 0u, 0xffu);
     dst_p[2] |= pack_right_shift_u16(src_p->node, 8u, 0x03u);
+    dst_p[3] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
 
     return (4);
 }
@@ -315,6 +338,7 @@ int thmas_nmt_unpack(
     dst_p->command = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
     dst_p->node = unpack_right_shift_u16(src_p[1], 0u, 0xffu);
     dst_p->node |= unpack_left_shift_u16(src_p[2], 8u, 0x03u);
+    dst_p->crc = unpack_right_shift_u8(src_p[3], 0u, 0xffu);
 
     return (0);
 }
@@ -368,6 +392,28 @@ bool thmas_nmt_node_is_in_phys_range(float value)
     return ((value >= 0.0f) && (value <= 512.0f));
 }
 
+uint8_t thmas_nmt_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_nmt_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_nmt_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_nmt_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
 int thmas_ref_pack(
     uint8_t *dst_p,
     const struct thmas_ref_t *src_p,
@@ -386,11 +432,11 @@ int thmas_ref_pack(
     dst_p[1] |= pack_right_shift_u32(x_l, 8u, 0xffu);
     dst_p[2] |= pack_right_shift_u32(x_l, 16u, 0xffu);
     dst_p[3] |= pack_right_shift_u32(x_l, 24u, 0xffu);
-    dst_p[4] |= pack_left_shift_u16(src_p->m, 0u, 0xffu);
-    dst_p[5] |= pack_right_shift_u16(src_p->m, 8u, 0xffu);
-    dst_p[6] |= pack_left_shift_u16(src_p->sigma, 0u, 0xffu);
-    dst_p[7] |= pack_right_shift_u16(src_p->sigma, 8u, 0x03u);
-    dst_p[7] |= pack_left_shift_u8(src_p->alive, 2u, 0x3cu);
+    dst_p[4] |= pack_left_shift_u8(src_p->m, 0u, 0xffu);
+    dst_p[5] |= pack_left_shift_u16(src_p->sigma, 0u, 0xffu);
+    dst_p[6] |= pack_right_shift_u16(src_p->sigma, 8u, 0x03u);
+    dst_p[6] |= pack_left_shift_u8(src_p->alive, 2u, 0x3cu);
+    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
 
     return (8);
 }
@@ -411,11 +457,11 @@ int thmas_ref_unpack(
     x_l |= unpack_left_shift_u32(src_p[2], 16u, 0xffu);
     x_l |= unpack_left_shift_u32(src_p[3], 24u, 0xffu);
     memcpy(&dst_p->x_l, &x_l, sizeof(dst_p->x_l));
-    dst_p->m = unpack_right_shift_u16(src_p[4], 0u, 0xffu);
-    dst_p->m |= unpack_left_shift_u16(src_p[5], 8u, 0xffu);
-    dst_p->sigma = unpack_right_shift_u16(src_p[6], 0u, 0xffu);
-    dst_p->sigma |= unpack_left_shift_u16(src_p[7], 8u, 0x03u);
-    dst_p->alive = unpack_right_shift_u8(src_p[7], 2u, 0x3cu);
+    dst_p->m = unpack_right_shift_u8(src_p[4], 0u, 0xffu);
+    dst_p->sigma = unpack_right_shift_u16(src_p[5], 0u, 0xffu);
+    dst_p->sigma |= unpack_left_shift_u16(src_p[6], 8u, 0x03u);
+    dst_p->alive = unpack_right_shift_u8(src_p[6], 2u, 0x3cu);
+    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
 
     return (0);
 }
@@ -449,17 +495,17 @@ bool thmas_ref_x_l_is_in_phys_range(float value)
     return ((value >= -1000000.0f) && (value <= 1000000.0f));
 }
 
-uint16_t thmas_ref_m_encode(float value)
+uint8_t thmas_ref_m_encode(float value)
 {
-    return (uint16_t)(cantools_unsigned_from_double(value));
+    return (uint8_t)(cantools_unsigned_from_double(value));
 }
 
-float thmas_ref_m_decode(uint16_t value)
+float thmas_ref_m_decode(uint8_t value)
 {
     return ((float)value);
 }
 
-bool thmas_ref_m_is_in_range(uint16_t value)
+bool thmas_ref_m_is_in_range(uint8_t value)
 {
     (void)value;
 
@@ -468,7 +514,7 @@ bool thmas_ref_m_is_in_range(uint16_t value)
 
 bool thmas_ref_m_is_in_phys_range(float value)
 {
-    return ((value >= 0.0f) && (value <= 65535.0f));
+    return ((value >= 0.0f) && (value <= 255.0f));
 }
 
 uint16_t thmas_ref_sigma_encode(float value)
@@ -511,6 +557,28 @@ bool thmas_ref_alive_is_in_phys_range(float value)
     return ((value >= 0.0f) && (value <= 15.0f));
 }
 
+uint8_t thmas_ref_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_ref_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_ref_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_ref_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
 int thmas_gain_pack(
     uint8_t *dst_p,
     const struct thmas_gain_t *src_p,
@@ -535,6 +603,7 @@ int thmas_gain_pack(
     dst_p[5] |= pack_left_shift_u8(src_p->quantised, 4u, 0x10u);
     dst_p[5] |= pack_left_shift_u8(src_p->alive, 5u, 0xe0u);
     dst_p[6] |= pack_right_shift_u8(src_p->alive, 3u, 0x01u);
+    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
 
     return (8);
 }
@@ -561,6 +630,7 @@ int thmas_gain_unpack(
     dst_p->quantised = unpack_right_shift_u8(src_p[5], 4u, 0x10u);
     dst_p->alive = unpack_right_shift_u8(src_p[5], 5u, 0xe0u);
     dst_p->alive |= unpack_left_shift_u8(src_p[6], 3u, 0x01u);
+    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
 
     return (0);
 }
@@ -674,6 +744,28 @@ bool thmas_gain_alive_is_in_phys_range(float value)
     return ((value >= 0.0f) && (value <= 15.0f));
 }
 
+uint8_t thmas_gain_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_gain_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_gain_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_gain_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
 int thmas_status_pack(
     uint8_t *dst_p,
     const struct thmas_status_t *src_p,
@@ -691,6 +783,7 @@ int thmas_status_pack(
     dst_p[3] |= pack_left_shift_u16(src_p->k, 0u, 0xffu);
     dst_p[4] |= pack_right_shift_u16(src_p->k, 8u, 0x0fu);
     dst_p[4] |= pack_left_shift_u8(src_p->alive, 4u, 0xf0u);
+    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
 
     return (8);
 }
@@ -710,6 +803,7 @@ int thmas_status_unpack(
     dst_p->k = unpack_right_shift_u16(src_p[3], 0u, 0xffu);
     dst_p->k |= unpack_left_shift_u16(src_p[4], 8u, 0x0fu);
     dst_p->alive = unpack_right_shift_u8(src_p[4], 4u, 0xf0u);
+    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
 
     return (0);
 }
@@ -805,6 +899,28 @@ bool thmas_status_alive_is_in_phys_range(float value)
     return ((value >= 0.0f) && (value <= 15.0f));
 }
 
+uint8_t thmas_status_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_status_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_status_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_status_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
 int thmas_state_pack(
     uint8_t *dst_p,
     const struct thmas_state_t *src_p,
@@ -832,6 +948,7 @@ int thmas_state_pack(
     dst_p[5] |= pack_left_shift_u8(src_p->safe, 7u, 0x80u);
     dst_p[6] |= pack_left_shift_u8(src_p->fault, 0u, 0x01u);
     dst_p[6] |= pack_left_shift_u8(src_p->alive, 1u, 0x1eu);
+    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
 
     return (8);
 }
@@ -866,6 +983,7 @@ int thmas_state_unpack(
     dst_p->safe = unpack_right_shift_u8(src_p[5], 7u, 0x80u);
     dst_p->fault = unpack_right_shift_u8(src_p[6], 0u, 0x01u);
     dst_p->alive = unpack_right_shift_u8(src_p[6], 1u, 0x1eu);
+    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
 
     return (0);
 }
@@ -1017,4 +1135,26 @@ bool thmas_state_alive_is_in_range(uint8_t value)
 bool thmas_state_alive_is_in_phys_range(float value)
 {
     return ((value >= 0.0f) && (value <= 15.0f));
+}
+
+uint8_t thmas_state_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_state_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_state_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
 }

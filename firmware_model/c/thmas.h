@@ -106,21 +106,26 @@ extern "C" {
 #define THMAS_SYNC_SEGMENT_NAME "SEGMENT"
 #define THMAS_SYNC_K_NAME "K"
 #define THMAS_SYNC_ACTIVE_MASK_NAME "ACTIVE_MASK"
+#define THMAS_SYNC_CRC_NAME "CRC"
 #define THMAS_NMT_COMMAND_NAME "COMMAND"
 #define THMAS_NMT_NODE_NAME "NODE"
+#define THMAS_NMT_CRC_NAME "CRC"
 #define THMAS_REF_X_L_NAME "X_L"
 #define THMAS_REF_M_NAME "M"
 #define THMAS_REF_SIGMA_NAME "SIGMA"
 #define THMAS_REF_ALIVE_NAME "ALIVE"
+#define THMAS_REF_CRC_NAME "CRC"
 #define THMAS_GAIN_K_FB_NAME "K_FB"
 #define THMAS_GAIN_N_FOLLOWERS_NAME "N_FOLLOWERS"
 #define THMAS_GAIN_TOPOLOGY_NAME "TOPOLOGY"
 #define THMAS_GAIN_QUANTISED_NAME "QUANTISED"
 #define THMAS_GAIN_ALIVE_NAME "ALIVE"
+#define THMAS_GAIN_CRC_NAME "CRC"
 #define THMAS_STATUS_NMT_STATE_NAME "NMT_STATE"
 #define THMAS_STATUS_FAULT_CODE_NAME "FAULT_CODE"
 #define THMAS_STATUS_K_NAME "K"
 #define THMAS_STATUS_ALIVE_NAME "ALIVE"
+#define THMAS_STATUS_CRC_NAME "CRC"
 #define THMAS_STATE_X_NAME "X"
 #define THMAS_STATE_K_NAME "K"
 #define THMAS_STATE_N_APPLIED_NAME "N_APPLIED"
@@ -128,19 +133,20 @@ extern "C" {
 #define THMAS_STATE_SAFE_NAME "SAFE"
 #define THMAS_STATE_FAULT_NAME "FAULT"
 #define THMAS_STATE_ALIVE_NAME "ALIVE"
+#define THMAS_STATE_CRC_NAME "CRC"
 
 /**
  * Signals in message SYNC.
  *
- * Gateway -> all, once per step k before the states: the active set of step k as a bitmask of module ids (bit j of segment s = module 48 s + j + 1). N <= 48 needs one frame; up to 512 uses segments 0..ceil(N/48)-1, sent in order.
+ * Gateway -> all, once per step k before the states: the active set of step k as a bitmask of module ids (bit j of segment s = module 40 s + j + 1). N <= 40 needs one frame; up to 512 uses segments 0..ceil(N/40)-1, sent in order.
  *
  * All signal values are as on the CAN bus.
  */
 struct thmas_sync_t {
     /**
-     * Which 48 modules ACTIVE_MASK covers.
+     * Which 40 modules ACTIVE_MASK covers.
      *
-     * Range: 0..10 (0..10 -)
+     * Range: 0..12 (0..12 -)
      * Scale: 1
      * Offset: 0
      */
@@ -156,13 +162,22 @@ struct thmas_sync_t {
     uint16_t k;
 
     /**
-     * q_i(k) of eq. (2) for modules 48 SEGMENT + 1 .. 48 SEGMENT + 48 (LSB first).
+     * q_i(k) of eq. (2) for modules 40 SEGMENT + 1 .. 40 SEGMENT + 40 (LSB first).
      *
-     * Range: 0..281474976710655 (0..281474976710655 -)
+     * Range: 0..1099511627775 (0..1099511627775 -)
      * Scale: 1
      * Offset: 0
      */
     uint64_t active_mask;
+
+    /**
+     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
 };
 
 /**
@@ -190,6 +205,15 @@ struct thmas_nmt_t {
      * Offset: 0
      */
     uint16_t node;
+
+    /**
+     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
 };
 
 /**
@@ -210,13 +234,13 @@ struct thmas_ref_t {
     float x_l;
 
     /**
-     * Supervisor period index m mod 65536.
+     * Supervisor period index m mod 256.
      *
-     * Range: 0..65535 (0..65535 period)
+     * Range: 0..255 (0..255 period)
      * Scale: 1
      * Offset: 0
      */
-    uint16_t m;
+    uint8_t m;
 
     /**
      * sigma(m), the number of active followers.
@@ -235,6 +259,15 @@ struct thmas_ref_t {
      * Offset: 0
      */
     uint8_t alive;
+
+    /**
+     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
 };
 
 /**
@@ -289,6 +322,15 @@ struct thmas_gain_t {
      * Offset: 0
      */
     uint8_t alive;
+
+    /**
+     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
 };
 
 /**
@@ -334,6 +376,15 @@ struct thmas_status_t {
      * Offset: 0
      */
     uint8_t alive;
+
+    /**
+     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
 };
 
 /**
@@ -406,6 +457,15 @@ struct thmas_state_t {
      * Offset: 0
      */
     uint8_t alive;
+
+    /**
+     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
 };
 
 /**
@@ -566,6 +626,46 @@ bool thmas_sync_active_mask_is_in_range(uint64_t value);
 bool thmas_sync_active_mask_is_in_phys_range(float value);
 
 /**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_sync_crc_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_sync_crc_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_sync_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_sync_crc_is_in_phys_range(float value);
+
+/**
  * Pack message NMT.
  *
  * @param[out] dst_p Buffer to pack the message into.
@@ -683,6 +783,46 @@ bool thmas_nmt_node_is_in_range(uint16_t value);
 bool thmas_nmt_node_is_in_phys_range(float value);
 
 /**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_nmt_crc_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_nmt_crc_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_nmt_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_nmt_crc_is_in_phys_range(float value);
+
+/**
  * Pack message REF.
  *
  * @param[out] dst_p Buffer to pack the message into.
@@ -766,7 +906,7 @@ bool thmas_ref_x_l_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-uint16_t thmas_ref_m_encode(float value);
+uint8_t thmas_ref_m_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -775,7 +915,7 @@ uint16_t thmas_ref_m_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_ref_m_decode(uint16_t value);
+float thmas_ref_m_decode(uint8_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -784,7 +924,7 @@ float thmas_ref_m_decode(uint16_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_ref_m_is_in_range(uint16_t value);
+bool thmas_ref_m_is_in_range(uint8_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -878,6 +1018,46 @@ bool thmas_ref_alive_is_in_range(uint8_t value);
  * @return true if in range, false otherwise.
  */
 bool thmas_ref_alive_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_ref_crc_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_ref_crc_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_ref_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_ref_crc_is_in_phys_range(float value);
 
 /**
  * Pack message GAIN.
@@ -1117,6 +1297,46 @@ bool thmas_gain_alive_is_in_range(uint8_t value);
 bool thmas_gain_alive_is_in_phys_range(float value);
 
 /**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_gain_crc_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_gain_crc_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_gain_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_gain_crc_is_in_phys_range(float value);
+
+/**
  * Pack message STATUS.
  *
  * @param[out] dst_p Buffer to pack the message into.
@@ -1312,6 +1532,46 @@ bool thmas_status_alive_is_in_range(uint8_t value);
  * @return true if in range, false otherwise.
  */
 bool thmas_status_alive_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_status_crc_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_status_crc_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_status_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_status_crc_is_in_phys_range(float value);
 
 /**
  * Pack message STATE.
@@ -1629,6 +1889,46 @@ bool thmas_state_alive_is_in_range(uint8_t value);
  * @return true if in range, false otherwise.
  */
 bool thmas_state_alive_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_state_crc_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_crc_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_crc_is_in_phys_range(float value);
 
 
 #ifdef __cplusplus

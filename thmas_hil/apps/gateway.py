@@ -29,6 +29,7 @@ from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import (
     K_MODULO,
+    M_MODULO,
     Frame,
     Gain,
     Nmt,
@@ -271,7 +272,7 @@ class Gateway:
 
     def _send_reference(self, k: int, x_leader: float, sigma: int) -> None:
         self._ref_alive = (self._ref_alive + 1) % 16
-        self.send(Reference(x_leader, (k // self.M) % 65536, sigma, self._ref_alive))
+        self.send(Reference(x_leader, (k // self.M) % M_MODULO, sigma, self._ref_alive))
         self._last_ref = (x_leader, sigma)
 
     def _send_parameters(self, k: int, x_leader: float, sigma: int, k_fb: float) -> None:

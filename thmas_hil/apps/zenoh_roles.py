@@ -27,6 +27,8 @@ from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, credenti
 SUPERVISOR_USER = "supervisor"
 RECORDER_USER = "recorder"
 GATEWAY_USER = "gateway"
+#: the router's own login (it needs none: it only checks the others)
+ROUTER_USER = "router"
 ROLES = (SUPERVISOR_USER, GATEWAY_USER, RECORDER_USER)
 
 
@@ -64,6 +66,15 @@ def role_acl(system: str, creds: Credentials) -> dict[str, Any]:
         _rule("answer-status", "ingress", ["reply"], [f"{gw}/status"]),
         _rule("gateway-token", "ingress", ["liveliness_token"], [k.gateways_alive]),
         _rule("take-commands", "egress", ["put", "delete"], [k.all_commands]),
+        # through a router, a gateway also declares its status queryable there and learns the
+        # others' interest (subscribers, liveliness, status queries) from it
+        _rule("declare-status", "ingress", ["declare_queryable"], [f"{gw}/status"]),
+        _rule(
+            "learn-interest",
+            "egress",
+            ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"],
+            everything,
+        ),
     ]
     users = set(creds.users())
     roles = [role for role in ROLES if role in users]
@@ -96,6 +107,8 @@ def role_acl(system: str, creds: Credentials) -> dict[str, Any]:
             "answer-status",
             "gateway-token",
             "take-commands",
+            "declare-status",
+            "learn-interest",
         ],
     }
     return {
@@ -109,12 +122,39 @@ def role_acl(system: str, creds: Credentials) -> dict[str, Any]:
     }
 
 
+def router_spec(cfg: Config) -> SessionSpec:
+    """``thmas-hil router``: a Zenoh session in router mode on ``zenoh.router`` that checks
+    every account's password and applies the roles' access control to everything it routes."""
+    z = cfg.zenoh
+    if z.router is None:
+        raise ConfigError("zenoh.router: no router endpoint is configured")
+    creds = credentials_for(ROUTER_USER, z.credentials, accounts_only=True)
+    return SessionSpec(
+        mode="router",
+        listen=(z.router,),
+        connect=tuple(z.connect),
+        config_file=Path(z.config_file) if z.config_file else None,
+        credentials=creds,
+        access_control=role_acl(cfg.system.name, creds) if creds is not None else None,
+    )
+
+
 def gateway_spec(cfg: Config, name: str) -> SessionSpec:
-    """A gateway's session: it listens on its endpoint from ``zenoh.gateways``."""
+    """A gateway's session: it listens on its endpoint from ``zenoh.gateways`` (or, with a
+    ``zenoh.router``, connects to the router as a client, which then applies the access
+    control)."""
     z = cfg.zenoh
     if name not in z.gateways:
         raise ConfigError(f"zenoh.gateways has no gateway {name!r} (it has {sorted(z.gateways)})")
     creds = credentials_for(GATEWAY_USER, z.credentials)
+    if z.router is not None:
+        return SessionSpec(
+            mode="client",
+            listen=(),
+            connect=(z.router, *z.connect),
+            config_file=Path(z.config_file) if z.config_file else None,
+            credentials=creds,
+        )
     acl = None
     if creds is not None and creds.dictionary_file is not None:
         acl = role_acl(cfg.system.name, creds)
@@ -134,9 +174,11 @@ def client_spec(cfg: Config, user: str, gateways: list[str] | None = None) -> Se
     missing = [g for g in names if g not in z.gateways]
     if missing:
         raise ConfigError(f"zenoh.gateways has no gateway {missing[0]!r}")
+    via = [z.router] if z.router is not None else [z.gateways[g] for g in names]
     return SessionSpec(
+        mode="client" if z.router is not None else "peer",
         listen=(),
-        connect=tuple([z.gateways[g] for g in names] + z.connect),
+        connect=tuple(via + z.connect),
         config_file=Path(z.config_file) if z.config_file else None,
         credentials=credentials_for(user, z.credentials),
     )

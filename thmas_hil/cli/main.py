@@ -5,10 +5,11 @@ import sys
 from collections.abc import Sequence
 
 from thmas_hil import __version__
-from thmas_hil.cli import dbc, gateway, modules, record, run, simulate, supervisor
+from thmas_hil.apps.hygiene import bound_malloc_arenas
+from thmas_hil.cli import dbc, gateway, modules, record, router, run, simulate, supervisor
 from thmas_hil.errors import ThmasError
 
-SUBCOMMANDS = (run, simulate, gateway, modules, supervisor, record, dbc)
+SUBCOMMANDS = (run, simulate, gateway, modules, supervisor, record, router, dbc)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    bound_malloc_arenas()  # before the apps start their threads (see apps/hygiene.py)
     try:
         code: int = args.run(args)
     except ThmasError as e:

@@ -55,5 +55,6 @@ def run(args: argparse.Namespace) -> int:
         )
     print(
         f"frames sent {rack.sent}, send errors {rack.tx_errors}; received: {rack.guard.describe()}"
+        f"; older than the watchdog (dropped, not replayed) {rack.stale_frames}"
     )
     return 0

@@ -17,6 +17,7 @@ import cantools
 
 from thmas_hil.errors import FrameError, ProtocolError
 from thmas_hil.protocol import dbc_path
+from thmas_hil.protocol.e2e import frame_crc
 from thmas_hil.protocol.frames import FRAME_TYPES, MAX_MODULES, PER_MODULE, Frame
 from thmas_hil.protocol.layout import MessageLayout
 
@@ -31,6 +32,7 @@ class RejectReason(Enum):
     WRONG_FORMAT = "wrong_format"
     NON_FINITE = "non_finite"
     OUT_OF_RANGE = "out_of_range"
+    BAD_CRC = "bad_crc"
     REPEATED_ALIVE = "repeated_alive"
     STALE_ALIVE = "stale_alive"
     STALE_STEP = "stale_step"
@@ -65,6 +67,8 @@ class _Layout:
     frame_id: int
     #: per dataclass field (in order): index of its signal (-1: the module id) and converter
     fields: tuple[tuple[str, int, Any], ...]
+    #: the byte that holds the E2E CRC (the DBC's ``CRC`` signal)
+    crc_byte: int
 
 
 class Codec:
@@ -99,7 +103,10 @@ class Codec:
                 )
                 for f in fields(cls)
             )
-            layout = _Layout(cls, compiled, int(msg.frame_id), flds)
+            crc = next(s for s in compiled.signals if s.name == "CRC")
+            if crc.start % 8 or crc.length != 8:
+                raise ProtocolError(f"{cls.MESSAGE}.CRC must be one whole byte")
+            layout = _Layout(cls, compiled, int(msg.frame_id), flds, crc.start // 8)
             self._layouts[cls] = layout
             modules = range(1, n_modules + 1) if cls in PER_MODULE else range(1)
             for module in modules:
@@ -140,11 +147,18 @@ class Codec:
                     f"{lay.layout.name}.{s.name} = {v!r} outside the DBC range "
                     f"[{s.minimum:g}, {s.maximum:g}]"
                 )
-        return can.Message(
-            arbitration_id=lay.frame_id + module + self.id_offset,
-            data=lay.layout.pack(values),
-            is_extended_id=False,
-        )
+        frame_id = lay.frame_id + module + self.id_offset
+        data = bytearray(lay.layout.pack(values))
+        data[lay.crc_byte] = frame_crc(frame_id, data, lay.crc_byte)
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+
+    def seal(self, frame_id: int, data: bytes) -> bytes:
+        """``data`` with the CRC this system's frame ``frame_id`` must carry (for tools that
+        craft frames byte by byte: the receive checks behind the CRC can be exercised)."""
+        lay, _ = self._by_id[frame_id]
+        out = bytearray(data)
+        out[lay.crc_byte] = frame_crc(frame_id, out, lay.crc_byte)
+        return bytes(out)
 
     @staticmethod
     def _bad_value(
@@ -212,6 +226,16 @@ class Codec:
                     msg.arbitration_id,
                     data,
                     f"{layout.name} has {len(data)} bytes; expected {layout.length}",
+                )
+            )
+        if data[lay.crc_byte] != frame_crc(msg.arbitration_id, data, lay.crc_byte):
+            raise FrameError(
+                Rejected(
+                    RejectReason.BAD_CRC,
+                    msg.arbitration_id,
+                    data,
+                    f"{layout.name} CRC 0x{data[lay.crc_byte]:02X}, expected "
+                    f"0x{frame_crc(msg.arbitration_id, data, lay.crc_byte):02X}",
                 )
             )
         values = layout.unpack(data)

@@ -7,11 +7,14 @@ from enum import IntEnum
 from functools import lru_cache
 from typing import ClassVar
 
-#: the most modules one system has (STATE IDs 0x401..0x600, ceil(512 / 48) SYNC segments)
+#: the most modules one system has (STATE IDs 0x401..0x600, ceil(512 / 40) SYNC segments)
 MAX_MODULES = 512
 K_MODULO = 4096
 ALIVE_MODULO = 16
-MASK_BITS = 48
+#: REF carries m mod this
+M_MODULO = 256
+#: modules per SYNC segment (the rest of the frame is segment, k and the E2E CRC)
+MASK_BITS = 40
 
 
 class NmtCommand(IntEnum):
@@ -62,7 +65,7 @@ class TopologyCode(IntEnum):
 
 @dataclass(slots=True)
 class Sync:
-    """Step k's active set, one 48-module segment of it."""
+    """Step k's active set, one 40-module segment of it."""
 
     MESSAGE: ClassVar[str] = "SYNC"
     segment: int

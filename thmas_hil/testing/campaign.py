@@ -153,6 +153,7 @@ class Injector:
         "out_of_range",
         "replay",
         "forged_sync",
+        "random",
     )
 
     def __init__(self, cfg: Config, codec: Codec, bus: str, seed: int) -> None:
@@ -199,7 +200,11 @@ class Injector:
             ident = rng.choice([state_id, self.codec.frame_id(Reference)])
             raw = bytearray(data)
             raw[0:4] = struct.pack("<f", value)
-            return can.Message(arbitration_id=ident, data=bytes(raw), **std), kind
+            # sealed with a valid CRC, so the value checks behind it are what catches it
+            sealed = self.codec.seal(ident, bytes(raw))
+            return can.Message(arbitration_id=ident, data=sealed, **std), kind
+        if kind == "random":  # random bytes on a frame ID of the system: the CRC catches it
+            return can.Message(arbitration_id=state_id, data=data, **std), kind
         if kind == "replay":
             return can.Message(arbitration_id=state_id, data=self.last[state_id], **std), kind
         # a SYNC whose step does not follow on from the real one, nor from the last forged one
@@ -636,10 +641,7 @@ def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
                 close_link()
             if t.k == 2 * steps // 3 and not phase["up"]:
                 phase["up"] = True
-                open_link()
-                deadline = time.monotonic() + 5
-                while not bridge.subscribed() and time.monotonic() < deadline:
-                    time.sleep(0.005)
+                open_link()  # it subscribes while the loop goes on (never blocked by it)
 
         r.gateway.hooks.append(hook)
         traj = r.gateway.run(steps)

@@ -128,7 +128,9 @@ def open_session(spec: SessionSpec) -> Iterator[zenoh.Session]:
         session.close()  # type: ignore[no-untyped-call]
 
 
-def credentials_for(user: str, dictionary: str | None) -> Credentials | None:
+def credentials_for(
+    user: str, dictionary: str | None, *, accounts_only: bool = False
+) -> Credentials | None:
     """This process's Zenoh login: THMAS_ZENOH_USER / THMAS_ZENOH_PASSWORD, or ``user`` looked
     up in the dictionary file (``dictionary`` or THMAS_ZENOH_CREDENTIALS); ``None`` when no
     credentials are configured at all (then there is no authentication)."""
@@ -145,6 +147,8 @@ def credentials_for(user: str, dictionary: str | None) -> Credentials | None:
         return None
     if password is not None:
         return Credentials(name, password, Path(path))
+    if accounts_only:  # a router checks the accounts; it logs in nowhere itself
+        return Credentials(name, "", Path(path))
     return Credentials.from_file(Path(path), name)
 
 
