@@ -19,11 +19,11 @@ import can
 
 from firmware_model.board import ModuleBoard
 from firmware_model.faults import FaultInjector
-from thmas_hil.algorithm.plant import plant_for
 from thmas_hil.config import Config
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Frame, Gain, Nmt, Reference, State, Sync
 from thmas_hil.protocol.rx import RxGuard
+from thmas_hil.system import plant_for
 
 Clock = Callable[[], float]
 #: how often (s) the rack runs the boards' timers (watchdog, heartbeat)

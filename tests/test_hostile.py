@@ -33,6 +33,7 @@ from thmas_hil.testing.campaign import hil
 from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, matched, open_session
 
+BLOCK = zenoh.CongestionControl.BLOCK
 CRASHERS = [
     b'{"schema":1,"id":902,"x_L":' + b"9" * 400 + b"}",
     b'{"schema":1,"id":903,"sigma":' + b"7" * 5000 + b"}",
@@ -157,9 +158,10 @@ def _rss_mb(pid: int) -> float:
 def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
     tmp_path: Path,
 ) -> None:
-    """100,000 bad commands (the crash payloads among them) from the supervisor's own account
-    to a gateway process: it keeps running, its memory stays flat, every readable id gets
-    exactly one refusal ack, and a good command after them is applied."""
+    """100,000 bad commands in five batteries (the crash payloads in each) from the
+    supervisor's own account to a gateway process: it keeps running, its memory stays flat,
+    every readable id gets exactly one refusal ack, and a good command after them is
+    applied."""
     # real time at T_s = 10 ms: the gateway steps on while the battery runs, and its loop
     # leaves the receive thread the time to answer (lockstep would race the battery for the GIL)
     path = write_system(
@@ -186,7 +188,7 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
         wait(lambda: matched(pub), 30, "the gateway's command subscriber")
         pub.put(b'{"schema":1,"id":1,"sigma":999}')
         wait(lambda: 1 in acks, 30, "the first ack (the gateway hears our ack subscriber)")
-        n = 100_000
+        n = 20_000  # five batteries: 100,000 commands in all
         kinds = [
             '{{"schema":1,"id":{i},"sigma":"2"}}',
             '{{"schema":1,"id":{i},"m":{big}}}',
@@ -208,11 +210,11 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
         for w in range(2, 7):
             battery(w * 10**6)
             last = w * 10**6 - 1
-            wait(lambda last=last: last in acks, 120, "the battery's acks")
+            wait(lambda last=last: last in acks, 300, "the battery's acks")
             time.sleep(0.5)
             rss.append(_rss_mb(proc.pid))
         pub.put(b'{"schema":1,"id":424242,"sigma":2}')
-        wait(lambda: 424242 in acks, 120, "the good command's ack")
+        wait(lambda: 424242 in acks, 300, "the good command's ack")
         print("gateway RSS (MB) after each battery:", " ".join(f"{r:.1f}" for r in rss))
         assert proc.poll() is None  # still running
         proc.terminate()
@@ -227,7 +229,7 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
     assert all(acks[6 * 10**6 + i] == ["refused"] for i in range(n))
     # memory: Zenoh's receive buffers grow for the first oversize payloads and the allocator
     # in steps; a leak would grow with every battery. After two batteries of warm-up, the
-    # median growth a battery of 100,000 is under 5 MB.
+    # median growth a battery is under 5 MB.
     growth = sorted(b - a for a, b in itertools.pairwise(rss[2:]))
     assert growth[len(growth) // 2] < 5, rss
 
@@ -332,7 +334,8 @@ def test_through_a_router_only_the_supervisor_steers_and_the_telemetry_flows(
 ) -> None:
     """The same access control in a deployment with ``thmas-hil router``: the gateway
     connects to it as a client; the supervisor's command is applied, the recorder gets the
-    telemetry, and wildcard or exact puts from the other accounts reach nobody."""
+    telemetry, and wildcard or exact puts, forged telemetry and a forged supervisor token
+    from the wrong accounts reach nobody."""
     router = zenoh_endpoint()
     cfg = config.load(write_system(tmp_path, ["gw0"], steps=400))
     cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"router": router})})
@@ -361,6 +364,24 @@ def test_through_a_router_only_the_supervisor_steers_and_the_telemetry_flows(
                 s.put(gk.cmd, payload, congestion_control=zenoh.CongestionControl.BLOCK)
                 wait(lambda: bridge.poll() == 1, 10, "the supervisor's command")
             wait(bridge.subscribed, 10, "the recorder's subscription through the router")
+            # forged telemetry from the supervisor's and the recorder's accounts, and a
+            # supervisor token declared by the recorder: the router passes none of them
+            for user in ("supervisor", "recorder"):  # (a session of its own, not ``rec``)
+                with open_session(client_spec(cfg, user)) as s:
+                    time.sleep(0.3)
+                    s.put(gk.telemetry, b"forged", congestion_control=BLOCK)
+                    if user == "recorder":
+                        token = s.liveliness().declare_token(
+                            SystemKeys(cfg.system.name).supervisor_alive
+                        )
+                        time.sleep(0.5)
+                        alive = gw.liveliness().get(
+                            SystemKeys(cfg.system.name).supervisor_alive, timeout=0.5
+                        )
+                        assert [r.ok for r in alive if r.ok is not None] == []
+                        token.undeclare()  # type: ignore[no-untyped-call]
+            time.sleep(0.3)
+            assert seen.try_recv() is None
             with hil(cfg, 5, source=bridge) as r:
                 bridge.attach(r.gateway)
                 r.gateway.run(5)

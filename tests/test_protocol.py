@@ -272,3 +272,15 @@ def test_random_frames_in_the_protocols_ids_pass_the_crc_once_in_256() -> None:
             passed_crc += e.rejected.reason != RejectReason.BAD_CRC
     assert 0.6 * n / 256 < passed_crc < 1.4 * n / 256
     assert accepted < passed_crc
+
+
+def test_a_rejected_frame_never_moves_the_senders_alive_tracking() -> None:
+    """Every check first, then state: a STATE of the wrong step (or a bad CRC) with the next
+    alive counter is dropped without taking that counter, so the genuine frame that follows,
+    carrying it, is accepted."""
+    guard = RxGuard(Codec(4))
+    assert guard.accept(raw(0x402, state_bytes(1.0, k=7, alive=3)), step=7) is not None
+    assert guard.accept(raw(0x402, state_bytes(1.0, k=9, alive=4)), step=8) is None
+    assert guard.accept(raw(0x402, state_bytes(1.0, k=8, alive=4)[:7] + b"\x00"), step=8) is None
+    assert guard.accept(raw(0x402, state_bytes(1.0, k=8, alive=4)), step=8) is not None
+    assert guard.counts == {RejectReason.STALE_STEP: 1, RejectReason.BAD_CRC: 1}

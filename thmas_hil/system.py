@@ -9,10 +9,25 @@ from numpy.typing import NDArray
 
 from thmas_hil.algorithm.consensus import GainCheck, check_gain, require_gain
 from thmas_hil.algorithm.leader import Decision, Leader
-from thmas_hil.algorithm.plant import Plant, plant_for
+from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.schedulers import scheduler
 from thmas_hil.algorithm.topology import Topology, topology
-from thmas_hil.config import Config
+from thmas_hil.config import Config, MmcPlant
+
+
+def plant_for(cfg: Config) -> Plant:
+    """The plant ``cfg.plant`` describes."""
+    p = cfg.plant
+    if not isinstance(p, MmcPlant):
+        return Plant(p.w)
+    return Plant(
+        i_dc=p.i_arm,
+        scale=cfg.system.N * cfg.system.Ts / p.C,
+        i_ac=p.i_ac,
+        omega=2 * math.pi * p.f_ac,
+        Ts=cfg.system.Ts,
+        phase=math.radians(p.phase),
+    )
 
 
 def readable_count(n: int) -> str:

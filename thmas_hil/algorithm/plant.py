@@ -6,17 +6,15 @@ MMC's full-bridge submodule (Sec. 4.1) w(k) = i_arm(k) N T_s / C with i_arm(k) =
 i_ac sin(2 pi f_ac k T_s + phase); the board inserts its capacitor with polarity
 n sign(i_arm), so the voltage moves by |w(k)| n whichever way the arm current flows.
 
-The simulator, the emulated boards and :mod:`thmas_hil.system` (Theorem 1's w) all use
-:func:`plant_for`; one plant serves N followers at once or one board alone.
+The simulator, the emulated boards and :mod:`thmas_hil.system` (Theorem 1's w) all use the
+one built from the config by :func:`thmas_hil.system.plant_for`; one plant serves N
+followers at once or one board alone.
 """
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-
-from thmas_hil.config import Config, MmcPlant
 
 FloatArray = NDArray[np.float64]
 
@@ -52,18 +50,3 @@ class Plant:
         move: FloatArray = np.multiply(self.abs_gain(k), applied)
         move += x
         return move
-
-
-def plant_for(cfg: Config) -> Plant:
-    """The plant ``cfg.plant`` describes."""
-    p = cfg.plant
-    if not isinstance(p, MmcPlant):
-        return Plant(p.w)
-    return Plant(
-        i_dc=p.i_arm,
-        scale=cfg.system.N * cfg.system.Ts / p.C,
-        i_ac=p.i_ac,
-        omega=2 * math.pi * p.f_ac,
-        Ts=cfg.system.Ts,
-        phase=math.radians(p.phase),
-    )

@@ -26,6 +26,7 @@ import numpy as np
 
 from thmas_hil.errors import WireError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
+from thmas_hil.protocol.frames import MAX_MODULES
 
 SCHEMA = 1
 COUNTERS = (
@@ -174,9 +175,8 @@ def command_json(cmd: Command) -> bytes:
 _COMMAND_KEYS = {"schema", "id", "m", "sigma", "x_L", "v_C_sum_ref", "k_fb", "action"}
 #: a command is a small flat JSON object: anything longer is refused before it is parsed
 MAX_COMMAND_BYTES = 4096
-#: ids and periods are unsigned 32-bit numbers; sigma is at most the protocol's 512 modules
+#: ids and periods are unsigned 32-bit numbers; sigma is at most the protocol's modules
 MAX_ID = 2**32 - 1
-MAX_SIGMA = 512
 #: numbers beyond this are refused before any conversion (x_L, k_fb are checked again later)
 MAX_MAGNITUDE = 1e15
 
@@ -249,7 +249,7 @@ def _command(d: dict[str, Any], source: str, cid: int | None) -> Command:
     if action is not None and action not in {a.value for a in Action}:
         raise WireError(f"command action {_quote(action)}: expected start, stop or safe")
     return Command(
-        sigma=integer("sigma", 1, MAX_SIGMA),
+        sigma=integer("sigma", 1, MAX_MODULES),
         x_leader=number("x_L"),
         v_c_sum_ref=number("v_C_sum_ref"),
         k_fb=number("k_fb"),

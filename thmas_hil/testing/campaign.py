@@ -512,12 +512,13 @@ def _command_run(
             finished_at.append(r.gateway.k)
 
         def done() -> bool:
-            # past `steps`, and two boundaries after the last bad command went out: every one
-            # of them has been taken in and checked
+            # past `steps`, two boundaries after the last bad command went out, and every bad
+            # command answered (refused on receipt, or at its boundary)
             return (
                 r.gateway.k >= steps
                 and bool(finished_at)
                 and r.gateway.k >= finished_at[0] + 2 * r.gateway.M
+                and bridge.malformed + len(refusals) >= sent
             )
 
         thread = threading.Thread(target=flood_it, daemon=True)
