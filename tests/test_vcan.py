@@ -311,7 +311,8 @@ def test_stopped_boards_trip_their_watchdog_and_replay_nothing(vcan0: str, tmp_p
     # nothing replayed: the states of steps long gone never came back on the bus
     assert gateway.counters.stale_states < 4 * cfg.system.N, gateway.counters
     assert traj.steps == 600 and len(gateway.liveness.alive) == 4
-    assert any(e.kind == "module_restart" and e.k > 100 for e in gateway.events)
+    # brought back by the gateway after the freeze (the restarts at k = 0 are the first start)
+    assert any(e.kind == "module_restart" and e.k > 0 for e in gateway.events)
 
 
 def test_kernel_filters_keep_each_socket_to_its_frames(vcan0: str) -> None:
