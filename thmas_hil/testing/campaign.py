@@ -600,8 +600,11 @@ def gateway_killed(cfg: Config, watchdog: float, steps: int = 200) -> Figures:
 # -- 7. recorder / Zenoh link stopped and restarted -----------------------------------------------
 def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
     """The recorder's Zenoh session goes away at a third of the run and comes back at two
-    thirds: the gateway goes on; the gap is counted and logged in the recording."""
-    cfg = with_(embedded(cfg, folder), gateway={"step_timeout": 5.0})
+    thirds: the gateway goes on; the gap is counted and logged in the recording. (Here the
+    recorder's session is closed and opened from the loop's own hook, which holds the loop
+    while Zenoh does it, up to a second: the boards' watchdog is set above that, as it would
+    not matter for a recorder in a process of its own.)"""
+    cfg = with_(embedded(cfg, folder), gateway={"step_timeout": 5.0}, modules={"watchdog": 5.0})
     path = folder / "restart.rrd"
     stream = open_stream(path, n_modules=cfg.system.N)
     with ExitStack() as stack, hil(cfg, steps) as r:
