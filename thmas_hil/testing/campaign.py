@@ -34,7 +34,15 @@ from thmas_hil.link.keys import GatewayKeys
 from thmas_hil.link.messages import Command
 from thmas_hil.link.wire import command_json
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import FRAME_TYPES, NmtState, Reference, State, Status, Sync
+from thmas_hil.protocol.frames import (
+    FRAME_TYPES,
+    FaultCode,
+    NmtState,
+    Reference,
+    State,
+    Status,
+    Sync,
+)
 from thmas_hil.results.link_recorder import LinkRecorder
 from thmas_hil.results.rerun_recorder import open_stream
 from thmas_hil.system import resolve
@@ -593,7 +601,10 @@ def gateway_killed(cfg: Config, watchdog: float, steps: int = 200) -> Figures:
         "modules_safe": len(safe_at),
         "modules": len(boards),
         "worst_time_to_safe": worst,
-        "within_watchdog": worst <= watchdog + 0.02,
+        # the watchdog put them there (not anything else), once each
+        "by_watchdog": all(
+            b.fault == FaultCode.SYNC_WATCHDOG and b.counters.watchdog_trips == 1 for b in boards
+        ),
     }
 
 
