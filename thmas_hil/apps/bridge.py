@@ -119,10 +119,11 @@ class GatewayBridge:
 
     def _report_refusals(self, k: int) -> None:
         """Loop thread: the refusals made on the receive thread, as one event per M steps."""
+        gw = self.gateway
         new = self.malformed - self._reported_malformed
-        if new and self.gateway is not None and (self._reported_malformed == 0 or k % 100 == 0):
+        if new and gw is not None and (self._reported_malformed == 0 or k % gw.M == 0):
             self._reported_malformed = self.malformed
-            self.gateway.emit(
+            gw.emit(
                 Level.WARNING,
                 "commands_refused",
                 f"{new} malformed command(s) refused and answered (ack) since the last report; "

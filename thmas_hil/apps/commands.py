@@ -7,7 +7,7 @@ way it is acknowledged with the step (through the gateway's events).
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 from thmas_hil.algorithm.consensus import check_gain
@@ -158,19 +158,7 @@ class CommandDesk:
                 actions.append(cmd)
                 continue
             try:
-                ok = check(
-                    cmd,
-                    Limits(
-                        lim.n_modules,
-                        lim.n_alive,
-                        sigma,
-                        k_fb,
-                        lim.w_max,
-                        lim.topology,
-                        lim.mmc,
-                        lim.allow_unstable_gain,
-                    ),
-                )
+                ok = check(cmd, replace(lim, sigma=sigma, k_fb=k_fb))
             except CommandError as e:
                 self.emit(Level.WARNING, "command_refused", str(e), id=cmd.id, source=cmd.source)
                 continue

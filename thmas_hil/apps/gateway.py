@@ -204,7 +204,6 @@ class Gateway:
             decision, actions = self.desk.boundary(k, k // self.M, self._limits())
             for cmd in actions:
                 self._act(cmd, k)
-        self.leader.set_available([i - 1 for i in self.liveness.alive])
         st = self.leader.step(k, decision, self.x)
         ctx, sigma = st.ctx, st.sigma
         if not self.leader.available and not self._nobody:
@@ -233,6 +232,8 @@ class Gateway:
             self.send(seg)
         answered = self._collect(k)
         lost, back = self.liveness.update(answered)
+        if lost or back:  # schedule over the modules alive from the next step on
+            self.leader.set_available([i - 1 for i in self.liveness.alive])
         for i in lost:
             self.emit(
                 Level.WARNING,
