@@ -6,24 +6,33 @@ it also hands to its own boards, after the frame that caused it, so boards in on
 each other as boards on separate nodes would; its bus handle must not echo its own frames.
 """
 
+import contextlib
 import heapq
 import itertools
 import math
+import multiprocessing
+import os
+import signal
+import socket
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import can
 
 from firmware_model.board import ModuleBoard
 from firmware_model.faults import FaultInjector
 from thmas_hil.config import Config
+from thmas_hil.errors import ThmasError
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Frame, Gain, Nmt, Reference, State, Sync
 from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.system import plant_for
+from thmas_hil.transport.canbus import kernel_filters, open_bus
+from thmas_hil.transport.pairbus import PairBus
 
 Clock = Callable[[], float]
 #: how often (s) the rack runs the boards' timers (watchdog, heartbeat)
@@ -153,9 +162,13 @@ class ModuleRack:
             self._transmit(heapq.heappop(self._delayed)[2])
         if now >= self._next_tick:
             self._next_tick = now + TICK
-            for board in self.boards.values():
-                self._send(board, board.tick(now))
+            self.tick(now)
         self._drain_loopback()
+
+    def tick(self, now: float) -> None:
+        """Run the boards' timers (watchdog, heartbeat) at ``now``."""
+        for board in self.boards.values():
+            self._send(board, board.tick(now))
 
     def run(self, until: Callable[[], bool], timeout: float = 0.05) -> None:
         """Poll until ``until()`` is true."""
@@ -204,3 +217,78 @@ def rack_thread(rack: ModuleRack) -> Iterator[ModuleRack]:
         done.set()
         thread.join(5)
         bus.shutdown()
+
+
+def _serve(
+    cfg: Config,
+    ids: list[int],
+    bus: socket.socket | str,
+    kwargs: dict[str, Any],
+    ready: Any,
+    priority: int | None,
+) -> None:
+    """A rack process: the boards on ``bus`` (their end of a socket pair, or a bus they open)
+    until the gateway closes the pair or the process is stopped."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the gateway stops the boards (safe state)
+    if priority is not None:
+        # emulated boards stand for hardware: they are not to be what is late (when refused,
+        # the gateway's own note says so)
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    codec = Codec(cfg.system.N, cfg.can.id_offset)
+    filters = receive_ids(codec)
+    handle: can.BusABC
+    if isinstance(bus, socket.socket):
+        handle = PairBus(bus, "boards", can_filters=kernel_filters(filters))
+    else:
+        handle = open_bus(bus, filters=filters, **kwargs)
+    stopping = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+    rack = ModuleRack(cfg, ids, handle, codec=codec)
+    rack.start()
+    ready.set()
+    try:
+        rack.run(lambda: stopping.is_set() or getattr(handle, "peer_gone", False))
+    finally:
+        handle.shutdown()
+
+
+@contextmanager
+def rack_process(
+    cfg: Config,
+    ids: Iterable[int],
+    bus: socket.socket | str,
+    priority: int | None = None,
+    **kwargs: Any,
+) -> Iterator[int]:
+    """Run boards ``ids`` in a process of their own (no interpreter lock shared with the
+    gateway); yields its process id. ``bus`` is either one end of a
+    :func:`thmas_hil.transport.pairbus.pair` whose other end is the gateway's (the process ends
+    when the gateway's end stops sending) or a bus name the process opens (it is stopped, after
+    the gateway's last command, when the block ends)."""
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process with Zenoh's threads
+    ready = ctx.Event()
+    proc = ctx.Process(
+        target=_serve,
+        args=(cfg, list(ids), bus, kwargs, ready, priority),
+        name="modules",
+        daemon=True,
+    )
+    proc.start()
+    if isinstance(bus, socket.socket):
+        bus.close()  # the child has its own copy
+    try:
+        # the boards are powered on (boot-up sent) before the gateway's first command
+        while not ready.wait(0.1):
+            if not proc.is_alive():
+                raise ThmasError(f"the boards' process ended at start (exit {proc.exitcode})")
+        assert proc.pid is not None
+        yield proc.pid
+    finally:
+        if not isinstance(bus, socket.socket):
+            time.sleep(0.05)  # let the boards take the gateway's last (safe state) command
+            proc.terminate()
+        proc.join(5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(1)

@@ -12,6 +12,7 @@ import yaml
 from thmas_hil import config
 from thmas_hil.algorithm.topology import topology
 from thmas_hil.apps.commands import HORIZON, MAX_PENDING, CommandDesk, Limits
+from thmas_hil.assembly import hil_rig
 from thmas_hil.cli.main import main
 from thmas_hil.link.messages import Command
 from thmas_hil.protocol.frames import NmtState
@@ -212,13 +213,17 @@ def test_stop_commands_every_module_into_safe_state(pumps_data: dict[str, Any]) 
 def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
     pumps_data["gateway"] = {"mode": "realtime", "period": 0.002}
     cfg = config.parse(pumps_data)
-    with hil(cfg, 100) as r:
+    with hil_rig(resolve(cfg, 100), "virtual:realtime-period") as r:
         t0 = time.perf_counter()
         r.gateway.run(100)
         elapsed = time.perf_counter() - t0
     assert r.gateway.pacer is not None
     assert elapsed >= 99 * 0.002
-    assert len(r.gateway.pacer.lateness) == 100
+    timing = r.gateway.timing()
+    assert timing.steps == 100 and timing.period == 0.002
+    assert timing.start_error is not None and timing.loop.max > 0
+    assert r.rack is None and r.boards_pid is not None  # real time: boards in their own process
+    assert r.gateway.answers > 0 and r.gateway.liveness.alive == [1, 2, 3, 4]
 
 
 def test_gateway_cli_runs_and_reports(capsys: pytest.CaptureFixture[str]) -> None:

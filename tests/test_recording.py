@@ -7,31 +7,15 @@ from typing import Any
 
 import numpy as np
 import pytest
-import rerun as rr
 
 from thmas_hil import config
 from thmas_hil.assembly import run_system
 from thmas_hil.cli.main import main
 from thmas_hil.link.messages import StepTelemetry
-from thmas_hil.results.rerun_recorder import Recorder, open_stream
+from thmas_hil.results.rerun_recorder import Recorder, open_stream, read_recording
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing.campaign import hil
-
-
-def read_rrd(path: Path) -> dict[str, dict[int, Any]]:
-    """entity path -> {k: value} for every non-static row of the recording."""
-    out: dict[str, dict[int, Any]] = {}
-    chunks = rr.chunk.RrdReader(str(path)).stream().filter(content="/**", is_static=False)
-    for chunk in chunks.to_chunks():
-        batch = chunk.to_record_batch()
-        name = next(c for c in batch.schema.names if c.endswith((":scalars", ":text")))
-        rows = out.setdefault(str(chunk.entity_path), {})
-        ks = batch.column("k").to_pylist()
-        for k, v in zip(ks, batch.column(name).to_pylist(), strict=True):
-            rows.setdefault(int(k), v if not isinstance(v, list) or len(v) > 1 else v[0])
-    return out
-
 
 SIGNALS = [
     "/x",
@@ -66,7 +50,7 @@ def test_every_step_of_every_signal_is_in_the_recording(
         r.gateway.run(K)
     recorder.flush()
     stream.disconnect()
-    data = read_rrd(path)
+    data = read_recording(path)
     for signal in SIGNALS:
         steps = sorted(data[signal])
         assert steps == list(range(K + 1 if signal not in ("/n", "/switches") else K)), signal
@@ -103,7 +87,7 @@ def test_run_on_each_example_matches_the_simulator(
     assert isinstance(steps, int)
     assert summary["recorded_steps"] == steps + 1 and summary["lost_by_recorder"] == 0
     assert f"recording: {out / 'recording.rrd'}" in text
-    data = read_rrd(out / "recording.rrd")
+    data = read_recording(out / "recording.rrd")
     assert sorted(data["/x"]) == list(range(steps + 1))
     assert (out / "zenoh-users").stat().st_mode & 0o077 == 0
 
@@ -127,14 +111,14 @@ def test_stopping_mid_run_leaves_safe_modules_and_a_complete_recording(
     )
     assert result.stopped and result.trajectory.steps == 121
     assert any(e.kind == "safe_state" and "stopped" in e.text for e in result.events)
-    data = read_rrd(result.recording)
+    data = read_recording(result.recording)
     assert sorted(data["/x"]) == list(range(122))
 
 
 def test_simulate_writes_the_same_signals(tmp_path: Path) -> None:
     path = tmp_path / "sim.rrd"
     assert main(["simulate", "config/pumps.yaml", "--steps", "300", "--rrd", str(path)]) == 0
-    data = read_rrd(path)
+    data = read_recording(path)
     traj = simulate(resolve(config.load("config/pumps.yaml"), 300))
     for signal in SIGNALS[:10]:
         assert len(data[signal]) in (300, 301), signal

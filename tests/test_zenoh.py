@@ -231,7 +231,7 @@ def test_malformed_commands_are_refused_and_change_nothing(
         assert len(acks) == 1 and acks[0]["id"] == 5 and acks[0]["status"] == "refused"
         assert reason in str(acks[0]["reason"])
     else:
-        assert acks == []
+        assert not acks and rec.sup.view["gw0"].acked == 0
     sim = simulate(resolve(cfg, 300), heard="float32")
     got = np.array([r.x for r in sorted(rec.records["gw0"], key=lambda r: r.k)])
     np.testing.assert_array_equal(got.astype(np.float32), sim.followers.astype(np.float32))

@@ -12,6 +12,7 @@ recording goes to ``<run folder>/recording.rrd``.
 import json
 import os
 import secrets
+import socket
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import ExitStack, contextmanager
@@ -21,10 +22,11 @@ from typing import Any, Literal
 
 import can
 
-from firmware_model.rack import ModuleRack, parse_ids, rack_thread, receive_ids
+from firmware_model.rack import ModuleRack, parse_ids, rack_process, rack_thread, receive_ids
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.pacing import TimingReport
 from thmas_hil.apps.supervisor import ProfilePolicy, Supervisor
 from thmas_hil.apps.zenoh_roles import (
     RECORDER_USER,
@@ -42,8 +44,9 @@ from thmas_hil.results.link_recorder import LinkRecorder
 from thmas_hil.results.rerun_recorder import open_stream
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem, resolve
-from thmas_hil.transport.canbus import open_bus
+from thmas_hil.transport.canbus import BusSpec, kernel_filters, open_bus
 from thmas_hil.transport.loopback import zenoh_endpoint
+from thmas_hil.transport.pairbus import PairBus, pair
 from thmas_hil.transport.zenoh_session import open_session
 
 __all__ = [
@@ -95,8 +98,15 @@ class Rig:
     system: ResolvedSystem
     codec: Codec
     gateway: Gateway
+    #: the boards when they run in a thread of this process
     rack: ModuleRack | None
     bus: str
+    #: the boards' process when they run in one of their own
+    boards_pid: int | None = None
+
+
+#: buses without wire time (nothing to check a real-time period against)
+UNTIMED = {"virtual"}
 
 
 @contextmanager
@@ -105,28 +115,58 @@ def hil_rig(
     bus: str,
     *,
     modules: bool = True,
+    boards: Literal["thread", "process"] | None = None,
     wrap: Callable[[can.BusABC], can.BusABC] | None = None,
     filtered: bool = True,
     source: CommandSource | None = None,
     mode: Literal["lockstep", "realtime"] | None = None,
     **bus_kwargs: Any,
 ) -> Iterator[Rig]:
-    """Gateway (the caller's thread) and, with ``modules``, every emulated board (a thread)
-    on ``bus``; ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's
-    profile. Everything is shut down when the block ends."""
+    """Gateway (the caller's thread) and, with ``modules``, every emulated board on ``bus``;
+    ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's profile.
+
+    The boards run in a thread, or with ``boards="process"`` (the default in real time,
+    ``gateway.realtime.boards``) in a process of their own: on a virtual bus they then reach
+    the gateway through a socket pair. Everything is shut down when the block ends."""
     cfg = system.config
     codec = codec_for(cfg)
+    mode = mode or cfg.gateway.mode
+    if boards is None:
+        boards = cfg.gateway.realtime.boards if mode == "realtime" else "thread"
+    spec = BusSpec.parse(bus)
+    paired = modules and boards == "process" and spec.interface in UNTIMED
+    bitrate = (
+        None
+        if paired or spec.interface in UNTIMED
+        else (bus_kwargs.get("bitrate") or cfg.can.bitrate)
+    )
+    # boards in real time just below the loop's own priority (they stand for hardware)
+    rt = cfg.gateway.realtime
+    priority = rt.priority - 1 if mode == "realtime" and rt.priority and rt.priority > 1 else None
     with ExitStack() as stack:
-        handle = open_gateway_bus(bus, codec, filtered=filtered, **bus_kwargs)
-        stack.callback(handle.shutdown)
         rack = None
-        if modules:
-            rack = stack.enter_context(rack_thread(module_rack(cfg, bus, codec, **bus_kwargs)))
+        pid = None
+        if paired:
+            mine, theirs = pair()
+            handle: can.BusABC = PairBus(
+                mine, bus, can_filters=kernel_filters(codec.ids(State, Status))
+            )
+            stack.callback(handle.shutdown)
+            pid = stack.enter_context(rack_process(cfg, range(1, system.N + 1), theirs, priority))
+            stack.callback(mine.shutdown, socket.SHUT_WR)  # after the last command: boards end
+        else:
+            handle = open_gateway_bus(bus, codec, filtered=filtered, **bus_kwargs)
+            stack.callback(handle.shutdown)
+            if modules and boards == "process":
+                ids = range(1, system.N + 1)
+                pid = stack.enter_context(rack_process(cfg, ids, bus, priority, **bus_kwargs))
+            elif modules:
+                rack = stack.enter_context(rack_thread(module_rack(cfg, bus, codec, **bus_kwargs)))
         if wrap is not None:
             handle = wrap(handle)
             stack.callback(handle.shutdown)
-        gateway = Gateway(system, handle, source, mode=mode, codec=codec)
-        yield Rig(system, codec, gateway, rack, bus)
+        gateway = Gateway(system, handle, source, mode=mode, codec=codec, bitrate=bitrate)
+        yield Rig(system, codec, gateway, rack, bus, pid)
 
 
 @dataclass
@@ -141,6 +181,8 @@ class RunResult:
     recorded_steps: int
     lost_by_recorder: int
     stopped: bool
+    #: how the loop kept time
+    timing: TimingReport
     #: why the run failed (no module answered, all lost at the end), or None
     failure: str | None = None
 
@@ -152,6 +194,7 @@ class RunResult:
             "recorded_steps": self.recorded_steps,
             "lost_by_recorder": self.lost_by_recorder,
             "stopped": self.stopped,
+            "timing": self.timing.as_dict(),
             "recording": str(self.recording),
         }
 
@@ -216,6 +259,8 @@ def run_system(
         stack.callback(link.close)
         link.start()
         gateway = stack.enter_context(hil_rig(system, bus)).gateway
+        for w in gateway.warnings:
+            warn(w)
         bridge = GatewayBridge.from_config(gw_session, cfg, GATEWAY)
         bridge.attach(gateway)
         if progress is not None:
@@ -232,13 +277,14 @@ def run_system(
                     "the supervisor and recorder did not come up within 30 s on loopback Zenoh"
                 )
             time.sleep(0.01)
+        stop_supervisor = supervisor.start()  # it takes in telemetry all along (bounded)
         try:
             traj = gateway.run(system.steps, stop=stop)
         finally:
             bridge.close()
         final_k = gateway.k
         link.wait_for(lambda: link.last_k.get(GATEWAY, -1) >= final_k, 30)
-        supervisor.poll()
+        stop_supervisor()
     rec = link.recorders[GATEWAY]
     result = RunResult(
         folder=folder,
@@ -250,6 +296,7 @@ def run_system(
         recorded_steps=rec.logged,
         lost_by_recorder=rec.lost,
         stopped=traj.steps < system.steps,
+        timing=gateway.timing(),
         failure=gateway.verdict(),
     )
     (folder / "summary.json").write_text(json.dumps(result.summary(), indent=2, default=str))

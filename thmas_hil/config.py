@@ -191,6 +191,22 @@ class ModulesConfig(_Strict):
     faults: list[FaultConfig] = Field(default_factory=list)
 
 
+class RealtimeConfig(_Strict):
+    """How the real-time loop is run (Linux real-time practice, as cyclictest does it)."""
+
+    #: SCHED_FIFO priority of the loop thread (1..99) when permitted; None: normal scheduling
+    priority: int | None = Field(default=50, ge=1, le=99)
+    #: lock the process's memory (mlockall): no page fault in the loop
+    lock_memory: bool = True
+    #: CPUs the loop thread may run on (e.g. [1]); None: any
+    cpus: list[Annotated[int, Field(ge=0)]] | None = Field(default=None, min_length=1)
+    #: freeze the garbage collector's heap after setup and collect only in slack time
+    gc_in_slack: bool = True
+    #: emulated boards (run / gateway --with-modules) in a process of their own, so they do
+    #: not share the loop's interpreter lock; "thread" only when told to
+    boards: Literal["process", "thread"] = "process"
+
+
 class GatewayConfig(_Strict):
     """The leader on the bus (thmas-hil gateway)."""
 
@@ -211,6 +227,7 @@ class GatewayConfig(_Strict):
     rejoin_grace: PositiveFloat = 0.002
     #: attempts per frame when the bus refuses a send (ENOBUFS, bus-off), with backoff
     send_attempts: int = Field(default=5, ge=1)
+    realtime: RealtimeConfig = RealtimeConfig()
 
 
 class ZenohConfig(_Strict):
@@ -237,6 +254,8 @@ class ZenohConfig(_Strict):
 class CanConfig(_Strict):
     #: added to every frame ID, so systems sharing one bus never collide (0..0x1FF)
     id_offset: int = Field(default=0, ge=0, le=0x1FF)
+    #: the bus's (nominal) bit rate (bit/s): a real-time period must carry a step's frames
+    bitrate: int = Field(default=1_000_000, ge=10_000, le=1_000_000)
 
 
 class Config(_Strict):

@@ -22,10 +22,13 @@ import numpy as np
 
 from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
 from thmas_hil.apps.liveness import Liveness
-from thmas_hil.apps.pacing import Pacer
+from thmas_hil.apps.pacing import Pacer, StepTimes, TimingReport
+from thmas_hil.apps.realtime import RealtimeThread, loop_floor
 from thmas_hil.apps.sender import BusCounters, Sender
 from thmas_hil.config import MmcPlant
+from thmas_hil.errors import ConfigError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
+from thmas_hil.protocol.bustime import step_bus_time
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import (
     K_MODULO,
@@ -47,6 +50,8 @@ from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
 
 EventHook = Callable[[Event], None]
+#: a real-time run with more overruns than this share of its steps did not keep its period
+OVERRUN_SHARE = 0.01
 
 __all__ = ["BusCounters", "CommandSource", "Gateway", "ProfileSource"]
 
@@ -66,6 +71,15 @@ class Gateway:
         Override ``gateway.mode``.
     codec : Codec, optional
         The rig's codec (default: one for this system).
+    bitrate : int, optional
+        The bus's bit rate, for the real-time period check; ``None``: a bus without wire
+        time (python-can virtual).
+
+    Raises
+    ------
+    ConfigError
+        In real time, when the period cannot carry a step's frames at ``bitrate`` or is
+        shorter than the loop measurably needs here.
     """
 
     def __init__(
@@ -75,6 +89,7 @@ class Gateway:
         source: CommandSource | None = None,
         mode: Literal["lockstep", "realtime"] | None = None,
         codec: Codec | None = None,
+        bitrate: int | None = None,
     ) -> None:
         cfg = system.config
         self.system = system
@@ -115,14 +130,40 @@ class Gateway:
         #: STATE frames of operational modules taken, over the run
         self.answers = 0
         self.k = 0
-        period = self.gw.period or cfg.system.Ts
-        self.pacer = Pacer(period) if self.mode == "realtime" else None
+        #: warnings about this run's timing, said before step 0
+        self.warnings: list[str] = []
+        self.times = StepTimes()
+        self.realtime: RealtimeThread | None = None
+        self.pacer: Pacer | None = None
+        if self.mode == "realtime":
+            period = self.gw.period or cfg.system.Ts
+            self._check_period(period, bitrate)
+            self.realtime = RealtimeThread(self.gw.realtime)
+            self.pacer = Pacer(period, self.realtime.housekeeping)
         self.recorder = TrajectoryRecorder(
             self.N, self.M, self.w_max, cfg.control.quantised, system.plant
         )
         if self.gw.keep_trajectory:
             self.hooks.append(self.recorder)
         self.running = True
+
+    def _check_period(self, period: float, bitrate: int | None) -> None:
+        key = "gateway.period" if self.gw.period else "system.Ts"
+        bus = step_bus_time(self.codec, self.N, bitrate or self.cfg.can.bitrate)
+        if bitrate is not None:
+            refusal, warning = bus.verdict(period)
+            if refusal is not None:
+                raise ConfigError(f"{key} = {period:g} s: {refusal}", key=key)
+            if warning is not None:
+                self.warnings.append(f"{key} = {period:g} s: {warning}")
+        floor = loop_floor(self.codec, bus.frames)
+        if period < floor:
+            raise ConfigError(
+                f"{key} = {period:g} s: the gateway's loop needs at least {floor * 1e6:.0f} us "
+                f"a step for {bus.frames} frames on this machine (measured: encoding and "
+                "decoding them); use a longer period or lockstep",
+                key=key,
+            )
 
     @property
     def source(self) -> CommandSource:
@@ -222,11 +263,13 @@ class Gateway:
             )
         self._clipped = st.clipped
         active = tuple(int(i) + 1 for i in st.active)
+        late = 0.0
         if self.pacer is not None:
             late = self.pacer.wait()
             self.counters.overruns = self.pacer.overruns
             if late > self.pacer.period:
                 self.counters.late_steps += 1
+        began = time.perf_counter()
         self._send_parameters(k, ctx.x_leader, sigma or ctx.sigma, ctx.k_fb)
         for seg in sync_frames(k, active, self.N):
             self.send(seg)
@@ -252,8 +295,17 @@ class Gateway:
         rec = self._telemetry(k, sigma, st.x_leader_heard, answered, active)
         for hook in self.hooks:
             hook(rec)
+        loop = time.perf_counter() - began
+        self.times.record(late, loop)
+        self.counters.loop_us = round(loop * 1e6)
+        self.counters.start_error_us = round(late * 1e6)
         self.k += 1
         return rec
+
+    def timing(self) -> TimingReport:
+        """How this run kept time (start error in real time, loop time, overruns)."""
+        period = self.pacer.period if self.pacer is not None else None
+        return self.times.report(period, self.counters.overruns)
 
     def _telemetry(
         self, k: int, sigma: int, x_leader: float, answered: set[int], active: tuple[int, ...]
@@ -311,6 +363,9 @@ class Gateway:
         keepalive = self.cfg.modules.watchdog / 4 if self.pacer is None else math.inf
         refresh = time.perf_counter() + keepalive
         grace = False
+        # once time is up, the frames already received are still taken (at most this many):
+        # when the host stalled rather than the modules, their answers are there, on time
+        overdue = 2 * self.N + 16
         while True:
             now = time.perf_counter()
             if not waiting:
@@ -318,15 +373,19 @@ class Gateway:
                     break
                 if not grace:
                     deadline, grace = min(deadline, now + self.gw.rejoin_grace), True
-            left = deadline - now
-            if left <= 0:
-                break
+            left = max(deadline - now, 0.0)
+            if left == 0.0:
+                if overdue == 0:
+                    break
+                overdue -= 1
             if now >= refresh and self._last_ref is not None:
                 self._send_reference(k, *self._last_ref)
                 self.counters.keepalives += 1
                 refresh = now + keepalive
             msg = self.bus.recv(timeout=min(left, max(refresh - now, 0.0)))
             if msg is None:
+                if left == 0.0:
+                    break
                 continue
             self.counters.rx_frames += 1
             if msg.is_error_frame:
@@ -414,6 +473,11 @@ class Gateway:
             return f"no module answered in {self.k} steps (are the boards on the bus and running?)"
         if not self.liveness.alive:
             return f"every module was lost by the end (k = {self.k}); see the events"
+        if self.pacer is not None and self.counters.overruns > OVERRUN_SHARE * max(self.k, 1):
+            return (
+                f"the loop did not keep its period: {self.counters.overruns} of {self.k} steps "
+                f"overran; {self.timing()}"
+            )
         return None
 
     def run(self, steps: int, stop: Callable[[], bool] = lambda: False) -> Trajectory:
@@ -421,7 +485,13 @@ class Gateway:
         modules running."""
         reason = "end of run"
         try:
+            for w in self.warnings:
+                self.emit(Level.WARNING, "timing", w)
             self.start()
+            if self.realtime is not None and self.pacer is not None:
+                for note in self.realtime.enter():
+                    self.emit(Level.INFO, "realtime", note)
+                self.pacer.t0 = time.perf_counter()
             while self.k < steps and not stop():
                 self.step()
             if stop():
@@ -431,5 +501,7 @@ class Gateway:
             reason = f"{type(e).__name__}: {e}"
             raise
         finally:
+            if self.realtime is not None:
+                self.realtime.leave()
             self.running = False
             self.safe_stop(reason)

@@ -1,11 +1,107 @@
-"""Real-time pacing: a fixed period with sleep-then-spin, overruns counted, never absorbed."""
+"""Real-time pacing and the loop's timing report.
+
+The pacer starts step k at t0 + k * period with sleep-then-spin (as cyclictest measures it),
+counts overruns and never absorbs them; in its slack it runs the caller's housekeeping (the
+garbage collector, see :mod:`thmas_hil.apps.realtime`). :class:`StepTimes` keeps the start
+error and the loop time of the last steps in preallocated arrays (nothing grows per step).
+"""
 
 import time
-from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+
+import numpy as np
 
 #: the last part of each wait is spent spinning, since sleep() wakes up late by up to this
 SPIN = 200e-6
+#: housekeeping runs in a wait only when at least this much time is left before the spin
+SLACK = 500e-6
+#: steps whose times are kept for the report (a ring: the last ones)
+KEEP = 1 << 17
+
+
+@dataclass(frozen=True)
+class Spread:
+    """p50 / p99 / max of a time (s)."""
+
+    p50: float
+    p99: float
+    max: float
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> "Spread":
+        if not values.size:
+            return cls(0.0, 0.0, 0.0)
+        p50, p99 = np.percentile(values, [50, 99])
+        return cls(float(p50), float(p99), float(values.max()))
+
+    def us(self) -> dict[str, float]:
+        return {
+            "p50_us": round(self.p50 * 1e6, 1),
+            "p99_us": round(self.p99 * 1e6, 1),
+            "max_us": round(self.max * 1e6, 1),
+        }
+
+    def __str__(self) -> str:
+        return (
+            f"p50 {self.p50 * 1e6:.1f} us, p99 {self.p99 * 1e6:.1f} us, max {self.max * 1e6:.1f} us"
+        )
+
+
+@dataclass(frozen=True)
+class TimingReport:
+    """How the loop kept time: start error (real time only), loop time per step, overruns."""
+
+    steps: int
+    period: float | None
+    overruns: int
+    start_error: Spread | None
+    loop: Spread
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "steps": self.steps,
+            "mode": "lockstep" if self.period is None else "realtime",
+            "period_us": None if self.period is None else round(self.period * 1e6, 3),
+            "overruns": self.overruns,
+            "start_error": None if self.start_error is None else self.start_error.us(),
+            "loop_time": self.loop.us(),
+        }
+
+    def __str__(self) -> str:
+        loop = f"loop time per step {self.loop}"
+        if self.period is None:
+            return f"timing: lockstep, {self.steps} steps; {loop}"
+        assert self.start_error is not None
+        return (
+            f"timing: real time, period {self.period * 1e6:g} us, {self.steps} steps, "
+            f"{self.overruns} overruns; start error {self.start_error}; {loop}"
+        )
+
+
+class StepTimes:
+    """Start error and loop time of the last :data:`KEEP` steps."""
+
+    def __init__(self, keep: int = KEEP) -> None:
+        self.late = np.zeros(keep)
+        self.loop = np.zeros(keep)
+        self.n = 0
+
+    def record(self, late: float, loop: float) -> None:
+        i = self.n % self.late.size
+        self.late[i] = late
+        self.loop[i] = loop
+        self.n += 1
+
+    def report(self, period: float | None, overruns: int) -> TimingReport:
+        kept = min(self.n, self.late.size)
+        return TimingReport(
+            self.n,
+            period,
+            overruns,
+            None if period is None else Spread.of(self.late[:kept]),
+            Spread.of(self.loop[:kept]),
+        )
 
 
 @dataclass
@@ -13,11 +109,11 @@ class Pacer:
     """Starts step k at t0 + k * period; a step that starts late is an overrun."""
 
     period: float
+    #: run in the slack of a wait (e.g. a garbage collection), when there is time for it
+    housekeeping: Callable[[], object] | None = None
     t0: float = field(default_factory=time.perf_counter)
     overruns: int = 0
     k: int = 0
-    #: how late the last steps started (s), bounded
-    lateness: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
 
     def deadline(self) -> float:
         return self.t0 + self.k * self.period
@@ -28,6 +124,9 @@ class Pacer:
         now = time.perf_counter()
         if now > target:  # the last step's work did not fit in its period
             self.overruns += 1
+        if self.housekeeping is not None and target - now > SPIN + SLACK:
+            self.housekeeping()
+            now = time.perf_counter()
         if target - now > SPIN:
             time.sleep(target - now - SPIN)
         while (now := time.perf_counter()) < target:
@@ -36,7 +135,6 @@ class Pacer:
         if late > self.period:
             # start afresh from now: a late step is reported, not made up for by rushing
             self.t0 = now - self.k * self.period
-        self.lateness.append(late)
         self.k += 1
         return late
 

@@ -30,6 +30,10 @@ class BusCounters:
     overruns: int = 0
     #: REF repeated while a lockstep step waited (keeps the boards' watchdog fed)
     keepalives: int = 0
+    #: gauges of the last finished step (us; in step k's telemetry: step k-1's): its loop
+    #: time and (real time) how late it started
+    loop_us: int = 0
+    start_error_us: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in _COUNTER_NAMES}

@@ -5,7 +5,9 @@ and reference commands for a period m ahead of it (the gateway applies each at k
 """
 
 import itertools
+import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -26,6 +28,8 @@ from thmas_hil.link.wire import (
 from thmas_hil.system import resolve
 
 BLOCK = zenoh.CongestionControl.BLOCK
+#: acks and events kept per gateway (the last ones)
+KEEP = 1000
 Report = Callable[[str], None]
 
 
@@ -93,8 +97,12 @@ class GatewayView:
     alive: bool = False
     latest: StepTelemetry | None = None
     samples: int = 0
-    acks: list[dict[str, object]] = field(default_factory=list)
-    events: list[Event] = field(default_factory=list)
+    #: acks heard, and how many said "applied" (over the whole run)
+    acked: int = 0
+    applied: int = 0
+    #: the last acks and events (bounded: a supervisor runs for as long as the converter)
+    acks: deque[dict[str, object]] = field(default_factory=lambda: deque(maxlen=KEEP))
+    events: deque[Event] = field(default_factory=lambda: deque(maxlen=KEEP))
 
 
 class Supervisor:
@@ -126,7 +134,8 @@ class Supervisor:
             g: session.declare_publisher(self.keys.gateway(g).cmd, congestion_control=BLOCK)
             for g in gateways
         }
-        self.sent: list[tuple[str, Command]] = []
+        #: commands sent, over the run
+        self.sent = 0
 
     def send(self, gateway: str, cmd: Command) -> Command:
         """Send ``cmd`` (given a fresh id) to ``gateway``."""
@@ -141,7 +150,7 @@ class Supervisor:
             source="supervisor",
         )
         self._pubs[gateway].put(command_json(cmd))
-        self.sent.append((gateway, cmd))
+        self.sent += 1
         return cmd
 
     def poll(self) -> None:
@@ -178,7 +187,10 @@ class Supervisor:
                 try:
                     if kind == "ack":
                         ack = decode_ack(s.payload.to_bytes())
-                        self.view[g].acks.append(ack)
+                        v = self.view[g]
+                        v.acks.append(ack)
+                        v.acked += 1
+                        v.applied += ack.get("status") == "applied"
                         self.report(
                             f"gateway {g}: command {ack['id']} {ack['status']} at "
                             f"k = {ack['k']} {ack.get('reason', '')}".rstrip()
@@ -195,6 +207,21 @@ class Supervisor:
             self.poll()
             time.sleep(period)
         self.poll()
+
+    def start(self, period: float = 0.002) -> Callable[[], None]:
+        """Run in a thread of its own (as it would in a process of its own); returns the
+        call that stops it (after a last poll)."""
+        done = threading.Event()
+        thread = threading.Thread(
+            target=self.run, args=(done.is_set, period), name="supervisor", daemon=True
+        )
+        thread.start()
+
+        def stop() -> None:
+            done.set()
+            thread.join(10)
+
+        return stop
 
     def close(self) -> None:
         entities: list[Any] = [

@@ -124,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
         f"{c.rx_frames}, error frames {c.error_frames}, late steps {c.late_steps}, overruns "
         f"{c.overruns}; frames {gateway.guard.describe()}"
     )
+    print(gateway.timing())
     if (failure := gateway.verdict()) is not None:
         print(f"thmas-hil gateway: error: {failure}", file=sys.stderr)
         return 1

@@ -85,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
         f"{c['tx_failed']}, late steps {c['late_steps']}, telemetry dropped "
         f"{c['telemetry_dropped']}, lost by the recorder {result.lost_by_recorder}"
     )
+    print(result.timing)
     print(f"recording: {result.recording}  (open it with: rerun {result.recording})")
     if result.failure is not None:
         print(f"thmas-hil run: error: {result.failure}", file=sys.stderr)

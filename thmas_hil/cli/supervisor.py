@@ -48,9 +48,8 @@ def run(args: argparse.Namespace) -> int:
         finally:
             sup.close()
     for g, v in sup.view.items():
-        applied = sum(1 for a in v.acks if a.get("status") == "applied")
         print(
-            f"gateway {g}: {v.samples} telemetry samples, {applied}/{len(v.acks)} commands "
+            f"gateway {g}: {v.samples} telemetry samples, {v.applied}/{v.acked} commands "
             f"applied, {len(v.events)} events",
             file=sys.stderr,
         )

@@ -40,6 +40,9 @@ COUNTERS = (
     "overruns",
     "rejected",
     "telemetry_dropped",
+    "keepalives",
+    "loop_us",
+    "start_error_us",
 )
 _HEAD = struct.Struct("<BBHIIHHddH")
 

@@ -125,6 +125,10 @@ class Codec:
         """The arbitration ID of ``cls`` (for ``module`` if per-module)."""
         return self._layouts[cls].frame_id + module + self.id_offset
 
+    def length(self, cls: type[Frame]) -> int:
+        """The data length (bytes) of ``cls``'s frames."""
+        return self._layouts[cls].layout.length
+
     def ids(self, *classes: type[Frame]) -> list[int]:
         """Every arbitration ID the given frame types use in this system."""
         return sorted(i for i, (lay, _) in self._by_id.items() if lay.cls in classes)

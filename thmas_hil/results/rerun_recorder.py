@@ -20,6 +20,7 @@ Entities (timelines ``k`` step, ``t`` simulated time k T_s and ``wall`` clock):
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -289,3 +290,18 @@ def open_stream(
         sinks.append(rr.GrpcSink(connect))
     stream.set_sinks(*sinks, default_blueprint=blueprint(n_modules))
     return stream
+
+
+def read_recording(path: Path) -> dict[str, dict[int, Any]]:
+    """entity path -> {k: value} for every non-static row of a recording (the first value
+    logged at each k; a one-value list as that value)."""
+    out: dict[str, dict[int, Any]] = {}
+    chunks = rr.chunk.RrdReader(str(path)).stream().filter(content="/**", is_static=False)
+    for chunk in chunks.to_chunks():
+        batch = chunk.to_record_batch()
+        name = next(c for c in batch.schema.names if c.endswith((":scalars", ":text")))
+        rows = out.setdefault(str(chunk.entity_path), {})
+        ks = batch.column("k").to_pylist()
+        for k, v in zip(ks, batch.column(name).to_pylist(), strict=True):
+            rows.setdefault(int(k), v if not isinstance(v, list) or len(v) > 1 else v[0])
+    return out

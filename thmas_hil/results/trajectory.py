@@ -91,8 +91,9 @@ class Trajectory:
         return None if last == self.steps else last + 1
 
     def tail(self) -> slice:
-        """The final window over which limit cycles are measured: max(2M, K/10) steps."""
-        n = min(self.steps, max(2 * self.M, self.steps // 10))
+        """The final window over which limit cycles are measured: max(2M, K/10) steps (at
+        least x(K) itself)."""
+        n = max(1, min(self.steps, max(2 * self.M, self.steps // 10)))
         return slice(self.steps + 1 - n, self.steps + 1)
 
     def limit_cycle_amplitude(self) -> float:
@@ -100,7 +101,9 @@ class Trajectory:
         return float(np.max(self.consensus_error()[self.tail()]))
 
     def duty(self) -> NDArray[np.float64]:
-        """Fraction of the K steps each follower was active."""
+        """Fraction of the K steps each follower was active (NaN for a run of no steps)."""
+        if not self.active.shape[0]:
+            return np.full(self.active.shape[1], np.nan)
         return np.asarray(self.active.mean(axis=0), dtype=np.float64)
 
     def activations(self) -> NDArray[np.int64]:

@@ -82,6 +82,7 @@ def hil(
     with hil_rig(
         resolve(cfg, steps),
         f"virtual:campaign-{next(_runs)}",
+        boards="thread",  # the campaign looks into the boards
         wrap=wrap,
         filtered=filtered,
         source=source,

@@ -35,6 +35,14 @@ class BusSpec:
         return f"{self.interface or '(config)'}:{self.channel or '(config)'}"
 
 
+def kernel_filters(ids: list[int]) -> list[can.typechecking.CanFilter] | None:
+    """python-can filters for exact standard ``ids`` (``None``, i.e. no filter, when there
+    are more than the kernel should hold: the receive guard still drops foreign frames)."""
+    if len(ids) > MAX_KERNEL_FILTERS:
+        return None
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
+
 def open_bus(
     spec: str | BusSpec | None,
     *,
@@ -54,9 +62,7 @@ def open_bus(
     s = spec if isinstance(spec, BusSpec) else BusSpec.parse(spec)
     if s.interface in FORBIDDEN:
         raise BusError(f"interface {s.interface!r} is not allowed: it leaves loopback")
-    can_filters = None
-    if filters is not None and len(filters) <= MAX_KERNEL_FILTERS:
-        can_filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in filters]
+    can_filters = kernel_filters(filters) if filters is not None else None
     try:
         return can.Bus(
             interface=s.interface,

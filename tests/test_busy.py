@@ -1,0 +1,239 @@
+"""A busy machine: lockstep stays exact through a stall, real time is set up as Linux real-time
+practice does it (and put back), a period that cannot carry its frames is refused before step
+0, the timing report is there, the socket-pair bus between processes carries SocketCAN frames
+unchanged, and long runs keep their memory bounded."""
+
+import gc
+import os
+import socket
+import time
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from thmas_hil import config
+from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.realtime import RealtimeThread
+from thmas_hil.apps.supervisor import KEEP, GatewayView
+from thmas_hil.assembly import hil_rig
+from thmas_hil.cli.main import main
+from thmas_hil.config import RealtimeConfig
+from thmas_hil.errors import ConfigError
+from thmas_hil.protocol.bustime import frame_bits, step_bus_time
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.simulation.simulator import simulate
+from thmas_hil.system import resolve
+from thmas_hil.testing.campaign import hil
+from thmas_hil.transport.pairbus import PairBus, pair
+
+
+def test_frame_bits_are_those_of_iso_11898() -> None:
+    assert frame_bits(8, worst=False) == 111 and frame_bits(8, worst=True) == 135
+    assert frame_bits(0, worst=False) == 47 and frame_bits(0, worst=True) == 55
+    t = step_bus_time(Codec(12), 12, 1_000_000)
+    assert t.frames == 1 + 12 + 2  # SYNC, 12 STATEs, REF and GAIN
+    assert t.best == pytest.approx(15 * 111e-6) and t.worst == pytest.approx(15 * 135e-6)
+    assert step_bus_time(Codec(100), 100, 500_000).frames == 3 + 100 + 2  # 3 SYNC segments
+
+
+def _realtime(data: dict[str, Any], period: float, n: int = 4) -> config.Config:
+    data["gateway"] = {"mode": "realtime", "period": period}
+    if n != data["system"]["N"]:
+        data["system"]["N"] = n
+        data["initial"]["x"] = [float(100 + i) for i in range(n)]
+    return config.parse(data)
+
+
+def test_a_period_the_bus_cannot_carry_is_refused_before_step_0(
+    pumps_data: dict[str, Any],
+) -> None:
+    cfg = _realtime(pumps_data, 0.001, n=12)
+    bus = can.Bus(interface="virtual", channel="refused")
+    try:
+        with pytest.raises(ConfigError) as e:
+            Gateway(resolve(cfg), bus, bitrate=1_000_000)
+        assert e.value.key == "gateway.period"
+        assert "15 frames take 1665-2025 us at 1 Mbit/s" in str(e.value)
+        assert "at least 2531 us" in str(e.value)
+        # worst-case stuffing does not fit 2 ms: warned (said before step 0), not refused
+        gw = Gateway(resolve(_realtime(pumps_data, 0.002, n=12)), bus, bitrate=1_000_000)
+        assert len(gw.warnings) == 1 and "with bit stuffing" in gw.warnings[0]
+        assert not Gateway(resolve(_realtime(pumps_data, 0.003, n=12)), bus, bitrate=10**6).warnings
+        # a virtual bus has no wire time: 1 ms is fine there
+        assert not Gateway(resolve(_realtime(pumps_data, 0.001, n=12)), bus).warnings
+    finally:
+        bus.shutdown()
+
+
+def test_a_period_shorter_than_the_loop_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    """config/mmc.yaml has Ts = 2.5 us: in real time it is refused (exit 2), not run late."""
+    args = ["gateway", "--config", "config/mmc.yaml", "--mode", "realtime", "--with-modules"]
+    assert main([*args, "--bus", "virtual:too-fast", "--steps", "50"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("thmas-hil gateway: error: system.Ts = 2.5e-06 s")
+    assert "the gateway's loop needs at least" in err[0] and "lockstep" in err[0]
+
+
+class StallingBus(can.BusABC):
+    """The gateway's handle, with the gateway's own process stalled (as a busy host would stall
+    it) for ``stall`` s at step ``at``: the boards answer meanwhile, their frames wait."""
+
+    def __init__(self, inner: can.BusABC, at: int, stall: float, step: list[int]) -> None:
+        self.inner, self.at, self.stall, self.step = inner, at, stall, step
+        self.stalled = 0
+        super().__init__(channel=inner.channel_info)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.step[0] in self.at_steps() and self.stalled < len(self.at_steps()):
+            self.stalled += 1
+            time.sleep(self.stall)
+        return self.inner.recv(timeout), False
+
+    def at_steps(self) -> tuple[int, ...]:
+        return (self.at, self.at + 7)
+
+    def shutdown(self) -> None:
+        self.inner.shutdown()
+        super().shutdown()
+
+
+def test_lockstep_stall_longer_than_the_step_timeout_changes_nothing(
+    pumps_data: dict[str, Any],
+) -> None:
+    """A host stall of 4x the step timeout, twice: the states that arrived meanwhile are taken,
+    no module is declared late or lost, and the trajectory is the simulator's bit for bit."""
+    pumps_data["gateway"] = {"step_timeout": 0.05}
+    cfg = config.parse(pumps_data)
+    steps = 200
+    step = [0]
+    holder: list[StallingBus] = []
+
+    def wrap(inner: can.BusABC) -> can.BusABC:
+        holder.append(StallingBus(inner, 60, 0.2, step))
+        return holder[0]
+
+    with hil(cfg, steps, wrap=wrap) as r:
+        r.gateway.hooks.append(lambda t: step.__setitem__(0, t.k + 1))
+        traj = r.gateway.run(steps)
+    assert holder[0].stalled == 2
+    assert r.gateway.counters.late_steps == 0
+    assert not [e for e in r.gateway.events if e.kind == "module_lost"]
+    sim = simulate(resolve(cfg, steps), heard="float32")
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
+    np.testing.assert_array_equal(traj.active, sim.active)
+
+
+def test_realtime_thread_is_set_up_and_put_back() -> None:
+    """SCHED_FIFO, mlockall and the frozen GC where permitted (said when not), all undone."""
+    before = os.sched_getscheduler(0), gc.isenabled()
+    rt = RealtimeThread(RealtimeConfig(priority=10, cpus=[0]))
+    notes = rt.enter()
+    try:
+        if os.geteuid() == 0:
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+            assert os.sched_getparam(0).sched_priority == 10
+            assert "memory locked (mlockall)" in notes
+        else:
+            assert any("not permitted" in n for n in notes)
+        assert os.sched_getaffinity(0) == {0}
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        junk = [[i] for i in range(2000)]  # the young generation grows ...
+        del junk
+        rt.housekeeping()  # ... and is collected in the slack
+        assert gc.get_count()[0] < 700
+    finally:
+        rt.leave()
+    assert (os.sched_getscheduler(0), gc.isenabled()) == before
+    assert gc.get_freeze_count() == 0 and len(os.sched_getaffinity(0)) == os.cpu_count()
+
+
+def test_an_unknown_cpu_is_said_not_raised() -> None:
+    rt = RealtimeThread(RealtimeConfig(priority=None, lock_memory=False, cpus=[4095]))
+    try:
+        assert any("gateway.realtime.cpus [4095] refused" in n for n in rt.enter())
+    finally:
+        rt.leave()
+
+
+def test_realtime_boards_run_in_their_own_process(pumps_data: dict[str, Any]) -> None:
+    cfg = _realtime(pumps_data, 0.002)
+    with hil_rig(resolve(cfg, 60), "virtual:rt-process") as r:
+        assert r.rack is None and r.boards_pid is not None and r.boards_pid != os.getpid()
+        traj = r.gateway.run(60)
+    assert r.gateway.liveness.alive == [1, 2, 3, 4] and traj.steps == 60
+    assert r.gateway.timing().steps == 60
+    with pytest.raises(ProcessLookupError):  # the boards' process ended with the rig
+        for _ in range(50):
+            os.kill(r.boards_pid, 0)
+            time.sleep(0.1)
+    # told to, they share the gateway's process
+    data = cfg.model_dump(mode="json")
+    data["gateway"]["realtime"]["boards"] = "thread"
+    with hil_rig(resolve(config.parse(data), 10), "virtual:rt-thread") as r:
+        assert r.rack is not None and r.boards_pid is None
+
+
+def test_lockstep_timing_report_and_telemetry_gauges(pumps_data: dict[str, Any]) -> None:
+    cfg = config.parse(pumps_data)
+    seen: list[dict[str, int]] = []
+    with hil(cfg, 30) as r:
+        r.gateway.hooks.append(lambda t: seen.append(t.counters))
+        r.gateway.run(30)
+    timing = r.gateway.timing()
+    assert timing.steps == 30 and timing.period is None and timing.start_error is None
+    assert 0 < timing.loop.p50 <= timing.loop.p99 <= timing.loop.max
+    assert str(timing).startswith("timing: lockstep, 30 steps; loop time per step p50 ")
+    assert timing.as_dict()["loop_time"] == timing.loop.us()
+    # a step's loop time is known after its hooks: telemetry of step k carries step k-1's
+    assert seen[0]["loop_us"] == 0 and all(c["loop_us"] > 0 for c in seen[1:])
+    assert r.gateway.counters.loop_us > 0
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE, data=bytes(8), is_extended_id=True),
+        can.Message(arbitration_id=0x10, is_remote_frame=True, dlc=4, is_extended_id=False),
+        can.Message(arbitration_id=0x7FF, data=bytes(range(64)), is_fd=True, bitrate_switch=True),
+        can.Message(arbitration_id=0x20, is_error_frame=True, is_extended_id=False),
+    ],
+)
+def test_pair_bus_carries_socketcan_frames_unchanged(msg: can.Message) -> None:
+    a, b = pair()
+    left, right = PairBus(a, "left"), PairBus(b, "right")
+    try:
+        left.send(msg)
+        got = right.recv(1.0)
+        assert got is not None and got.equals(
+            msg, timestamp_delta=None, check_channel=False, check_direction=False
+        )
+    finally:
+        left.shutdown()
+        right.shutdown()
+
+
+def test_pair_bus_drops_junk_and_sees_its_peer_go() -> None:
+    a, b = pair()
+    bus = PairBus(b, "boards")
+    try:
+        a.send(b"not a frame")
+        a.send(b"\x00" * 4 + b"\x09" + b"\x00" * 11)  # length 9 in a classic frame
+        assert bus.recv(0.2) is None and bus.malformed == 2
+        a.shutdown(socket.SHUT_WR)
+        assert bus.recv(0.2) is None and bus.peer_gone
+    finally:
+        bus.shutdown()
+        a.close()
+
+
+def test_what_the_supervisor_keeps_is_bounded() -> None:
+    v = GatewayView()
+    for i in range(3 * KEEP):
+        v.acks.append({"id": i, "status": "applied"})
+    assert len(v.acks) == KEEP and v.acks[-1]["id"] == 3 * KEEP - 1

@@ -1,0 +1,116 @@
+"""Real-time hygiene for the gateway's loop thread, as Linux real-time practice does it
+(rt-tests' cyclictest is the anchor): SCHED_FIFO priority, locked memory, optional CPU
+affinity, and the garbage collector kept off the hot loop (heap frozen after setup, young
+objects collected only in the pacer's slack).
+
+Each measure is applied when permitted; what was refused is said in one line, never raised
+(a laptop without real-time rights still runs, only less punctually).
+"""
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import time
+from dataclasses import dataclass, field
+
+from thmas_hil.config import RealtimeConfig
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import State
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+#: a young generation this large is collected in the slack (gc's own default threshold)
+YOUNG = 700
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    return ctypes.CDLL(name, use_errno=True) if name else None
+
+
+@dataclass
+class RealtimeThread:
+    """The calling thread made real time by :meth:`enter`, put back by :meth:`leave`."""
+
+    rt: RealtimeConfig
+    #: what was applied and what was refused, one line each
+    notes: list[str] = field(default_factory=list)
+    _policy: tuple[int, int] | None = None
+    _affinity: set[int] | None = None
+    _locked: bool = False
+    _gc: bool = False
+
+    def enter(self) -> list[str]:
+        rt = self.rt
+        if rt.priority is not None:
+            try:
+                old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.priority))
+                self._policy = old
+                self.notes.append(f"loop thread at SCHED_FIFO priority {rt.priority}")
+            except (PermissionError, OSError) as e:
+                self.notes.append(
+                    f"SCHED_FIFO priority {rt.priority} not permitted ({e.strerror}): the loop "
+                    "runs at normal priority (needs root, CAP_SYS_NICE or an rtprio limit)"
+                )
+        if rt.cpus is not None:
+            try:
+                self._affinity = os.sched_getaffinity(0)
+                os.sched_setaffinity(0, rt.cpus)
+                self.notes.append(f"loop thread on CPU {','.join(map(str, rt.cpus))}")
+            except OSError as e:
+                self._affinity = None
+                self.notes.append(f"gateway.realtime.cpus {rt.cpus} refused ({e.strerror})")
+        if rt.lock_memory:
+            libc = _libc()
+            if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+                self._locked = True
+                self.notes.append("memory locked (mlockall)")
+            else:
+                err = ctypes.get_errno()
+                self.notes.append(
+                    f"mlockall refused ({os.strerror(err) if err else 'no libc'}): pages may "
+                    "fault in the loop (raise RLIMIT_MEMLOCK or run as root)"
+                )
+        if rt.gc_in_slack:
+            gc.collect()
+            gc.freeze()  # setup's objects are never scanned again
+            gc.disable()
+            self._gc = True
+            self.notes.append("garbage collector off the loop (heap frozen, collected in slack)")
+        return self.notes
+
+    def housekeeping(self) -> None:
+        """The pacer's slack: collect the young generation when it has grown."""
+        if self._gc and gc.get_count()[0] > YOUNG:
+            gc.collect(0)
+
+    def leave(self) -> None:
+        if self._gc:
+            gc.enable()
+            gc.unfreeze()
+            self._gc = False
+        if self._locked:
+            libc = _libc()
+            if libc is not None:
+                libc.munlockall()
+            self._locked = False
+        if self._affinity is not None:
+            os.sched_setaffinity(0, self._affinity)
+            self._affinity = None
+        if self._policy is not None:
+            os.sched_setscheduler(0, self._policy[0], os.sched_param(self._policy[1]))
+            self._policy = None
+
+
+def loop_floor(codec: Codec, frames: int, trials: int = 200) -> float:
+    """A measured lower bound (s) of the loop's time for a step of ``frames`` frames here:
+    the codec's encode + decode of one frame, timed ``trials`` times (best of three)."""
+    frame = State(1, 0.0, 0, 0, True, False, False, 0)
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(trials):
+            codec.decode(codec.encode(frame))
+        best = min(best, (time.perf_counter() - t0) / trials)
+    return best * frames
