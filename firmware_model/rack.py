@@ -9,7 +9,6 @@ each other as boards on separate nodes would; its bus handle must not echo its o
 import contextlib
 import heapq
 import itertools
-import math
 import multiprocessing
 import os
 import signal
@@ -19,11 +18,12 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, Literal
 
 import can
 
 from firmware_model.board import ModuleBoard
+from firmware_model.cboard import CBoard
 from firmware_model.faults import FaultInjector
 from thmas_hil.config import Config
 from thmas_hil.errors import ThmasError
@@ -60,7 +60,9 @@ def receive_ids(codec: Codec) -> list[int]:
 
 
 class ModuleRack:
-    """Emulated boards ``ids`` of the system ``cfg`` on ``bus``."""
+    """Emulated boards ``ids`` of the system ``cfg`` on ``bus``: the Python reference boards,
+    or with ``impl="c"`` (``modules.impl``) the C firmware core, which checks every raw frame
+    itself as a board on the bus does."""
 
     def __init__(
         self,
@@ -70,8 +72,10 @@ class ModuleRack:
         *,
         codec: Codec | None = None,
         clock: Clock = time.monotonic,
+        impl: Literal["python", "c"] | None = None,
     ) -> None:
         self.cfg = cfg
+        self.impl = impl or cfg.modules.impl
         self.bus = bus
         self.clock = clock
         self.codec = codec if codec is not None else Codec(cfg.system.N, cfg.can.id_offset)
@@ -80,6 +84,20 @@ class ModuleRack:
         plant = plant_for(cfg)
         self.injectors: dict[int, FaultInjector] = {}
         self.boards: dict[int, ModuleBoard] = {}
+        self.cboards: dict[int, CBoard] = {}
+        if self.impl == "c":
+            if mc.faults:
+                raise ThmasError(
+                    "modules.faults: fault injection runs on the Python boards "
+                    "(modules.impl: python)"
+                )
+            self.cboards = {
+                i: CBoard(i, cfg.system.N, cfg.initial.x[i - 1], plant, watchdog=mc.watchdog,
+                          heartbeat=mc.heartbeat, autostart=mc.autostart,
+                          id_offset=cfg.can.id_offset)
+                for i in ids
+            }  # fmt: skip
+            ids = ()
         for i in ids:
             faults = [f for f in mc.faults if f.module == i]
             inj = FaultInjector(faults) if faults else None
@@ -96,9 +114,9 @@ class ModuleRack:
                 measure=inj.measure if inj is not None else None,
             )
         self._listeners: dict[int, list[ModuleBoard]] = {}
-        self._delayed: list[tuple[float, int, can.Message]] = []
-        #: frames this rack sent, still to be heard by its other boards
-        self._loopback: deque[can.Message] = deque()
+        self._delayed: list[tuple[float, int, can.Message, int]] = []
+        #: frames this rack sent (and by which board), still to be heard by its other boards
+        self._loopback: deque[tuple[can.Message, int]] = deque()
         self._seq = itertools.count()
         self._next_tick = 0.0
         self.tx_errors = 0
@@ -107,25 +125,36 @@ class ModuleRack:
         #: not run: a stopped or starved process), dropped instead of replayed
         self.stale_frames = 0
         self._k: int | None = None  # step of the last SYNC (STATEs of other steps are stale)
-        self._max_age = min((b.watchdog for b in self.boards.values()), default=math.inf)
+        self._max_age = mc.watchdog
 
     def start(self) -> None:
         """Power the boards on (boot-up frames)."""
         now = self.clock()
         for board in self.boards.values():
             self._send(board, board.boot(now))
+        for i, cboard in self.cboards.items():
+            self._transmit_all(cboard.boot(now), i)
 
     def handle(self, msg: can.Message) -> None:
         """Process one received frame, then the frames the rack's own boards sent meanwhile
         (delivered here, as the bus would deliver them to other nodes)."""
-        self._dispatch(msg)
+        self._dispatch(msg, 0)
         self._drain_loopback()
 
     def _drain_loopback(self) -> None:
         while self._loopback:
-            self._dispatch(self._loopback.popleft())
+            self._dispatch(*self._loopback.popleft())
 
-    def _dispatch(self, msg: can.Message) -> None:
+    def _dispatch(self, msg: can.Message, sender: int) -> None:
+        if self.cboards:
+            now = self.clock()
+            for i, cboard in self.cboards.items():
+                if i != sender:  # a CAN controller does not hear its own frames
+                    self._transmit_all(cboard.receive(msg, now), i)
+        else:
+            self._dispatch_python(msg)
+
+    def _dispatch_python(self, msg: can.Message) -> None:
         frame = self.guard.accept(msg, step=self._k)
         if frame is None:
             return
@@ -159,7 +188,8 @@ class ModuleRack:
             self.handle(msg)
         now = self.clock()
         while self._delayed and self._delayed[0][0] <= now:
-            self._transmit(heapq.heappop(self._delayed)[2])
+            _, _, late, sender = heapq.heappop(self._delayed)
+            self._transmit(late, sender)
         if now >= self._next_tick:
             self._next_tick = now + TICK
             self.tick(now)
@@ -169,6 +199,8 @@ class ModuleRack:
         """Run the boards' timers (watchdog, heartbeat) at ``now``."""
         for board in self.boards.values():
             self._send(board, board.tick(now))
+        for i, cboard in self.cboards.items():
+            self._transmit_all(cboard.tick(now), i)
 
     def run(self, until: Callable[[], bool], timeout: float = 0.05) -> None:
         """Poll until ``until()`` is true."""
@@ -184,19 +216,25 @@ class ModuleRack:
                 if out is None:
                     continue
                 if delay > 0:
-                    heapq.heappush(self._delayed, (self.clock() + delay, next(self._seq), out))
+                    heapq.heappush(
+                        self._delayed, (self.clock() + delay, next(self._seq), out, board.module)
+                    )
                     continue
                 msg = out
-            self._transmit(msg)
+            self._transmit(msg, board.module)
 
-    def _transmit(self, msg: can.Message) -> None:
+    def _transmit_all(self, msgs: list[can.Message], sender: int) -> None:
+        for msg in msgs:
+            self._transmit(msg, sender)
+
+    def _transmit(self, msg: can.Message, sender: int) -> None:
         try:
             self.bus.send(msg)
             self.sent += 1
         except can.CanError:
             self.tx_errors += 1
             return
-        self._loopback.append(msg)
+        self._loopback.append((msg, sender))
 
 
 @contextmanager

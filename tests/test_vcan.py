@@ -66,7 +66,7 @@ def system_file(tmp_path: Path, name: str, steps: int = STEPS, **over: Any) -> P
 class Modules:
     """``thmas-hil modules`` in a process of its own, on a SocketCAN channel."""
 
-    def __init__(self, cfg_path: Path, channel: str, log: Path) -> None:
+    def __init__(self, cfg_path: Path, channel: str, log: Path, impl: str = "python") -> None:
         self.log = log.open("w")
         self.proc = subprocess.Popen(
             [
@@ -80,6 +80,8 @@ class Modules:
                 f"socketcan:{channel}",
                 "--duration",
                 "600",
+                "--impl",
+                impl,
             ],
             cwd=ROOT,
             stdout=self.log,
@@ -148,14 +150,16 @@ class Candump:
 def gateway_of(tmp_path: Path) -> Iterator[Any]:
     started: list[tuple[can.BusABC, Modules]] = []
 
-    def make(name: str, channel: str, **over: Any) -> tuple[Gateway, Modules, config.Config]:
+    def make(
+        name: str, channel: str, impl: str = "python", **over: Any
+    ) -> tuple[Gateway, Modules, config.Config]:
         require_vcan(channel)
         path = system_file(tmp_path, name, **over)
         cfg = config.load(path)
         codec = codec_for(cfg)
         bus = open_gateway_bus(f"socketcan:{channel}", codec)
         assert type(bus).__name__ == "SocketcanBus"
-        modules = Modules(path, channel, tmp_path / f"{name}-modules.log")
+        modules = Modules(path, channel, tmp_path / f"{name}-modules.log", impl)
         started.append((bus, modules))
         wait_for_boot(bus, codec, cfg.system.N)
         return Gateway(resolve(cfg), bus, codec=codec), modules, cfg
@@ -167,11 +171,13 @@ def gateway_of(tmp_path: Path) -> Iterator[Any]:
         bus.shutdown()
 
 
+@pytest.mark.parametrize("impl", ["python", "c"])
 def test_gateway_and_module_process_reach_consensus_on_socketcan(
-    vcan0: str, gateway_of: Any
+    vcan0: str, gateway_of: Any, impl: str
 ) -> None:
+    """With the Python boards and with the C firmware's own SocketCAN program."""
     dump = Candump(vcan0)
-    gateway, modules, cfg = gateway_of("lane", vcan0)
+    gateway, modules, cfg = gateway_of(f"lane-{impl}", vcan0, impl)
     traj = gateway.run(STEPS)
     frames = dump.stop()
     log = modules.stop()
@@ -230,8 +236,9 @@ def test_injected_frames_are_counted_and_dropped(vcan0: str, gateway_of: Any) ->
     assert traj.steps == 120 and not any(e.kind == "module_lost" for e in gateway.events)
 
 
+@pytest.mark.parametrize("impl", ["python", "c"])
 def test_a_random_frame_flood_leaves_the_trajectory_as_the_simulators(
-    vcan0: str, gateway_of: Any
+    vcan0: str, gateway_of: Any, impl: str
 ) -> None:
     """cangen floods the bus alongside the schedule, from processes of their own: random IDs,
     lengths and data over the whole ID space at 200 Hz, and random 8-byte payloads on the
@@ -245,7 +252,7 @@ def test_a_random_frame_flood_leaves_the_trajectory_as_the_simulators(
     there.)"""
     # the emulated guest's modules process works through the flood too: lockstep waits for it
     gateway, modules, cfg = gateway_of(
-        "flood", vcan0, gateway={"step_timeout": 30.0, "lost_after": 5}
+        f"flood-{impl}", vcan0, impl, gateway={"step_timeout": 30.0, "lost_after": 5}
     )
     floods = [
         ["cangen", vcan0, "-g", "5", "-I", "r", "-L", "r", "-D", "r"],
@@ -360,8 +367,9 @@ def test_the_lane_runs_on_kernel_vcan() -> None:
     print(f"vcan lane on {where}: kernel {os.uname().release}")
 
 
+@pytest.mark.parametrize("impl", ["python", "c"])
 def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
-    vcan0: str, tmp_path: Path
+    vcan0: str, tmp_path: Path, impl: str
 ) -> None:
     """The gateway process is killed with SIGKILL (no safe-state command): the module process
     sees no SYNC and every board reports safe state (STATUS, fault SYNC_WATCHDOG) within its
@@ -373,7 +381,7 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
     cfg = config.load(path)
     codec = Codec(cfg.system.N)
     bus = open_bus(f"socketcan:{vcan0}", filters=codec.ids(Status, State))
-    modules = Modules(path, vcan0, tmp_path / "kill-modules.log")
+    modules = Modules(path, vcan0, tmp_path / "kill-modules.log", impl)
     try:
         wait_for_boot(bus, codec, cfg.system.N)
         gw = subprocess.Popen(

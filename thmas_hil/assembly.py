@@ -22,6 +22,7 @@ from typing import Any, Literal
 
 import can
 
+from firmware_model.cboard import socketcan_command
 from firmware_model.rack import ModuleRack, parse_ids, rack_process, rack_thread, receive_ids
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.commands import CommandSource
@@ -58,6 +59,7 @@ __all__ = [
     "embedded",
     "hil_rig",
     "module_rack",
+    "native_boards",
     "open_gateway_bus",
     "parse_ids",
     "rack_thread",
@@ -82,13 +84,30 @@ def open_gateway_bus(
 
 
 def module_rack(
-    cfg: Config, bus: str | None, codec: Codec, ids: Iterable[int] | None = None, **kwargs: Any
+    cfg: Config,
+    bus: str | None,
+    codec: Codec,
+    ids: Iterable[int] | None = None,
+    impl: Literal["python", "c"] | None = None,
+    **kwargs: Any,
 ) -> ModuleRack:
-    """Emulated boards (all of them by default) on a bus handle of their own."""
+    """Emulated boards (all of them by default; ``impl`` overrides ``modules.impl``) on a bus
+    handle of their own."""
     handle = open_bus(bus, filters=receive_ids(codec), **kwargs)
-    return ModuleRack(
-        cfg, ids if ids is not None else range(1, cfg.system.N + 1), handle, codec=codec
-    )
+    ids = ids if ids is not None else range(1, cfg.system.N + 1)
+    return ModuleRack(cfg, ids, handle, codec=codec, impl=impl)
+
+
+def native_boards(
+    cfg: Config, bus: str, ids: list[int], impl: str | None, duration: float | None
+) -> list[str] | None:
+    """The command that runs boards ``ids`` as the standalone C program, when the C core is
+    asked for on SocketCAN (``None`` otherwise: the boards run in this process)."""
+    spec = BusSpec.parse(bus)
+    if (impl or cfg.modules.impl) != "c" or spec.interface != "socketcan" or not spec.channel:
+        return None
+    cmd = socketcan_command(cfg, spec.channel, ids)
+    return cmd + (["--duration", repr(duration)] if duration is not None else [])
 
 
 @dataclass

@@ -188,6 +188,8 @@ class ModulesConfig(_Strict):
     heartbeat: PositiveFloat = 1.0
     #: start operational without waiting for NMT START (a board with no gateway NMT)
     autostart: bool = False
+    #: the emulated boards' firmware: the Python reference or the C core (firmware_model/c)
+    impl: Literal["python", "c"] = "python"
     faults: list[FaultConfig] = Field(default_factory=list)
 
 

@@ -1,6 +1,7 @@
 """``thmas-hil modules``: emulated module boards (firmware_model) on a CAN bus."""
 
 import argparse
+import os
 import sys
 import time
 from typing import Any
@@ -20,12 +21,17 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument("--ids", help="module ids to emulate, e.g. 1-12 or 1,3 (default all)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument(
+        "--impl",
+        choices=["python", "c"],
+        help="the boards' firmware: the Python reference or the C core (override modules.impl)",
+    )
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
-    from thmas_hil.assembly import codec_for, module_rack, parse_ids
+    from thmas_hil.assembly import codec_for, module_rack, native_boards, parse_ids
 
     cfg = config.load(args.config)
     n = cfg.system.N
@@ -33,8 +39,12 @@ def run(args: argparse.Namespace) -> int:
         ids = parse_ids(args.ids, n) if args.ids else list(range(1, n + 1))
     except ValueError as e:
         raise config.ConfigError(str(e)) from None
+    native = native_boards(cfg, args.bus, ids, args.impl, args.duration)
+    if native is not None:  # the C boards on SocketCAN: the standalone program itself
+        print(f"modules {ids[0]}..{ids[-1]}: {' '.join(native)}", file=sys.stderr, flush=True)
+        os.execv(native[0], native)
     stop = StopFlag().install()
-    rack = module_rack(cfg, args.bus, codec_for(cfg), ids)
+    rack = module_rack(cfg, args.bus, codec_for(cfg), ids, impl=args.impl)
     bus = rack.bus
     deadline = None if args.duration is None else time.monotonic() + args.duration
     print(
@@ -52,6 +62,14 @@ def run(args: argparse.Namespace) -> int:
             f"module {board.module}: {board.nmt.name.lower()}, x = {board.x:.6g}, "
             f"steps {c.steps}, active {c.active_steps}, neighbour missing "
             f"{c.neighbour_missing}, watchdog trips {c.watchdog_trips}"
+        )
+    for i, cboard in rack.cboards.items():
+        cc = cboard.counters
+        print(
+            f"module {i}: {cboard.nmt.name.lower()} (C core), x = {cboard.x:.6g}, steps "
+            f"{cc['steps']}, active {cc['active_steps']}, neighbour missing "
+            f"{cc['neighbour_missing']}, watchdog trips {cc['watchdog_trips']}, frames "
+            f"rejected {cc['rejected']}"
         )
     print(
         f"frames sent {rack.sent}, send errors {rack.tx_errors}; received: {rack.guard.describe()}"

@@ -25,6 +25,12 @@ def add_parser(sub: Any) -> None:
     )
     p.add_argument("--steps", type=int, help="override system.steps (K)")
     p.add_argument("--out", help="run folder (default runs/<system>-<time>)")
+    p.add_argument(
+        "--impl",
+        choices=["python", "c"],
+        help="the emulated boards' firmware: the Python reference or the C core "
+        "(override modules.impl)",
+    )
     view = p.add_mutually_exclusive_group()
     view.add_argument(
         "--viewer", action="store_true", help="also stream to a Rerun viewer it starts on 127.0.0.1"
@@ -44,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
     from thmas_hil.link.messages import Level, StepTelemetry
 
     cfg = config.load(args.config)
+    if args.impl:
+        cfg = cfg.model_copy(update={"modules": cfg.modules.model_copy(update={"impl": args.impl})})
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     folder = Path(args.out) if args.out else Path("runs") / f"{cfg.system.name}-{stamp}"
     bus = args.bus or f"virtual:run-{cfg.system.name}-{stamp}"

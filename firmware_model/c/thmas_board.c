@@ -1,0 +1,560 @@
+/*
+ * thmas_board: see thmas_board.h. Each function mirrors the one of firmware_model/board.py
+ * (or thmas_hil/protocol/rx.py, codec.py) whose name it carries in its comment.
+ */
+#include "thmas_board.h"
+
+#include "thmas.h"
+
+#define NONE8 0xFFu
+#define LEADER 0u
+#define MAX_ALIVE_GAP (THMAS_ALIVE_MODULO / 2u)
+
+/* -- E2E check (thmas_hil/protocol/e2e.py) ------------------------------------------------- */
+static uint8_t crc_step(uint8_t crc, uint8_t byte)
+{
+    crc = (uint8_t)(crc ^ byte);
+    for (int bit = 0; bit < 8; bit++) {
+        unsigned shifted = (unsigned)crc << 1;
+        crc = (uint8_t)((crc & 0x80u) ? (shifted ^ 0x1Du) : shifted);
+    }
+    return crc;
+}
+
+uint8_t thmas_frame_crc(uint32_t id, const uint8_t *data, uint8_t len, uint8_t crc_byte)
+{
+    uint8_t crc = 0xFFu;
+    crc = crc_step(crc, (uint8_t)(id & 0xFFu));
+    crc = crc_step(crc, (uint8_t)((id >> 8) & 0xFFu));
+    for (uint8_t i = 0; i < len; i++) {
+        if (i != crc_byte) {
+            crc = crc_step(crc, data[i]);
+        }
+    }
+    return (uint8_t)(crc ^ 0xFFu);
+}
+
+/* -- frames out (codec.encode) ------------------------------------------------------------- */
+static void seal_and_send(thmas_board_t *b, uint32_t id, uint8_t *data, uint8_t len)
+{
+    data[len - 1u] = thmas_frame_crc(id, data, len, (uint8_t)(len - 1u));
+    b->hw.send(b->hw.ctx, id, data, len);
+}
+
+/* board._status */
+static void send_status(thmas_board_t *b, uint8_t state, double now)
+{
+    struct thmas_status_t s = {0};
+    uint8_t data[THMAS_STATUS_LENGTH];
+    b->last_status = now;
+    b->alive_status = (uint8_t)((b->alive_status + 1u) % THMAS_ALIVE_MODULO);
+    s.nmt_state = state;
+    s.fault_code = b->fault;
+    s.k = b->k_wire;
+    s.alive = b->alive_status;
+    (void)thmas_status_pack(data, &s, sizeof data);
+    seal_and_send(b, THMAS_STATUS_FRAME_ID + b->module + b->id_offset, data, sizeof data);
+}
+
+/* board._state */
+static void send_state(thmas_board_t *b, uint16_t k)
+{
+    struct thmas_state_t s = {0};
+    uint8_t data[THMAS_STATE_LENGTH];
+    b->alive_state = (uint8_t)((b->alive_state + 1u) % THMAS_ALIVE_MODULO);
+    s.x = (float)b->hw.read_state(b->hw.ctx);
+    s.k = k;
+    s.n_applied = b->n_applied;
+    s.operational = b->nmt == THMAS_OPERATIONAL;
+    s.safe = b->nmt == THMAS_SAFE;
+    s.fault = b->fault != THMAS_FAULT_NONE;
+    s.alive = b->alive_state;
+    (void)thmas_state_pack(data, &s, sizeof data);
+    seal_and_send(b, THMAS_STATE_FRAME_ID + b->module + b->id_offset, data, sizeof data);
+}
+
+/* -- life cycle ------------------------------------------------------------------------------ */
+bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uint16_t id_offset,
+                      double watchdog, double heartbeat, bool autostart, thmas_hw_t hw)
+{
+    if (n_modules < 1u || n_modules > THMAS_MAX_MODULES || module < 1u || module > n_modules ||
+        id_offset > 0x1FFu) {
+        return false;
+    }
+    *b = (thmas_board_t){0};
+    b->module = module;
+    b->n_modules = n_modules;
+    b->id_offset = id_offset;
+    b->watchdog = watchdog;
+    b->heartbeat = heartbeat;
+    b->autostart = autostart;
+    b->hw = hw;
+    b->nmt = THMAS_BOOT_UP;
+    b->quantised = true;
+    b->topology = THMAS_RING;
+    b->expect_k = -1;
+    b->sync_candidate = -1;
+    b->last_sync_k = -1;
+    b->alive_ref = b->alive_gain = b->cand_ref = b->cand_gain = NONE8;
+    for (uint32_t i = 0; i <= THMAS_MAX_MODULES; i++) {
+        b->alive_st[i] = NONE8;
+        b->cand_st[i] = NONE8;
+    }
+    return true;
+}
+
+uint32_t thmas_board_size(void)
+{
+    return (uint32_t)sizeof(thmas_board_t);
+}
+
+uint8_t thmas_board_nmt(const thmas_board_t *b)
+{
+    return b->nmt;
+}
+
+const thmas_counters_t *thmas_board_counters(const thmas_board_t *b)
+{
+    return &b->counters;
+}
+
+/* board._enter */
+static void enter(thmas_board_t *b, uint8_t state, uint16_t fault)
+{
+    b->nmt = state;
+    b->fault = fault;
+    b->pending = false;
+    if (state != THMAS_OPERATIONAL) {
+        b->n_applied = 0;
+        if (state == THMAS_SAFE || state == THMAS_STOPPED) {
+            b->hw.enter_safe(b->hw.ctx);
+        }
+    }
+}
+
+/* board.boot */
+void thmas_board_boot(thmas_board_t *b, double now)
+{
+    b->seg_have = 0;
+    b->pending = false;
+    b->expect_k = -1;
+    b->last_sync = now;
+    b->have_last_sync = true;
+    send_status(b, THMAS_BOOT_UP, now);
+    b->nmt = b->autostart ? THMAS_OPERATIONAL : THMAS_PRE_OPERATIONAL;
+    send_status(b, b->nmt, now);
+}
+
+/* board.tick */
+void thmas_board_tick(thmas_board_t *b, double now)
+{
+    if (b->nmt == THMAS_OPERATIONAL && b->have_last_sync && now - b->last_sync > b->watchdog) {
+        b->counters.watchdog_trips++;
+        enter(b, THMAS_SAFE, THMAS_FAULT_SYNC_WATCHDOG);
+        send_status(b, b->nmt, now);
+    } else if (now - b->last_status >= b->heartbeat) {
+        send_status(b, b->nmt, now);
+    }
+}
+
+/* board._on_nmt */
+static void on_nmt(thmas_board_t *b, uint8_t command, double now)
+{
+    uint8_t target;
+    if (command == THMAS_CMD_RESET) {
+        thmas_board_boot(b, now);
+        return;
+    }
+    if (command == THMAS_CMD_START) {
+        b->expect_k = -1; /* a (re)started gateway may count from anywhere */
+    }
+    switch (command) {
+    case THMAS_CMD_START: target = THMAS_OPERATIONAL; break;
+    case THMAS_CMD_STOP: target = THMAS_STOPPED; break;
+    case THMAS_CMD_PREOP: target = THMAS_PRE_OPERATIONAL; break;
+    default: target = THMAS_SAFE; break;
+    }
+    b->last_sync = now;
+    b->have_last_sync = true;
+    if (target == b->nmt) {
+        return; /* already there: a repeated command changes nothing mid-step */
+    }
+    enter(b, target, THMAS_FAULT_NONE);
+    send_status(b, b->nmt, now);
+}
+
+/* -- the step -------------------------------------------------------------------------------- */
+/* board._apply: the plant moves (eq. 2), n_i = sign(applied) is reported next step */
+static void apply(thmas_board_t *b, double applied)
+{
+    b->hw.apply_input(b->hw.ctx, applied, b->k_abs);
+    b->n_applied = (int8_t)((applied > 0.0) - (applied < 0.0));
+    b->k_abs++;
+}
+
+/* follower.follower_input for one follower: u_i = -k_fb sum_j a_ij (x_i - x_j) (eq. 23),
+   adding the in-neighbours in ring order, or n_i = sign(u_i) (eq. 30) when quantised */
+static double follower_input(double own, const double *heard, uint8_t n, double k_fb,
+                             bool quantised)
+{
+    double d = heard[0] - own;
+    for (uint8_t c = 1; c < n; c++) {
+        d += heard[c] - own;
+    }
+    d *= k_fb;
+    if (quantised) {
+        return (double)((d > 0.0) - (d < 0.0));
+    }
+    return d;
+}
+
+/* board._try_compute */
+static void try_compute(thmas_board_t *b)
+{
+    double heard[3] = {0.0, 0.0, 0.0};
+    for (uint8_t c = 0; c < b->n_heard; c++) {
+        if (b->heard[c] != LEADER && !b->got[c]) {
+            return;
+        }
+        heard[c] = b->heard[c] == LEADER ? (double)b->x_leader : (double)b->value[c];
+    }
+    b->pending = false;
+    apply(b, follower_input(b->hw.read_state(b->hw.ctx), heard, b->n_heard, (double)b->k_fb,
+                            b->quantised));
+}
+
+/* the active set of the step (bits of the SYNC segments, module 40 s + j + 1) */
+typedef struct {
+    uint32_t count, pos; /* how many are active; the board's position among them */
+    bool member;
+    uint16_t first, second, last, before, after; /* 0 where there is none */
+} active_t;
+
+static active_t active_of(const thmas_board_t *b, uint16_t n_segments)
+{
+    active_t a = {0};
+    bool after_me = false;
+    for (uint16_t s = 0; s < n_segments; s++) {
+        uint64_t mask = b->seg_mask[s];
+        for (uint16_t j = 0; mask != 0u; j++, mask >>= 1) {
+            if (!(mask & 1u)) {
+                continue;
+            }
+            uint16_t id = (uint16_t)(s * THMAS_MASK_BITS + j + 1u);
+            if (a.count == 0u) {
+                a.first = id;
+            } else if (a.count == 1u) {
+                a.second = id;
+            }
+            if (id == b->module) {
+                a.member = true;
+                a.pos = a.count;
+                a.before = a.last;
+                after_me = true;
+            } else if (after_me) {
+                a.after = id;
+                after_me = false;
+            }
+            a.last = id;
+            a.count++;
+        }
+    }
+    return a;
+}
+
+/* topology.heard_by: the in-neighbours of the board's position, in summation order */
+static uint8_t heard_by(const thmas_board_t *b, const active_t *a, uint16_t *out)
+{
+    uint32_t n = a->count;
+    if (b->topology == THMAS_STAR) {
+        out[0] = LEADER;
+        return 1;
+    }
+    if (b->topology == THMAS_BIDIRECTIONAL_RING) {
+        uint16_t next = a->after != 0u ? a->after : a->first;
+        if (n == 1u) {
+            out[0] = LEADER;
+            return 1;
+        }
+        if (n == 2u) {
+            if (a->pos == 0u) {
+                out[0] = LEADER;
+                out[1] = a->second;
+                return 2;
+            }
+            out[0] = a->first;
+            return 1;
+        }
+        if (a->pos == 0u) {
+            out[0] = LEADER;
+            out[1] = a->second;
+            out[2] = a->last;
+            return 3;
+        }
+        out[0] = a->before;
+        out[1] = next;
+        return 2;
+    }
+    if (a->pos == 0u) { /* ring */
+        out[0] = LEADER;
+        if (n >= 2u) {
+            out[1] = a->last;
+            return 2;
+        }
+        return 1;
+    }
+    out[0] = a->before;
+    return 1;
+}
+
+/* board._begin_step */
+static void begin_step(thmas_board_t *b, uint16_t k, uint16_t n_segments)
+{
+    if (b->pending) { /* the last step's neighbours never all arrived */
+        b->counters.neighbour_missing++;
+        b->pending = false;
+        apply(b, 0.0);
+    }
+    b->k_wire = k;
+    b->steps_begun++;
+    if (b->nmt != THMAS_OPERATIONAL && b->nmt != THMAS_SAFE) {
+        return; /* pre-operational and stopped boards send no process data */
+    }
+    b->counters.steps++;
+    send_state(b, k);
+    active_t a = active_of(b, n_segments);
+    if (b->nmt == THMAS_OPERATIONAL && a.member && b->have_k_fb && b->have_x_leader) {
+        b->n_heard = heard_by(b, &a, b->heard);
+        for (uint8_t c = 0; c < b->n_heard; c++) {
+            b->got[c] = false;
+        }
+        b->pend_k = k;
+        b->pending = true;
+        b->counters.active_steps++;
+        try_compute(b);
+    } else {
+        b->n_applied = 0;
+        b->k_abs++;
+    }
+}
+
+/* board._on_sync */
+static void on_sync(thmas_board_t *b, const struct thmas_sync_t *seg, double now)
+{
+    uint16_t n_segments = (uint16_t)((b->n_modules + THMAS_MASK_BITS - 1u) / THMAS_MASK_BITS);
+    uint16_t count = 0;
+    if (b->seg_have != 0u && b->seg_k != seg->k) {
+        b->seg_have = 0;
+    }
+    if (b->seg_have == 0u) {
+        b->seg_k = seg->k;
+    }
+    b->seg_have = (uint16_t)(b->seg_have | (1u << seg->segment));
+    b->seg_mask[seg->segment] = seg->active_mask;
+    for (uint16_t s = 0; s < THMAS_SEGMENTS_MAX; s++) {
+        if (((unsigned)b->seg_have >> s) & 1u) {
+            count++;
+        }
+    }
+    if (count < n_segments) {
+        return;
+    }
+    uint16_t have = b->seg_have;
+    b->seg_have = 0;
+    if (have != (uint16_t)((1u << n_segments) - 1u)) {
+        b->counters.segments_out_of_order++;
+        return;
+    }
+    bool resync = b->sync_candidate >= 0 &&
+                  seg->k == (uint16_t)(((uint32_t)b->sync_candidate + 1u) % THMAS_K_MODULO);
+    if (b->expect_k >= 0 && seg->k != (uint16_t)b->expect_k && !resync) {
+        /* not the next step: a forged or stray SYNC, unless the next one follows on from it */
+        b->sync_candidate = seg->k;
+        b->counters.sync_rejected++;
+        return;
+    }
+    b->sync_candidate = -1;
+    b->expect_k = (int32_t)((seg->k + 1u) % THMAS_K_MODULO);
+    b->last_sync = now;
+    b->have_last_sync = true;
+    begin_step(b, seg->k, n_segments);
+}
+
+/* board._on_state */
+static void on_state(thmas_board_t *b, uint16_t module, const struct thmas_state_t *st)
+{
+    if (!b->pending || module == b->module) {
+        return;
+    }
+    for (uint8_t c = 0; c < b->n_heard; c++) {
+        if (b->heard[c] == module) {
+            if (st->k != b->pend_k) {
+                b->counters.ignored_states++;
+                return;
+            }
+            b->got[c] = true;
+            b->value[c] = st->x;
+            try_compute(b);
+            return;
+        }
+    }
+}
+
+/* -- receive checks (protocol/rx.py RxGuard.accept, codec.decode) --------------------------- */
+static bool finite(float v)
+{
+    return v == v && v - v == 0.0f;
+}
+
+/* the alive-counter rule of RxGuard.accept: repeated, stale (unless the next follows on) */
+static thmas_rx_t check_alive(thmas_board_t *b, uint8_t *last, uint8_t *cand, uint8_t alive)
+{
+    if (*last != NONE8) {
+        uint8_t step = (uint8_t)((alive - *last + THMAS_ALIVE_MODULO) % THMAS_ALIVE_MODULO);
+        bool resync = *cand == (uint8_t)((alive + THMAS_ALIVE_MODULO - 1u) % THMAS_ALIVE_MODULO);
+        *cand = NONE8;
+        if (step == 0u) {
+            return THMAS_RX_REPEATED_ALIVE;
+        }
+        if (step > MAX_ALIVE_GAP && !resync) {
+            *cand = alive;
+            return THMAS_RX_STALE_ALIVE;
+        }
+        if (!resync) {
+            b->counters.alive_gaps += step - 1u;
+        }
+    }
+    *last = alive;
+    return THMAS_RX_OK;
+}
+
+static thmas_rx_t reject(thmas_board_t *b, thmas_rx_t why)
+{
+    b->counters.rejected[why]++;
+    return why;
+}
+
+thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
+{
+    uint32_t id;
+    uint8_t expect_len;
+    thmas_rx_t why = THMAS_RX_OK;
+    if (f->extended || f->remote || f->error || f->fd) {
+        return reject(b, THMAS_RX_WRONG_FORMAT);
+    }
+    if (f->id < b->id_offset || f->len > 8u) {
+        return reject(b, f->len > 8u ? THMAS_RX_WRONG_LENGTH : THMAS_RX_UNKNOWN_ID);
+    }
+    id = f->id - b->id_offset;
+    uint16_t module = 0;
+    if (id >= THMAS_STATE_FRAME_ID + 1u && id <= THMAS_STATE_FRAME_ID + b->n_modules) {
+        module = (uint16_t)(id - THMAS_STATE_FRAME_ID);
+        id = THMAS_STATE_FRAME_ID;
+    } else if (id >= THMAS_STATUS_FRAME_ID + 1u && id <= THMAS_STATUS_FRAME_ID + b->n_modules) {
+        module = (uint16_t)(id - THMAS_STATUS_FRAME_ID);
+        id = THMAS_STATUS_FRAME_ID;
+    }
+    switch (id) {
+    case THMAS_SYNC_FRAME_ID: expect_len = THMAS_SYNC_LENGTH; break;
+    case THMAS_NMT_FRAME_ID: expect_len = THMAS_NMT_LENGTH; break;
+    case THMAS_REF_FRAME_ID: expect_len = THMAS_REF_LENGTH; break;
+    case THMAS_GAIN_FRAME_ID: expect_len = THMAS_GAIN_LENGTH; break;
+    case THMAS_STATUS_FRAME_ID: expect_len = THMAS_STATUS_LENGTH; break;
+    case THMAS_STATE_FRAME_ID: expect_len = THMAS_STATE_LENGTH; break;
+    default: return reject(b, THMAS_RX_UNKNOWN_ID);
+    }
+    if (f->len != expect_len) {
+        return reject(b, THMAS_RX_WRONG_LENGTH);
+    }
+    if (f->data[f->len - 1u] != thmas_frame_crc(f->id, f->data, f->len, (uint8_t)(f->len - 1u))) {
+        return reject(b, THMAS_RX_BAD_CRC);
+    }
+    if (id == THMAS_SYNC_FRAME_ID) {
+        struct thmas_sync_t s;
+        (void)thmas_sync_unpack(&s, f->data, f->len);
+        if (s.segment > 12u || s.active_mask > 0xFFFFFFFFFFull) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        b->counters.accepted++;
+        b->last_sync_k = s.k;
+        on_sync(b, &s, now);
+    } else if (id == THMAS_NMT_FRAME_ID) {
+        struct thmas_nmt_t s;
+        (void)thmas_nmt_unpack(&s, f->data, f->len);
+        if (s.node > 512u || !(s.command == THMAS_CMD_START || s.command == THMAS_CMD_STOP ||
+                               s.command == THMAS_CMD_PREOP || s.command == THMAS_CMD_RESET ||
+                               s.command == THMAS_CMD_SAFE)) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        b->counters.accepted++;
+        if (s.node == 0u || s.node == b->module) {
+            on_nmt(b, s.command, now);
+        }
+    } else if (id == THMAS_REF_FRAME_ID) {
+        struct thmas_ref_t s;
+        (void)thmas_ref_unpack(&s, f->data, f->len);
+        if (!finite(s.x_l)) {
+            return reject(b, THMAS_RX_NON_FINITE);
+        }
+        if (!thmas_ref_x_l_is_in_range(s.x_l) || s.sigma < 1u || s.sigma > 512u) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        why = check_alive(b, &b->alive_ref, &b->cand_ref, s.alive);
+        if (why != THMAS_RX_OK) {
+            return reject(b, why);
+        }
+        b->counters.accepted++;
+        b->x_leader = s.x_l;
+        b->have_x_leader = true;
+        b->last_sync = now; /* the gateway is alive (it repeats REF while it waits) */
+        b->have_last_sync = true;
+    } else if (id == THMAS_GAIN_FRAME_ID) {
+        struct thmas_gain_t s;
+        (void)thmas_gain_unpack(&s, f->data, f->len);
+        if (!finite(s.k_fb)) {
+            return reject(b, THMAS_RX_NON_FINITE);
+        }
+        if (!thmas_gain_k_fb_is_in_range(s.k_fb) || s.n_followers < 1u || s.n_followers > 512u ||
+            s.topology > 2u) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        why = check_alive(b, &b->alive_gain, &b->cand_gain, s.alive);
+        if (why != THMAS_RX_OK) {
+            return reject(b, why);
+        }
+        b->counters.accepted++;
+        b->k_fb = s.k_fb;
+        b->have_k_fb = true;
+        b->topology = s.topology;
+        b->quantised = s.quantised != 0u;
+    } else if (id == THMAS_STATUS_FRAME_ID) {
+        struct thmas_status_t s;
+        (void)thmas_status_unpack(&s, f->data, f->len);
+        if (!(s.nmt_state == THMAS_BOOT_UP || s.nmt_state == THMAS_STOPPED ||
+              s.nmt_state == THMAS_OPERATIONAL || s.nmt_state == THMAS_PRE_OPERATIONAL ||
+              s.nmt_state == THMAS_SAFE) ||
+            s.fault_code > 4u) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        b->counters.accepted++; /* another board's heartbeat: nothing for this board */
+    } else {
+        struct thmas_state_t s;
+        (void)thmas_state_unpack(&s, f->data, f->len);
+        if (!finite(s.x)) {
+            return reject(b, THMAS_RX_NON_FINITE);
+        }
+        if (!thmas_state_x_is_in_range(s.x) || s.n_applied < -1 || s.n_applied > 1) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        if (b->last_sync_k >= 0 && s.k != (uint16_t)b->last_sync_k) {
+            return reject(b, THMAS_RX_STALE_STEP);
+        }
+        why = check_alive(b, &b->alive_st[module], &b->cand_st[module], s.alive);
+        if (why != THMAS_RX_OK) {
+            return reject(b, why);
+        }
+        b->counters.accepted++;
+        on_state(b, module, &s);
+    }
+    return THMAS_RX_OK;
+}

@@ -1,0 +1,144 @@
+/*
+ * thmas_board: the firmware core of one TH-MAS module board (a follower agent), in C99.
+ *
+ * The whole board of firmware_model/board.py with the receive checks of its rack
+ * (thmas_hil/protocol/rx.py): NMT states (boot-up, pre-operational, operational, stopped,
+ * safe), heartbeat STATUS, the SYNC watchdog and the SYNC continuity check, and the step:
+ * broadcast x_i(k) on SYNC, gather the in-neighbours' STATE of step k in ring order, the
+ * consensus input (eq. 23), the quantiser (eq. 30), the input applied to the plant.
+ *
+ * Portable: no heap, nothing from libc beyond <stdint.h>, <stdbool.h>, <stddef.h> and the
+ * generated packing code (thmas.c, from the DBC); fixed-size state for N <= 512; time given
+ * in by the caller (seconds, as a double); frames in and out as (id, bytes). The arithmetic
+ * is the Python model's: IEEE double for the law, float32 on the frames, so the C board and
+ * the Python board agree bit for bit (the differential tests prove it).
+ *
+ * The hardware seam (thmas_hw_t) is four calls a board integrator implements: send a frame,
+ * read the state (capacitor voltage, flow), apply the input, enter safe state (bypass).
+ */
+#ifndef THMAS_BOARD_H
+#define THMAS_BOARD_H
+
+#include <stdbool.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define THMAS_MAX_MODULES 512u
+#define THMAS_MASK_BITS 40u
+#define THMAS_SEGMENTS_MAX 13u /* SYNC.SEGMENT 0..12 */
+#define THMAS_K_MODULO 4096u
+#define THMAS_ALIVE_MODULO 16u
+
+/* NMT states (STATUS.NMT_STATE) and commands (NMT.COMMAND), as CANopen. */
+enum { THMAS_BOOT_UP = 0, THMAS_STOPPED = 4, THMAS_OPERATIONAL = 5,
+       THMAS_PRE_OPERATIONAL = 127, THMAS_SAFE = 144 };
+enum { THMAS_CMD_START = 1, THMAS_CMD_STOP = 2, THMAS_CMD_PREOP = 128, THMAS_CMD_RESET = 129,
+       THMAS_CMD_SAFE = 144 };
+/* STATUS.FAULT_CODE */
+enum { THMAS_FAULT_NONE = 0, THMAS_FAULT_SYNC_WATCHDOG = 1 };
+/* GAIN.TOPOLOGY */
+enum { THMAS_RING = 0, THMAS_BIDIRECTIONAL_RING = 1, THMAS_STAR = 2 };
+
+/* Why a received frame was dropped (as thmas_hil.protocol.codec.RejectReason). */
+typedef enum {
+    THMAS_RX_OK = 0,
+    THMAS_RX_WRONG_FORMAT, /* extended, remote, error or FD frame */
+    THMAS_RX_UNKNOWN_ID,
+    THMAS_RX_WRONG_LENGTH,
+    THMAS_RX_BAD_CRC,
+    THMAS_RX_OUT_OF_RANGE, /* a value outside the DBC, or no defined choice */
+    THMAS_RX_NON_FINITE,
+    THMAS_RX_STALE_STEP,
+    THMAS_RX_REPEATED_ALIVE,
+    THMAS_RX_STALE_ALIVE,
+    THMAS_RX_REASONS
+} thmas_rx_t;
+
+/* A received CAN frame. */
+typedef struct {
+    uint32_t id;
+    bool extended, remote, error, fd;
+    uint8_t len;
+    uint8_t data[8];
+} thmas_frame_t;
+
+/* The hardware seam. */
+typedef struct {
+    void *ctx;
+    /* queue a classic standard-ID data frame for transmission */
+    void (*send)(void *ctx, uint32_t id, const uint8_t *data, uint8_t len);
+    /* the state the board measures: capacitor voltage, flow */
+    double (*read_state)(void *ctx);
+    /* apply the input of step `step` (the steps applied so far): u_i, or n_i in {-1, 0, 1}
+       (insertion) when quantised; 0 = bypass */
+    void (*apply_input)(void *ctx, double applied, uint32_t step);
+    /* enter safe state (bypass, n = 0) */
+    void (*enter_safe)(void *ctx);
+} thmas_hw_t;
+
+typedef struct {
+    uint32_t steps, active_steps, neighbour_missing, ignored_states, watchdog_trips;
+    uint32_t segments_out_of_order, sync_rejected;
+    uint32_t accepted, alive_gaps;
+    uint32_t rejected[THMAS_RX_REASONS];
+} thmas_counters_t;
+
+typedef struct {
+    /* configuration */
+    uint16_t module, n_modules, id_offset;
+    double watchdog, heartbeat;
+    bool autostart;
+    thmas_hw_t hw;
+    /* NMT and parameters */
+    uint8_t nmt;
+    uint16_t fault;
+    bool have_k_fb, have_x_leader, quantised;
+    float k_fb, x_leader;
+    uint8_t topology;
+    int8_t n_applied;
+    /* the SYNC segments of the step being received */
+    uint16_t seg_have, seg_k;
+    uint64_t seg_mask[THMAS_SEGMENTS_MAX];
+    /* the step waiting for in-neighbours: who is heard (0 = leader) and what came */
+    bool pending;
+    uint16_t pend_k;
+    uint8_t n_heard;
+    uint16_t heard[3];
+    bool got[3];
+    float value[3];
+    /* time bases and counters of the protocol */
+    uint32_t k_abs, steps_begun;
+    uint16_t k_wire;
+    int32_t expect_k, sync_candidate, last_sync_k;
+    double last_sync, last_status;
+    bool have_last_sync;
+    uint8_t alive_state, alive_status;
+    /* receive checks: alive counters of REF, GAIN and every module's STATE (0xFF: none) */
+    uint8_t alive_ref, alive_gain, cand_ref, cand_gain;
+    uint8_t alive_st[THMAS_MAX_MODULES + 1], cand_st[THMAS_MAX_MODULES + 1];
+    thmas_counters_t counters;
+} thmas_board_t;
+
+/* Set up board `module` (1..n_modules) of a system; false for ids out of range. */
+bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uint16_t id_offset,
+                      double watchdog, double heartbeat, bool autostart, thmas_hw_t hw);
+/* Power on: boot-up STATUS, then pre-operational (operational with autostart). */
+void thmas_board_boot(thmas_board_t *b, double now);
+/* Timers: the SYNC watchdog and the heartbeat; call every few ms. */
+void thmas_board_tick(thmas_board_t *b, double now);
+/* One received frame: checked, then handled; returns why it was dropped (THMAS_RX_OK: taken). */
+thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now);
+/* What a host (tests, the ctypes binding) reads of a board without knowing its layout. */
+uint32_t thmas_board_size(void);
+uint8_t thmas_board_nmt(const thmas_board_t *b);
+const thmas_counters_t *thmas_board_counters(const thmas_board_t *b);
+/* CRC-8 SAE J1850 of a frame's data ID and data bytes but `crc_byte` (the E2E check). */
+uint8_t thmas_frame_crc(uint32_t id, const uint8_t *data, uint8_t len, uint8_t crc_byte);
+
+#ifdef __cplusplus
+}
+#endif
+#endif

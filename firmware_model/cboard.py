@@ -1,0 +1,229 @@
+"""The C firmware core (``firmware_model/c/thmas_board.c``) in this process, through ctypes.
+
+:func:`library` builds the core and the generated packing code into a shared library with the
+system C compiler on first use (``-std=c99 -Wall -Wextra -Wconversion -Wshadow -Werror``,
+cached under ``firmware_model/c/build/`` by a hash of the sources and flags); with
+``THMAS_C_SANITIZE=1`` it is built with AddressSanitizer and UndefinedBehaviorSanitizer (the
+process must then preload libasan, as ``tools/c_check`` does). :class:`CBoard` is one board:
+raw frames in, raw frames out, the plant driven through the hardware seam's callbacks by the
+same :class:`~thmas_hil.algorithm.plant.Plant` as the Python board's.
+"""
+
+import ctypes
+import hashlib
+import os
+import subprocess
+from functools import cache
+from pathlib import Path
+
+import can
+
+from thmas_hil.algorithm.plant import Plant
+from thmas_hil.config import Config
+from thmas_hil.errors import ThmasError
+from thmas_hil.protocol.frames import NmtState
+from thmas_hil.system import plant_for
+
+SOURCE = Path(__file__).parent / "c"
+CFLAGS = [
+    "-std=c99",
+    "-Wall",
+    "-Wextra",
+    "-Wconversion",
+    "-Wshadow",
+    "-Werror",
+    "-O2",
+    "-ffp-contract=off",  # the law rounds as the Python model does: no fused multiply-add
+    "-fPIC",
+    "-shared",
+]
+SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-g"]
+
+_SEND = ctypes.CFUNCTYPE(
+    None, ctypes.c_void_p, ctypes.c_uint32, ctypes.POINTER(ctypes.c_uint8), ctypes.c_uint8
+)
+_READ = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_void_p)
+_APPLY = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_double, ctypes.c_uint32)
+_SAFE = ctypes.CFUNCTYPE(None, ctypes.c_void_p)
+
+
+class _Hw(ctypes.Structure):
+    _fields_ = [("ctx", ctypes.c_void_p), ("send", _SEND), ("read_state", _READ),
+                ("apply_input", _APPLY), ("enter_safe", _SAFE)]  # fmt: skip
+
+
+class _Frame(ctypes.Structure):
+    _fields_ = [("id", ctypes.c_uint32), ("extended", ctypes.c_bool),
+                ("remote", ctypes.c_bool), ("error", ctypes.c_bool), ("fd", ctypes.c_bool),
+                ("len", ctypes.c_uint8), ("data", ctypes.c_uint8 * 8)]  # fmt: skip
+
+
+#: the names of thmas_counters_t's fields, in order (thmas_board.h)
+COUNTERS = (
+    "steps",
+    "active_steps",
+    "neighbour_missing",
+    "ignored_states",
+    "watchdog_trips",
+    "segments_out_of_order",
+    "sync_rejected",
+    "accepted",
+    "alive_gaps",
+)
+REASONS = 10  # THMAS_RX_REASONS
+
+
+class _Counters(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_uint32) for name in COUNTERS] + [
+        ("rejected", ctypes.c_uint32 * REASONS)
+    ]
+
+
+def sanitized() -> bool:
+    return os.environ.get("THMAS_C_SANITIZE") == "1"
+
+
+def build(out: Path, flags: list[str], sources: list[Path], cc: str = "gcc") -> Path:
+    """Compile ``sources`` with ``flags`` into ``out`` (once per content: the file name carries
+    a hash of sources and flags)."""
+    digest = hashlib.sha256(" ".join(flags).encode())
+    for src in [*sources, SOURCE / "thmas_board.h", SOURCE / "thmas.h"]:
+        digest.update(src.read_bytes())
+    target = out.with_name(f"{out.stem}-{digest.hexdigest()[:12]}{out.suffix}")
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_suffix(f".{os.getpid()}.tmp")
+    cmd = [cc, *flags, "-I", str(SOURCE), *map(str, sources), "-o", str(tmp), "-lm"]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    except OSError as e:
+        raise ThmasError(f"cannot build the C firmware core: {cc}: {e}") from None
+    if done.returncode != 0:
+        raise ThmasError(f"building the C firmware core failed:\n{done.stderr.strip()}")
+    tmp.replace(target)
+    return target
+
+
+@cache
+def library() -> ctypes.CDLL:
+    """The C core as a shared library (built on first use)."""
+    flags = CFLAGS + (SANITIZE if sanitized() else [])
+    name = "libthmas_board-asan.so" if sanitized() else "libthmas_board.so"
+    path = build(SOURCE / "build" / name, flags, [SOURCE / "thmas_board.c", SOURCE / "thmas.c"])
+    lib = ctypes.CDLL(str(path))
+    lib.thmas_board_size.restype = ctypes.c_uint32
+    lib.thmas_board_init.restype = ctypes.c_bool
+    lib.thmas_board_init.argtypes = [ctypes.c_void_p, ctypes.c_uint16, ctypes.c_uint16,
+                                     ctypes.c_uint16, ctypes.c_double, ctypes.c_double,
+                                     ctypes.c_bool, _Hw]  # fmt: skip
+    lib.thmas_board_boot.argtypes = [ctypes.c_void_p, ctypes.c_double]
+    lib.thmas_board_tick.argtypes = [ctypes.c_void_p, ctypes.c_double]
+    lib.thmas_board_rx.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Frame), ctypes.c_double]
+    lib.thmas_board_rx.restype = ctypes.c_int
+    lib.thmas_board_nmt.argtypes = [ctypes.c_void_p]
+    lib.thmas_board_nmt.restype = ctypes.c_uint8
+    lib.thmas_board_counters.argtypes = [ctypes.c_void_p]
+    lib.thmas_board_counters.restype = ctypes.POINTER(_Counters)
+    return lib
+
+
+class CBoard:
+    """One board running the C core; ``x`` is its plant's state (driven by ``plant``)."""
+
+    def __init__(
+        self,
+        module: int,
+        n_modules: int,
+        x0: float,
+        plant: Plant,
+        *,
+        watchdog: float,
+        heartbeat: float,
+        autostart: bool = False,
+        id_offset: int = 0,
+    ) -> None:
+        self.module = module
+        self.x = x0
+        self.plant = plant
+        self.out: list[can.Message] = []
+        self._lib = library()
+        self._mem = ctypes.create_string_buffer(self._lib.thmas_board_size())
+        # the callbacks live as long as the board (C keeps pointers to them)
+        self._hw = _Hw(None, _SEND(self._send), _READ(self._read), _APPLY(self._apply),
+                       _SAFE(lambda _ctx: None))  # fmt: skip
+        if not self._lib.thmas_board_init(
+            self._mem, module, n_modules, id_offset, watchdog, heartbeat, autostart, self._hw
+        ):
+            raise ThmasError(f"C board {module} of N = {n_modules}: ids out of range")
+        self._frame = _Frame()
+
+    # -- the hardware seam ----------------------------------------------------------------------
+    def _send(
+        self, _ctx: int, frame_id: int, data: "ctypes._Pointer[ctypes.c_uint8]", length: int
+    ) -> None:
+        raw = ctypes.string_at(data, length)
+        self.out.append(can.Message(arbitration_id=frame_id, data=raw, is_extended_id=False))
+
+    def _read(self, _ctx: int) -> float:
+        return self.x
+
+    def _apply(self, _ctx: int, applied: float, step: int) -> None:
+        self.x = float(self.plant.step(self.x, applied, step))
+
+    # -- frames ---------------------------------------------------------------------------------
+    def _take(self) -> list[can.Message]:
+        out, self.out = self.out, []
+        return out
+
+    def boot(self, now: float) -> list[can.Message]:
+        self._lib.thmas_board_boot(self._mem, now)
+        return self._take()
+
+    def tick(self, now: float) -> list[can.Message]:
+        self._lib.thmas_board_tick(self._mem, now)
+        return self._take()
+
+    def receive(self, msg: can.Message, now: float) -> list[can.Message]:
+        """Hand one received frame to the core (its checks decide); what it sent back."""
+        f = self._frame
+        f.id = msg.arbitration_id
+        f.extended, f.remote = msg.is_extended_id, msg.is_remote_frame
+        f.error, f.fd = msg.is_error_frame, msg.is_fd
+        data = bytes(msg.data)[:8]
+        f.len = len(msg.data) if len(msg.data) <= 8 else 9
+        ctypes.memmove(f.data, data, len(data))
+        self.last_rx = self._lib.thmas_board_rx(self._mem, ctypes.byref(f), now)
+        return self._take()
+
+    @property
+    def nmt(self) -> NmtState:
+        return NmtState(self._lib.thmas_board_nmt(self._mem))
+
+    @property
+    def counters(self) -> dict[str, int]:
+        c = self._lib.thmas_board_counters(self._mem).contents
+        return {name: int(getattr(c, name)) for name in COUNTERS} | {"rejected": sum(c.rejected)}
+
+
+def socketcan_program() -> Path:
+    """The standalone SocketCAN board program (``firmware_model/c/host/``), built on first use."""
+    flags = [f for f in CFLAGS if f not in ("-fPIC", "-shared")] + ["-D_DEFAULT_SOURCE"]
+    sources = [SOURCE / "host" / "thmas_board_socketcan.c", SOURCE / "thmas_board.c",
+               SOURCE / "thmas.c"]  # fmt: skip
+    return build(SOURCE / "build" / "thmas_board_socketcan", flags, sources)
+
+
+def socketcan_command(cfg: Config, iface: str, ids: list[int]) -> list[str]:
+    """The program and its arguments for boards ``ids`` (a contiguous range) of ``cfg``."""
+    if ids != list(range(ids[0], ids[-1] + 1)):
+        raise ThmasError(f"--ids {ids}: the C board program takes a contiguous range, e.g. 1-4")
+    p = plant_for(cfg)
+    mc = cfg.modules
+    args = [str(socketcan_program()), "--iface", iface, "--n", str(cfg.system.N),
+            "--ids", f"{ids[0]}-{ids[-1]}", "--x0", ",".join(map(repr, cfg.initial.x)),
+            "--w", repr(p.i_dc), "--scale", repr(p.scale), "--i-ac", repr(p.i_ac),
+            "--omega", repr(p.omega), "--ts", repr(p.Ts), "--phase", repr(p.phase),
+            "--offset", str(cfg.can.id_offset), "--watchdog", repr(mc.watchdog),
+            "--heartbeat", repr(mc.heartbeat)]  # fmt: skip
+    return args + (["--autostart"] if mc.autostart else [])
