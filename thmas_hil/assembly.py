@@ -37,7 +37,7 @@ from thmas_hil.apps.zenoh_roles import (
     gateway_spec,
 )
 from thmas_hil.config import Config
-from thmas_hil.errors import ThmasError
+from thmas_hil.errors import BusError, ThmasError
 from thmas_hil.link.messages import Event, StepTelemetry
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import State, Status
@@ -45,7 +45,7 @@ from thmas_hil.results.link_recorder import LinkRecorder
 from thmas_hil.results.rerun_recorder import open_stream
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem, resolve
-from thmas_hil.transport.canbus import BusSpec, kernel_filters, open_bus
+from thmas_hil.transport.canbus import BusSpec, Trace, kernel_filters, open_bus
 from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.pairbus import PairBus, pair
 from thmas_hil.transport.zenoh_session import open_session
@@ -139,10 +139,12 @@ def hil_rig(
     filtered: bool = True,
     source: CommandSource | None = None,
     mode: Literal["lockstep", "realtime"] | None = None,
+    log: str | None = None,
     **bus_kwargs: Any,
 ) -> Iterator[Rig]:
     """Gateway (the caller's thread) and, with ``modules``, every emulated board on ``bus``;
-    ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's profile.
+    ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's profile, ``log``
+    is a trace file of every frame on the bus (``can.Logger``, format by suffix).
 
     The boards run in a thread, or with ``boards="process"`` (the default in real time,
     ``gateway.realtime.boards``) in a process of their own: on a virtual bus they then reach
@@ -165,6 +167,14 @@ def hil_rig(
     with ExitStack() as stack:
         rack = None
         pid = None
+        if log is not None:
+            if paired:
+                raise BusError(
+                    "--log with the boards in a process of their own on a virtual bus: the "
+                    "trace cannot hear their socket pair (gateway.realtime.boards: thread, or "
+                    "a SocketCAN bus)"
+                )
+            stack.callback(Trace(bus, log, **bus_kwargs).close)
         if paired:
             mine, theirs = pair()
             handle: can.BusABC = PairBus(
@@ -250,6 +260,8 @@ def run_system(
     folder: Path,
     *,
     bus: str,
+    bus_kwargs: dict[str, Any] | None = None,
+    log: str | None = None,
     steps: int | None = None,
     connect: str | None = None,
     progress: Callable[[StepTelemetry], None] | None = None,
@@ -277,7 +289,7 @@ def run_system(
         )
         stack.callback(link.close)
         link.start()
-        gateway = stack.enter_context(hil_rig(system, bus)).gateway
+        gateway = stack.enter_context(hil_rig(system, bus, log=log, **(bus_kwargs or {}))).gateway
         for w in gateway.warnings:
             warn(w)
         bridge = GatewayBridge.from_config(gw_session, cfg, GATEWAY)

@@ -7,6 +7,7 @@ The paper's symbols map to keys as follows (see README): N -> ``system.N``, T_s 
 """
 
 import math
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
@@ -16,6 +17,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PrivateAttr,
     ValidationError,
     model_validator,
 )
@@ -254,6 +256,10 @@ class ZenohConfig(_Strict):
 
 
 class CanConfig(_Strict):
+    #: python-can interface and channel of the bus (the command line's -i / -c win; neither:
+    #: python-can's own configuration, else an in-process virtual bus)
+    interface: str | None = None
+    channel: str | None = None
     #: added to every frame ID, so systems sharing one bus never collide (0..0x1FF)
     id_offset: int = Field(default=0, ge=0, le=0x1FF)
     #: the bus's (nominal) bit rate (bit/s): a real-time period must carry a step's frames
@@ -261,6 +267,8 @@ class CanConfig(_Strict):
 
 
 class Config(_Strict):
+    #: the file it was read from (for messages), not a key
+    _source: str = PrivateAttr(default="<config>")
     system: SystemConfig
     plant: Plant
     control: ControlConfig
@@ -283,7 +291,15 @@ class Config(_Strict):
                 "supervisor.profile[0] must be at m = 0 (or t = 0) and set sigma "
                 "and a reference (x_L or v_C_sum_ref)"
             )
+        seen: dict[int, int] = {}
         for i, entry in enumerate(self.supervisor.profile):
+            m = self.period_of(entry)
+            if m in seen:
+                raise ValueError(
+                    f"supervisor.profile[{i}] is for period m = {m} again (as profile[{seen[m]}]):"
+                    " give each period one entry"
+                )
+            seen[m] = i
             if entry.sigma is not None and entry.sigma > n:
                 raise ValueError(f"supervisor.profile[{i}].sigma = {entry.sigma} exceeds N = {n}")
             if entry.v_C_sum_ref is not None and self.plant.kind != "mmc":
@@ -312,6 +328,25 @@ class Config(_Strict):
         return self._reference(entry)
 
 
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2's floats: ``1e-6`` and ``4e-4`` are numbers (YAML
+    1.1 wants a dot and a signed exponent, and reads them as strings)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
+    list("-+0123456789."),
+)
+
+
 def load(path: str | Path) -> Config:
     """Read and validate a YAML config; every problem names the file and the key path."""
     p = Path(path)
@@ -320,10 +355,12 @@ def load(path: str | Path) -> Config:
     except OSError as e:
         raise ConfigError(f"{p}: cannot read config: {e.strerror}") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_Loader)
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML: {e}") from None
-    return parse(data, source=str(p))
+    cfg = parse(data, source=str(p))
+    cfg._source = str(p)
+    return cfg
 
 
 def parse(data: Any, source: str = "<config>") -> Config:
@@ -338,8 +375,16 @@ def parse(data: Any, source: str = "<config>") -> Config:
         raise ConfigError(f"{source}: " + "; ".join(_describe(err) for err in e.errors())) from None
 
 
+def key_path(loc: tuple[str | int, ...]) -> str:
+    """``("supervisor", "profile", 0, "sigma")`` -> ``supervisor.profile[0].sigma``."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
 def _describe(err: Any) -> str:
-    path = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    path = key_path(tuple(err["loc"])) or "(top level)"
     kind = err["type"]
     got = err.get("input")
     if kind == "extra_forbidden":

@@ -13,6 +13,7 @@ from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.schedulers import scheduler
 from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.config import Config, MmcPlant
+from thmas_hil.errors import GainBoundError
 
 
 def plant_for(cfg: Config) -> Plant:
@@ -104,9 +105,33 @@ def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
     topo = topology(cfg.control.topology)
     checks = [check_gain(g, w_max, topo, sigmas) for g in sorted(gains)]
     worst = max(checks, key=lambda c: c.k_fb * c.max_degree)
-    warnings = [
-        w for c in checks if (w := require_gain(c, allow_violation=cfg.control.allow_unstable_gain))
-    ]
+    # where each gain comes from, for a refusal that names file and key
+    where = {cfg.control.k_fb: "control.k_fb"}
+    late: list[str] = []
+    for i, entry in enumerate(cfg.supervisor.profile):
+        m = cfg.period_of(entry)
+        if m > last_m:
+            late.append(
+                f"{cfg._source}: supervisor.profile[{i}] is for period m = {m}, after the run's "
+                f"last one (m = {last_m}, K = {k_steps}): never applied"
+            )
+        elif entry.k_fb is not None:
+            where.setdefault(entry.k_fb, f"supervisor.profile[{i}].k_fb")
+    warnings: list[str] = []
+    for c in checks:
+        try:
+            w = require_gain(c, allow_violation=cfg.control.allow_unstable_gain)
+        except GainBoundError as e:
+            key = where.get(c.k_fb, "control.k_fb")
+            raise GainBoundError(
+                f"{cfg._source}: {key} = {c.k_fb:g}: {e}",
+                bound=e.bound,
+                source=cfg._source,
+                key=key,
+            ) from None
+        if w:
+            warnings.append(w)
+    warnings += late
     if cfg.control.scheduler == "paper":
         n = cfg.system.N
         for s in sorted(sigmas):

@@ -1,11 +1,12 @@
 """``thmas-hil dbc``: the frame table of the protocol, or a bus-specific DBC for CAN tools."""
 
 import argparse
-from pathlib import Path
 from typing import Any
 
+from thmas_hil.cli.common import add_force, output
 
-def add_parser(sub: Any) -> None:
+
+def add_parser(sub: Any, full: bool = True) -> None:
     p = sub.add_parser(
         "dbc", help="print the CAN frame table or export the DBC", description=__doc__
     )
@@ -23,6 +24,7 @@ def add_parser(sub: Any) -> None:
         help="write a DBC with one message per module, for candump | cantools "
         "decode, SavvyCAN, CANalyzer",
     )
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -40,8 +42,14 @@ def run(args: argparse.Namespace) -> int:
     offset = args.offset if args.offset is not None else offset
     if not 1 <= n <= MAX_MODULES:
         raise config.ConfigError(f"--modules {n}: expected 1..{MAX_MODULES}")
+    highest = 0x400 + n + offset  # the last module's STATE
+    if not 0 <= offset <= 0x1FF or highest > 0x7FF:
+        raise config.ConfigError(
+            f"--offset {offset} with {n} modules: the last STATE ID would be 0x{highest:X}; "
+            "11-bit IDs end at 0x7FF (offset 0..0x1FF, and 0x400 + N + offset <= 0x7FF)"
+        )
     if args.export:
-        Path(args.export).write_text(expanded_dbc(n, offset))
+        output(args.export, args.force, "DBC").write_text(expanded_dbc(n, offset))
         print(f"wrote {args.export}: {n} modules, ID offset 0x{offset:X}")
         return 0
     rows = frame_rows(n, offset)

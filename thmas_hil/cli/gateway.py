@@ -7,26 +7,19 @@ import time
 from contextlib import ExitStack
 from typing import Any
 
+from thmas_hil.cli.common import add_bus_arguments, positive_int, resolve_bus
 from thmas_hil.cli.stopping import StopFlag
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Any, full: bool = True) -> None:
     p = sub.add_parser(
         "gateway", help="run the leader (switching algorithm) on a CAN bus", description=__doc__
     )
     p.add_argument("--config", required=True, help="system YAML")
-    p.add_argument(
-        "--bus",
-        default="virtual:thmas",
-        help="INTERFACE:CHANNEL, e.g. socketcan:vcan0 or socketcan:can0; a bare "
-        "INTERFACE or nothing uses python-can's config file / CAN_* variables",
-    )
-    p.add_argument("--bitrate", type=int, help="bit rate for interfaces that set it")
-    p.add_argument(
-        "--fd", action="store_true", help="open the bus in CAN FD mode (frames stay classic)"
-    )
+    if full:
+        add_bus_arguments(p)
     p.add_argument("--mode", choices=["lockstep", "realtime"], help="override gateway.mode")
-    p.add_argument("--steps", type=int, help="override system.steps (K)")
+    p.add_argument("--steps", type=positive_int, help="override system.steps (K)")
     p.add_argument(
         "--zenoh",
         action="store_true",
@@ -76,16 +69,12 @@ def run(args: argparse.Namespace) -> int:
     for w in system.warnings:
         print(w, file=sys.stderr)
 
-    extra: dict[str, Any] = {}
-    if args.bitrate:
-        extra["bitrate"] = args.bitrate
-    if args.fd:
-        extra["fd"] = True
+    bus, extra = resolve_bus(args, cfg, "virtual:thmas")
     stop = StopFlag().install()
     name = args.name or next(iter(cfg.zenoh.gateways))
     with ExitStack() as stack:
         rig = stack.enter_context(
-            hil_rig(system, args.bus, modules=args.with_modules, mode=args.mode, **extra)
+            hil_rig(system, bus, modules=args.with_modules, mode=args.mode, log=args.log, **extra)
         )
         gateway = rig.gateway
         gateway.event_hooks.append(
@@ -114,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
                 )
         traj = gateway.run(system.steps, stop=lambda: bool(stop))
     print(
-        f"{cfg.system.name}: {traj.steps} steps on {args.bus} ({gateway.mode}); "
+        f"{cfg.system.name}: {traj.steps} steps on {bus} ({gateway.mode}); "
         f"alive {len(gateway.liveness.alive)}/{system.N}"
     )
     print(traj.summary_table(cfg.metrics.tolerance))

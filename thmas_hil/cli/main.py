@@ -1,18 +1,33 @@
 """Entry point of ``thmas-hil``: dispatches to the subcommand modules."""
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
 from thmas_hil import __version__
 from thmas_hil.apps.hygiene import bound_malloc_arenas
-from thmas_hil.cli import dbc, gateway, modules, record, router, run, simulate, supervisor
+from thmas_hil.cli import (
+    check,
+    dbc,
+    gateway,
+    modules,
+    record,
+    router,
+    run,
+    simulate,
+    supervisor,
+)
 from thmas_hil.errors import ThmasError
 
-SUBCOMMANDS = (run, simulate, gateway, modules, supervisor, record, router, dbc)
+SUBCOMMANDS = (run, simulate, gateway, modules, supervisor, record, router, check, dbc)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; only the subcommand named in ``argv`` gets its full arguments (python-can's
+    bus arguments cost an import of python-can: ``dbc --help`` does not pay for it)."""
+    words = list(sys.argv[1:] if argv is None else argv)
+    chosen = next((w for w in words if not w.startswith("-")), None)
     parser = argparse.ArgumentParser(
         prog="thmas-hil",
         description="HIL gateway for consensus of hierarchical multi-agent systems with a "
@@ -21,17 +36,24 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"thmas-hil {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in SUBCOMMANDS:
-        module.add_parser(sub)
+        module.add_parser(sub, full=module.__name__.rsplit(".", 1)[-1] == chosen)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     bound_malloc_arenas()  # before the apps start their threads (see apps/hygiene.py)
     try:
         code: int = args.run(args)
     except ThmasError as e:
         print(f"thmas-hil {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file the user named that cannot be written or read
+        if isinstance(e, BrokenPipeError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - silence the flush at exit
+            return 141
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"thmas-hil {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

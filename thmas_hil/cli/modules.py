@@ -6,19 +6,17 @@ import sys
 import time
 from typing import Any
 
+from thmas_hil.cli.common import add_bus_arguments, resolve_bus
 from thmas_hil.cli.stopping import StopFlag
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Any, full: bool = True) -> None:
     p = sub.add_parser(
         "modules", help="run emulated module boards on a CAN bus", description=__doc__
     )
     p.add_argument("--config", required=True, help="system YAML (plant, N, initial states)")
-    p.add_argument(
-        "--bus",
-        default="virtual:thmas",
-        help="INTERFACE:CHANNEL, e.g. socketcan:vcan0 (default virtual:thmas)",
-    )
+    if full:
+        add_bus_arguments(p, log=False)
     p.add_argument("--ids", help="module ids to emulate, e.g. 1-12 or 1,3 (default all)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument(
@@ -39,16 +37,17 @@ def run(args: argparse.Namespace) -> int:
         ids = parse_ids(args.ids, n) if args.ids else list(range(1, n + 1))
     except ValueError as e:
         raise config.ConfigError(str(e)) from None
-    native = native_boards(cfg, args.bus, ids, args.impl, args.duration)
+    bus_name, kwargs = resolve_bus(args, cfg, "virtual:thmas")
+    native = native_boards(cfg, bus_name, ids, args.impl, args.duration)
     if native is not None:  # the C boards on SocketCAN: the standalone program itself
         print(f"modules {ids[0]}..{ids[-1]}: {' '.join(native)}", file=sys.stderr, flush=True)
         os.execv(native[0], native)
     stop = StopFlag().install()
-    rack = module_rack(cfg, args.bus, codec_for(cfg), ids, impl=args.impl)
+    rack = module_rack(cfg, bus_name, codec_for(cfg), ids, impl=args.impl, **kwargs)
     bus = rack.bus
     deadline = None if args.duration is None else time.monotonic() + args.duration
     print(
-        f"modules {ids[0]}..{ids[-1]} ({len(ids)}) of {cfg.system.name} on {args.bus}",
+        f"modules {ids[0]}..{ids[-1]} ({len(ids)}) of {cfg.system.name} on {bus_name}",
         file=sys.stderr,
     )
     try:

@@ -7,10 +7,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from thmas_hil.cli.common import add_force, output
 from thmas_hil.cli.stopping import StopFlag
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Any, full: bool = True) -> None:
     p = sub.add_parser(
         "record", help="record gateways' telemetry (Zenoh) to Rerun", description=__doc__
     )
@@ -21,6 +22,7 @@ def add_parser(sub: Any) -> None:
     view.add_argument("--viewer", action="store_true", help="also stream to a viewer on 127.0.0.1")
     view.add_argument("--connect", metavar="URL", help="also stream to a running viewer")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -33,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from thmas_hil.transport.zenoh_session import open_session
 
     cfg = config.load(args.config)
+    output(args.out, args.force, "recording")
     names = args.gateways.split(",") if args.gateways else sorted(cfg.zenoh.gateways)
     connect = args.connect
     if args.viewer:

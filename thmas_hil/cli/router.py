@@ -10,7 +10,7 @@ from typing import Any
 from thmas_hil.cli.stopping import StopFlag
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Any, full: bool = True) -> None:
     p = sub.add_parser(
         "router", help="run the Zenoh router the apps connect to", description=__doc__
     )

@@ -7,24 +7,24 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from thmas_hil.cli.common import add_bus_arguments, add_force, output, positive_int, resolve_bus
 from thmas_hil.cli.progress import ProgressBar
 from thmas_hil.cli.stopping import StopFlag
+from thmas_hil.errors import ThmasError
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Any, full: bool = True) -> None:
     p = sub.add_parser(
         "run",
         help="run the whole HIL system (gateway, modules, supervisor, recorder)",
         description=__doc__,
     )
     p.add_argument("config", help="system YAML, e.g. config/mmc.yaml")
-    p.add_argument(
-        "--bus",
-        default=None,
-        help="INTERFACE:CHANNEL (default a fresh python-can virtual bus), e.g. socketcan:vcan0",
-    )
-    p.add_argument("--steps", type=int, help="override system.steps (K)")
+    if full:
+        add_bus_arguments(p)
+    p.add_argument("--steps", type=positive_int, help="override system.steps (K)")
     p.add_argument("--out", help="run folder (default runs/<system>-<time>)")
+    add_force(p)
     p.add_argument(
         "--impl",
         choices=["python", "c"],
@@ -43,6 +43,25 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(run=run)
 
 
+def run_folder(name: str, out: str | None, force: bool) -> Path:
+    """The run's folder: ``--out`` (refused when it exists, unless ``--force``) or a new
+    ``runs/<system>-<time>[-n]`` that no other run shares."""
+    if out is not None:
+        folder = output(out, force, "run folder")
+        folder.mkdir(parents=True, exist_ok=True)
+        return folder
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    Path("runs").mkdir(exist_ok=True)
+    for n in range(1, 1000):
+        folder = Path("runs") / (f"{name}-{stamp}" + (f"-{n}" if n > 1 else ""))
+        try:
+            folder.mkdir()
+            return folder
+        except FileExistsError:
+            continue
+    raise ThmasError(f"runs/{name}-{stamp}: no free run folder name")
+
+
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.apps.viewer import spawn_viewer
@@ -52,9 +71,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = config.load(args.config)
     if args.impl:
         cfg = cfg.model_copy(update={"modules": cfg.modules.model_copy(update={"impl": args.impl})})
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    folder = Path(args.out) if args.out else Path("runs") / f"{cfg.system.name}-{stamp}"
-    bus = args.bus or f"virtual:run-{cfg.system.name}-{stamp}"
+    folder = run_folder(cfg.system.name, args.out, args.force)
+    bus, bus_kwargs = resolve_bus(args, cfg, f"virtual:run-{folder.name}")
     steps = args.steps or cfg.system.steps
     stop = StopFlag().install()
     connect = args.connect
@@ -74,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
         cfg,
         folder,
         bus=bus,
+        bus_kwargs=bus_kwargs,
+        log=args.log,
         steps=args.steps,
         connect=connect,
         progress=progress,

@@ -5,15 +5,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from thmas_hil.cli.common import add_force, output, positive_int
 from thmas_hil.cli.progress import ProgressBar
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Any, full: bool = True) -> None:
     p = sub.add_parser("simulate", help="simulate the closed loop (no bus)", description=__doc__)
     p.add_argument("config", help="YAML config, e.g. config/mmc.yaml")
     p.add_argument("--out", help="write the run to this .npz file")
     p.add_argument("--rrd", help="also write a Rerun recording of the run to this file")
-    p.add_argument("--steps", type=int, help="override system.steps (K)")
+    p.add_argument("--steps", type=positive_int, help="override system.steps (K)")
+    add_force(p)
     p.add_argument("--scheduler", help="override control.scheduler (paper, rotating, sorted, ...)")
     p.add_argument(
         "--frames",
@@ -31,8 +33,9 @@ def run(args: argparse.Namespace) -> int:
     from thmas_hil.system import resolve
 
     cfg = config.load(args.config)
-    if args.steps is not None and args.steps < 1:
-        raise config.ConfigError(f"--steps {args.steps}: expected a positive step count")
+    for path in (args.out, args.rrd):  # checked before the run, not after it
+        if path:
+            output(path, args.force)
     system = resolve(cfg, args.steps)
     for w in system.warnings:
         print(w, file=sys.stderr)

@@ -9,7 +9,7 @@ from typing import Any
 from thmas_hil.cli.stopping import StopFlag
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Any, full: bool = True) -> None:
     p = sub.add_parser("supervisor", help="steer the gateways over Zenoh", description=__doc__)
     p.add_argument("--config", required=True, help="system YAML (supervisor.*, zenoh.*)")
     p.add_argument("--gateways", help="comma-separated names from zenoh.gateways (default all)")

@@ -70,5 +70,26 @@ def open_bus(
             can_filters=can_filters,
             **kwargs,
         )
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as e:
-        raise BusError(f"cannot open CAN bus {s}: {e}") from None
+    except Exception as e:  # a driver may raise anything (NameError from kvaser, ...)
+        hint = ""
+        if isinstance(e, OSError) and e.errno == 97:
+            hint = " (this kernel has no SocketCAN: modprobe can-raw vcan, or another interface)"
+        raise BusError(f"cannot open CAN bus {s}: {type(e).__name__}: {e}{hint}") from None
+
+
+class Trace:
+    """Every frame on a bus written to a file through ``can.Logger`` (format by suffix), from a
+    handle of its own: it hears both directions, as candump does."""
+
+    def __init__(self, spec: str, path: str, **kwargs: Any) -> None:
+        try:
+            self.logger = can.Logger(path)
+        except (OSError, ValueError) as e:
+            raise BusError(f"--log {path}: {e}") from None
+        self.path = path
+        self.bus = open_bus(spec, **kwargs)
+        self.notifier = can.Notifier(self.bus, [self.logger])
+
+    def close(self) -> None:
+        self.notifier.stop()  # stops (flushes, closes) the logger too
+        self.bus.shutdown()

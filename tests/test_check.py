@@ -1,0 +1,152 @@
+"""Traces: ``--log`` writes every frame in each format python-can has here, and ``thmas-hil check``
+passes clean runs and names what is wrong in edited ones (a board that answers late, skips a
+step, applies the wrong input; a SYNC with a wrong active set)."""
+
+from pathlib import Path
+
+import can
+import pytest
+
+from thmas_hil import config
+from thmas_hil.assembly import hil_rig
+from thmas_hil.cli.main import main
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import State, Sync
+from thmas_hil.results.conformance import ConformanceReport, check, read_trace
+from thmas_hil.system import resolve
+
+STEPS = 120
+
+
+def _run(example: str, log: Path, steps: int = STEPS) -> tuple[int, int]:
+    """A gateway and its boards (a thread) for ``steps`` steps with ``--log``; returns the
+    frames sent by the gateway and by the boards."""
+    cfg = config.load(f"config/{example}.yaml")
+    with hil_rig(resolve(cfg, steps), f"virtual:trace-{log.name}", log=str(log)) as rig:
+        rig.gateway.run(steps)
+    assert rig.rack is not None
+    return rig.gateway.counters.tx_frames, rig.rack.sent
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv", ".trc", ".db"])
+def test_log_writes_every_frame_in_every_format(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"run{suffix}"
+    tx, boards = _run("pumps", path, 40)
+    frames = list(can.LogReader(str(path)))
+    assert len(frames) == tx + boards  # both directions, every frame
+    assert all(not m.is_extended_id for m in frames)
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[str]]:
+    out = {}
+    for example in ("mmc", "pumps"):
+        path = tmp_path_factory.mktemp(example) / "run.log"
+        _run(example, path)
+        out[example] = path.read_text().splitlines()
+    return out
+
+
+def _check(example: str, lines: list[str], tmp_path: Path) -> ConformanceReport:
+    path = tmp_path / "edited.log"
+    path.write_text("\n".join(lines) + "\n")
+    cfg = config.load(f"config/{example}.yaml")
+    report = ConformanceReport()
+    frames = read_trace(str(path), Codec(cfg.system.N), report)
+    return check(resolve(cfg, STEPS), frames)
+
+
+def _frame(line: str) -> tuple[int, bytes]:
+    ident, _, data = line.split()[2].partition("#")
+    return int(ident, 16), bytes.fromhex(data)
+
+
+def _line(line: str, frame_id: int, data: bytes) -> str:
+    ts, channel, _ = line.split()[:3]
+    return f"{ts} {channel} {frame_id:03X}#{Codec(4).seal(frame_id, data).hex().upper()}"
+
+
+def _states(lines: list[str], module: int) -> list[int]:
+    return [i for i, line in enumerate(lines) if _frame(line)[0] == 0x400 + module]
+
+
+@pytest.mark.parametrize("example", ["mmc", "pumps"])
+def test_a_clean_run_conforms(example: str, clean: dict[str, list[str]], tmp_path: Path) -> None:
+    report = _check(example, clean[example], tmp_path)
+    assert report.ok, str(report)
+    assert report.steps == STEPS + 1 and sorted(report.answer_times) == [1, 2, 3, 4]
+
+
+def test_a_board_that_skips_a_step(clean: dict[str, list[str]], tmp_path: Path) -> None:
+    lines = list(clean["mmc"])
+    del lines[_states(lines, 3)[50]]
+    report = _check("mmc", lines, tmp_path)
+    assert report.violations["state_missing"] == 1 and "module 3" in report.examples[
+        "state_missing"
+    ][0]
+
+
+def test_a_board_that_answers_late(clean: dict[str, list[str]], tmp_path: Path) -> None:
+    """Module 2's STATE of step 60 comes after the SYNC of step 61."""
+    lines = list(clean["pumps"])
+    i = _states(lines, 2)[60]
+    late = lines.pop(i)
+    sync = next(j for j in range(i, len(lines)) if _frame(lines[j])[0] == 0x010)
+    lines.insert(sync + 1, late)
+    report = _check("pumps", lines, tmp_path)
+    assert report.violations["state_missing"] >= 1
+    assert report.violations["state_wrong_step"] == 1
+
+
+def test_a_board_that_applies_the_wrong_input(clean: dict[str, list[str]], tmp_path: Path) -> None:
+    """Module 1's STATE of step 80 reports the opposite insertion (and the state that goes
+    with it), as a board with its bridge wired the wrong way round would."""
+    lines = list(clean["mmc"])
+    codec = Codec(4)
+    for i in _states(lines, 1):
+        frame_id, data = _frame(lines[i])
+        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        st = codec.decode(msg)
+        assert isinstance(st, State)
+        if st.k == 80 and st.n_applied != 0:
+            wrong = State(1, st.x, st.k, -st.n_applied, True, False, False, st.alive)
+            lines[i] = _line(lines[i], frame_id, bytes(codec.encode(wrong).data))
+            break
+    else:
+        pytest.fail("module 1 applied no input at k = 80")
+    report = _check("mmc", lines, tmp_path)
+    assert report.violations["wrong_input"] == 1, str(report)
+    assert "module 1" in report.examples["wrong_input"][0]
+
+
+def test_a_sync_with_a_wrong_active_set(clean: dict[str, list[str]], tmp_path: Path) -> None:
+    lines = list(clean["pumps"])
+    codec = Codec(4)
+    syncs = [i for i, line in enumerate(lines) if _frame(line)[0] == 0x010]
+    i = syncs[30]
+    frame_id, data = _frame(lines[i])
+    seg = codec.decode(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+    assert isinstance(seg, Sync)
+    wrong = Sync(seg.segment, seg.k, seg.active_mask ^ 0b1111)
+    lines[i] = _line(lines[i], frame_id, bytes(codec.encode(wrong).data))
+    report = _check("pumps", lines, tmp_path)
+    assert report.violations["active_set"] >= 1, str(report)
+    assert "k = 30" in report.examples["active_set"][0]
+
+
+def test_check_cli_exit_codes(
+    clean: dict[str, list[str]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good = tmp_path / "good.log"
+    good.write_text("\n".join(clean["pumps"]) + "\n")
+    assert main(["check", str(good), "--config", "config/pumps.yaml"]) == 0
+    assert "conforms" in capsys.readouterr().out
+    lines = list(clean["pumps"])
+    del lines[_states(lines, 4)[10]]  # a step's STATE of module 4 lost
+    bad = tmp_path / "bad.log"
+    bad.write_text("\n".join(lines) + "\n")
+    assert main(["check", str(bad), "--config", "config/pumps.yaml"]) == 1
+    out = capsys.readouterr()
+    assert "state_missing: 1" in out.out and "does not conform" in out.err
+    assert main(["check", str(tmp_path / "none.log"), "--config", "config/pumps.yaml"]) == 2
+    assert "no such trace file" in capsys.readouterr().err

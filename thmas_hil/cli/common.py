@@ -1,0 +1,118 @@
+"""What the subcommands share: checked numbers, outputs that are never overwritten by
+surprise, and the CAN bus arguments every bus-opening subcommand has: python-can's own
+(``can.cli.add_bus_arguments``: ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``,
+``--fd``, ``--data-bitrate``, ``--timing``, ``--bus-kwargs``), ``--bus INTERFACE:CHANNEL`` as a
+shorthand, and ``--log FILE`` (a trace of every frame, through ``can.Logger``).
+
+Which bus, first match wins: the command line, the config's ``can.interface`` /
+``can.channel``, python-can's own configuration (its config file and ``CAN_*`` variables),
+and otherwise the embedded default, a python-can virtual bus of this process.
+"""
+
+import argparse
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from thmas_hil.errors import BusError, ThmasError
+
+if TYPE_CHECKING:
+    from thmas_hil.config import Config
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (``--steps 0`` is a one-line error, not a traceback)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {value}")
+    return value
+
+
+def add_force(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true", help="overwrite outputs that exist")
+
+
+def output(path: str, force: bool, what: str = "output") -> Path:
+    """``path`` checked as an output before anything runs: not there (or ``--force``), and its
+    folder writable; raises ThmasError in one line otherwise."""
+    p = Path(path)
+    if p.exists() and not force:
+        raise ThmasError(f"{what} {p} exists; choose another or add --force to overwrite it")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ThmasError(f"{what} {p}: cannot create {parent}: {e.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise ThmasError(f"{what} {p}: {parent} is not writable")
+    return p
+
+
+#: the bus options python-can's argument group adds, as the keyword can.Bus takes
+_OPTIONS = ("bitrate", "fd", "data_bitrate", "timing")
+
+
+def add_bus_arguments(p: argparse.ArgumentParser, *, log: bool = True) -> None:
+    import can.cli
+
+    can.cli.add_bus_arguments(p, group_title="CAN bus (python-can's arguments)")
+    p.add_argument(
+        "--bus",
+        metavar="INTERFACE:CHANNEL",
+        help="shorthand for -i INTERFACE -c CHANNEL, e.g. socketcan:vcan0",
+    )
+    if log:
+        p.add_argument(
+            "--log",
+            metavar="FILE",
+            help="write every frame on the bus (both directions, with timestamps) to FILE "
+            "through can.Logger: .blf .asc .log (candump -L) .trc .csv .db by suffix",
+        )
+
+
+def resolve_bus(
+    args: argparse.Namespace, cfg: "Config", default: str
+) -> tuple[str, dict[str, Any]]:
+    """``(INTERFACE:CHANNEL, can.Bus keyword arguments)`` for this command; raises
+    :class:`BusError` (one line) for an unknown interface or a missing channel."""
+    import can
+
+    interface = getattr(args, "interface", None)  # python-can leaves unset options out
+    channel = getattr(args, "channel", None)
+    if args.bus:
+        shorthand_if, sep, shorthand_ch = args.bus.partition(":")
+        if not sep or not shorthand_if or not shorthand_ch:
+            raise BusError(f"--bus {args.bus!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
+        interface = interface or shorthand_if
+        channel = channel or shorthand_ch
+    interface = interface or cfg.can.interface
+    channel = channel or cfg.can.channel
+    if interface is None:
+        # python-can's config file, then its CAN_* variables (as can.util.load_config)
+        found = can.util.load_file_config() | can.util.load_environment_config()
+        interface = found.get("interface")
+        channel = channel or found.get("channel")
+        if interface is not None and interface not in can.VALID_INTERFACES:
+            raise BusError(
+                f"python-can's configuration (CAN_INTERFACE or ~/.canrc) names interface "
+                f"{interface!r}, which python-can does not have"
+            )
+    if interface is None:
+        interface, _, default_channel = default.partition(":")
+        channel = channel or default_channel
+    if interface not in can.VALID_INTERFACES:
+        raise BusError(
+            f"unknown CAN interface {interface!r}; python-can has "
+            f"{', '.join(sorted(can.VALID_INTERFACES))}"
+        )
+    if channel is None or channel == "":
+        raise BusError(f"interface {interface}: no channel (-c CHANNEL, or can.channel)")
+    kwargs: dict[str, Any] = {k: getattr(args, k) for k in _OPTIONS if getattr(args, k, None)}
+    kwargs.update(getattr(args, "bus_kwargs", None) or {})
+    if "bitrate" not in kwargs and cfg.can.bitrate and interface != "virtual":
+        kwargs["bitrate"] = cfg.can.bitrate
+    return f"{interface}:{channel}", kwargs

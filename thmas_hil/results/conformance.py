@@ -1,0 +1,250 @@
+"""A bus trace checked against the protocol and the paper (``thmas-hil check``).
+
+The trace (any format ``can.LogReader`` reads: ``candump -L`` .log, .asc, .blf, .csv, .trc) is
+decoded with the DBC and replayed step by step through the gateway's own schedule (the
+scheduler, liveness and decisions of :mod:`thmas_hil.algorithm.leader`, fed with what the
+trace says each module answered). Checked, each violation counted by kind with its first
+occurrences:
+
+- ``active_set``: a step's SYNC active set is not the scheduler's (losses and rejoins followed);
+- ``ref_missing`` / ``gain_missing``: no REF / GAIN before the SYNC of a step k = mM;
+- ``state_missing`` / ``state_duplicate`` / ``state_wrong_step``: not exactly one STATE of the
+  step from every live module before the next SYNC, or one carrying another step;
+- ``wrong_input`` / ``wrong_state``: an active board's reported input n_i(k) or state
+  x_i(k+1) is not eq. (23)/(30) applied to what it heard and eq. (2) (within float32); an
+  inactive board that moved or applied an input.
+"""
+
+import math
+from collections import Counter, defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from thmas_hil.algorithm.follower import follower_input
+from thmas_hil.algorithm.plant import Plant
+from thmas_hil.algorithm.topology import topology
+from thmas_hil.apps.liveness import Liveness
+from thmas_hil.errors import FrameError
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import (
+    K_MODULO,
+    MASK_BITS,
+    Frame,
+    Gain,
+    Reference,
+    State,
+    Sync,
+    TopologyCode,
+    active_ids,
+)
+from thmas_hil.system import ResolvedSystem
+
+#: first occurrences kept per kind of violation
+EXAMPLES = 3
+LEADER = 0
+
+
+@dataclass
+class _Step:
+    k: int
+    t: float
+    segments: list[Sync] = field(default_factory=list)
+    states: dict[int, list[tuple[float, State]]] = field(default_factory=lambda: defaultdict(list))
+    ref: Reference | None = None
+    gain: Gain | None = None
+
+
+@dataclass
+class ConformanceReport:
+    """What ``check`` found: steps and frames read, violations by kind (with the first ones),
+    the answer time of each module (SYNC to its STATE, s)."""
+
+    steps: int = 0
+    frames: int = 0
+    undecodable: int = 0
+    violations: Counter[str] = field(default_factory=Counter)
+    examples: dict[str, list[str]] = field(default_factory=dict)
+    answer_times: dict[int, list[float]] = field(default_factory=lambda: defaultdict(list))
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations and self.steps > 0
+
+    def violation(self, kind: str, text: str) -> None:
+        self.violations[kind] += 1
+        shown = self.examples.setdefault(kind, [])
+        if len(shown) < EXAMPLES:
+            shown.append(text)
+
+    def __str__(self) -> str:
+        lines = [
+            f"{self.steps} steps, {self.frames} frames ({self.undecodable} not of this system); "
+            + ("conforms" if self.ok else f"{sum(self.violations.values())} violations")
+        ]
+        for kind, n in sorted(self.violations.items()):
+            lines.append(f"  {kind}: {n}, first: " + "; ".join(self.examples[kind]))
+        for module in sorted(self.answer_times):
+            t = np.array(self.answer_times[module]) * 1e6
+            p50, p99 = np.percentile(t, [50, 99])
+            lines.append(
+                f"  module {module}: {t.size} answers, SYNC to STATE p50 {p50:.0f} us, "
+                f"p99 {p99:.0f} us, max {t.max():.0f} us"
+            )
+        return "\n".join(lines)
+
+
+def _steps(frames: Iterable[tuple[float, Frame]], report: ConformanceReport) -> list[_Step]:
+    """The trace cut into steps at each SYNC segment 0 (parameters before it belong to it)."""
+    steps: list[_Step] = []
+    ref: Reference | None = None
+    gain: Gain | None = None
+    for t, f in frames:
+        if isinstance(f, Sync):
+            if f.segment == 0:
+                steps.append(_Step(f.k, t, ref=ref, gain=gain))
+                ref = gain = None
+            if steps:
+                steps[-1].segments.append(f)
+        elif isinstance(f, Reference):
+            ref = f
+        elif isinstance(f, Gain):
+            gain = f
+        elif isinstance(f, State) and steps:
+            steps[-1].states[f.module].append((t, f))
+    report.steps = len(steps)
+    return steps
+
+
+def read_trace(path: str, codec: Codec, report: ConformanceReport) -> list[tuple[float, Frame]]:
+    """The trace's frames of this system, decoded (the others counted as undecodable)."""
+    out = []
+    for msg in can.LogReader(path):
+        if msg.is_error_frame:
+            continue
+        report.frames += 1
+        try:
+            out.append((msg.timestamp, codec.decode(msg)))
+        except FrameError:
+            report.undecodable += 1
+    return out
+
+
+def check(system: ResolvedSystem, frames: Iterable[tuple[float, Frame]]) -> ConformanceReport:
+    """Replay ``frames`` (time, decoded frame) against ``system``."""
+    report = ConformanceReport()
+    cfg = system.config
+    n, M = system.N, system.M
+    steps = _steps(frames, report)
+    leader = system.leader(float32=True, unheard=True)
+    gw = cfg.gateway
+    liveness = Liveness(list(range(1, n + 1)), gw.lost_after, gw.rejoin_after)
+    heard = np.full(n, np.nan)
+    plant = system.plant
+    x_l: float | None = None
+    k_fb: float | None = None
+    topology_name, quantised = system.topology.name, cfg.control.quantised
+    for i, step in enumerate(steps):
+        k = i  # the run's step (the wire carries k mod 4096)
+        final = i == len(steps) - 1 and not any(s.active_mask for s in step.segments)
+        if step.k != k % K_MODULO:
+            report.violation("active_set", f"SYNC #{i} carries k = {step.k}, expected {k}")
+        if k % M == 0 and not final:
+            if step.ref is None:
+                report.violation("ref_missing", f"k = {k}")
+            if step.gain is None:
+                report.violation("gain_missing", f"k = {k}")
+        if step.ref is not None:
+            x_l = step.ref.x_l
+        if step.gain is not None:
+            k_fb = step.gain.k_fb
+            topology_name = TopologyCode(step.gain.topology).topology_name
+            quantised = step.gain.quantised
+        got = active_ids(sorted(step.segments, key=lambda s: s.segment))
+        if len(step.segments) != -(-n // MASK_BITS):
+            report.violation("active_set", f"k = {k}: {len(step.segments)} SYNC segments")
+        decision = system.decisions.get(k // M) if k % M == 0 else None
+        planned = leader.step(k, decision, heard)
+        want = sorted(int(j) + 1 for j in planned.active)
+        if not final and got != want:
+            report.violation("active_set", f"k = {k}: SYNC {got}, the scheduler's {want}")
+        answered: set[int] = set()
+        for module in range(1, n + 1):
+            states = step.states.get(module, [])
+            ours = [(t, s) for t, s in states if s.k == step.k]
+            for _, s in states:
+                if s.k != step.k:
+                    report.violation("state_wrong_step", f"k = {k}: module {module} k = {s.k}")
+            if len(ours) > 1:
+                report.violation("state_duplicate", f"k = {k}: module {module} x {len(ours)}")
+            if ours:
+                heard[module - 1] = ours[0][1].x  # as the gateway's _on_state takes it
+            if ours and ours[0][1].operational:
+                answered.add(module)
+                report.answer_times[module].append(ours[0][0] - step.t)
+            elif module in liveness.alive and not final:
+                report.violation("state_missing", f"k = {k}: module {module}")
+        if i + 1 < len(steps) and x_l is not None and k_fb is not None:
+            _check_law(report, k, got, step, steps[i + 1], x_l, k_fb, topology_name, quantised,
+                       plant)  # fmt: skip
+        lost, back = liveness.update(answered)
+        if lost or back:
+            leader.set_available([j - 1 for j in liveness.alive])
+    return report
+
+
+def _ulps(x: float) -> float:
+    return float(np.spacing(np.float32(abs(x)))) * 4
+
+
+def _check_law(
+    report: ConformanceReport,
+    k: int,
+    active: list[int],
+    step: _Step,
+    after: _Step,
+    x_l: float,
+    k_fb: float,
+    topology_name: str,
+    quantised: bool,
+    plant: Plant,
+) -> None:
+    """Each board's STATE of step k+1 against eqs. (2), (23), (30) applied at step k."""
+    topo = topology(topology_name)
+    x_now = {m: s[0][1].x for m, s in step.states.items() if s and s[0][1].operational}
+    x_next = {m: s[0][1] for m, s in after.states.items() if s}
+    for module, nxt in x_next.items():
+        if module not in x_now or not nxt.operational:
+            continue
+        own = x_now[module]
+        if module in active:
+            pos = active.index(module)
+            ins = topo.heard_by(active, pos, LEADER)
+            if any(j != LEADER and j not in x_now for j in ins):
+                continue  # a neighbour's state was not on the bus: the board held (bypassed)
+            values = [[x_l if j == LEADER else x_now[j]] for j in ins]
+            d = float(follower_input(np.array([own]), values, 1.0, False)[0])
+            applied = float(follower_input(np.array([own]), values, k_fb, quantised)[0])
+            ambiguous = abs(d) <= _ulps(own) * len(ins)  # the board's own x is not rounded
+            if not ambiguous and nxt.n_applied != int(np.sign(applied)):
+                report.violation(
+                    "wrong_input",
+                    f"k = {k}: module {module} applied {nxt.n_applied}, eq. 23/30 give "
+                    f"{int(np.sign(applied))}",
+                )
+                continue
+            expected = float(plant.step(own, applied if not ambiguous else 0.0, k))
+            tol = _ulps(expected) + _ulps(own) + (plant.abs_gain(k) if ambiguous else 0.0)
+        else:
+            if nxt.n_applied != 0:
+                report.violation("wrong_input", f"k = {k}: inactive module {module} applied "
+                                                f"{nxt.n_applied}")  # fmt: skip
+                continue
+            expected, tol = own, _ulps(own)
+        if not math.isfinite(nxt.x) or abs(nxt.x - expected) > tol:
+            report.violation(
+                "wrong_state",
+                f"k = {k + 1}: module {module} x = {nxt.x:.9g}, eq. 2 gives {expected:.9g}",
+            )
