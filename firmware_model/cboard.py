@@ -10,9 +10,7 @@ same :class:`~thmas_hil.algorithm.plant.Plant` as the Python board's.
 """
 
 import ctypes
-import hashlib
 import os
-import subprocess
 from functools import cache
 from pathlib import Path
 
@@ -21,23 +19,11 @@ import can
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.config import Config
 from thmas_hil.errors import ThmasError
+from thmas_hil.native import CFLAGS, SANITIZE, build
 from thmas_hil.protocol.frames import NmtState
 from thmas_hil.system import plant_for
 
 SOURCE = Path(__file__).parent / "c"
-CFLAGS = [
-    "-std=c99",
-    "-Wall",
-    "-Wextra",
-    "-Wconversion",
-    "-Wshadow",
-    "-Werror",
-    "-O2",
-    "-ffp-contract=off",  # the law rounds as the Python model does: no fused multiply-add
-    "-fPIC",
-    "-shared",
-]
-SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-g"]
 
 _SEND = ctypes.CFUNCTYPE(
     None, ctypes.c_void_p, ctypes.c_uint32, ctypes.POINTER(ctypes.c_uint8), ctypes.c_uint8
@@ -83,34 +69,13 @@ def sanitized() -> bool:
     return os.environ.get("THMAS_C_SANITIZE") == "1"
 
 
-def build(out: Path, flags: list[str], sources: list[Path], cc: str = "gcc") -> Path:
-    """Compile ``sources`` with ``flags`` into ``out`` (once per content: the file name carries
-    a hash of sources and flags)."""
-    digest = hashlib.sha256(" ".join(flags).encode())
-    for src in [*sources, SOURCE / "thmas_board.h", SOURCE / "thmas.h"]:
-        digest.update(src.read_bytes())
-    target = out.with_name(f"{out.stem}-{digest.hexdigest()[:12]}{out.suffix}")
-    if target.exists():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(f".{os.getpid()}.tmp")
-    cmd = [cc, *flags, "-I", str(SOURCE), *map(str, sources), "-o", str(tmp), "-lm"]
-    try:
-        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    except OSError as e:
-        raise ThmasError(f"cannot build the C firmware core: {cc}: {e}") from None
-    if done.returncode != 0:
-        raise ThmasError(f"building the C firmware core failed:\n{done.stderr.strip()}")
-    tmp.replace(target)
-    return target
-
-
 @cache
 def library() -> ctypes.CDLL:
     """The C core as a shared library (built on first use)."""
     flags = CFLAGS + (SANITIZE if sanitized() else [])
     name = "libthmas_board-asan.so" if sanitized() else "libthmas_board.so"
-    path = build(SOURCE / "build" / name, flags, [SOURCE / "thmas_board.c", SOURCE / "thmas.c"])
+    path = build(SOURCE / "build" / name, flags, [SOURCE / "thmas_board.c", SOURCE / "thmas.c"],
+                 [SOURCE / "thmas_board.h", SOURCE / "thmas.h"])  # fmt: skip
     lib = ctypes.CDLL(str(path))
     lib.thmas_board_size.restype = ctypes.c_uint32
     lib.thmas_board_init.restype = ctypes.c_bool
@@ -211,7 +176,8 @@ def socketcan_program() -> Path:
     flags = [f for f in CFLAGS if f not in ("-fPIC", "-shared")] + ["-D_DEFAULT_SOURCE"]
     sources = [SOURCE / "host" / "thmas_board_socketcan.c", SOURCE / "thmas_board.c",
                SOURCE / "thmas.c"]  # fmt: skip
-    return build(SOURCE / "build" / "thmas_board_socketcan", flags, sources)
+    return build(SOURCE / "build" / "thmas_board_socketcan", flags, sources,
+                 [SOURCE / "thmas_board.h", SOURCE / "thmas.h"])  # fmt: skip
 
 
 def socketcan_command(cfg: Config, iface: str, ids: list[int]) -> list[str]:

@@ -145,7 +145,14 @@ def test_realtime_thread_is_set_up_and_put_back() -> None:
         junk = [[i] for i in range(2000)]  # the young generation grows ...
         del junk
         rt.housekeeping()  # ... and is collected in the slack
-        assert gc.get_count()[0] < 700
+        assert gc.get_count()[0] < gc.get_threshold()[0]
+        for _ in range(30):  # and old garbage too: cycles that survived young collections
+            cycle: list[object] = []
+            cycle.append(cycle)
+            for _ in range(800):
+                _ = [[i] for i in range(2)]
+            rt.housekeeping()
+        assert gc.get_count()[1] <= gc.get_threshold()[1]
     finally:
         rt.leave()
     assert (os.sched_getscheduler(0), gc.isenabled()) == before

@@ -81,9 +81,10 @@ def test_a_board_that_skips_a_step(clean: dict[str, list[str]], tmp_path: Path) 
     lines = list(clean["mmc"])
     del lines[_states(lines, 3)[50]]
     report = _check("mmc", lines, tmp_path)
-    assert report.violations["state_missing"] == 1 and "module 3" in report.examples[
-        "state_missing"
-    ][0]
+    assert (
+        report.violations["state_missing"] == 1
+        and "module 3" in report.examples["state_missing"][0]
+    )
 
 
 def test_a_board_that_answers_late(clean: dict[str, list[str]], tmp_path: Path) -> None:

@@ -39,7 +39,7 @@ def test_sigma_above_n(tmp_path: Path, mmc_data: dict[str, Any]) -> None:
 
 def test_sigma_below_one(tmp_path: Path, mmc_data: dict[str, Any]) -> None:
     mmc_data["supervisor"]["profile"][0]["sigma"] = 0
-    refuse(tmp_path, mmc_data, "supervisor.profile.0.sigma:", "greater than or equal to 1")
+    refuse(tmp_path, mmc_data, "supervisor.profile[0].sigma:", "greater than or equal to 1")
 
 
 def test_non_finite_number(tmp_path: Path, mmc_data: dict[str, Any]) -> None:

@@ -110,7 +110,7 @@ def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
     late: list[str] = []
     for i, entry in enumerate(cfg.supervisor.profile):
         m = cfg.period_of(entry)
-        if m > last_m:
+        if m > last_m and steps is None:  # (a shorter run asked for leaves them out knowingly)
             late.append(
                 f"{cfg._source}: supervisor.profile[{i}] is for period m = {m}, after the run's "
                 f"last one (m = {last_m}, K = {k_steps}): never applied"

@@ -18,9 +18,10 @@ from thmas_hil.config import RealtimeConfig
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import State
 
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
-#: a young generation this large is collected in the slack (gc's own default threshold)
-YOUNG = 700
+#: mlockall flags; ONFAULT (Linux >= 4.4) locks pages as they are touched instead of faulting
+#: in every mapped page at once (Zenoh's and python-can's threads reserve large stacks and
+#: arenas: prefaulting them made a gateway's resident memory 1.6 GB)
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
 
 def _libc() -> ctypes.CDLL | None:
@@ -63,7 +64,7 @@ class RealtimeThread:
                 self.notes.append(f"gateway.realtime.cpus {rt.cpus} refused ({e.strerror})")
         if rt.lock_memory:
             libc = _libc()
-            if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
                 self._locked = True
                 self.notes.append("memory locked (mlockall)")
             else:
@@ -81,9 +82,16 @@ class RealtimeThread:
         return self.notes
 
     def housekeeping(self) -> None:
-        """The pacer's slack: collect the young generation when it has grown."""
-        if self._gc and gc.get_count()[0] > YOUNG:
-            gc.collect(0)
+        """The pacer's slack: the collection the interpreter would have made by now (the
+        oldest generation whose count passed its threshold), so garbage of every age is
+        still collected, only never inside a step."""
+        if not self._gc:
+            return
+        counts, limits = gc.get_count(), gc.get_threshold()
+        for generation in (2, 1, 0):
+            if counts[generation] > limits[generation]:
+                gc.collect(generation)
+                return
 
     def leave(self) -> None:
         if self._gc:

@@ -9,6 +9,7 @@ from thmas_hil import __version__
 from thmas_hil.apps.hygiene import bound_malloc_arenas
 from thmas_hil.cli import (
     check,
+    compare,
     dbc,
     gateway,
     modules,
@@ -20,7 +21,7 @@ from thmas_hil.cli import (
 )
 from thmas_hil.errors import ThmasError
 
-SUBCOMMANDS = (run, simulate, gateway, modules, supervisor, record, router, check, dbc)
+SUBCOMMANDS = (run, simulate, compare, gateway, modules, supervisor, record, router, check, dbc)
 
 
 def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:

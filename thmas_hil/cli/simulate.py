@@ -15,6 +15,12 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.add_argument("--out", help="write the run to this .npz file")
     p.add_argument("--rrd", help="also write a Rerun recording of the run to this file")
     p.add_argument("--steps", type=positive_int, help="override system.steps (K)")
+    p.add_argument(
+        "--kernel",
+        choices=["compiled", "numpy"],
+        default="compiled",
+        help="the compiled closed loop (default) or the numpy reference (equal bit for bit)",
+    )
     add_force(p)
     p.add_argument("--scheduler", help="override control.scheduler (paper, rotating, sorted, ...)")
     p.add_argument(
@@ -28,7 +34,6 @@ def add_parser(sub: Any, full: bool = True) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
-    from thmas_hil.results.rerun_recorder import Recorder, open_stream
     from thmas_hil.simulation.simulator import simulate
     from thmas_hil.system import resolve
 
@@ -40,7 +45,9 @@ def run(args: argparse.Namespace) -> int:
     for w in system.warnings:
         print(w, file=sys.stderr)
     bar = ProgressBar(enabled=system.steps >= 200_000 or sys.stderr.isatty())
-    traj = simulate(system, scheduler_name=args.scheduler, heard=args.frames, progress=bar)
+    traj = simulate(
+        system, scheduler_name=args.scheduler, heard=args.frames, progress=bar, kernel=args.kernel
+    )
     sched = args.scheduler or cfg.control.scheduler
     print(
         f"{cfg.system.name}: N = {system.N}, K = {system.steps}, scheduler {sched}, "
@@ -51,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         print(f"wrote {traj.save(args.out)}")
     if args.rrd:
+        from thmas_hil.results.rerun_recorder import Recorder, open_stream  # 0.4 s: when asked
+
         stream = open_stream(Path(args.rrd), n_modules=cfg.system.N)
         Recorder(stream, cfg.system.N, cfg.system.Ts).log_trajectory(traj)
         stream.disconnect()
