@@ -13,6 +13,7 @@ import json
 import os
 import secrets
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import ExitStack, contextmanager
@@ -28,13 +29,14 @@ from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.apps.pacing import TimingReport
-from thmas_hil.apps.supervisor import ProfilePolicy, Supervisor
+from thmas_hil.apps.supervisor import NlmPolicy, ProfilePolicy, Supervisor
 from thmas_hil.apps.zenoh_roles import (
     RECORDER_USER,
     ROLES,
     SUPERVISOR_USER,
     client_spec,
     gateway_spec,
+    router_spec,
 )
 from thmas_hil.config import Config
 from thmas_hil.errors import BusError, ThmasError
@@ -44,7 +46,7 @@ from thmas_hil.protocol.frames import State, Status
 from thmas_hil.results.link_recorder import LinkRecorder
 from thmas_hil.results.rerun_recorder import open_stream
 from thmas_hil.results.trajectory import Trajectory
-from thmas_hil.system import ResolvedSystem, resolve
+from thmas_hil.system import ResolvedSystem, arm_config, resolve
 from thmas_hil.transport.canbus import BusSpec, Trace, kernel_filters, open_bus
 from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.pairbus import PairBus, pair
@@ -64,6 +66,7 @@ __all__ = [
     "parse_ids",
     "rack_thread",
     "receive_ids",
+    "run_arms",
     "run_system",
 ]
 
@@ -246,13 +249,18 @@ def write_secret(path: Path, text: str) -> None:
 
 
 def embedded(cfg: Config, folder: Path) -> Config:
-    """``cfg`` with a fresh loopback endpoint and fresh credentials in ``folder`` (0600)."""
+    """``cfg`` with fresh loopback endpoints and fresh credentials in ``folder`` (0600): one
+    gateway, or with ``arms`` one per arm and a Zenoh router they all go through."""
     creds = private_folder(folder) / "zenoh-users"
     write_secret(creds, "".join(f"{u}:{secrets.token_urlsafe(18)}\n" for u in ROLES))
-    zenoh = cfg.zenoh.model_copy(
-        update={"gateways": {GATEWAY: zenoh_endpoint()}, "credentials": str(creds)}
-    )
-    return cfg.model_copy(update={"zenoh": zenoh})
+    names = [arm.name for arm in cfg.arms] or [GATEWAY]
+    update: dict[str, Any] = {
+        "gateways": {name: zenoh_endpoint() for name in names},
+        "credentials": str(creds),
+    }
+    if cfg.arms:
+        update["router"] = zenoh_endpoint()
+    return cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update=update)})
 
 
 def run_system(
@@ -270,38 +278,90 @@ def run_system(
 ) -> RunResult:
     """Run gateway, modules, supervisor and recorder; returns when the run ended or stopped.
     ``warn`` gets the resolved config's warnings (Theorem 1, Remark 2) before step 0."""
+    results = _run(cfg, folder, bus=bus, bus_kwargs=bus_kwargs, log=log, steps=steps,
+                   connect=connect, progress=progress, stop=stop, warn=warn)  # fmt: skip
+    return results[GATEWAY]
+
+
+def run_arms(
+    cfg: Config,
+    folder: Path,
+    *,
+    bus: str,
+    steps: int | None = None,
+    connect: str | None = None,
+    progress: Callable[[StepTelemetry], None] | None = None,
+    stop: Callable[[], bool] = lambda: False,
+    warn: Callable[[str], None] = lambda w: None,
+) -> dict[str, RunResult]:
+    """A three-phase converter: every arm of ``cfg.arms`` (its own bus ``bus-<arm>``, gateway
+    and boards), one supervisor (nearest-level modulation) and the recorder, all through a
+    Zenoh router; the arms step side by side, each in lockstep. Results by arm."""
+    return _run(cfg, folder, bus=bus, steps=steps, connect=connect, progress=progress,
+                stop=stop, warn=warn)  # fmt: skip
+
+
+def _run(
+    cfg: Config,
+    folder: Path,
+    *,
+    bus: str,
+    bus_kwargs: dict[str, Any] | None = None,
+    log: str | None = None,
+    steps: int | None = None,
+    connect: str | None = None,
+    progress: Callable[[StepTelemetry], None] | None = None,
+    stop: Callable[[], bool] = lambda: False,
+    warn: Callable[[str], None] = lambda w: None,
+) -> dict[str, RunResult]:
     cfg = embedded(cfg, folder)
-    system = resolve(cfg, steps)
-    for w in system.warnings:
+    arms = {arm.name: arm_config(cfg, arm, steps) for arm in cfg.arms} or {GATEWAY: cfg}
+    systems = {name: resolve(arm, steps) for name, arm in arms.items()}
+    for w in dict.fromkeys(w for s in systems.values() for w in s.warnings):
         warn(w)
     (folder / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
     recording = folder / "recording.rrd"
     stream = open_stream(
         recording, connect=connect, recording_id=folder.name, n_modules=cfg.system.N
     )
+    names = list(arms)
     with ExitStack() as stack:
         stack.callback(stream.disconnect)
-        gw_session = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
+        if cfg.zenoh.router is not None:  # the router first: every app is its client
+            stack.enter_context(open_session(router_spec(cfg)))
         sup_session = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
         rec_session = stack.enter_context(open_session(client_spec(cfg, RECORDER_USER)))
         link = LinkRecorder(
-            rec_session, cfg.system.name, [GATEWAY], stream, cfg.system.N, cfg.system.Ts
+            rec_session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts
         )
         stack.callback(link.close)
         link.start()
-        gateway = stack.enter_context(hil_rig(system, bus, log=log, **(bus_kwargs or {}))).gateway
-        for w in gateway.warnings:
-            warn(w)
-        bridge = GatewayBridge.from_config(gw_session, cfg, GATEWAY)
-        bridge.attach(gateway)
-        if progress is not None:
-            gateway.hooks.append(progress)
-        policy = ProfilePolicy(cfg)
-        supervisor = Supervisor(sup_session, cfg, [GATEWAY], policy=policy, report=lambda s: None)
+        gateways: dict[str, Gateway] = {}
+        bridges: dict[str, GatewayBridge] = {}
+        for name, system in systems.items():
+            channel = bus if len(arms) == 1 else f"{bus}-{name}"
+            rig = stack.enter_context(hil_rig(system, channel, log=log, **(bus_kwargs or {})))
+            for w in rig.gateway.warnings:
+                warn(w)
+            session = stack.enter_context(open_session(gateway_spec(cfg, name)))
+            bridges[name] = GatewayBridge.from_config(session, cfg, name)
+            bridges[name].attach(rig.gateway)
+            if progress is not None and name == names[0]:
+                rig.gateway.hooks.append(progress)
+            gateways[name] = rig.gateway
+        policy: ProfilePolicy | NlmPolicy = (
+            NlmPolicy(cfg, steps) if cfg.arms else ProfilePolicy(cfg)
+        )
+        wanted = (
+            {g: len(c) for g, c in policy.commands.items()}
+            if isinstance(policy, NlmPolicy)
+            else {GATEWAY: len(policy.commands)}
+        )
+        supervisor = Supervisor(sup_session, cfg, names, policy=policy, report=lambda s: None)
         stack.callback(supervisor.close)
-        # before step 0: the recorder listens and every profile command has arrived
+        # before step 0: the recorder listens and every decision has arrived at its gateway
         deadline = time.monotonic() + 30
-        while not (bridge.subscribed() and bridge.poll() >= len(policy.commands)):
+        while not all(b.subscribed() and b.poll() >= wanted[g] for g, b in bridges.items()):
             supervisor.poll()
             if time.monotonic() > deadline:
                 raise ThmasError(
@@ -309,27 +369,58 @@ def run_system(
                 )
             time.sleep(0.01)
         stop_supervisor = supervisor.start()  # it takes in telemetry all along (bounded)
-        try:
-            traj = gateway.run(system.steps, stop=stop)
-        finally:
-            bridge.close()
-        final_k = gateway.k
-        link.wait_for(lambda: link.last_k.get(GATEWAY, -1) >= final_k, 30)
+        trajectories, errors = _step_side_by_side(gateways, systems, stop)
+        for b in bridges.values():
+            b.close()
+        last = {name: gw.k for name, gw in gateways.items()}
+        link.wait_for(lambda: all(link.last_k.get(n, -1) >= k for n, k in last.items()), 30)
         stop_supervisor()
-    rec = link.recorders[GATEWAY]
-    result = RunResult(
-        folder=folder,
-        recording=recording,
-        trajectory=traj,
-        events=list(gateway.events),
-        counters=gateway.counters.as_dict()
-        | {"rejected": gateway.guard.rejected, "telemetry_dropped": bridge.dropped},
-        recorded_steps=rec.logged,
-        lost_by_recorder=rec.lost,
-        stopped=traj.steps < system.steps,
-        timing=gateway.timing(),
-        failure=gateway.verdict(),
-    )
-    (folder / "summary.json").write_text(json.dumps(result.summary(), indent=2, default=str))
-    (folder / "events.log").write_text("".join(f"{e}\n" for e in result.events))
-    return result
+        if errors:
+            raise errors[0]
+    results = {}
+    for name, gw in gateways.items():
+        rec = link.recorders[name]
+        traj = trajectories[name]
+        results[name] = RunResult(
+            folder=folder,
+            recording=recording,
+            trajectory=traj,
+            events=list(gw.events),
+            counters=gw.counters.as_dict()
+            | {"rejected": gw.guard.rejected, "telemetry_dropped": bridges[name].dropped},
+            recorded_steps=rec.logged,
+            lost_by_recorder=rec.lost,
+            stopped=traj.steps < systems[name].steps,
+            timing=gw.timing(),
+            failure=gw.verdict(),
+        )
+        suffix = "" if len(arms) == 1 else f"-{name}"
+        (folder / f"summary{suffix}.json").write_text(
+            json.dumps(results[name].summary(), indent=2, default=str)
+        )
+        (folder / f"events{suffix}.log").write_text("".join(f"{e}\n" for e in results[name].events))
+    return results
+
+
+def _step_side_by_side(
+    gateways: dict[str, Gateway], systems: dict[str, ResolvedSystem], stop: Callable[[], bool]
+) -> tuple[dict[str, Trajectory], list[BaseException]]:
+    """Every gateway's run, in this thread when there is one, else one thread each."""
+    trajectories: dict[str, Trajectory] = {}
+    errors: list[BaseException] = []
+
+    def one(name: str) -> None:
+        try:
+            trajectories[name] = gateways[name].run(systems[name].steps, stop=stop)
+        except BaseException as e:  # carried to the caller's thread
+            errors.append(e)
+
+    if len(gateways) == 1:
+        one(next(iter(gateways)))
+        return trajectories, errors
+    threads = [threading.Thread(target=one, args=(n,), name=f"gateway-{n}") for n in gateways]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return trajectories, errors

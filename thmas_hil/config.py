@@ -143,6 +143,15 @@ class DemandEntry(_Strict):
         return self
 
 
+class NlmConfig(_Strict):
+    """Nearest-level modulation of each arm (``supervisor.policy: nlm``, algorithm/modulation)."""
+
+    #: DC-link voltage (V): the arm's capacitor-voltage sum target, x_L = V_dc / N (eq. 29)
+    V_dc: PositiveFloat
+    #: peak AC phase voltage (V), at the plant's f_ac
+    V_ac: PositiveFloat
+
+
 class SupervisorConfig(_Strict):
     """The higher layer f(m) (eq. 1): ``profile`` replays the profile; ``demand`` sets
     x_L = total / N and picks sigma = N while the error exceeds ``band`` (fast tracking),
@@ -150,10 +159,21 @@ class SupervisorConfig(_Strict):
     working time balanced)."""
 
     profile: list[ProfileEntry] = Field(min_length=1)
-    policy: Literal["profile", "demand"] = "profile"
+    policy: Literal["profile", "demand", "nlm"] = "profile"
+    nlm: NlmConfig | None = None
     demand: list[DemandEntry] = Field(default_factory=list)
     band: PositiveFloat | None = None
     sigma_min: int = Field(default=1, ge=1)
+
+
+class ArmConfig(_Strict):
+    """One arm of a three-phase MMC: its own bus and gateway; N, the modules and the plant are
+    the config's (the plant's AC arm current taking the leg's phase, + 180 degrees below)."""
+
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_-]+$")
+    #: the leg's phase (degrees): 0, -120, 120 for phases a, b, c
+    leg: float = 0.0
+    side: Literal["upper", "lower"]
 
 
 class MetricsConfig(_Strict):
@@ -218,8 +238,9 @@ class GatewayConfig(_Strict):
     mode: Literal["lockstep", "realtime"] = "lockstep"
     #: real-time step period (s); default system.Ts
     period: PositiveFloat | None = None
-    #: lockstep: longest wait (s) for the states of a step
-    step_timeout: PositiveFloat = 0.2
+    #: lockstep: longest wait (s) for the states of a step (long: a busy host must not make a
+    #: module late; its boards' watchdog is fed meanwhile, see modules.watchdog)
+    step_timeout: PositiveFloat = 1.0
     #: a module missing its state this many steps in a row is lost (taken out of Phi)
     lost_after: int = Field(default=3, ge=1)
     #: a lost module answering this many steps in a row rejoins
@@ -279,6 +300,8 @@ class Config(_Strict):
     modules: ModulesConfig = ModulesConfig()
     gateway: GatewayConfig = GatewayConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    #: the arms of a three-phase converter (each its own bus and gateway); none: one arm
+    arms: list[ArmConfig] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
@@ -306,6 +329,13 @@ class Config(_Strict):
                 raise ValueError(
                     f"supervisor.profile[{i}].v_C_sum_ref is for plant kind mmc; use x_L"
                 )
+        if self.supervisor.policy == "nlm" and (
+            self.supervisor.nlm is None or not isinstance(self.plant, MmcPlant)
+        ):
+            raise ValueError("supervisor.policy nlm needs supervisor.nlm and plant kind mmc")
+        names = [a.name for a in self.arms]
+        if len(set(names)) != len(names):
+            raise ValueError(f"arms: names must differ, got {names}")
         for i, fault in enumerate(self.modules.faults):
             if fault.module > n:
                 raise ValueError(f"modules.faults[{i}].module = {fault.module} exceeds N = {n}")

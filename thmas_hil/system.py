@@ -8,11 +8,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from thmas_hil.algorithm.consensus import GainCheck, check_gain, require_gain
-from thmas_hil.algorithm.leader import Decision, Leader
+from thmas_hil.algorithm.leader import Decision, Leader, leader_reference
+from thmas_hil.algorithm.modulation import arm_voltage, nearest_level
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.schedulers import scheduler
 from thmas_hil.algorithm.topology import Topology, topology
-from thmas_hil.config import Config, MmcPlant
+from thmas_hil.config import ArmConfig, Config, MmcPlant
 from thmas_hil.errors import GainBoundError
 
 
@@ -29,6 +30,37 @@ def plant_for(cfg: Config) -> Plant:
         Ts=cfg.system.Ts,
         phase=math.radians(p.phase),
     )
+
+
+def arm_config(cfg: Config, arm: ArmConfig, steps: int | None = None) -> Config:
+    """One arm of a three-phase converter as a system of its own: the plant's AC current at
+    the arm's phase (the leg's, + 180 degrees for the lower arm: i_arm = I_dc/3 +- i_ac/2), and,
+    with ``supervisor.policy: nlm``, the profile nearest-level modulation gives it for every
+    period of the run (sigma_arm(m) from the arm voltage at t = mM T_s; x_L = V_dc / N by
+    eq. 29): exactly the commands the supervisor sends it."""
+    plant = cfg.plant
+    assert isinstance(plant, MmcPlant)
+    phase = arm.leg + (180.0 if arm.side == "lower" else 0.0)
+    data = cfg.model_dump(mode="json")
+    data["arms"] = []
+    data["plant"]["phase"] = phase
+    nlm = cfg.supervisor.nlm
+    if cfg.supervisor.policy == "nlm" and nlm is not None:
+        n, period = cfg.system.N, cfg.system.M * cfg.system.Ts
+        k_steps = steps if steps is not None else cfg.system.steps
+        x_leader = leader_reference(nlm.V_dc, n)
+        profile = []
+        last = None
+        for m in range(-(-k_steps // cfg.system.M)):
+            v = arm_voltage(
+                m * period, nlm.V_dc, nlm.V_ac, plant.f_ac, arm.leg, arm.side == "upper"
+            )
+            sigma = nearest_level(v, nlm.V_dc / n, n)
+            if sigma != last:
+                profile.append({"m": m, "sigma": sigma} | ({"x_L": x_leader} if m == 0 else {}))
+                last = sigma
+        data["supervisor"] = {"profile": profile, "policy": "profile"}
+    return Config.model_validate(data)
 
 
 def readable_count(n: int) -> str:

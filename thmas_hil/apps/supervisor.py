@@ -25,7 +25,7 @@ from thmas_hil.link.wire import (
     decode_event,
     decode_telemetry,
 )
-from thmas_hil.system import resolve
+from thmas_hil.system import arm_config, resolve
 
 BLOCK = zenoh.CongestionControl.BLOCK
 #: acks and events kept per gateway (the last ones)
@@ -46,8 +46,8 @@ class Policy(Protocol):
 class ProfilePolicy:
     """Replay the config's ``supervisor.profile``: every command, each for its period."""
 
-    def __init__(self, cfg: Config) -> None:
-        self.commands = profile_commands(resolve(cfg).decisions)
+    def __init__(self, cfg: Config, steps: int | None = None) -> None:
+        self.commands = profile_commands(resolve(cfg, steps).decisions)
 
     def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
         for m, cmd in sorted(self.commands.items()):
@@ -86,7 +86,30 @@ class DemandPolicy:
         sup.send(gateway, Command(sigma=sigma, x_leader=x_leader, m=rec.m + 1))
 
 
+class NlmPolicy:
+    """Nearest-level modulation of every arm (:mod:`thmas_hil.algorithm.modulation`): each
+    arm's gateway gets the sigma_arm(m) and x_L of its arm, for every period, as soon as it is
+    alive (they depend on time alone, so each is there before its boundary: in lockstep every
+    arm applies the decision of period m at k = mM)."""
+
+    def __init__(self, cfg: Config, steps: int | None = None) -> None:
+        self.arms = {
+            arm.name: ProfilePolicy(arm_config(cfg, arm, steps), steps) for arm in cfg.arms
+        }
+        #: commands per gateway (for a caller that waits until they all arrived)
+        self.commands = {g: p.commands for g, p in self.arms.items()}
+
+    def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
+        if gateway in self.arms:
+            self.arms[gateway].on_gateway(sup, gateway)
+
+    def on_period(self, sup: "Supervisor", gateway: str, rec: StepTelemetry) -> None:
+        return
+
+
 def policy_for(cfg: Config) -> Policy:
+    if cfg.supervisor.policy == "nlm":
+        return NlmPolicy(cfg)
     return DemandPolicy(cfg) if cfg.supervisor.policy == "demand" else ProfilePolicy(cfg)
 
 

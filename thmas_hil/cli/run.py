@@ -65,7 +65,7 @@ def run_folder(name: str, out: str | None, force: bool) -> Path:
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.apps.viewer import spawn_viewer
-    from thmas_hil.assembly import run_system
+    from thmas_hil.assembly import run_arms, run_system
     from thmas_hil.link.messages import Level, StepTelemetry
 
     cfg = config.load(args.config)
@@ -88,34 +88,43 @@ def run(args: argparse.Namespace) -> int:
         f"{cfg.system.name}: N = {cfg.system.N}, K = {steps}, bus {bus}, run folder {folder}",
         file=sys.stderr,
     )
-    result = run_system(
-        cfg,
-        folder,
-        bus=bus,
-        bus_kwargs=bus_kwargs,
-        log=args.log,
-        steps=args.steps,
-        connect=connect,
-        progress=progress,
-        stop=lambda: bool(stop),
-        warn=lambda w: print(w, file=sys.stderr),
-    )
-    traj = result.trajectory
-    print(
-        f"\n{cfg.system.name}: {traj.steps} of {steps} steps"
-        f"{' (stopped: modules in safe state)' if result.stopped else ''}"
-    )
-    print(traj.summary_table(cfg.metrics.tolerance))
-    c = result.counters
-    faults = [e for e in result.events if e.level >= Level.WARNING]
-    print(
-        f"faults and warnings: {len(faults)}; frames rejected {c['rejected']}, send failures "
-        f"{c['tx_failed']}, late steps {c['late_steps']}, telemetry dropped "
-        f"{c['telemetry_dropped']}, lost by the recorder {result.lost_by_recorder}"
-    )
-    print(result.timing)
-    print(f"recording: {result.recording}  (open it with: rerun {result.recording})")
-    if result.failure is not None:
-        print(f"thmas-hil run: error: {result.failure}", file=sys.stderr)
+    common: dict[str, Any] = {
+        "bus": bus,
+        "steps": args.steps,
+        "connect": connect,
+        "progress": progress,
+        "stop": lambda: bool(stop),
+        "warn": lambda w: print(w, file=sys.stderr),
+    }
+    if cfg.arms:
+        if args.log:
+            raise ThmasError("--log: one trace per bus; a three-phase run has one bus per arm")
+        results = run_arms(cfg, folder, **common)
+    else:
+        results = {"": run_system(cfg, folder, bus_kwargs=bus_kwargs, log=args.log, **common)}
+    failures = []
+    for name, result in results.items():
+        traj = result.trajectory
+        title = f"{cfg.system.name} arm {name}" if name else cfg.system.name
+        print(
+            f"\n{title}: {traj.steps} of {steps} steps"
+            f"{' (stopped: modules in safe state)' if result.stopped else ''}"
+        )
+        print(traj.summary_table(cfg.metrics.tolerance))
+        c = result.counters
+        faults = [e for e in result.events if e.level >= Level.WARNING]
+        print(
+            f"faults and warnings: {len(faults)}; frames rejected {c['rejected']}, send failures "
+            f"{c['tx_failed']}, late steps {c['late_steps']}, telemetry dropped "
+            f"{c['telemetry_dropped']}, lost by the recorder {result.lost_by_recorder}"
+        )
+        print(result.timing)
+        if result.failure is not None:
+            failures.append(f"{title}: {result.failure}")
+    first = next(iter(results.values()))
+    print(f"recording: {first.recording}  (open it with: rerun {first.recording})")
+    for failure in failures:
+        print(f"thmas-hil run: error: {failure}", file=sys.stderr)
+    if failures:
         return 1
-    return 130 if result.stopped else 0
+    return 130 if first.stopped else 0
