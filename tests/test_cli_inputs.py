@@ -7,10 +7,12 @@ from pathlib import Path
 
 import pytest
 
+from tests.zenoh_rig import write_system
 from thmas_hil import config
 from thmas_hil.cli.main import main
 from thmas_hil.cli.run import run_folder
 from thmas_hil.errors import ConfigError, GainBoundError
+from thmas_hil.results.rerun_recorder import read_recording
 from thmas_hil.system import resolve
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -162,3 +164,28 @@ def test_the_wrapper_keeps_the_callers_directory(tmp_path: Path) -> None:
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "here.npz").is_file()
+
+
+def test_record_until_gone_stops_by_itself(tmp_path: Path) -> None:
+    """``record --until-gone`` says what it waits for, records the gateway's run and stops when
+    the gateway has gone."""
+    path = write_system(tmp_path, ["gw0"], steps=4000)
+    out = tmp_path / "rec.rrd"
+    gw = subprocess.Popen(
+        [sys.executable, "-m", "thmas_hil.cli.main", "gateway", "--config", str(path),
+         "--name", "gw0", "--bus", "virtual:gw0", "--zenoh", "--with-modules"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "thmas_hil.cli.main", "record", "--config", str(path),
+             "--out", str(out), "--until-gone", "--duration", "120"],
+            cwd=ROOT, capture_output=True, text=True, timeout=150, check=False,
+        )  # fmt: skip
+        assert gw.wait(60) == 0
+    finally:
+        gw.kill()
+    err = done.stderr
+    assert done.returncode == 0, err
+    assert "waiting for telemetry" in err and "gateway gw0 alive" in err and "gone: stopping" in err
+    assert "--duration" not in err and read_recording(out)["/x"]  # stopped by itself, recorded

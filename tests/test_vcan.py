@@ -430,9 +430,36 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
 
 def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
     """``thmas-hil run --bus socketcan:vcan0``: the whole system over the kernel's SocketCAN,
-    with the same figures as the simulator."""
+    with the same figures as the simulator; candump's trace of it passes ``thmas-hil check``."""
     out = tmp_path / "run"
-    done = subprocess.run(
+    trace = tmp_path / "candump.log"
+    with trace.open("w") as sink:
+        dump = subprocess.Popen(["candump", "-L", "-r", "8388608", vcan0], stdout=sink)
+        time.sleep(0.5)
+        try:
+            done = _run_over(vcan0, out)
+        finally:
+            time.sleep(0.5)
+            dump.send_signal(signal.SIGINT)
+            dump.wait(10)
+    assert done.returncode == 0, done.stdout + done.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    sim = simulate(resolve(config.load(ROOT / "config/pumps.yaml"), 300), heard="float32")
+    assert summary["steps"] == 300 and summary["lost_by_recorder"] == 0
+    assert summary["switches_total"] == sim.summary()["switches_total"]
+    assert summary["final_error"] == pytest.approx(sim.summary()["final_error"], abs=1e-6)
+    checked = subprocess.run(
+        [sys.executable, "-m", "thmas_hil.cli.main", "check", str(trace), "--config",
+         "config/pumps.yaml"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
+    )  # fmt: skip
+    print(checked.stdout)
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    assert "301 steps" in checked.stdout and "conforms" in checked.stdout
+
+
+def _run_over(vcan0: str, out: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
         [
             sys.executable,
             "-m",
@@ -452,9 +479,3 @@ def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
         timeout=600,
         check=False,
     )
-    assert done.returncode == 0, done.stdout + done.stderr
-    summary = json.loads((out / "summary.json").read_text())
-    sim = simulate(resolve(config.load(ROOT / "config/pumps.yaml"), 300), heard="float32")
-    assert summary["steps"] == 300 and summary["lost_by_recorder"] == 0
-    assert summary["switches_total"] == sim.summary()["switches_total"]
-    assert summary["final_error"] == pytest.approx(sim.summary()["final_error"], abs=1e-6)

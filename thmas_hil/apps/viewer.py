@@ -8,6 +8,7 @@ from pathlib import Path
 
 import rerun_cli
 
+from thmas_hil.errors import ThmasError
 from thmas_hil.transport.loopback import free_port
 
 
@@ -19,6 +20,12 @@ def viewer_binary() -> Path:
 
 def spawn_viewer(port: int | None = None) -> tuple[subprocess.Popen[bytes], str]:
     """Start a viewer listening on 127.0.0.1; returns it and the URL to stream to."""
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ThmasError(
+            "--viewer needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set): open the "
+            "recording afterwards with `rerun FILE`, or stream to a viewer elsewhere with "
+            "--connect URL"
+        )
     if port is None:
         port = free_port()
     env = os.environ | {"RERUN_ANALYTICS": "0"}
@@ -26,6 +33,12 @@ def spawn_viewer(port: int | None = None) -> tuple[subprocess.Popen[bytes], str]
         [str(viewer_binary()), "--bind", "127.0.0.1", "--port", str(port)],
         env=env,
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
     )
-    return proc, f"rerun+http://127.0.0.1:{port}/proxy"
+    try:  # a viewer that cannot start (no GPU, no display server) says so at once
+        proc.wait(1.0)
+    except subprocess.TimeoutExpired:
+        return proc, f"rerun+http://127.0.0.1:{port}/proxy"
+    assert proc.stderr is not None
+    why = proc.stderr.read().decode(errors="replace").strip().splitlines()
+    raise ThmasError(f"the Rerun viewer exited at start: {why[-1] if why else proc.returncode}")

@@ -22,14 +22,22 @@ def add_parser(sub: Any, full: bool = True) -> None:
     view.add_argument("--viewer", action="store_true", help="also stream to a viewer on 127.0.0.1")
     view.add_argument("--connect", metavar="URL", help="also stream to a running viewer")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument(
+        "--until-gone",
+        action="store_true",
+        help="stop when every gateway that was alive has gone (its run ended)",
+    )
     add_force(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    import zenoh
+
     from thmas_hil import config
     from thmas_hil.apps.viewer import spawn_viewer
     from thmas_hil.apps.zenoh_roles import client_spec
+    from thmas_hil.link.keys import SystemKeys
     from thmas_hil.results.link_recorder import LinkRecorder
     from thmas_hil.results.rerun_recorder import open_stream
     from thmas_hil.transport.zenoh_session import open_session
@@ -49,8 +57,31 @@ def run(args: argparse.Namespace) -> int:
                 session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts
             )
             link.start()
+            tokens = session.liveliness().declare_subscriber(
+                SystemKeys(cfg.system.name).gateways_alive,
+                zenoh.handlers.FifoChannel(1000),
+                history=True,
+            )
+            now: set[str] = set()
+            seen: set[str] = set()
+            print(f"recording {', '.join(names)}: waiting for telemetry ...", file=sys.stderr)
             while not stop and (deadline is None or time.monotonic() < deadline):
                 time.sleep(0.05)
+                while (sample := tokens.try_recv()) is not None:
+                    g = SystemKeys.gateway_of(str(sample.key_expr))
+                    if g not in names:
+                        continue
+                    if sample.kind == zenoh.SampleKind.PUT:
+                        now.add(g)
+                        seen.add(g)
+                        print(f"gateway {g} alive: recording", file=sys.stderr)
+                    else:
+                        now.discard(g)
+                        print(f"gateway {g} gone", file=sys.stderr)
+                if args.until_gone and seen and not now:
+                    print(f"gateways {', '.join(sorted(seen))} gone: stopping", file=sys.stderr)
+                    break
+            tokens.undeclare()  # type: ignore[no-untyped-call]
             link.close()
     finally:
         stream.disconnect()

@@ -168,14 +168,20 @@ class Trajectory:
             "switches_max": "switching events, busiest follower",
         }
         width = max(len(v) for v in labels.values())
+        cfg = self.config or {}
+        ts = cfg.get("system", {}).get("Ts")
+        unit = " V" if cfg.get("plant", {}).get("kind") == "mmc" else ""
+        in_units = {"final_error", "final_rms_error", "tail_max_error", "tolerance"}
         lines = []
         for key, value in rows.items():
             if value is None:
                 text = "not settled"
             elif isinstance(value, float):
-                text = f"{value:.6g}"
+                text = f"{value:.6g}" + (unit if key in in_units else "")
             else:
                 text = str(value)
+            if key in ("steps", "settling_step") and isinstance(value, int) and ts:
+                text += f" (t = {value * ts * 1e3:.6g} ms)"
             lines.append(f"{labels[key]:<{width}}  {text}")
         return "\n".join(lines)
 
