@@ -1,7 +1,7 @@
 """``thmas-hil compare CONFIG``: the system over a grid of schedulers, topologies, sigma and
 k_fb, each over seeds of random initial states: a table of settling time, limit cycle, RMS
 error, duty spread, switching rate and worst module (mean ± spread), a CSV of every run and a
-PNG (consensus error over time per case, switching rate per case)."""
+PNG (consensus error over time per case, duty per module per case)."""
 
 import argparse
 import sys

@@ -2,7 +2,7 @@
 seeds of random initial states, with the metrics the paper and an MMC engineer compare
 (``thmas-hil compare``). Each run goes through the compiled kernel and keeps only its metrics
 and its consensus error over time (for the figure); the result exports itself as a table,
-CSV and PNG.
+CSV and PNG (consensus error over time per case, duty per module per case).
 """
 
 import csv
@@ -66,8 +66,10 @@ def with_case(cfg: Config, case: Case, seed: int) -> Config:
     return Config.model_validate(data)
 
 
-def metrics(cfg: Config, tolerance: float | None) -> tuple[dict[str, float], np.ndarray]:
-    """The metrics of one run and its consensus error over k."""
+def metrics(
+    cfg: Config, tolerance: float | None
+) -> tuple[dict[str, float], np.ndarray, np.ndarray]:
+    """The metrics of one run, its consensus error over k and each module's duty."""
     traj = simulate(resolve(cfg))
     ts, k = cfg.system.Ts, traj.steps
     settle = traj.settling_step(tolerance)
@@ -82,7 +84,7 @@ def metrics(cfg: Config, tolerance: float | None) -> tuple[dict[str, float], np.
         "switch_rate": float(sw.sum()) / traj.followers.shape[1] / (k * ts),
         "worst_module": float(int(np.argmax(sw)) + 1),
     }
-    return out, traj.consensus_error()
+    return out, traj.consensus_error(), duty
 
 
 @dataclass
@@ -95,6 +97,7 @@ class SweepResult:
     Ts: float
     rows: list[dict[str, Any]] = field(default_factory=list)
     error: dict[Case, np.ndarray] = field(default_factory=dict)
+    duty: dict[Case, np.ndarray] = field(default_factory=dict)
 
     def summary(self) -> list[tuple[Case, dict[str, tuple[float, float]]]]:
         """Per case: metric -> (mean, standard deviation) over the seeds (NaN-aware)."""
@@ -151,11 +154,14 @@ class SweepResult:
         ax.set_xlabel("t [s]")
         ax.set_ylabel("max_i |x_i - x_L| (mean over seeds)")
         ax.legend(fontsize=7)
-        labels = [c.label() for c, _ in self.summary()]
-        rates = [s["switch_rate"][0] for _, s in self.summary()]
-        bx.barh(labels, rates)
-        bx.set_xlabel("switching events per module per second")
-        bx.tick_params(axis="y", labelsize=7)
+        width = 0.8 / max(len(self.duty), 1)
+        for j, (case, duty) in enumerate(self.duty.items()):
+            modules = np.arange(1, duty.size + 1)
+            bx.bar(modules + (j - (len(self.duty) - 1) / 2) * width, duty, width,
+                   label=case.label())  # fmt: skip
+        bx.set_xlabel("module")
+        bx.set_ylabel("duty (time active / K, mean over seeds)")
+        bx.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -182,14 +188,17 @@ def sweep(
     total, done = len(cases) * seeds, 0
     for case in cases:
         mean: np.ndarray | None = None
+        duty: np.ndarray | None = None
         for seed in range(seeds):
             run = with_case(cfg, case, seed)
-            values, err = metrics(run, cfg.metrics.tolerance)
+            values, err, d = metrics(run, cfg.metrics.tolerance)
             result.rows.append({"case": case.label(), "seed": seed, **values})
             mean = err / seeds if mean is None else mean + err / seeds
+            duty = d / seeds if duty is None else duty + d / seeds
             done += 1
             if progress is not None:
                 progress(done, total)
-        assert mean is not None
+        assert mean is not None and duty is not None
         result.error[case] = mean
+        result.duty[case] = duty
     return result
