@@ -244,3 +244,18 @@ def test_what_the_supervisor_keeps_is_bounded() -> None:
     for i in range(3 * KEEP):
         v.acks.append({"id": i, "status": "applied"})
     assert len(v.acks) == KEEP and v.acks[-1]["id"] == 3 * KEEP - 1
+
+
+def test_pair_bus_keeps_to_its_ids() -> None:
+    a, b = pair()
+    left = PairBus(a, "gateway")
+    right = PairBus(b, "boards", can_filters=[{"can_id": 0x401, "can_mask": 0x7FF}])
+    try:
+        for ident in (0x402, 0x401):
+            left.send(can.Message(arbitration_id=ident, data=b"\x01", is_extended_id=False))
+        got = right.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x401
+        assert right.recv(0.1) is None
+    finally:
+        left.shutdown()
+        right.shutdown()

@@ -87,7 +87,16 @@ class PairBus(can.BusABC):
         self.peer_gone = False
         #: datagrams that were no SocketCAN frame, dropped
         self.malformed = 0
+        self._ids: frozenset[int] | None = None
         super().__init__(channel=channel, **kwargs)
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """Exact standard IDs (what this project installs) are checked in one set lookup, as
+        a kernel filter would; anything else is left to python-can's software filters."""
+        exact = filters is not None and all(
+            f.get("can_mask") == 0x7FF and not f.get("extended", False) for f in filters
+        )
+        self._ids = frozenset(f["can_id"] for f in filters or ()) if exact else None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         try:
@@ -115,6 +124,10 @@ class PairBus(can.BusABC):
         msg = unpack(raw, time.time(), self.channel)
         if msg is None:
             self.malformed += 1
+            return None, False
+        if self._ids is not None:
+            keep = not msg.is_extended_id and msg.arbitration_id in self._ids
+            return (msg if keep else None), True
         return msg, False
 
     def fileno(self) -> int:
