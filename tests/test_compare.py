@@ -10,8 +10,8 @@ import pytest
 
 from thmas_hil import config
 from thmas_hil.cli.main import main
-from thmas_hil.results.sweep import Case, grid, sweep, with_case
 from thmas_hil.simulation.simulator import simulate
+from thmas_hil.simulation.sweep import Case, grid, sweep, with_case
 from thmas_hil.system import resolve
 
 

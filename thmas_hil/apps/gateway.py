@@ -20,8 +20,8 @@ from typing import Literal
 import can
 import numpy as np
 
+from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
-from thmas_hil.apps.liveness import Liveness
 from thmas_hil.apps.pacing import Pacer, StepTimes, TimingReport
 from thmas_hil.apps.realtime import RealtimeThread, loop_floor
 from thmas_hil.apps.sender import BusCounters, Sender

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from thmas_hil.algorithm.schedulers import SCHEDULERS
     from thmas_hil.algorithm.topology import TOPOLOGIES
     from thmas_hil.errors import ConfigError
-    from thmas_hil.results.sweep import grid, sweep
+    from thmas_hil.simulation.sweep import grid, sweep
 
     cfg = config.load(args.config)
     schedulers = args.scheduler or [cfg.control.scheduler]

@@ -24,9 +24,9 @@ import can
 import numpy as np
 
 from thmas_hil.algorithm.follower import follower_input
+from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.topology import topology
-from thmas_hil.apps.liveness import Liveness
 from thmas_hil.errors import FrameError
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
