@@ -74,7 +74,8 @@ def library() -> ctypes.CDLL:
     """The C core as a shared library (built on first use)."""
     flags = CFLAGS + (SANITIZE if sanitized() else [])
     name = "libthmas_board-asan.so" if sanitized() else "libthmas_board.so"
-    path = build(SOURCE / "build" / name, flags, [SOURCE / "thmas_board.c", SOURCE / "thmas.c"],
+    sources = [SOURCE / "thmas_board.c", SOURCE / "thmas.c", SOURCE / "host" / "bank.c"]
+    path = build(SOURCE / "build" / name, flags, sources,
                  [SOURCE / "thmas_board.h", SOURCE / "thmas.h"])  # fmt: skip
     lib = ctypes.CDLL(str(path))
     lib.thmas_board_size.restype = ctypes.c_uint32
@@ -86,6 +87,9 @@ def library() -> ctypes.CDLL:
     lib.thmas_board_tick.argtypes = [ctypes.c_void_p, ctypes.c_double]
     lib.thmas_board_rx.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Frame), ctypes.c_double]
     lib.thmas_board_rx.restype = ctypes.c_int
+    u16 = ctypes.c_uint16
+    lib.thmas_bank_rx.argtypes = [ctypes.c_void_p, ctypes.c_void_p, u16, u16,
+                                  ctypes.POINTER(_Frame), ctypes.c_double]  # fmt: skip
     lib.thmas_board_nmt.argtypes = [ctypes.c_void_p]
     lib.thmas_board_nmt.restype = ctypes.c_uint8
     lib.thmas_board_counters.argtypes = [ctypes.c_void_p]
@@ -151,13 +155,7 @@ class CBoard:
 
     def receive(self, msg: can.Message, now: float) -> list[can.Message]:
         """Hand one received frame to the core (its checks decide); what it sent back."""
-        f = self._frame
-        f.id = msg.arbitration_id
-        f.extended, f.remote = msg.is_extended_id, msg.is_remote_frame
-        f.error, f.fd = msg.is_error_frame, msg.is_fd
-        data = bytes(msg.data)[:8]
-        f.len = len(msg.data) if len(msg.data) <= 8 else 9
-        ctypes.memmove(f.data, data, len(data))
+        f = to_frame(msg, self._frame)
         self.last_rx = self._lib.thmas_board_rx(self._mem, ctypes.byref(f), now)
         return self._take()
 
@@ -193,3 +191,36 @@ def socketcan_command(cfg: Config, iface: str, ids: list[int]) -> list[str]:
             "--offset", str(cfg.can.id_offset), "--watchdog", repr(mc.watchdog),
             "--heartbeat", repr(mc.heartbeat)]  # fmt: skip
     return args + (["--autostart"] if mc.autostart else [])
+
+
+def to_frame(msg: can.Message, f: _Frame) -> _Frame:
+    """``msg`` as the core's ``thmas_frame_t`` (a length over 8 stays over 8: it is refused)."""
+    f.id = msg.arbitration_id
+    f.extended, f.remote = msg.is_extended_id, msg.is_remote_frame
+    f.error, f.fd = msg.is_error_frame, msg.is_fd
+    data = bytes(msg.data)[:8]
+    f.len = len(msg.data) if len(msg.data) <= 8 else 9
+    ctypes.memmove(f.data, data, len(data))
+    return f
+
+
+class CBoardBank:
+    """The C boards of one rack: a received frame goes to all of them (but its sender) in one
+    call into C; what each sent back, in board order."""
+
+    def __init__(self, boards: dict[int, CBoard]) -> None:
+        self.boards = boards
+        self._lib = library()
+        n = len(boards)
+        self._ptrs = (ctypes.c_void_p * n)(*(ctypes.addressof(b._mem) for b in boards.values()))
+        self._ids = (ctypes.c_uint16 * n)(*boards)
+        self._frame = _Frame()
+
+    def receive(
+        self, msg: can.Message, now: float, sender: int
+    ) -> list[tuple[int, list[can.Message]]]:
+        f = to_frame(msg, self._frame)
+        self._lib.thmas_bank_rx(
+            self._ptrs, self._ids, len(self.boards), sender, ctypes.byref(f), now
+        )
+        return [(i, b._take()) for i, b in self.boards.items() if b.out]

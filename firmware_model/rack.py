@@ -23,7 +23,7 @@ from typing import Any, Literal
 import can
 
 from firmware_model.board import ModuleBoard
-from firmware_model.cboard import CBoard
+from firmware_model.cboard import CBoard, CBoardBank
 from firmware_model.faults import FaultInjector
 from thmas_hil.config import Config
 from thmas_hil.errors import ThmasError
@@ -97,6 +97,7 @@ class ModuleRack:
                           id_offset=cfg.can.id_offset)
                 for i in ids
             }  # fmt: skip
+            self._bank = CBoardBank(self.cboards)
             ids = ()
         for i in ids:
             faults = [f for f in mc.faults if f.module == i]
@@ -146,11 +147,9 @@ class ModuleRack:
             self._dispatch(*self._loopback.popleft())
 
     def _dispatch(self, msg: can.Message, sender: int) -> None:
-        if self.cboards:
-            now = self.clock()
-            for i, cboard in self.cboards.items():
-                if i != sender:  # a CAN controller does not hear its own frames
-                    self._transmit_all(cboard.receive(msg, now), i)
+        if self.cboards:  # every C board but the sender (a controller does not hear itself)
+            for i, out in self._bank.receive(msg, self.clock(), sender):
+                self._transmit_all(out, i)
         else:
             self._dispatch_python(msg)
 

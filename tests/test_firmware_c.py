@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import can
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -20,6 +21,7 @@ from hypothesis import strategies as st
 from firmware_model.cboard import SOURCE, CBoard, socketcan_command
 from firmware_model.rack import ModuleRack
 from thmas_hil import config
+from thmas_hil.assembly import hil_rig
 from thmas_hil.errors import ThmasError
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
@@ -35,7 +37,8 @@ from thmas_hil.protocol.frames import (
     TopologyCode,
     sync_frames,
 )
-from thmas_hil.system import plant_for
+from thmas_hil.simulation.simulator import simulate
+from thmas_hil.system import plant_for, resolve
 
 
 class Collect(can.BusABC):
@@ -317,3 +320,19 @@ def test_the_core_fits_a_cortex_m4() -> None:
     print(f"Cortex-M4F core.elf: text {text} B, data {data} B, bss {bss} B")
     assert text <= 16 * 1024 and data + bss <= 4 * 1024
     assert bss >= 2 * (MAX_MODULES + 1)  # one board's state really is in it
+
+
+@pytest.mark.parametrize("example", ["mmc", "pumps"])
+def test_a_rack_of_c_boards_runs_the_hil_loop_as_the_simulator(example: str) -> None:
+    """``modules.impl: c``: the gateway against a rack of C boards (each frame handed to all
+    of them in one call) gives the simulator's trajectory bit for bit."""
+    data = config.load(f"config/{example}.yaml").model_dump(mode="json")
+    data["modules"]["impl"] = "c"
+    cfg = config.parse(data)
+    system = resolve(cfg, 400)
+    with hil_rig(system, f"virtual:c-rack-{example}") as rig:
+        assert rig.rack is not None and len(rig.rack.cboards) == cfg.system.N
+        traj = rig.gateway.run(400)
+    sim = simulate(system, heard="float32")
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
+    np.testing.assert_array_equal(traj.active, sim.active)
