@@ -107,14 +107,17 @@ def test_lockstep_stall_longer_than_the_step_timeout_changes_nothing(
 ) -> None:
     """A host stall of 4x the step timeout, twice: the states that arrived meanwhile are taken,
     no module is declared late or lost, and the trajectory is the simulator's bit for bit."""
-    pumps_data["gateway"] = {"step_timeout": 0.05}
+    # wide enough that a busy machine never makes a board late by itself; the stall is 4x it
+    # (the boards' watchdog above the stall: only the gateway's process stalls here)
+    pumps_data["gateway"] = {"step_timeout": 0.3}
+    pumps_data["modules"] = {"watchdog": 5.0}
     cfg = config.parse(pumps_data)
     steps = 200
     step = [0]
     holder: list[StallingBus] = []
 
     def wrap(inner: can.BusABC) -> can.BusABC:
-        holder.append(StallingBus(inner, 60, 0.2, step))
+        holder.append(StallingBus(inner, 60, 1.2, step))
         return holder[0]
 
     with hil(cfg, steps, wrap=wrap) as r:
