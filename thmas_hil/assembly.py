@@ -278,30 +278,12 @@ def run_system(
 ) -> RunResult:
     """Run gateway, modules, supervisor and recorder; returns when the run ended or stopped.
     ``warn`` gets the resolved config's warnings (Theorem 1, Remark 2) before step 0."""
-    results = _run(cfg, folder, bus=bus, bus_kwargs=bus_kwargs, log=log, steps=steps,
-                   connect=connect, progress=progress, stop=stop, warn=warn)  # fmt: skip
+    results = run_arms(cfg, folder, bus=bus, bus_kwargs=bus_kwargs, log=log, steps=steps,
+                       connect=connect, progress=progress, stop=stop, warn=warn)  # fmt: skip
     return results[GATEWAY]
 
 
 def run_arms(
-    cfg: Config,
-    folder: Path,
-    *,
-    bus: str,
-    steps: int | None = None,
-    connect: str | None = None,
-    progress: Callable[[StepTelemetry], None] | None = None,
-    stop: Callable[[], bool] = lambda: False,
-    warn: Callable[[str], None] = lambda w: None,
-) -> dict[str, RunResult]:
-    """A three-phase converter: every arm of ``cfg.arms`` (its own bus ``bus-<arm>``, gateway
-    and boards), one supervisor (nearest-level modulation) and the recorder, all through a
-    Zenoh router; the arms step side by side, each in lockstep. Results by arm."""
-    return _run(cfg, folder, bus=bus, steps=steps, connect=connect, progress=progress,
-                stop=stop, warn=warn)  # fmt: skip
-
-
-def _run(
     cfg: Config,
     folder: Path,
     *,
@@ -314,6 +296,10 @@ def _run(
     stop: Callable[[], bool] = lambda: False,
     warn: Callable[[str], None] = lambda w: None,
 ) -> dict[str, RunResult]:
+    """Every arm of ``cfg.arms`` of a three-phase converter (each its own bus ``bus-<arm>``,
+    gateway and boards; one supervisor doing nearest-level modulation; the recorder; all
+    through a Zenoh router), or without arms the one gateway of :func:`run_system`. The arms
+    step side by side, each in lockstep. Results by gateway name."""
     cfg = embedded(cfg, folder)
     arms = {arm.name: arm_config(cfg, arm, steps) for arm in cfg.arms} or {GATEWAY: cfg}
     systems = {name: resolve(arm, steps) for name, arm in arms.items()}
@@ -349,14 +335,8 @@ def _run(
             if progress is not None and name == names[0]:
                 rig.gateway.hooks.append(progress)
             gateways[name] = rig.gateway
-        policy: ProfilePolicy | NlmPolicy = (
-            NlmPolicy(cfg, steps) if cfg.arms else ProfilePolicy(cfg)
-        )
-        wanted = (
-            {g: len(c) for g, c in policy.commands.items()}
-            if isinstance(policy, NlmPolicy)
-            else {GATEWAY: len(policy.commands)}
-        )
+        policy = NlmPolicy(cfg, steps) if cfg.arms else ProfilePolicy(cfg)
+        wanted = {name: policy.pending(name) for name in names}
         supervisor = Supervisor(sup_session, cfg, names, policy=policy, report=lambda s: None)
         stack.callback(supervisor.close)
         # before step 0: the recorder listens and every decision has arrived at its gateway

@@ -9,21 +9,29 @@ Two arenas (as ``MALLOC_ARENA_MAX=2`` would) keep it flat at no measurable cost 
 import ctypes
 import ctypes.util
 import os
+from functools import cache
 
 #: glibc's mallopt parameter M_ARENA_MAX
 _M_ARENA_MAX = -8
 
 
+@cache
+def libc() -> ctypes.CDLL | None:
+    """The C library (errno kept for the caller), or ``None`` where there is none."""
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name, use_errno=True) if name else None
+    except OSError:
+        return None
+
+
 def bound_malloc_arenas(arenas: int = 2) -> bool:
     """Limit glibc to ``arenas`` malloc arenas for this process (before threads start);
     ``False`` where there is no glibc or ``MALLOC_ARENA_MAX`` is set already (it wins)."""
-    if "MALLOC_ARENA_MAX" in os.environ:
-        return False
-    name = ctypes.util.find_library("c")
-    if name is None:
+    c = libc()
+    if "MALLOC_ARENA_MAX" in os.environ or c is None:
         return False
     try:
-        libc = ctypes.CDLL(name)
-        return bool(libc.mallopt(_M_ARENA_MAX, arenas))
-    except (OSError, AttributeError):
+        return bool(c.mallopt(_M_ARENA_MAX, arenas))
+    except AttributeError:
         return False

@@ -8,12 +8,12 @@ Each measure is applied when permitted; what was refused is said in one line, ne
 """
 
 import ctypes
-import ctypes.util
 import gc
 import os
 import time
 from dataclasses import dataclass, field
 
+from thmas_hil.apps.hygiene import libc
 from thmas_hil.config import RealtimeConfig
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import State
@@ -22,11 +22,6 @@ from thmas_hil.protocol.frames import State
 #: in every mapped page at once (Zenoh's and python-can's threads reserve large stacks and
 #: arenas: prefaulting them made a gateway's resident memory 1.6 GB)
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
-
-
-def _libc() -> ctypes.CDLL | None:
-    name = ctypes.util.find_library("c")
-    return ctypes.CDLL(name, use_errno=True) if name else None
 
 
 @dataclass
@@ -63,8 +58,8 @@ class RealtimeThread:
                 self._affinity = None
                 self.notes.append(f"gateway.realtime.cpus {rt.cpus} refused ({e.strerror})")
         if rt.lock_memory:
-            libc = _libc()
-            if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
+            c = libc()
+            if c is not None and c.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
                 self._locked = True
                 self.notes.append("memory locked (mlockall)")
             else:
@@ -99,9 +94,9 @@ class RealtimeThread:
             gc.unfreeze()
             self._gc = False
         if self._locked:
-            libc = _libc()
-            if libc is not None:
-                libc.munlockall()
+            c = libc()
+            if c is not None:
+                c.munlockall()
             self._locked = False
         if self._affinity is not None:
             os.sched_setaffinity(0, self._affinity)

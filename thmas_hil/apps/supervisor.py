@@ -49,6 +49,10 @@ class ProfilePolicy:
     def __init__(self, cfg: Config, steps: int | None = None) -> None:
         self.commands = profile_commands(resolve(cfg, steps).decisions)
 
+    def pending(self, gateway: str) -> int:
+        """How many commands ``gateway`` gets before its first step."""
+        return len(self.commands)
+
     def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
         for m, cmd in sorted(self.commands.items()):
             sup.send(gateway, Command(sigma=cmd.sigma, x_leader=cmd.x_leader, k_fb=cmd.k_fb, m=m))
@@ -96,8 +100,10 @@ class NlmPolicy:
         self.arms = {
             arm.name: ProfilePolicy(arm_config(cfg, arm, steps), steps) for arm in cfg.arms
         }
-        #: commands per gateway (for a caller that waits until they all arrived)
-        self.commands = {g: p.commands for g, p in self.arms.items()}
+
+    def pending(self, gateway: str) -> int:
+        """How many commands ``gateway`` gets before its first step."""
+        return self.arms[gateway].pending(gateway)
 
     def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
         if gateway in self.arms:

@@ -33,8 +33,7 @@ def run(args: argparse.Namespace) -> int:
         frames = read_trace(args.trace, Codec(cfg.system.N, cfg.can.id_offset), report)
     except (OSError, ValueError, EOFError) as e:
         raise ThmasError(f"{args.trace}: cannot read the trace: {e}") from None
-    result = check(resolve(cfg), frames)
-    result.frames, result.undecodable = report.frames, report.undecodable
+    result = check(resolve(cfg), frames, report)
     print(f"{args.trace}: {result}")
     if not result.ok:
         print(f"thmas-hil check: {args.trace} does not conform", file=sys.stderr)

@@ -26,7 +26,7 @@ import numpy as np
 from thmas_hil.algorithm.follower import follower_input
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.algorithm.plant import Plant
-from thmas_hil.algorithm.topology import topology
+from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.errors import FrameError
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
@@ -132,9 +132,14 @@ def read_trace(path: str, codec: Codec, report: ConformanceReport) -> list[tuple
     return out
 
 
-def check(system: ResolvedSystem, frames: Iterable[tuple[float, Frame]]) -> ConformanceReport:
-    """Replay ``frames`` (time, decoded frame) against ``system``."""
-    report = ConformanceReport()
+def check(
+    system: ResolvedSystem,
+    frames: Iterable[tuple[float, Frame]],
+    report: ConformanceReport | None = None,
+) -> ConformanceReport:
+    """Replay ``frames`` (time, decoded frame) against ``system``; into ``report`` (the one
+    :func:`read_trace` counted the frames in) when given."""
+    report = report if report is not None else ConformanceReport()
     cfg = system.config
     n, M = system.N, system.M
     steps = _steps(frames, report)
@@ -145,7 +150,7 @@ def check(system: ResolvedSystem, frames: Iterable[tuple[float, Frame]]) -> Conf
     plant = system.plant
     x_l: float | None = None
     k_fb: float | None = None
-    topology_name, quantised = system.topology.name, cfg.control.quantised
+    topo, quantised = system.topology, cfg.control.quantised
     for i, step in enumerate(steps):
         k = i  # the run's step (the wire carries k mod 4096)
         final = i == len(steps) - 1 and not any(s.active_mask for s in step.segments)
@@ -160,7 +165,7 @@ def check(system: ResolvedSystem, frames: Iterable[tuple[float, Frame]]) -> Conf
             x_l = step.ref.x_l
         if step.gain is not None:
             k_fb = step.gain.k_fb
-            topology_name = TopologyCode(step.gain.topology).topology_name
+            topo = topology(TopologyCode(step.gain.topology).topology_name)
             quantised = step.gain.quantised
         got = active_ids(sorted(step.segments, key=lambda s: s.segment))
         if len(step.segments) != -(-n // MASK_BITS):
@@ -187,8 +192,7 @@ def check(system: ResolvedSystem, frames: Iterable[tuple[float, Frame]]) -> Conf
             elif module in liveness.alive and not final:
                 report.violation("state_missing", f"k = {k}: module {module}")
         if i + 1 < len(steps) and x_l is not None and k_fb is not None:
-            _check_law(report, k, got, step, steps[i + 1], x_l, k_fb, topology_name, quantised,
-                       plant)  # fmt: skip
+            _check_law(report, k, got, step, steps[i + 1], x_l, k_fb, topo, quantised, plant)
         lost, back = liveness.update(answered)
         if lost or back:
             leader.set_available([j - 1 for j in liveness.alive])
@@ -207,12 +211,11 @@ def _check_law(
     after: _Step,
     x_l: float,
     k_fb: float,
-    topology_name: str,
+    topo: Topology,
     quantised: bool,
     plant: Plant,
 ) -> None:
     """Each board's STATE of step k+1 against eqs. (2), (23), (30) applied at step k."""
-    topo = topology(topology_name)
     x_now = {m: s[0][1].x for m, s in step.states.items() if s and s[0][1].operational}
     x_next = {m: s[0][1] for m, s in after.states.items() if s}
     for module, nxt in x_next.items():

@@ -95,14 +95,22 @@ def simulate(
     X[K, N] = leader.final(K).x_leader
     if progress is not None:
         progress(K, K)
+    return _trajectory(system, X, active, U, sigma)
+
+
+def _trajectory(
+    system: ResolvedSystem, X: np.ndarray, active: np.ndarray, U: np.ndarray, sigma: np.ndarray
+) -> Trajectory:
+    """The run as a result object (both loops)."""
+    cfg = system.config
     return Trajectory(
         x=X,
         active=active,
         u=U,
         sigma=sigma,
         w=system.w_max,
-        quantised=quantised,
-        M=M,
+        quantised=cfg.control.quantised,
+        M=system.M,
         config=cfg.model_dump(mode="json"),
         warnings=list(system.warnings),
     )
@@ -163,14 +171,4 @@ def _compiled(system: ResolvedSystem, scheduler_name: str, heard: Heard) -> Traj
     if code != 0:
         raise MemoryError("the compiled kernel could not allocate its work arrays")
     X[K, N] = xl_final[0]
-    return Trajectory(
-        x=X,
-        active=active.view(bool),
-        u=U,
-        sigma=sigma.astype(np.int64),
-        w=system.w_max,
-        quantised=cfg.control.quantised,
-        M=M,
-        config=cfg.model_dump(mode="json"),
-        warnings=list(system.warnings),
-    )
+    return _trajectory(system, X, active.view(bool), U, sigma.astype(np.int64))

@@ -1,7 +1,7 @@
 """A CAN bus between two processes of this machine: one end of a Unix socket pair each.
 
-python-can's ``virtual`` bus lives in one process and python-can has no other loopback bus
-that stays on this machine (``udp_multicast`` listens on every address), so emulated boards in
+python-can's ``virtual`` bus lives in one process, and python-can's only other bus between
+processes of one host is a UDP one that is not kept to loopback, so emulated boards in
 a process of their own talk to the gateway through this: every frame is one datagram in
 SocketCAN's own layout (``struct can_frame``, 16 bytes; ``struct canfd_frame``, 72), nothing
 leaves the machine and nothing has an address. A peer that closes its end ends the bus
@@ -88,6 +88,7 @@ class PairBus(can.BusABC):
         #: datagrams that were no SocketCAN frame, dropped
         self.malformed = 0
         self._ids: frozenset[int] | None = None
+        self._timeout: float | None = sock.gettimeout()
         super().__init__(channel=channel, **kwargs)
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
@@ -100,7 +101,9 @@ class PairBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         try:
-            self.sock.settimeout(timeout)
+            if timeout != self._timeout:  # a mode change is a syscall: not once per frame
+                self.sock.settimeout(timeout)
+                self._timeout = timeout
             self.sock.send(pack(msg))
         except (OSError, struct.error) as e:
             raise can.CanOperationError(f"{self.channel_info}: send failed: {e}") from None
