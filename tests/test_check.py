@@ -5,6 +5,7 @@ step, applies the wrong input; a SYNC with a wrong active set)."""
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from thmas_hil import config
@@ -13,6 +14,8 @@ from thmas_hil.cli.main import main
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import State, Sync
 from thmas_hil.results.conformance import ConformanceReport, check, read_trace
+from thmas_hil.results.rerun_recorder import read_recording
+from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 
 STEPS = 120
@@ -151,3 +154,25 @@ def test_check_cli_exit_codes(
     assert "state_missing: 1" in out.out and "does not conform" in out.err
     assert main(["check", str(tmp_path / "none.log"), "--config", "config/pumps.yaml"]) == 2
     assert "no such trace file" in capsys.readouterr().err
+
+
+def test_check_rrd_records_the_trace_as_run_does(
+    clean: dict[str, list[str]], tmp_path: Path
+) -> None:
+    """``check --rrd``: the decoded trace under the entities of ``run``, its states the
+    simulator's (float32 frames) at every step, its active sets the scheduler's."""
+    trace = tmp_path / "good.log"
+    trace.write_text("\n".join(clean["mmc"]) + "\n")
+    rrd = tmp_path / "trace.rrd"
+    assert main(["check", str(trace), "--config", "config/mmc.yaml", "--rrd", str(rrd)]) == 0
+    assert main(["check", str(trace), "--config", "config/mmc.yaml", "--rrd", str(rrd)]) == 2
+    got = read_recording(rrd)
+    ran = tmp_path / "run"
+    assert main(["run", "config/mmc.yaml", "--steps", "20", "--out", str(ran)]) == 0
+    entities = {e for e in read_recording(ran / "recording.rrd") if not e.startswith("/bus")}
+    assert entities - {"/events"} <= set(got)
+    sim = simulate(resolve(config.load("config/mmc.yaml"), STEPS), heard="float32")
+    for k in (0, 1, 17, STEPS):  # the boards' states as the wire carries them (float32)
+        assert got["/x"][k][:4] == sim.followers[k].astype(np.float32).tolist()
+    for k in (0, 5, STEPS - 1):
+        assert got["/q"][k] == sim.active[k].astype(float).tolist()

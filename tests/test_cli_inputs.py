@@ -1,15 +1,18 @@
 """Bad input on the command line and in config files: a one-line error and exit 2, never a
 traceback; python-can's bus configuration precedence; outputs never overwritten by surprise."""
 
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+import thmas_hil.cli
 from tests.zenoh_rig import write_system
 from thmas_hil import config
 from thmas_hil.cli.main import main
+from thmas_hil.cli.progress import StatusLine
 from thmas_hil.cli.run import run_folder
 from thmas_hil.errors import ConfigError, GainBoundError
 from thmas_hil.results.rerun_recorder import read_recording
@@ -189,3 +192,53 @@ def test_record_until_gone_stops_by_itself(tmp_path: Path) -> None:
     assert done.returncode == 0, err
     assert "waiting for telemetry" in err and "gateway gw0 alive" in err and "gone: stopping" in err
     assert "--duration" not in err and read_recording(out)["/x"]  # stopped by itself, recorded
+
+
+@pytest.mark.parametrize("phase", ["thmas_hil.cli.main.build_parser", "thmas_hil.config.load"])
+def test_ctrl_c_while_starting_is_exit_130_in_one_line(
+    phase: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A Ctrl-C before the command has taken SIGINT for itself (while the command line is
+    parsed, while the config loads): exit 130 and one line, never a traceback."""
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(phase, interrupted)
+    monkeypatch.setattr(sys, "argv", ["thmas-hil", "run", "config/pumps.yaml"])
+    assert thmas_hil.cli.entry_point() == 130
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [err.strip()] and "interrupted" in err, err
+
+
+def test_ctrl_c_once_started_stops_the_run_cleanly(tmp_path: Path) -> None:
+    """SIGINT after start-up (the first line printed): the run stops, the modules go to their
+    safe state, a summary is printed and the exit code is 130."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "thmas_hil.cli", "run", "config/mmc.yaml", "--steps", "500000",
+         "--out", str(tmp_path / "run")],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert proc.stderr is not None
+    first = proc.stderr.readline()
+    assert "run folder" in first, first
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "stopped: modules in safe state" in out, out + err
+
+
+def test_the_status_line_keeps_other_lines_whole(capsys: pytest.CaptureFixture[str]) -> None:
+    """On a terminal, progress redraws one line in place; a line said meanwhile is printed
+    whole above it and the status comes back below; nothing is drawn off a terminal."""
+    line = StatusLine(enabled=True, every=0.0)
+    line.show("k 10")
+    line.say("gateway g1 gone")
+    line.show("k 20")
+    line.end()
+    assert capsys.readouterr().err == ("\r\033[Kk 10\r\033[Kgateway g1 gone\nk 10\r\033[Kk 20\n")
+    quiet = StatusLine(enabled=False)
+    quiet.show("k 10")
+    quiet.say("gateway g1 gone")
+    quiet.end()
+    assert capsys.readouterr().err == "gateway g1 gone\n"

@@ -5,11 +5,13 @@ integrator plants, sigma / x_L / k_fb changing at period boundaries, N up to 512
 from typing import Any
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from thmas_hil import config
-from thmas_hil.simulation.simulator import leader_context, simulate
+from thmas_hil.results.metrics import RunMetrics
+from thmas_hil.simulation.simulator import leader_context, measure, simulate
 from thmas_hil.system import resolve
 
 
@@ -61,6 +63,21 @@ def test_compiled_kernel_equals_numpy_reference(
     assert np.array_equal(ref.u, fast.u)
     assert np.array_equal(ref.sigma, fast.sigma)
     assert ref.summary() == fast.summary()
+    # the metrics the kernel takes on the fly, with and without the trajectory kept, are the
+    # numpy reference's on the kept trajectory (RunMetrics.of)
+    want = RunMetrics.of(ref)
+    for keep in (True, False):
+        _, got = measure(system, keep_trajectory=keep, curves=True, heard=heard)  # type: ignore[arg-type]
+        assert got.error is not None and got.rms is not None
+        assert want.error is not None and want.rms is not None
+        assert np.array_equal(got.error, want.error)  # a maximum: exact
+        assert (got.settling_step, got.tail_max_error, got.final_error) == (
+            want.settling_step, want.tail_max_error, want.final_error)  # fmt: skip
+        for name in ("active_steps", "activations", "switches"):
+            assert np.array_equal(getattr(got, name), getattr(want, name)), name
+        # sums of squares in another order: equal to rounding
+        np.testing.assert_allclose(got.rms, want.rms, rtol=1e-12, atol=1e-300)
+        assert got.tail_rms == pytest.approx(want.tail_rms, rel=1e-12, abs=1e-300)
 
 
 def test_leader_context_is_the_layers_step_by_step() -> None:

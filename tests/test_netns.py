@@ -130,6 +130,8 @@ def test_router_supervisor_and_gateways_in_namespaces(
     sup_log = (tmp_path / "sup.log").read_text()
     assert sup_log.count("gateway g1 alive") >= 2, sup_log  # gone while cut, back after
     assert "gateway g1 gone" in sup_log
+    assert "waiting for gateways g1, g2" in sup_log, sup_log  # what it waits for, said
     for g in ("g1", "g2"):
         log = (tmp_path / f"{g}.log").read_text()
         assert "30000 steps" in log and "alive 4/4" in log and "Traceback" not in log, log
+        assert "waiting up to 60.0 s for the supervisor" in log, log

@@ -182,6 +182,17 @@ class MetricsConfig(_Strict):
     tolerance: PositiveFloat | None = None
 
 
+class SweepConfig(_Strict):
+    """The grid ``thmas-hil compare`` runs (each of its options overrides one list; an empty
+    list: the config's own choice)."""
+
+    scheduler: list[SchedulerName] = Field(default_factory=list)
+    topology: list[TopologyName] = Field(default_factory=list)
+    sigma: list[Annotated[int, Field(ge=1)]] = Field(default_factory=list)
+    k_fb: list[PositiveFloat] = Field(default_factory=list)
+    seeds: int = Field(default=10, ge=1)
+
+
 class FaultConfig(_Strict):
     """One injected fault of one emulated module, active for steps [from_step, to_step).
 
@@ -252,6 +263,12 @@ class GatewayConfig(_Strict):
     rejoin_grace: PositiveFloat = 0.002
     #: attempts per frame when the bus refuses a send (ENOBUFS, bus-off), with backoff
     send_attempts: int = Field(default=5, ge=1)
+    #: with a supervisor (gateway --zenoh): once it has been gone this long (s; its token
+    #: undeclared or its link lost), every module to safe state until it is back (then START);
+    #: until then the decisions it sent hold. Lockstep holds its step meanwhile (the states
+    #: do not move: the run stays the simulation's), real time steps on with no module
+    #: active. None: never; hold its decisions.
+    supervisor_timeout: PositiveFloat | None = 2.0
     realtime: RealtimeConfig = RealtimeConfig()
 
 
@@ -296,6 +313,7 @@ class Config(_Strict):
     initial: InitialConfig
     supervisor: SupervisorConfig
     metrics: MetricsConfig = MetricsConfig()
+    sweep: SweepConfig = SweepConfig()
     can: CanConfig = CanConfig()
     modules: ModulesConfig = ModulesConfig()
     gateway: GatewayConfig = GatewayConfig()
@@ -333,6 +351,9 @@ class Config(_Strict):
             self.supervisor.nlm is None or not isinstance(self.plant, MmcPlant)
         ):
             raise ValueError("supervisor.policy nlm needs supervisor.nlm and plant kind mmc")
+        for i, sigma in enumerate(self.sweep.sigma):
+            if sigma > n:
+                raise ValueError(f"sweep.sigma[{i}] = {sigma} exceeds N = {n}")
         names = [a.name for a in self.arms]
         if len(set(names)) != len(names):
             raise ValueError(f"arms: names must differ, got {names}")

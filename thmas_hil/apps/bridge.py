@@ -8,6 +8,7 @@ Events, acks and commands use ``CongestionControl.BLOCK``: they must arrive.
 
 import json
 import threading
+import time
 from collections import deque
 from typing import Any
 
@@ -17,7 +18,7 @@ from thmas_hil.apps.commands import MAX_PENDING
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.config import Config
 from thmas_hil.errors import WireError
-from thmas_hil.link.keys import GatewayKeys
+from thmas_hil.link.keys import GatewayKeys, SystemKeys
 from thmas_hil.link.messages import Command, Event, Level, StepTelemetry
 from thmas_hil.link.wire import (
     MAX_COMMAND_BYTES,
@@ -66,6 +67,11 @@ class GatewayBridge:
         self._cmds = session.declare_subscriber(keys.cmd, self._on_command)
         self._query = session.declare_queryable(keys.status, self._on_query)
         self._token = session.liveliness().declare_token(keys.alive)
+        self._supervisor = session.liveliness().declare_subscriber(
+            SystemKeys(keys.system).supervisor_alive, zenoh.handlers.FifoChannel(64), history=True
+        )
+        #: when the supervisor's token went (monotonic s); None: it is there, or never was
+        self._supervisor_gone: float | None = None
         self._queue: deque[tuple[str, Any]] = deque()
         self._queued_telemetry = 0
         self._wake = threading.Condition()
@@ -74,9 +80,11 @@ class GatewayBridge:
         self._thread.start()
 
     def attach(self, gateway: Gateway) -> None:
-        """Become ``gateway``'s command source and listen to its telemetry and events."""
+        """Become ``gateway``'s command source, its supervisor watch, and listen to its
+        telemetry and events."""
         self.gateway = gateway
         gateway.source = self
+        gateway.supervision = self.supervisor_silence
         gateway.hooks.append(self.on_telemetry)
         gateway.event_hooks.append(self.on_event)
 
@@ -136,6 +144,16 @@ class GatewayBridge:
         with self._inbox_lock:
             out, self._inbox = self._inbox, []
         return out
+
+    def supervisor_silence(self) -> float | None:
+        """How long (s) the supervisor has been gone (its liveliness token undeclared, or its
+        link lost); ``None`` while it is there or before it ever was."""
+        while (sample := self._supervisor.try_recv()) is not None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._supervisor_gone = None
+            elif self._supervisor_gone is None:
+                self._supervisor_gone = time.monotonic()
+        return None if self._supervisor_gone is None else time.monotonic() - self._supervisor_gone
 
     def acks_heard(self) -> bool:
         """Whether some subscriber receives this gateway's acks."""
@@ -243,6 +261,7 @@ class GatewayBridge:
         self._thread.join(10)
         for entity in (
             self._token,
+            self._supervisor,
             self._query,
             self._cmds,
             self._tel,

@@ -126,6 +126,11 @@ class Gateway:
         self._restart_at: dict[int, int] = {}
         #: an operator's stop / safe command holds until a start command: no automatic START
         self.held: Action | None = None
+        #: how long (s) the supervisor has been gone, None while it is there (set by the link
+        #: that carries its commands); past gateway.supervisor_timeout: safe state
+        self.supervision: Callable[[], float | None] | None = None
+        self.supervisor_lost = False
+        self._stop: Callable[[], bool] = lambda: False
         self._nobody = False
         #: STATE frames of operational modules taken, over the run
         self.answers = 0
@@ -237,11 +242,37 @@ class Gateway:
             source=cmd.source,
         )
 
+    def _watch_supervisor(self, k: int) -> None:
+        """At each boundary: past ``gateway.supervisor_timeout`` without the supervisor, every
+        module to safe state until it is back; in lockstep the step is held meanwhile."""
+        timeout = self.gw.supervisor_timeout
+        if self.supervision is None or timeout is None:
+            return
+        silence = self.supervision()
+        if not self.supervisor_lost and silence is not None and silence > timeout:
+            self.supervisor_lost = True
+            self.command_all(NmtCommand.ENTER_SAFE_STATE)
+            self.emit(
+                Level.ERROR,
+                "supervisor_lost",
+                f"no supervisor for {silence:.1f} s (gateway.supervisor_timeout = {timeout:g} "
+                "s): every module in safe state until it is back"
+                + (f"; step k = {k} held" if self.pacer is None else ""),
+            )
+            while self.pacer is None and self.supervision() is not None and not self._stop():
+                time.sleep(0.05)
+        if self.supervisor_lost and self.supervision() is None:
+            self.supervisor_lost = False
+            self.emit(Level.WARNING, "supervisor_back", f"the supervisor is back at k = {k}")
+            if self.held is None:
+                self.start()
+
     def step(self) -> StepTelemetry:
         """Run step k; returns its telemetry."""
         k = self.k
         decision = None
         if k % self.M == 0:
+            self._watch_supervisor(k)
             decision, actions = self.desk.boundary(k, k // self.M, self._limits())
             for cmd in actions:
                 self._act(cmd, k)
@@ -439,6 +470,7 @@ class Gateway:
         if (
             not self.running
             or self.held is not None
+            or self.supervisor_lost
             or k - self._restart_at.get(module, -self.M) < self.M
         ):
             return
@@ -484,6 +516,7 @@ class Gateway:
         """start, ``steps`` steps (or until ``stop()``), finish, safe state; never leaves the
         modules running."""
         reason = "end of run"
+        self._stop = stop
         try:
             for w in self.warnings:
                 self.emit(Level.WARNING, "timing", w)
@@ -505,3 +538,4 @@ class Gateway:
                 self.realtime.leave()
             self.running = False
             self.safe_stop(reason)
+            self.emit(Level.INFO, "run_end", f"run ended at k = {self.k}: {reason}", k=self.k)

@@ -48,17 +48,30 @@ class ProfilePolicy:
 
     def __init__(self, cfg: Config, steps: int | None = None) -> None:
         self.commands = profile_commands(resolve(cfg, steps).decisions)
+        self._last_m: dict[str, int] = {}
 
     def pending(self, gateway: str) -> int:
         """How many commands ``gateway`` gets before its first step."""
         return len(self.commands)
 
     def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
-        for m, cmd in sorted(self.commands.items()):
-            sup.send(gateway, Command(sigma=cmd.sigma, x_leader=cmd.x_leader, k_fb=cmd.k_fb, m=m))
+        """A gateway new to this supervisor gets every command. One back after a gap holds
+        them already (sent before, queued by period): it gets them again only when its
+        telemetry shows a new run (:meth:`on_period`)."""
+        if sup.view[gateway].latest is None:
+            self._send(sup, gateway, after=-1)
 
     def on_period(self, sup: "Supervisor", gateway: str, rec: StepTelemetry) -> None:
-        return
+        if rec.m < self._last_m.get(gateway, -1):  # its periods started again: a new run
+            self._send(sup, gateway, after=rec.m)
+        self._last_m[gateway] = rec.m
+
+    def _send(self, sup: "Supervisor", gateway: str, after: int) -> None:
+        for m, cmd in sorted(self.commands.items()):
+            if m > after:
+                sup.send(
+                    gateway, Command(sigma=cmd.sigma, x_leader=cmd.x_leader, k_fb=cmd.k_fb, m=m)
+                )
 
 
 class DemandPolicy:
@@ -110,7 +123,8 @@ class NlmPolicy:
             self.arms[gateway].on_gateway(sup, gateway)
 
     def on_period(self, sup: "Supervisor", gateway: str, rec: StepTelemetry) -> None:
-        return
+        if gateway in self.arms:
+            self.arms[gateway].on_period(sup, gateway, rec)
 
 
 def policy_for(cfg: Config) -> Policy:
@@ -124,6 +138,10 @@ class GatewayView:
     """What the supervisor knows of one gateway."""
 
     alive: bool = False
+    #: its run ended (its ``run_end`` event); cleared when it comes alive again
+    ended: bool = False
+    #: when its token went (monotonic s); None while it is there
+    gone_since: float | None = None
     latest: StepTelemetry | None = None
     samples: int = 0
     #: acks heard, and how many said "applied" (over the whole run)
@@ -190,6 +208,9 @@ class Supervisor:
                 continue
             alive = s.kind == zenoh.SampleKind.PUT
             self.view[g].alive = alive
+            self.view[g].gone_since = None if alive else time.monotonic()
+            if alive:
+                self.view[g].ended = False
             self.report(f"gateway {g} {'alive' if alive else 'gone'}")
             if alive:
                 self.policy.on_gateway(self, g)
@@ -227,6 +248,7 @@ class Supervisor:
                     else:
                         ev = decode_event(s.payload.to_bytes())
                         self.view[g].events.append(ev)
+                        self.view[g].ended |= ev.kind == "run_end"
                         self.report(f"gateway {g}: {ev}")
                 except (WireError, KeyError, ValueError) as e:
                     self.report(f"gateway {g}: bad {kind}: {e}")

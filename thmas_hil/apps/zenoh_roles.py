@@ -139,13 +139,31 @@ def router_spec(cfg: Config) -> SessionSpec:
     )
 
 
+def gateway_names(cfg: Config) -> list[str]:
+    """The system's gateways: one per arm of a three-phase config, else ``zenoh.gateways``'s."""
+    return [arm.name for arm in cfg.arms] or sorted(cfg.zenoh.gateways)
+
+
+def _endpoint(cfg: Config, name: str) -> str:
+    """Where gateway ``name`` listens (peer-to-peer, no router)."""
+    z = cfg.zenoh
+    if name not in gateway_names(cfg):
+        raise ConfigError(f"no gateway {name!r}: the system has {', '.join(gateway_names(cfg))}")
+    if name not in z.gateways:
+        raise ConfigError(
+            f"zenoh.gateways has no endpoint for gateway {name!r}; give one, or a zenoh.router "
+            "they all connect to"
+        )
+    return z.gateways[name]
+
+
 def gateway_spec(cfg: Config, name: str) -> SessionSpec:
     """A gateway's session: it listens on its endpoint from ``zenoh.gateways`` (or, with a
     ``zenoh.router``, connects to the router as a client, which then applies the access
     control)."""
     z = cfg.zenoh
-    if name not in z.gateways:
-        raise ConfigError(f"zenoh.gateways has no gateway {name!r} (it has {sorted(z.gateways)})")
+    if name not in gateway_names(cfg):
+        raise ConfigError(f"no gateway {name!r}: the system has {', '.join(gateway_names(cfg))}")
     creds = credentials_for(GATEWAY_USER, z.credentials)
     if z.router is not None:
         return SessionSpec(
@@ -159,7 +177,7 @@ def gateway_spec(cfg: Config, name: str) -> SessionSpec:
     if creds is not None and creds.dictionary_file is not None:
         acl = role_acl(cfg.system.name, creds)
     return SessionSpec(
-        listen=(z.gateways[name],),
+        listen=(_endpoint(cfg, name),),
         connect=tuple(z.connect),
         config_file=Path(z.config_file) if z.config_file else None,
         credentials=creds,
@@ -170,11 +188,13 @@ def gateway_spec(cfg: Config, name: str) -> SessionSpec:
 def client_spec(cfg: Config, user: str, gateways: list[str] | None = None) -> SessionSpec:
     """A supervisor's or recorder's session: it connects to the gateways (and routers)."""
     z = cfg.zenoh
-    names = gateways if gateways is not None else sorted(z.gateways)
-    missing = [g for g in names if g not in z.gateways]
+    names = gateways if gateways is not None else gateway_names(cfg)
+    missing = [g for g in names if g not in gateway_names(cfg)]
     if missing:
-        raise ConfigError(f"zenoh.gateways has no gateway {missing[0]!r}")
-    via = [z.router] if z.router is not None else [z.gateways[g] for g in names]
+        raise ConfigError(
+            f"no gateway {missing[0]!r}: the system has {', '.join(gateway_names(cfg))}"
+        )
+    via = [z.router] if z.router is not None else [_endpoint(cfg, g) for g in names]
     return SessionSpec(
         mode="client" if z.router is not None else "peer",
         listen=(),

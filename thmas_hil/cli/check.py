@@ -4,7 +4,15 @@ violation. How a board maker proves a board before it joins the loop."""
 
 import argparse
 import sys
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from thmas_hil.cli.common import add_force, output
+
+if TYPE_CHECKING:
+    from thmas_hil.config import Config
+    from thmas_hil.protocol.frames import Frame
+    from thmas_hil.results.conformance import ConformanceReport
 
 
 def add_parser(sub: Any, full: bool = True) -> None:
@@ -13,12 +21,14 @@ def add_parser(sub: Any, full: bool = True) -> None:
     )
     p.add_argument("trace", help="trace file (.log from candump -L or --log, .asc, .blf, ...)")
     p.add_argument("--config", required=True, help="the system YAML the run used")
+    p.add_argument(
+        "--rrd", help="also write the decoded trace as a Rerun recording (the entities of run)"
+    )
+    add_force(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from thmas_hil import config
     from thmas_hil.errors import ThmasError
     from thmas_hil.protocol.codec import Codec
@@ -28,14 +38,40 @@ def run(args: argparse.Namespace) -> int:
     cfg = config.load(args.config)
     if not Path(args.trace).is_file():
         raise ThmasError(f"{args.trace}: no such trace file")
+    rrd = None if args.rrd is None else output(args.rrd, args.force, "recording")
     report = ConformanceReport()
     try:
         frames = read_trace(args.trace, Codec(cfg.system.N, cfg.can.id_offset), report)
     except (OSError, ValueError, EOFError) as e:
         raise ThmasError(f"{args.trace}: cannot read the trace: {e}") from None
-    result = check(resolve(cfg), frames, report)
+    if rrd is None:
+        result = check(resolve(cfg), frames, report)
+    else:
+        result = _check_recorded(cfg, frames, report, rrd)
     print(f"{args.trace}: {result}")
     if not result.ok:
         print(f"thmas-hil check: {args.trace} does not conform", file=sys.stderr)
         return 1
     return 0
+
+
+def _check_recorded(
+    cfg: "Config",
+    frames: list[tuple[float, "Frame"]],
+    report: "ConformanceReport",
+    rrd: Path,
+) -> "ConformanceReport":
+    """``check`` with each step also logged to ``rrd`` under the entities of ``run``."""
+    from thmas_hil.results.conformance import check
+    from thmas_hil.results.rerun_recorder import Recorder, open_stream
+    from thmas_hil.system import resolve
+
+    stream = open_stream(rrd, n_modules=cfg.system.N)
+    recorder = Recorder(stream, cfg.system.N, cfg.system.Ts)
+    try:
+        result = check(resolve(cfg), frames, report, on_step=recorder.on_telemetry)
+        recorder.flush()
+    finally:
+        stream.disconnect()
+    print(f"wrote {rrd}  (open it with: rerun {rrd})", file=sys.stderr)
+    return result

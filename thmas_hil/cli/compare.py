@@ -37,8 +37,13 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.add_argument("--topology", type=_list(str), help="e.g. ring,bidirectional-ring")
     p.add_argument("--sigma", type=_list(int), help="sigma for every profile entry, e.g. 1,2,3")
     p.add_argument("--k-fb", type=_list(float), help="k_fb for the whole run, e.g. 0.1,0.2")
-    p.add_argument("--seeds", type=positive_int, default=10, help="initial states per case (10)")
+    p.add_argument(
+        "--seeds", type=positive_int, help="initial states per case (default sweep.seeds, 10)"
+    )
     p.add_argument("--out", default="compare", help="file stem for STEM.csv and STEM.png")
+    p.add_argument(
+        "--rrd", help="also record each case's run on the config's own x(0) (seed 0) to this file"
+    )
     add_force(p)
     p.set_defaults(run=run)
 
@@ -51,8 +56,12 @@ def run(args: argparse.Namespace) -> int:
     from thmas_hil.simulation.sweep import grid, sweep
 
     cfg = config.load(args.config)
-    schedulers = args.scheduler or [cfg.control.scheduler]
-    topologies = args.topology or [cfg.control.topology]
+    grid_of = cfg.sweep  # the config's sweep: section, each list overridden by an option
+    schedulers = args.scheduler or grid_of.scheduler or [cfg.control.scheduler]
+    topologies = args.topology or grid_of.topology or [cfg.control.topology]
+    sigmas = args.sigma or grid_of.sigma or [None]
+    gains = args.k_fb or grid_of.k_fb or [None]
+    seeds = args.seeds or grid_of.seeds
     choices: list[tuple[list[str], list[str]]] = [
         (schedulers, sorted(SCHEDULERS)),
         (topologies, sorted(TOPOLOGIES)),
@@ -61,15 +70,18 @@ def run(args: argparse.Namespace) -> int:
         for name in names:
             if name not in known:
                 raise ConfigError(f"{name!r}: expected one of {', '.join(known)}")
-    for s in args.sigma or []:
-        if not 1 <= s <= cfg.system.N:
+    for s in sigmas:
+        if s is not None and not 1 <= s <= cfg.system.N:
             raise ConfigError(f"--sigma {s}: expected 1..N = {cfg.system.N}")
     csv_path = output(f"{args.out}.csv", args.force, "table")
     png_path = output(f"{args.out}.png", args.force, "figure")
-    cases = grid(schedulers, topologies, args.sigma or [None], args.k_fb or [None])
+    rrd_path = None if args.rrd is None else output(args.rrd, args.force, "recording")
+    cases = grid(schedulers, topologies, sigmas, gains)
     bar = ProgressBar(enabled=sys.stderr.isatty())
-    result = sweep(cfg, cases, args.seeds, progress=lambda k, n: bar(k, n, "runs"))
-    print(f"{cfg.system.name}: {len(cases)} cases x {args.seeds} seeds, K = {cfg.system.steps}")
+    result = sweep(cfg, cases, seeds, progress=lambda k, n: bar(k, n, "runs"))
+    print(f"{cfg.system.name}: {len(cases)} cases x {seeds} seeds, K = {cfg.system.steps}")
     print(result.table())
     print(f"wrote {result.to_csv(Path(csv_path))} and {result.to_png(Path(png_path))}")
+    if rrd_path is not None:
+        print(f"wrote {result.to_rrd(cfg, rrd_path)} (open it with: rerun {rrd_path})")
     return 0

@@ -8,6 +8,7 @@ from contextlib import ExitStack
 from typing import Any
 
 from thmas_hil.cli.common import add_bus_arguments, positive_int, resolve_bus
+from thmas_hil.cli.progress import ProgressBar
 from thmas_hil.cli.stopping import StopFlag
 
 
@@ -26,7 +27,10 @@ def add_parser(sub: Any, full: bool = True) -> None:
         help="publish telemetry and take commands from the supervisor over Zenoh",
     )
     p.add_argument(
-        "--name", default=None, help="this gateway's name in zenoh.gateways (default: the first)"
+        "--name",
+        default=None,
+        help="this gateway's name: an arm of a three-phase config, else one of zenoh.gateways "
+        "(default: the first)",
     )
     p.add_argument(
         "--wait-supervisor",
@@ -58,27 +62,39 @@ def wait_for_supervisor(session: Any, system_name: str, timeout: float) -> bool:
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.apps.bridge import GatewayBridge
-    from thmas_hil.apps.zenoh_roles import gateway_spec
+    from thmas_hil.apps.zenoh_roles import gateway_names, gateway_spec
     from thmas_hil.assembly import hil_rig
+    from thmas_hil.errors import ConfigError
     from thmas_hil.link.messages import Level
-    from thmas_hil.system import resolve
+    from thmas_hil.system import arm_config, resolve
     from thmas_hil.transport.zenoh_session import open_session
 
     cfg = config.load(args.config)
-    system = resolve(cfg, args.steps)
+    names = gateway_names(cfg)
+    name = args.name or names[0]
+    if name not in names:
+        raise ConfigError(f"--name {name}: the system's gateways are {', '.join(names)}")
+    arm = next((a for a in cfg.arms if a.name == name), None)
+    # an arm's gateway runs its arm's system: its plant's phase, its modulation (system.py)
+    system = resolve(cfg if arm is None else arm_config(cfg, arm, args.steps), args.steps)
     for w in system.warnings:
         print(w, file=sys.stderr)
 
     bus, extra = resolve_bus(args, cfg, "virtual:thmas")
     stop = StopFlag().install()
-    name = args.name or next(iter(cfg.zenoh.gateways))
     with ExitStack() as stack:
         rig = stack.enter_context(
             hil_rig(system, bus, modules=args.with_modules, mode=args.mode, log=args.log, **extra)
         )
         gateway = rig.gateway
-        gateway.event_hooks.append(
-            lambda e: print(e, file=sys.stderr) if e.level >= Level.WARNING else None
+        bar = ProgressBar(enabled=sys.stderr.isatty())
+        gateway.event_hooks.append(lambda e: bar.say(str(e)) if e.level >= Level.WARNING else None)
+        gateway.hooks.append(
+            lambda t: (
+                bar(t.k + 1, system.steps, f"sigma {t.sigma}  alive {len(t.alive)}")
+                if t.k < system.steps and bar.due()
+                else None
+            )
         )
         if args.zenoh:
             spec = gateway_spec(cfg, name)
@@ -86,13 +102,19 @@ def run(args: argparse.Namespace) -> int:
                 print(
                     f"gateway {name}: WARNING: Zenoh authentication is off (no "
                     "zenoh.credentials / THMAS_ZENOH_CREDENTIALS): any peer that reaches "
-                    f"{cfg.zenoh.gateways[name]} can command this gateway",
+                    f"{cfg.zenoh.router or cfg.zenoh.gateways.get(name)} can command this gateway",
                     file=sys.stderr,
                 )
             session = stack.enter_context(open_session(spec))
             bridge = GatewayBridge.from_config(session, cfg, name)
             stack.callback(bridge.close)
             bridge.attach(gateway)
+            if args.wait_supervisor:
+                print(
+                    f"gateway {name}: waiting up to {args.wait_supervisor} s for the supervisor "
+                    f"on {cfg.zenoh.router or cfg.zenoh.gateways.get(name)} ...",
+                    file=sys.stderr,
+                )
             if args.wait_supervisor and not wait_for_supervisor(
                 session, cfg.system.name, args.wait_supervisor
             ):
@@ -101,7 +123,14 @@ def run(args: argparse.Namespace) -> int:
                     "running on the config's first decisions",
                     file=sys.stderr,
                 )
+        print(
+            f"gateway {name}: {system.steps} steps on {bus} ({gateway.mode})"
+            + ("" if args.with_modules else f", waiting for the {system.N} modules' answers")
+            + " ...",
+            file=sys.stderr,
+        )
         traj = gateway.run(system.steps, stop=lambda: bool(stop))
+        bar.end()
     print(
         f"{cfg.system.name}: {traj.steps} steps on {bus} ({gateway.mode}); "
         f"alive {len(gateway.liveness.alive)}/{system.N}"

@@ -56,7 +56,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{e.filename}: " if e.filename else ""
         print(f"thmas-hil {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # before the command took Ctrl-C for itself (StopFlag)
+        print(f"thmas-hil {args.command}: interrupted", file=sys.stderr)
         return 130
     return code
 

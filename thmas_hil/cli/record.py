@@ -16,7 +16,10 @@ def add_parser(sub: Any, full: bool = True) -> None:
         "record", help="record gateways' telemetry (Zenoh) to Rerun", description=__doc__
     )
     p.add_argument("--config", required=True, help="system YAML (zenoh.*)")
-    p.add_argument("--gateways", help="comma-separated names from zenoh.gateways (default all)")
+    p.add_argument(
+        "--gateways",
+        help="comma-separated gateway names (default all: the arms, or zenoh.gateways)",
+    )
     p.add_argument("--out", default="recording.rrd", help=".rrd file to write")
     view = p.add_mutually_exclusive_group()
     view.add_argument("--viewer", action="store_true", help="also stream to a viewer on 127.0.0.1")
@@ -25,7 +28,16 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.add_argument(
         "--until-gone",
         action="store_true",
-        help="stop when every gateway that was alive has gone (its run ended)",
+        help="stop when every gateway has ended its run and gone (or been gone for "
+        "--gone-after s); a gateway gone for a while (link cut, router restart) is waited for",
+    )
+    p.add_argument(
+        "--gone-after",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="with --until-gone: a gateway gone this long without ending its run counts as "
+        "ended (60)",
     )
     add_force(p)
     p.set_defaults(run=run)
@@ -36,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
     from thmas_hil import config
     from thmas_hil.apps.viewer import spawn_viewer
-    from thmas_hil.apps.zenoh_roles import client_spec
+    from thmas_hil.apps.zenoh_roles import client_spec, gateway_names
     from thmas_hil.link.keys import SystemKeys
     from thmas_hil.results.link_recorder import LinkRecorder
     from thmas_hil.results.rerun_recorder import open_stream
@@ -44,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config.load(args.config)
     output(args.out, args.force, "recording")
-    names = args.gateways.split(",") if args.gateways else sorted(cfg.zenoh.gateways)
+    names = args.gateways.split(",") if args.gateways else gateway_names(cfg)
     connect = args.connect
     if args.viewer:
         _, connect = spawn_viewer()
@@ -64,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             )
             now: set[str] = set()
             seen: set[str] = set()
+            gone_at: dict[str, float] = {}
             print(f"recording {', '.join(names)}: waiting for telemetry ...", file=sys.stderr)
             while not stop and (deadline is None or time.monotonic() < deadline):
                 time.sleep(0.05)
@@ -74,11 +87,18 @@ def run(args: argparse.Namespace) -> int:
                     if sample.kind == zenoh.SampleKind.PUT:
                         now.add(g)
                         seen.add(g)
+                        link.ended.discard(g)
                         print(f"gateway {g} alive: recording", file=sys.stderr)
                     else:
                         now.discard(g)
+                        gone_at[g] = time.monotonic()
                         print(f"gateway {g} gone", file=sys.stderr)
-                if args.until_gone and seen and not now:
+                finished = {
+                    g
+                    for g in seen - now
+                    if g in link.ended or time.monotonic() - gone_at[g] > args.gone_after
+                }
+                if args.until_gone and seen and finished == seen:
                     print(f"gateways {', '.join(sorted(seen))} gone: stopping", file=sys.stderr)
                     break
             tokens.undeclare()  # type: ignore[no-untyped-call]

@@ -81,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
     bar = ProgressBar(enabled=sys.stderr.isatty())
 
     def progress(t: StepTelemetry) -> None:
-        if t.k < steps:  # the last record is x(K), after the last step
+        # the last record is x(K), after the last step
+        if t.k < steps and (bar.due() or t.k + 1 == steps):
             bar(t.k + 1, steps, f"sigma {t.sigma}  error {t.error:.4g}")
 
     print(

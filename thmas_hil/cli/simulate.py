@@ -34,7 +34,7 @@ def add_parser(sub: Any, full: bool = True) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
-    from thmas_hil.simulation.simulator import simulate
+    from thmas_hil.simulation.simulator import measure
     from thmas_hil.system import resolve
 
     cfg = config.load(args.config)
@@ -44,22 +44,31 @@ def run(args: argparse.Namespace) -> int:
     system = resolve(cfg, args.steps)
     for w in system.warnings:
         print(w, file=sys.stderr)
+    keep = bool(args.out or args.rrd)  # else no K x N arrays: the metrics, taken on the fly
     bar = ProgressBar(enabled=system.steps >= 200_000 or sys.stderr.isatty())
-    traj = simulate(
-        system, scheduler_name=args.scheduler, heard=args.frames, progress=bar, kernel=args.kernel
+    traj, got = measure(
+        system,
+        keep_trajectory=keep,
+        tolerance=cfg.metrics.tolerance,
+        scheduler_name=args.scheduler,
+        heard=args.frames,
+        kernel=args.kernel,
+        progress=bar,
     )
     sched = args.scheduler or cfg.control.scheduler
     print(
         f"{cfg.system.name}: N = {system.N}, K = {system.steps}, scheduler {sched}, "
         f"{'quantised' if cfg.control.quantised else 'continuous'} inputs, "
-        f"w = {traj.w:g}, k_fb = {cfg.control.k_fb:g}"
+        f"w = {system.w_max:g}, k_fb = {cfg.control.k_fb:g}"
     )
-    print(traj.summary_table(cfg.metrics.tolerance))
+    print(got.table(cfg.model_dump(mode="json")))
     if args.out:
+        assert traj is not None
         print(f"wrote {traj.save(args.out)}")
     if args.rrd:
         from thmas_hil.results.rerun_recorder import Recorder, open_stream  # 0.4 s: when asked
 
+        assert traj is not None
         stream = open_stream(Path(args.rrd), n_modules=cfg.system.N)
         Recorder(stream, cfg.system.N, cfg.system.Ts).log_trajectory(traj)
         stream.disconnect()

@@ -17,7 +17,7 @@ occurrences:
 
 import math
 from collections import Counter, defaultdict
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import can
@@ -28,6 +28,7 @@ from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.errors import FrameError
+from thmas_hil.link.messages import StepTelemetry
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
     K_MODULO,
@@ -136,9 +137,11 @@ def check(
     system: ResolvedSystem,
     frames: Iterable[tuple[float, Frame]],
     report: ConformanceReport | None = None,
+    on_step: Callable[[StepTelemetry], None] | None = None,
 ) -> ConformanceReport:
     """Replay ``frames`` (time, decoded frame) against ``system``; into ``report`` (the one
-    :func:`read_trace` counted the frames in) when given."""
+    :func:`read_trace` counted the frames in) when given. ``on_step`` receives each step as the
+    gateway's telemetry would have carried it (what the trace shows), e.g. a recorder's."""
     report = report if report is not None else ConformanceReport()
     cfg = system.config
     n, M = system.N, system.M
@@ -147,6 +150,7 @@ def check(
     gw = cfg.gateway
     liveness = Liveness(list(range(1, n + 1)), gw.lost_after, gw.rejoin_after)
     heard = np.full(n, np.nan)
+    n_prev = np.zeros(n, dtype=np.int8)
     plant = system.plant
     x_l: float | None = None
     k_fb: float | None = None
@@ -186,6 +190,7 @@ def check(
                 report.violation("state_duplicate", f"k = {k}: module {module} x {len(ours)}")
             if ours:
                 heard[module - 1] = ours[0][1].x  # as the gateway's _on_state takes it
+                n_prev[module - 1] = ours[0][1].n_applied
             if ours and ours[0][1].operational:
                 answered.add(module)
                 report.answer_times[module].append(ours[0][0] - step.t)
@@ -193,6 +198,23 @@ def check(
                 report.violation("state_missing", f"k = {k}: module {module}")
         if i + 1 < len(steps) and x_l is not None and k_fb is not None:
             _check_law(report, k, got, step, steps[i + 1], x_l, k_fb, topo, quantised, plant)
+        if on_step is not None:
+            x = np.full(n, np.nan)
+            idx = [j - 1 for j in answered]
+            x[idx] = heard[idx]
+            on_step(
+                StepTelemetry(
+                    k=k,
+                    m=k // M,
+                    sigma=len(got),
+                    x_leader=math.nan if x_l is None else x_l,
+                    x=x,
+                    n_prev=n_prev.copy(),
+                    active=tuple(got),
+                    alive=tuple(sorted(liveness.alive)),
+                    wall=step.t,
+                )
+            )
         lost, back = liveness.update(answered)
         if lost or back:
             leader.set_available([j - 1 for j in liveness.alive])

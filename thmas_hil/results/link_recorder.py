@@ -43,6 +43,8 @@ class LinkRecorder:
         self._token = session.liveliness().declare_token(SystemKeys(system).recorder_alive)
         self.bad = 0
         self.last_k: dict[str, int] = {}
+        #: gateways whose run ended (their ``run_end`` event arrived)
+        self.ended: set[str] = set()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -59,7 +61,10 @@ class LinkRecorder:
                         rec.on_telemetry(t)
                         self.last_k[g] = t.k
                     else:
-                        rec.on_event(decode_event(s.payload.to_bytes()))
+                        ev = decode_event(s.payload.to_bytes())
+                        rec.on_event(ev)
+                        if ev.kind == "run_end":
+                            self.ended.add(g)
                 except (WireError, KeyError, ValueError):
                     self.bad += 1
         return count

@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from thmas_hil.results.metrics import RunMetrics, default_tolerance, switch_band, tail_length
+
 
 @dataclass
 class Trajectory:
@@ -76,29 +78,31 @@ class Trajectory:
             return np.asarray(np.sqrt(np.nanmean(self.deviation() ** 2, axis=1)), dtype=np.float64)
 
     def default_tolerance(self) -> float:
-        """1.5 w when quantised (the limit cycle is about w wide), else 1e-3 |x_L(K)|."""
-        if self.quantised:
-            return 1.5 * self.w
-        return 1e-3 * max(abs(float(self.x_leader[-1])), 1e-12)
+        """:func:`~thmas_hil.results.metrics.default_tolerance` of this run."""
+        return default_tolerance(self.quantised, self.w, float(self.x_leader[-1]))
 
-    def settling_step(self, tolerance: float | None = None) -> int | None:
-        """First k from which the consensus error stays within ``tolerance`` to the end."""
+    def settling_step(
+        self, tolerance: float | None = None, error: NDArray[np.float64] | None = None
+    ) -> int | None:
+        """First k from which the consensus error (``error``, when already computed) stays
+        within ``tolerance`` to the end."""
         tol = self.default_tolerance() if tolerance is None else tolerance
-        outside = np.nonzero(self.consensus_error() > tol)[0]
+        err = self.consensus_error() if error is None else error
+        outside = np.nonzero(err > tol)[0]
         if outside.size == 0:
             return 0
         last = int(outside[-1])
         return None if last == self.steps else last + 1
 
     def tail(self) -> slice:
-        """The final window over which limit cycles are measured: max(2M, K/10) steps (at
-        least x(K) itself)."""
-        n = max(1, min(self.steps, max(2 * self.M, self.steps // 10)))
+        """The final window over which limit cycles are measured (:func:`tail_length`)."""
+        n = tail_length(self.steps, self.M)
         return slice(self.steps + 1 - n, self.steps + 1)
 
-    def limit_cycle_amplitude(self) -> float:
+    def limit_cycle_amplitude(self, error: NDArray[np.float64] | None = None) -> float:
         """max_i |x_i - x_L| over the final window (quantised runs hold about w)."""
-        return float(np.max(self.consensus_error()[self.tail()]))
+        err = self.consensus_error() if error is None else error
+        return float(np.max(err[self.tail()]))
 
     def duty(self) -> NDArray[np.float64]:
         """Fraction of the K steps each follower was active (NaN for a run of no steps)."""
@@ -113,9 +117,8 @@ class Trajectory:
         return np.asarray(rises.sum(axis=0), dtype=np.int64)
 
     def switch_band(self) -> float:
-        """Continuous runs: a step that moves a state by at most this (state units; 1e-5 of
-        max |x_L|, well above the float32 rounding of the frames) is no switching event."""
-        return 1e-5 * max(float(np.max(np.abs(self.x_leader))), 1e-12)
+        """:func:`~thmas_hil.results.metrics.switch_band` of this run."""
+        return switch_band(float(np.max(np.abs(self.x_leader))))
 
     def switches(self) -> NDArray[np.int64]:
         """Switching events per follower.
@@ -134,56 +137,17 @@ class Trajectory:
             out[i] = int(np.count_nonzero(np.diff(d)))
         return out
 
+    def metrics(self, tolerance: float | None = None) -> RunMetrics:
+        """The run's metrics (:meth:`RunMetrics.of`)."""
+        return RunMetrics.of(self, tolerance)
+
     def summary(self, tolerance: float | None = None) -> dict[str, float | int | None]:
         """The headline figures of the run."""
-        duty = self.duty()
-        err = self.consensus_error()
-        sw = self.switches()
-        return {
-            "steps": self.steps,
-            "final_error": float(err[-1]),
-            "final_rms_error": float(self.rms_error()[-1]),
-            "tail_max_error": self.limit_cycle_amplitude(),
-            "tolerance": self.default_tolerance() if tolerance is None else tolerance,
-            "settling_step": self.settling_step(tolerance),
-            "duty_min": float(duty.min()),
-            "duty_max": float(duty.max()),
-            "switches_total": int(sw.sum()),
-            "switches_max": int(sw.max()),
-        }
+        return self.metrics(tolerance).summary()
 
     def summary_table(self, tolerance: float | None = None) -> str:
         """The summary as an aligned two-column text table."""
-        rows = self.summary(tolerance)
-        labels = {
-            "steps": "steps K",
-            "final_error": "final consensus error max|x_i - x_L|",
-            "final_rms_error": "final RMS error",
-            "tail_max_error": "max error over the last window (limit cycle)",
-            "tolerance": "settling band",
-            "settling_step": "settling step",
-            "duty_min": "duty min (time active / K)",
-            "duty_max": "duty max",
-            "switches_total": "switching events, all followers",
-            "switches_max": "switching events, busiest follower",
-        }
-        width = max(len(v) for v in labels.values())
-        cfg = self.config or {}
-        ts = cfg.get("system", {}).get("Ts")
-        unit = " V" if cfg.get("plant", {}).get("kind") == "mmc" else ""
-        in_units = {"final_error", "final_rms_error", "tail_max_error", "tolerance"}
-        lines = []
-        for key, value in rows.items():
-            if value is None:
-                text = "not settled"
-            elif isinstance(value, float):
-                text = f"{value:.6g}" + (unit if key in in_units else "")
-            else:
-                text = str(value)
-            if key in ("steps", "settling_step") and isinstance(value, int) and ts:
-                text += f" (t = {value * ts * 1e3:.6g} ms)"
-            lines.append(f"{labels[key]:<{width}}  {text}")
-        return "\n".join(lines)
+        return self.metrics(tolerance).table(self.config)
 
     def save(self, path: str | Path) -> Path:
         """Write ``x``, ``active``, ``u``, ``sigma`` and the resolved config (JSON) to .npz."""

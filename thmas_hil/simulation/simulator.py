@@ -21,6 +21,7 @@ import numpy as np
 
 from thmas_hil.algorithm.follower import follower_input
 from thmas_hil.native import CFLAGS, build
+from thmas_hil.results.metrics import RunMetrics, default_tolerance, switch_band, tail_length
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
 
@@ -57,7 +58,9 @@ def simulate(
         The compiled loop or the numpy reference (equal bit for bit).
     """
     if kernel == "compiled":
-        return _compiled(system, scheduler_name or system.config.control.scheduler, heard)
+        traj, _ = _compiled(system, scheduler_name or system.config.control.scheduler, heard)
+        assert traj is not None
+        return traj
     cfg = system.config
     N, M, K = system.N, system.M, system.steps
     quantised = cfg.control.quantised
@@ -116,9 +119,21 @@ def _trajectory(
     )
 
 
+_INTS = ("n", "m", "k", "scheduler", "topology", "quantised", "round", "keep", "tail_start")
+_FLOATS = ("xl_final", "tolerance", "w", "band")
+
+
 class _Conf(ctypes.Structure):
-    _fields_ = [(name, ctypes.c_int32) for name in
-                ("n", "m", "k", "scheduler", "topology", "quantised", "round")]  # fmt: skip
+    _fields_ = [*((name, ctypes.c_int32) for name in _INTS),
+                *((name, ctypes.c_double) for name in _FLOATS)]  # fmt: skip
+
+
+class _Stats(ctypes.Structure):
+    _fields_ = [*((name, ctypes.c_void_p) for name in ("err", "rms", "active_count",
+                                                        "activations", "switches")),
+                *((name, ctypes.c_double) for name in ("final_error", "final_rms", "tail_max",
+                                                        "tail_sum_sq")),
+                ("last_outside", ctypes.c_int64)]  # fmt: skip
 
 
 @cache
@@ -148,27 +163,92 @@ def leader_context(system: ResolvedSystem, float32: bool) -> tuple[np.ndarray, .
     return sigma, xl, kfb, np.array([layer.begin_step(K).x_leader])
 
 
-def _compiled(system: ResolvedSystem, scheduler_name: str, heard: Heard) -> Trajectory:
+def measure(
+    system: ResolvedSystem,
+    *,
+    keep_trajectory: bool = False,
+    curves: bool = False,
+    tolerance: float | None = None,
+    scheduler_name: str | None = None,
+    heard: Heard = "float64",
+    kernel: Kernel = "compiled",
+    progress: Progress | None = None,
+) -> tuple[Trajectory | None, RunMetrics]:
+    """Run the closed loop and measure it on the fly: the metrics always, the trajectory only
+    with ``keep_trajectory`` (else memory O(N): two state rows), the error curves over k with
+    ``curves`` (O(K)). ``kernel="numpy"``: the reference loop (with ``progress``) and
+    :meth:`RunMetrics.of`."""
+    scheduler_name = scheduler_name or system.config.control.scheduler
+    if kernel == "numpy":
+        traj = simulate(
+            system, scheduler_name=scheduler_name, heard=heard, progress=progress, kernel="numpy"
+        )
+        got = RunMetrics.of(traj, tolerance)
+        if not curves:
+            got.error = got.rms = None
+        return (traj if keep_trajectory else None), got
+    return _compiled(system, scheduler_name, heard, keep_trajectory, curves, tolerance)
+
+
+def _compiled(
+    system: ResolvedSystem,
+    scheduler_name: str,
+    heard: Heard,
+    keep: bool = True,
+    curves: bool = False,
+    tolerance: float | None = None,
+) -> tuple[Trajectory | None, RunMetrics]:
     cfg = system.config
     N, M, K = system.N, system.M, system.steps
+    quantised = cfg.control.quantised
     sigma_k, xl_k, kfb_k, xl_final = leader_context(system, heard == "float32")
     gain = np.abs(system.plant.gain(np.arange(K))).astype(np.float64)
-    X = np.empty((K + 1, N + 1))
+    X = np.empty((K + 1 if keep else 2, N + 1))
     X[0] = system.x0
-    active = np.zeros((K, N), dtype=np.uint8)
-    U = np.zeros((K, N))
+    active = np.zeros((K, N), dtype=np.uint8) if keep else None
+    U = np.zeros((K, N)) if keep else None
     sigma = np.empty(K, dtype=np.int32)
+    tol = (
+        default_tolerance(quantised, system.w_max, float(xl_final[0]))
+        if tolerance is None
+        else tolerance
+    )
+    band = switch_band(float(max(np.max(np.abs(xl_k), initial=0.0), abs(xl_final[0]))))
     conf = _Conf(N, M, K, _SCHEDULERS[scheduler_name], _TOPOLOGIES[system.topology.name],
-                 int(cfg.control.quantised), int(heard == "float32"))  # fmt: skip
+                 int(quantised), int(heard == "float32"), int(keep), K + 1 - tail_length(K, M),
+                 float(xl_final[0]), tol, system.w_max, band)  # fmt: skip
+    err = np.empty(K + 1) if curves else None
+    rms = np.empty(K + 1) if curves else None
+    counts = [np.zeros(N, dtype=np.int64) for _ in range(3)]
 
-    def ptr(a: np.ndarray) -> int:
-        return int(a.ctypes.data)
+    def ptr(a: np.ndarray | None) -> ctypes.c_void_p:
+        return ctypes.c_void_p(None if a is None else int(a.ctypes.data))
 
+    stats = _Stats(*(ptr(a) for a in (err, rms, *counts)), 0.0, 0.0, 0.0, 0.0, -1)
     code = _library().thmas_simulate(
         ctypes.byref(conf),
-        *(ctypes.c_void_p(ptr(a)) for a in (sigma_k, xl_k, kfb_k, gain, X, active, U, sigma)),
+        *(ptr(a) for a in (sigma_k, xl_k, kfb_k, gain, X, active, U, sigma)),
+        ctypes.byref(stats),
     )
     if code != 0:
         raise MemoryError("the compiled kernel could not allocate its work arrays")
-    X[K, N] = xl_final[0]
-    return _trajectory(system, X, active.view(bool), U, sigma.astype(np.int64))
+    last = stats.last_outside
+    n_tail = tail_length(K, M)
+    got = RunMetrics(
+        steps=K,
+        tolerance=tol,
+        settling_step=0 if last < 0 else None if last == K else int(last) + 1,
+        final_error=stats.final_error,
+        final_rms_error=stats.final_rms,
+        tail_max_error=stats.tail_max,
+        tail_rms=float(np.sqrt(stats.tail_sum_sq / (n_tail * N))),
+        active_steps=counts[0],
+        activations=counts[1],
+        switches=counts[2],
+        error=err,
+        rms=rms,
+    )
+    if not keep:
+        return None, got
+    assert active is not None and U is not None
+    return _trajectory(system, X, active.view(bool), U, sigma.astype(np.int64)), got

@@ -1,13 +1,15 @@
 """Sweeps: one system run over a grid of schedulers, topologies, sigma and k_fb, each over
 seeds of random initial states, with the metrics the paper and an MMC engineer compare
-(``thmas-hil compare``). Each run goes through the compiled kernel and keeps only its metrics
-and its consensus error over time (for the figure); the result exports itself as a table,
+(``thmas-hil compare``). Each run goes through the compiled kernel, which takes its metrics on
+the fly and keeps no trajectory (memory per run: O(N) and its consensus error over k, for the
+figure); the result exports itself as a table,
 CSV and PNG (consensus error over time per case, duty per module per case).
 """
 
 import csv
 import itertools
 import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from thmas_hil.config import Config
-from thmas_hil.simulation.simulator import simulate
+from thmas_hil.simulation.simulator import measure, simulate
 from thmas_hil.system import resolve
 
 #: (name, unit, what) of each metric, in table order
@@ -36,6 +38,10 @@ class Case:
     topology: str
     sigma: int | None
     k_fb: float | None
+
+    def path(self) -> str:
+        """The label as one entity path part."""
+        return re.sub(r"[^A-Za-z0-9_.-]+", "_", self.label())
 
     def label(self) -> str:
         parts = [self.scheduler, self.topology]
@@ -69,22 +75,23 @@ def with_case(cfg: Config, case: Case, seed: int) -> Config:
 def metrics(
     cfg: Config, tolerance: float | None
 ) -> tuple[dict[str, float], np.ndarray, np.ndarray]:
-    """The metrics of one run, its consensus error over k and each module's duty."""
-    traj = simulate(resolve(cfg))
-    ts, k = cfg.system.Ts, traj.steps
-    settle = traj.settling_step(tolerance)
-    duty = traj.duty()
-    sw = traj.switches()
-    tail = traj.deviation()[traj.tail()]
+    """The metrics of one run (taken on the fly by the kernel: no trajectory is kept), its
+    consensus error over k and each module's duty."""
+    _, got = measure(resolve(cfg), curves=True, tolerance=tolerance)
+    assert got.error is not None
+    ts, k = cfg.system.Ts, got.steps
+    settle = got.settling_step
+    duty = got.duty()
+    sw = got.switches
     out = {
         "settling_s": math.nan if settle is None else settle * ts,
-        "limit_cycle": traj.limit_cycle_amplitude(),
-        "rms_error": float(np.sqrt(np.nanmean(tail**2))),
+        "limit_cycle": got.tail_max_error,
+        "rms_error": got.tail_rms,
         "duty_spread": float(duty.max() - duty.min()),
-        "switch_rate": float(sw.sum()) / traj.followers.shape[1] / (k * ts),
+        "switch_rate": float(sw.sum()) / sw.size / (k * ts),
         "worst_module": float(int(np.argmax(sw)) + 1),
     }
-    return out, traj.consensus_error(), duty
+    return out, got.error, duty
 
 
 @dataclass
@@ -139,6 +146,22 @@ class SweepResult:
             writer = csv.DictWriter(f, fieldnames=["case", "seed", *(n for n, _, _ in METRICS)])
             writer.writeheader()
             writer.writerows(self.rows)
+        return path
+
+    def to_rrd(self, cfg: Config, path: Path) -> Path:
+        """Each case's run on the config's own x(0) (seed 0), kept whole this once, under
+        ``/<case>/`` with the entities of ``thmas-hil run``."""
+        from thmas_hil.results.rerun_recorder import Recorder, open_stream  # noqa: PLC0415
+
+        stream = open_stream(path, n_modules=cfg.system.N)
+        try:
+            for case in self.cases:
+                traj = simulate(resolve(with_case(cfg, case, 0)))
+                Recorder(
+                    stream, cfg.system.N, cfg.system.Ts, prefix=f"/{case.path()}"
+                ).log_trajectory(traj)
+        finally:
+            stream.disconnect()
         return path
 
     def to_png(self, path: Path) -> Path:
