@@ -4,16 +4,25 @@ that arm driven by the same decisions, bit for bit; sigma per arm follows the ne
 rule, recomputed here from the references."""
 
 import math
+import threading
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from tests.conftest import example
 from thmas_hil import config
-from thmas_hil.assembly import RunResult, run_arms
-from thmas_hil.results.rerun_recorder import read_recording
+from thmas_hil.assembly import RunResult, arm_buses, run_arms
+from thmas_hil.config import MmcPlant
+from thmas_hil.errors import ConfigError
+from thmas_hil.link.messages import Event
+from thmas_hil.protocol.frames import Frame, Nmt, NmtCommand
+from thmas_hil.results.rerun_recorder import blueprint, read_recording
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import arm_config, resolve
+from thmas_hil.testing.campaign import hil
 
 STEPS = 600
 
@@ -74,3 +83,100 @@ def test_each_arm_has_its_own_summary_and_entity_path(three_phase: dict[str, Run
         assert (first.folder / f"summary-{name}.json").is_file()
         assert sorted(data[f"/{name}/x"]) == list(range(STEPS + 1))
     assert Path(first.folder / "config.json").is_file()
+
+
+def test_without_its_supervisor_an_arm_holds_in_safe_state_and_resumes(
+    pumps_data: dict[str, Any],
+) -> None:
+    """gateway.supervisor_timeout: the supervisor gone past it at a boundary, every module to
+    safe state and (lockstep) the step held until it is back; then START and on. The states do
+    not move meanwhile, so the run is still the simulation's bit for bit."""
+    pumps_data["gateway"] = {"supervisor_timeout": 0.2}
+    cfg = config.parse(pumps_data)
+    steps = 450  # boundaries every M = 100 steps
+    gone: dict[str, float | None] = {"since": None}
+
+    def supervision() -> float | None:
+        since = gone["since"]
+        return None if since is None else time.monotonic() - since
+
+    def back_soon(e: Event) -> None:
+        if e.kind == "supervisor_lost":  # back 0.3 s after the gateway said so
+            threading.Timer(0.3, gone.__setitem__, ("since", None)).start()
+
+    with hil(cfg, steps) as r:
+        gw = r.gateway
+        gw.supervision = supervision
+        gw.event_hooks.append(back_soon)
+        gw.hooks.append(lambda t: gone.__setitem__("since", time.monotonic() - 1.0)
+                        if t.k == 150 else None)  # fmt: skip
+        nmt: list[tuple[int, NmtCommand]] = []
+        sent = gw.send
+
+        def spy(frame: Frame) -> bool:
+            if isinstance(frame, Nmt):
+                nmt.append((gw.k, frame.command))
+            return sent(frame)
+
+        gw.send = spy  # type: ignore[method-assign]
+        traj = gw.run(steps)
+    said = [(e.kind, e.k) for e in gw.events if e.kind.startswith("supervisor")]
+    assert said == [("supervisor_lost", 200), ("supervisor_back", 200)]
+    assert "step k = 200 held" in next(e.text for e in gw.events if e.kind == "supervisor_lost")
+    assert (200, NmtCommand.ENTER_SAFE_STATE) in nmt and (200, NmtCommand.START) in nmt
+    assert nmt.index((200, NmtCommand.ENTER_SAFE_STATE)) < nmt.index((200, NmtCommand.START))
+    assert not [e for e in gw.events if e.kind == "module_lost"]
+    sim = simulate(resolve(cfg, steps), heard="float32")
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
+    np.testing.assert_array_equal(traj.active, sim.active)
+
+
+def test_the_recording_shows_the_arms_side_by_side_with_modulation_and_currents(
+    three_phase: dict[str, RunResult],
+) -> None:
+    """Its blueprint: the six arms' states side by side, sigma of every arm in one plot, the
+    currents; the currents are each arm's plant's, and a leg's phase current is upper minus
+    lower (the AC current, twice the arms' AC amplitude)."""
+    cfg = config.load("config/mmc-3phase.yaml")
+    names = [a.name for a in cfg.arms]
+    root = blueprint(cfg.system.N, names).root_container
+    states, middle = list(root.contents)[:2]
+    assert [v.origin for v in states.contents] == [f"/{n}" for n in names]  # type: ignore[union-attr]
+    assert [v.name for v in middle.contents] == ["sigma", "currents"]  # type: ignore[union-attr]
+    data = read_recording(next(iter(three_phase.values())).recording)
+    k = np.arange(STEPS + 1)
+    for arm in cfg.arms:
+        want = resolve(arm_config(cfg, arm, STEPS), STEPS).plant.current(k)
+        got = data[f"/currents/i_arm/{arm.name}"]
+        assert [got[i] for i in (0, 300, STEPS)] == [want[i] for i in (0, 300, STEPS)]
+    plant = cfg.plant
+    assert isinstance(plant, MmcPlant)
+    for leg in (-120, 0, 120):
+        phase = data[f"/currents/phase/leg{leg}"]
+        for i in (0, 77, STEPS):
+            theta = 2 * math.pi * plant.f_ac * i * cfg.system.Ts + math.radians(leg)
+            assert phase[i] == pytest.approx(2 * plant.i_ac * math.sin(theta), abs=1e-9)
+
+
+def test_arms_sharing_a_bus_need_id_ranges_apart() -> None:
+    """On the virtual default each arm has a channel of its own; on one real bus the arms
+    share it and must keep their frame IDs apart (``arms[i].id_offset``), else refused
+    before anything opens; ``arms[i].bus`` gives an arm a bus of its own."""
+    data = example("mmc-3phase")
+    cfg = config.parse(data)
+    systems = {a.name: resolve(arm_config(cfg, a, 40), 40) for a in cfg.arms}
+    virtual = arm_buses(cfg, "virtual:run-x", systems)
+    assert virtual == {a.name: f"virtual:run-x-{a.name}" for a in cfg.arms}
+    with pytest.raises(ConfigError) as e:
+        arm_buses(cfg, "socketcan:vcan0", systems)
+    assert e.value.key == "arms[1].id_offset"
+    assert "arms a-upper and a-lower share bus socketcan:vcan0" in str(e.value)
+    for i, arm in enumerate(data["arms"]):
+        arm["id_offset"] = 16 * i
+    data["arms"][5]["bus"] = "socketcan:vcan5"
+    cfg = config.parse(data)
+    systems = {a.name: resolve(arm_config(cfg, a, 40), 40) for a in cfg.arms}
+    shared = arm_buses(cfg, "socketcan:vcan0", systems)
+    assert list(shared.values()) == ["socketcan:vcan0"] * 5 + ["socketcan:vcan5"]
+    assert systems["b-upper"].config.can.id_offset == 32
+    assert systems["c-lower"].config.can.interface == "socketcan"

@@ -27,7 +27,7 @@ from thmas_hil.assembly import codec_for, open_gateway_bus
 from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import NmtState, State, Status, Sync, active_ids
 from thmas_hil.simulation.simulator import simulate
-from thmas_hil.system import resolve
+from thmas_hil.system import arm_config, resolve
 from thmas_hil.transport.canbus import open_bus
 
 pytestmark = pytest.mark.vcan
@@ -479,3 +479,29 @@ def _run_over(vcan0: str, out: Path) -> subprocess.CompletedProcess[str]:
         timeout=600,
         check=False,
     )
+
+
+def test_three_phase_on_one_socketcan_bus(vcan0: str, tmp_path: Path) -> None:
+    """``config/mmc-3phase.yaml`` with its six arms on one kernel bus, their frame IDs apart
+    (``arms[i].id_offset``; the kernel's filters keep each gateway and rack to its own): every
+    arm's run is the simulation of its arm."""
+    data = example("mmc-3phase")
+    for i, arm in enumerate(data["arms"]):
+        arm["id_offset"] = 16 * i
+    path = tmp_path / "three-phase.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    steps = 240
+    done = subprocess.run(
+        [sys.executable, "-m", "thmas_hil.cli.main", "run", str(path), "--bus",
+         f"socketcan:{vcan0}", "--steps", str(steps), "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=900, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    cfg = config.load(path)
+    for arm in cfg.arms:
+        summary = json.loads((out / f"summary-{arm.name}.json").read_text())
+        sim = simulate(resolve(arm_config(cfg, arm, steps), steps), heard="float32").summary()
+        assert summary["steps"] == steps and summary["counters"]["rejected"] == 0, arm.name
+        assert summary["switches_total"] == sim["switches_total"], arm.name
+        assert summary["final_error"] == pytest.approx(sim["final_error"], abs=1e-5), arm.name

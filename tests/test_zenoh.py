@@ -45,6 +45,9 @@ class Scripted:
     def __init__(self, commands: list[Command]) -> None:
         self.commands = commands
 
+    def pending(self, gateway: str) -> int:
+        return len(self.commands)
+
     def on_gateway(self, sup: Supervisor, gateway: str) -> None:
         for cmd in self.commands:
             sup.send(gateway, cmd)

@@ -22,6 +22,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import can
+import numpy as np
+import rerun as rr
 
 from firmware_model.cboard import socketcan_command
 from firmware_model.rack import ModuleRack, parse_ids, rack_process, rack_thread, receive_ids
@@ -39,14 +41,14 @@ from thmas_hil.apps.zenoh_roles import (
     router_spec,
 )
 from thmas_hil.config import Config
-from thmas_hil.errors import BusError, ThmasError
+from thmas_hil.errors import BusError, ConfigError, ThmasError
 from thmas_hil.link.messages import Event, StepTelemetry
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import State, Status
+from thmas_hil.protocol.frames import FRAME_TYPES, State, Status
 from thmas_hil.results.link_recorder import LinkRecorder
-from thmas_hil.results.rerun_recorder import open_stream
+from thmas_hil.results.rerun_recorder import log_series, open_stream
 from thmas_hil.results.trajectory import Trajectory
-from thmas_hil.system import ResolvedSystem, arm_config, resolve
+from thmas_hil.system import ResolvedSystem, arm_config, plant_for, resolve
 from thmas_hil.transport.canbus import BusSpec, Trace, kernel_filters, open_bus
 from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.pairbus import PairBus, pair
@@ -307,10 +309,15 @@ def run_arms(
         warn(w)
     (folder / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
     recording = folder / "recording.rrd"
-    stream = open_stream(
-        recording, connect=connect, recording_id=folder.name, n_modules=cfg.system.N
-    )
     names = list(arms)
+    stream = open_stream(
+        recording,
+        connect=connect,
+        recording_id=folder.name,
+        n_modules=cfg.system.N,
+        groups=names if cfg.arms else None,
+    )
+    log_currents(stream, cfg, steps)
     with ExitStack() as stack:
         stack.callback(stream.disconnect)
         if cfg.zenoh.router is not None:  # the router first: every app is its client
@@ -324,9 +331,11 @@ def run_arms(
         link.start()
         gateways: dict[str, Gateway] = {}
         bridges: dict[str, GatewayBridge] = {}
+        channels = arm_buses(cfg, bus, systems)
         for name, system in systems.items():
-            channel = bus if len(arms) == 1 else f"{bus}-{name}"
-            rig = stack.enter_context(hil_rig(system, channel, log=log, **(bus_kwargs or {})))
+            rig = stack.enter_context(
+                hil_rig(system, channels[name], log=log, **(bus_kwargs or {}))
+            )
             for w in rig.gateway.warnings:
                 warn(w)
             session = stack.enter_context(open_session(gateway_spec(cfg, name)))
@@ -380,6 +389,52 @@ def run_arms(
         )
         (folder / f"events{suffix}.log").write_text("".join(f"{e}\n" for e in results[name].events))
     return results
+
+
+def arm_buses(cfg: Config, bus: str, systems: dict[str, ResolvedSystem]) -> dict[str, str]:
+    """Each arm's bus: its own ``arms[i].bus``, else on the run's virtual default a channel of
+    its own (``<bus>-<arm>``), else the run's bus, shared. Arms sharing a bus must use ID
+    ranges apart (``arms[i].id_offset``): refused, naming both, when they would not."""
+    out: dict[str, str] = {}
+    for name in systems:
+        arm = next((a for a in cfg.arms if a.name == name), None)
+        if arm is not None and arm.bus is not None:
+            out[name] = arm.bus
+        elif len(systems) > 1 and bus.startswith("virtual:"):
+            out[name] = f"{bus}-{name}"
+        else:
+            out[name] = bus
+    used: dict[str, dict[int, str]] = {}
+    for i, (name, system) in enumerate(systems.items()):
+        ids = set(codec_for(system.config).ids(*FRAME_TYPES))
+        taken = used.setdefault(out[name], {})
+        clash = sorted(ids & taken.keys())
+        if clash:
+            raise ConfigError(
+                f"arms {taken[clash[0]]} and {name} share bus {out[name]} and frame ID "
+                f"0x{clash[0]:03X}: give them id_offsets apart (arms[{i}].id_offset) or buses "
+                "of their own",
+                key=f"arms[{i}].id_offset",
+            )
+        taken.update(dict.fromkeys(ids, name))
+    return out
+
+
+def log_currents(stream: rr.RecordingStream, cfg: Config, steps: int | None = None) -> None:
+    """A three-phase converter's currents over the run, from each arm's plant: the arm
+    currents ``/currents/i_arm/<arm>`` and each leg's phase current (upper minus lower arm)
+    ``/currents/phase/leg<degrees>``. Nothing for a config without arms."""
+    if not cfg.arms:
+        return
+    k = np.arange((steps or cfg.system.steps) + 1)
+    current = {arm.name: plant_for(arm_config(cfg, arm, steps)).current(k) for arm in cfg.arms}
+    for name, values in current.items():
+        log_series(stream, f"/currents/i_arm/{name}", k, values, cfg.system.Ts)
+    for leg in sorted({arm.leg for arm in cfg.arms}):
+        sides = {a.side: current[a.name] for a in cfg.arms if a.leg == leg}
+        if len(sides) == 2:
+            log_series(stream, f"/currents/phase/leg{leg:g}", k, sides["upper"] - sides["lower"],
+                       cfg.system.Ts)  # fmt: skip
 
 
 def _step_side_by_side(

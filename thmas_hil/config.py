@@ -174,6 +174,11 @@ class ArmConfig(_Strict):
     #: the leg's phase (degrees): 0, -120, 120 for phases a, b, c
     leg: float = 0.0
     side: Literal["upper", "lower"]
+    #: this arm's bus, INTERFACE:CHANNEL (e.g. socketcan:vcan3); none: the run's (``run`` on
+    #: its virtual default: a channel of its own per arm; on a real bus: that bus, shared)
+    bus: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_]+:\S+$")
+    #: added to this arm's frame IDs (arms on one bus need ID ranges apart); none: can.id_offset
+    id_offset: int | None = Field(default=None, ge=0, le=0x1FF)
 
 
 class MetricsConfig(_Strict):

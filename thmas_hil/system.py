@@ -14,7 +14,7 @@ from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.schedulers import scheduler
 from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.config import ArmConfig, Config, MmcPlant
-from thmas_hil.errors import GainBoundError
+from thmas_hil.errors import ConfigError, GainBoundError
 
 
 def plant_for(cfg: Config) -> Plant:
@@ -32,6 +32,18 @@ def plant_for(cfg: Config) -> Plant:
     )
 
 
+def arm_named(cfg: Config, name: str | None, steps: int | None = None) -> Config:
+    """The system one gateway (or rack of boards) runs: arm ``name`` of a three-phase config
+    (:func:`arm_config`; none: the first), or the config itself when it has no arms."""
+    if not cfg.arms:
+        return cfg
+    arm = cfg.arms[0] if name is None else next((a for a in cfg.arms if a.name == name), None)
+    if arm is None:
+        names = ", ".join(a.name for a in cfg.arms)
+        raise ConfigError(f"no arm {name!r}: the config's arms are {names}", key="arms")
+    return arm_config(cfg, arm, steps)
+
+
 def arm_config(cfg: Config, arm: ArmConfig, steps: int | None = None) -> Config:
     """One arm of a three-phase converter as a system of its own: the plant's AC current at
     the arm's phase (the leg's, + 180 degrees for the lower arm: i_arm = I_dc/3 +- i_ac/2), and,
@@ -44,6 +56,10 @@ def arm_config(cfg: Config, arm: ArmConfig, steps: int | None = None) -> Config:
     data = cfg.model_dump(mode="json")
     data["arms"] = []
     data["plant"]["phase"] = phase
+    if arm.bus is not None:  # the arm's bus is its system's can.interface / can.channel
+        data["can"]["interface"], _, data["can"]["channel"] = arm.bus.partition(":")
+    if arm.id_offset is not None:
+        data["can"]["id_offset"] = arm.id_offset
     nlm = cfg.supervisor.nlm
     if cfg.supervisor.policy == "nlm" and nlm is not None:
         n, period = cfg.system.N, cfg.system.M * cfg.system.Ts

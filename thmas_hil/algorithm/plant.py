@@ -31,13 +31,19 @@ class Plant:
     Ts: float = 0.0
     phase: float = 0.0
 
+    def current(self, k: ArrayLike) -> FloatArray:
+        """i_dc + i_ac sin(omega k T_s + phase) at steps ``k``: for an MMC the arm current
+        i_arm(k) (A)."""
+        ks = np.asarray(k)
+        i_arm = self.i_dc + self.i_ac * np.sin(self.omega * (ks * self.Ts) + self.phase)
+        return np.asarray(i_arm, dtype=np.float64)
+
     def gain(self, k: ArrayLike) -> FloatArray:
         """Signed input gain w(k) at steps ``k`` (for an MMC, the arm current's sign)."""
         ks = np.asarray(k)
         if self.i_ac == 0.0:
             return np.full(ks.shape, self.i_dc * self.scale)
-        i_arm = self.i_dc + self.i_ac * np.sin(self.omega * (ks * self.Ts) + self.phase)
-        return np.asarray(i_arm * self.scale, dtype=np.float64)
+        return np.asarray(self.current(ks) * self.scale, dtype=np.float64)
 
     def abs_gain(self, k: int) -> float:
         """|w(k)|, the state's move per unit of applied input at step k."""

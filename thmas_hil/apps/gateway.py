@@ -130,6 +130,7 @@ class Gateway:
         #: that carries its commands); past gateway.supervisor_timeout: safe state
         self.supervision: Callable[[], float | None] | None = None
         self.supervisor_lost = False
+        self._lost_at = 0.0
         self._stop: Callable[[], bool] = lambda: False
         self._nobody = False
         #: STATE frames of operational modules taken, over the run
@@ -251,6 +252,8 @@ class Gateway:
         silence = self.supervision()
         if not self.supervisor_lost and silence is not None and silence > timeout:
             self.supervisor_lost = True
+            self.counters.supervisor_gaps += 1
+            self._lost_at = time.monotonic() - silence
             self.command_all(NmtCommand.ENTER_SAFE_STATE)
             self.emit(
                 Level.ERROR,
@@ -263,7 +266,14 @@ class Gateway:
                 time.sleep(0.05)
         if self.supervisor_lost and self.supervision() is None:
             self.supervisor_lost = False
-            self.emit(Level.WARNING, "supervisor_back", f"the supervisor is back at k = {k}")
+            away = time.monotonic() - self._lost_at
+            self.emit(
+                Level.WARNING,
+                "supervisor_back",
+                f"the supervisor is back at k = {k} after {away:.1f} s away (modules in safe "
+                + ("state, step held)" if self.pacer is None else "state)"),
+                away_s=round(away, 3),
+            )
             if self.held is None:
                 self.start()
 

@@ -34,6 +34,8 @@ class BusCounters:
     #: time and (real time) how late it started
     loop_us: int = 0
     start_error_us: int = 0
+    #: times the supervisor was gone past gateway.supervisor_timeout (modules to safe state)
+    supervisor_gaps: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in _COUNTER_NAMES}

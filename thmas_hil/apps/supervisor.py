@@ -36,6 +36,10 @@ Report = Callable[[str], None]
 class Policy(Protocol):
     """How the supervisor decides."""
 
+    def pending(self, gateway: str) -> int:
+        """How many commands ``gateway`` gets as soon as it is alive (before its first step:
+        a gateway in lockstep waits for them, so each applies at its boundary)."""
+
     def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
         """A gateway came alive."""
 
@@ -91,6 +95,9 @@ class DemandPolicy:
             if start <= m:
                 total = value
         return total
+
+    def pending(self, gateway: str) -> int:
+        return 0  # it decides as the telemetry comes
 
     def on_gateway(self, sup: "Supervisor", gateway: str) -> None:
         return

@@ -5,11 +5,17 @@ import argparse
 import sys
 import time
 from contextlib import ExitStack
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from thmas_hil.cli.common import add_bus_arguments, positive_int, resolve_bus
 from thmas_hil.cli.progress import ProgressBar
 from thmas_hil.cli.stopping import StopFlag
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from thmas_hil.apps.bridge import GatewayBridge
+    from thmas_hil.apps.supervisor import Policy
 
 
 def add_parser(sub: Any, full: bool = True) -> None:
@@ -47,26 +53,43 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.set_defaults(run=run)
 
 
-def wait_for_supervisor(session: Any, system_name: str, timeout: float) -> bool:
+def wait_for_supervisor(
+    session: "zenoh.Session",
+    system_name: str,
+    timeout: float,
+    bridge: "GatewayBridge",
+    policy: "Policy",
+    name: str,
+) -> bool:
+    """Up to ``timeout`` s for the supervisor, then for the decisions its policy sends a
+    gateway before its first step (so that each applies at its own boundary)."""
     from thmas_hil.link.keys import SystemKeys
 
     key = SystemKeys(system_name).supervisor_alive
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
-            return True
+            break
         time.sleep(0.05)
-    return False
+    else:
+        return False
+    wanted = policy.pending(name)
+    while bridge.poll() < wanted:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.apps.bridge import GatewayBridge
+    from thmas_hil.apps.supervisor import policy_for
     from thmas_hil.apps.zenoh_roles import gateway_names, gateway_spec
     from thmas_hil.assembly import hil_rig
     from thmas_hil.errors import ConfigError
     from thmas_hil.link.messages import Level
-    from thmas_hil.system import arm_config, resolve
+    from thmas_hil.system import arm_named, resolve
     from thmas_hil.transport.zenoh_session import open_session
 
     cfg = config.load(args.config)
@@ -74,13 +97,13 @@ def run(args: argparse.Namespace) -> int:
     name = args.name or names[0]
     if name not in names:
         raise ConfigError(f"--name {name}: the system's gateways are {', '.join(names)}")
-    arm = next((a for a in cfg.arms if a.name == name), None)
-    # an arm's gateway runs its arm's system: its plant's phase, its modulation (system.py)
-    system = resolve(cfg if arm is None else arm_config(cfg, arm, args.steps), args.steps)
+    # an arm's gateway runs its arm's system: its plant's phase, modulation, bus, ID offset
+    own = arm_named(cfg, name if cfg.arms else None, args.steps)
+    system = resolve(own, args.steps)
     for w in system.warnings:
         print(w, file=sys.stderr)
 
-    bus, extra = resolve_bus(args, cfg, "virtual:thmas")
+    bus, extra = resolve_bus(args, own, "virtual:thmas")
     stop = StopFlag().install()
     with ExitStack() as stack:
         rig = stack.enter_context(
@@ -116,11 +139,11 @@ def run(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
             if args.wait_supervisor and not wait_for_supervisor(
-                session, cfg.system.name, args.wait_supervisor
+                session, cfg.system.name, args.wait_supervisor, bridge, policy_for(cfg), name
             ):
                 print(
-                    f"gateway {name}: no supervisor after {args.wait_supervisor} s; "
-                    "running on the config's first decisions",
+                    f"gateway {name}: no supervisor (or not all its decisions) after "
+                    f"{args.wait_supervisor} s; running on the config's first decisions",
                     file=sys.stderr,
                 )
         print(

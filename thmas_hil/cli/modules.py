@@ -18,6 +18,9 @@ def add_parser(sub: Any, full: bool = True) -> None:
     if full:
         add_bus_arguments(p, log=False)
     p.add_argument("--ids", help="module ids to emulate, e.g. 1-12 or 1,3 (default all)")
+    p.add_argument(
+        "--arm", help="of a three-phase config: the arm whose boards these are (default the first)"
+    )
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument(
         "--impl",
@@ -30,8 +33,13 @@ def add_parser(sub: Any, full: bool = True) -> None:
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.assembly import codec_for, module_rack, native_boards, parse_ids
+    from thmas_hil.errors import ConfigError
+    from thmas_hil.system import arm_named
 
-    cfg = config.load(args.config)
+    whole = config.load(args.config)
+    if args.arm is not None and not whole.arms:
+        raise ConfigError(f"--arm {args.arm}: {args.config} has no arms")
+    cfg = arm_named(whole, args.arm)
     n = cfg.system.N
     try:
         ids = parse_ids(args.ids, n) if args.ids else list(range(1, n + 1))

@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.apps.viewer import spawn_viewer
     from thmas_hil.apps.zenoh_roles import client_spec, gateway_names
+    from thmas_hil.assembly import log_currents
     from thmas_hil.link.keys import SystemKeys
     from thmas_hil.results.link_recorder import LinkRecorder
     from thmas_hil.results.rerun_recorder import open_stream
@@ -62,7 +63,14 @@ def run(args: argparse.Namespace) -> int:
         _, connect = spawn_viewer()
     stop = StopFlag().install()
     deadline = None if args.duration is None else time.monotonic() + args.duration
-    stream = open_stream(Path(args.out), connect=connect, n_modules=cfg.system.N)
+    # several gateways (the arms of a converter): side by side, as run records them
+    stream = open_stream(
+        Path(args.out),
+        connect=connect,
+        n_modules=cfg.system.N,
+        groups=names if len(names) > 1 else None,
+    )
+    log_currents(stream, cfg)
     try:
         with open_session(client_spec(cfg, "recorder", names)) as session:
             link = LinkRecorder(

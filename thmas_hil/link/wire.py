@@ -43,6 +43,7 @@ COUNTERS = (
     "keepalives",
     "loop_us",
     "start_error_us",
+    "supervisor_gaps",
 )
 _HEAD = struct.Struct("<BBHIIHHddH")
 

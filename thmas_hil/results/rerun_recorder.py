@@ -39,8 +39,42 @@ LEVELS = {
 }
 
 
-def blueprint(n: int) -> rrb.Blueprint:
-    """States and reference on top, sigma and error below, the active-set map, events."""
+def blueprint(n: int, groups: list[str] | None = None) -> rrb.Blueprint:
+    """One system: states and reference on top, sigma and error below, the active-set map,
+    events. With ``groups`` (the arms of a converter, the cases of a sweep: each logged under
+    ``/<group>``): their states side by side, then sigma of every group in one plot (the
+    modulation), the currents (``/currents``), the errors, the events."""
+    if groups:
+        return rrb.Blueprint(
+            rrb.Vertical(
+                rrb.Horizontal(
+                    *(
+                        rrb.TimeSeriesView(
+                            origin=f"/{g}", contents=[f"/{g}/x"], name=f"{g}: x_i, x_L"
+                        )
+                        for g in groups
+                    )
+                ),
+                rrb.Horizontal(
+                    rrb.TimeSeriesView(
+                        origin="/", contents=[f"/{g}/sigma" for g in groups], name="sigma"
+                    ),
+                    rrb.TimeSeriesView(origin="/currents", name="currents"),
+                ),
+                rrb.Horizontal(
+                    rrb.TimeSeriesView(
+                        origin="/",
+                        contents=[f"/{g}/error/max" for g in groups],
+                        name="consensus error",
+                    ),
+                    rrb.TextLogView(
+                        origin="/", contents=[f"/{g}/events" for g in groups], name="events"
+                    ),
+                ),
+                row_shares=[3, 2, 2],
+            ),
+            collapse_panels=True,
+        )
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.TimeSeriesView(origin="/", contents=["/x", "/x_active"], name="states x_i, x_L"),
@@ -59,6 +93,21 @@ def blueprint(n: int) -> rrb.Blueprint:
             row_shares=[3, 2, 2, 2],
         ),
         collapse_panels=True,
+    )
+
+
+def log_series(
+    stream: rr.RecordingStream,
+    path: str,
+    k: NDArray[np.int_],
+    values: NDArray[np.float64],
+    Ts: float,
+) -> None:
+    """One scalar series over the ``k`` and ``t`` timelines (e.g. a current)."""
+    stream.send_columns(
+        path,
+        indexes=[rr.TimeColumn("k", sequence=k), rr.TimeColumn("t", duration=k * Ts)],
+        columns=rr.Scalars.columns(scalars=np.ascontiguousarray(values, np.float64)),
     )
 
 
@@ -106,7 +155,9 @@ class Recorder:
         self.logged = 0
         self.lost = 0
         self.scalars = 0
-        self._last_k: int | None = None
+        #: the last step heard; a run starts at k = 0, so steps before the first one heard
+        #: are lost too
+        self._last_k = -1
         self._block = _Block()
         self._active_count = np.zeros(n_modules)
         self._switches = np.zeros(n_modules)
@@ -133,7 +184,7 @@ class Recorder:
     # -- input --------------------------------------------------------------------------------
     def on_telemetry(self, t: StepTelemetry) -> None:
         """Buffer one step (from the gateway's hook or from Zenoh); gaps in k are counted."""
-        if self._last_k is not None and t.k > self._last_k + 1:
+        if t.k > self._last_k + 1:
             gap = t.k - self._last_k - 1
             self.lost += gap
             self.on_event(
@@ -254,7 +305,7 @@ class Recorder:
         if counters:
             for name in counters[0]:
                 self._series(
-                    f"/bus/{name}",
+                    f"{self.prefix}/bus/{name}",
                     idx,
                     np.array([c.get(name, 0) for c in counters], dtype=np.float64),
                 )
@@ -279,8 +330,10 @@ def open_stream(
     connect: str | None = None,
     recording_id: str | None = None,
     n_modules: int = 1,
+    groups: list[str] | None = None,
 ) -> rr.RecordingStream:
-    """A recording stream to an .rrd file and/or a viewer at ``connect`` (a gRPC URL)."""
+    """A recording stream to an .rrd file and/or a viewer at ``connect`` (a gRPC URL), with the
+    :func:`blueprint` of one system or of ``groups`` side by side."""
     stream = rr.RecordingStream(APP_ID, recording_id=recording_id)
     sinks: list[rr.FileSink | rr.GrpcSink] = []
     if path is not None:
@@ -288,7 +341,7 @@ def open_stream(
         sinks.append(rr.FileSink(str(path)))
     if connect is not None:
         sinks.append(rr.GrpcSink(connect))
-    stream.set_sinks(*sinks, default_blueprint=blueprint(n_modules))
+    stream.set_sinks(*sinks, default_blueprint=blueprint(n_modules, groups))
     return stream
 
 

@@ -153,7 +153,7 @@ class SweepResult:
         ``/<case>/`` with the entities of ``thmas-hil run``."""
         from thmas_hil.results.rerun_recorder import Recorder, open_stream  # noqa: PLC0415
 
-        stream = open_stream(path, n_modules=cfg.system.N)
+        stream = open_stream(path, n_modules=cfg.system.N, groups=[c.path() for c in self.cases])
         try:
             for case in self.cases:
                 traj = simulate(resolve(with_case(cfg, case, 0)))
