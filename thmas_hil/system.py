@@ -76,7 +76,9 @@ def arm_config(cfg: Config, arm: ArmConfig, steps: int | None = None) -> Config:
                 profile.append({"m": m, "sigma": sigma} | ({"x_L": x_leader} if m == 0 else {}))
                 last = sigma
         data["supervisor"] = {"profile": profile, "policy": "profile"}
-    return Config.model_validate(data)
+    out = Config.model_validate(data)
+    out._source = f"{cfg._source} (arm {arm.name})"  # its messages name the file and the arm
+    return out
 
 
 def readable_count(n: int) -> str:
