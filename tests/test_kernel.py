@@ -10,7 +10,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from thmas_hil import config
-from thmas_hil.results.metrics import RunMetrics
 from thmas_hil.simulation.simulator import leader_context, measure, simulate
 from thmas_hil.system import resolve
 
@@ -64,8 +63,8 @@ def test_compiled_kernel_equals_numpy_reference(
     assert np.array_equal(ref.sigma, fast.sigma)
     assert ref.summary() == fast.summary()
     # the metrics the kernel takes on the fly, with and without the trajectory kept, are the
-    # numpy reference's on the kept trajectory (RunMetrics.of)
-    want = RunMetrics.of(ref)
+    # numpy reference's on the kept trajectory (Trajectory.metrics)
+    want = ref.metrics()
     for keep in (True, False):
         _, got = measure(system, keep_trajectory=keep, curves=True, heard=heard)  # type: ignore[arg-type]
         assert got.error is not None and got.rms is not None

@@ -1,15 +1,12 @@
 """A run's metrics without its trajectory: what the compiled kernel measures on the fly
-(memory O(N), or O(K) with the error curves), with :meth:`RunMetrics.of` their numpy
-reference on a kept :class:`~thmas_hil.results.trajectory.Trajectory`."""
+(memory O(N), or O(K) with the error curves); ``Trajectory.metrics`` is their numpy reference
+on a kept trajectory."""
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-
-if TYPE_CHECKING:
-    from thmas_hil.results.trajectory import Trajectory
 
 _LABELS = {
     "steps": "steps K",
@@ -65,29 +62,6 @@ class RunMetrics:
     switches: NDArray[np.int64]
     error: NDArray[np.float64] | None = None
     rms: NDArray[np.float64] | None = None
-
-    @classmethod
-    def of(cls, traj: "Trajectory", tolerance: float | None = None) -> "RunMetrics":
-        """The numpy reference: the metrics of a kept trajectory (NaN-aware, for HIL runs)."""
-        err = traj.consensus_error()
-        tol = traj.default_tolerance() if tolerance is None else tolerance
-        with np.errstate(invalid="ignore"):
-            tail = traj.deviation()[traj.tail()]
-            tail_rms = float(np.sqrt(np.nanmean(tail**2))) if np.isfinite(tail).any() else np.nan
-        return cls(
-            steps=traj.steps,
-            tolerance=tol,
-            settling_step=traj.settling_step(tol, err),
-            final_error=float(err[-1]),
-            final_rms_error=float(traj.rms_error()[-1]),
-            tail_max_error=traj.limit_cycle_amplitude(err),
-            tail_rms=tail_rms,
-            active_steps=np.asarray(traj.active.sum(axis=0), dtype=np.int64),
-            activations=traj.activations(),
-            switches=traj.switches(),
-            error=err,
-            rms=traj.rms_error(),
-        )
 
     def duty(self) -> NDArray[np.float64]:
         """Fraction of the K steps each follower was active (NaN for a run of no steps)."""

@@ -138,8 +138,27 @@ class Trajectory:
         return out
 
     def metrics(self, tolerance: float | None = None) -> RunMetrics:
-        """The run's metrics (:meth:`RunMetrics.of`)."""
-        return RunMetrics.of(self, tolerance)
+        """The run's metrics: the numpy reference of what the compiled kernel takes on the fly
+        (NaN-aware, for HIL runs)."""
+        err = self.consensus_error()
+        tol = self.default_tolerance() if tolerance is None else tolerance
+        with np.errstate(invalid="ignore"):
+            tail = self.deviation()[self.tail()]
+            tail_rms = float(np.sqrt(np.nanmean(tail**2))) if np.isfinite(tail).any() else np.nan
+        return RunMetrics(
+            steps=self.steps,
+            tolerance=tol,
+            settling_step=self.settling_step(tol, err),
+            final_error=float(err[-1]),
+            final_rms_error=float(self.rms_error()[-1]),
+            tail_max_error=self.limit_cycle_amplitude(err),
+            tail_rms=tail_rms,
+            active_steps=np.asarray(self.active.sum(axis=0), dtype=np.int64),
+            activations=self.activations(),
+            switches=self.switches(),
+            error=err,
+            rms=self.rms_error(),
+        )
 
     def summary(self, tolerance: float | None = None) -> dict[str, float | int | None]:
         """The headline figures of the run."""

@@ -8,8 +8,8 @@
  * sign(u_i) (eq. 30), and x_i(k+1) = x_i(k) + |w(k)| applied (eq. 2). The leader's context per
  * step (sigma(m), x_L, k_fb: eqs. 3-6) and |w(k)| come in as arrays.
  *
- * The run's metrics are taken on the fly (results/metrics.py:RunMetrics.of is their numpy
- * reference): the consensus error max_i |x_i - x_L| and its RMS at every k, the settling step,
+ * The run's metrics are taken on the fly (Trajectory.metrics in results/trajectory.py is their
+ * numpy reference): the consensus error max_i |x_i - x_L| and its RMS at every k, the settling step,
  * the final window's maximum and RMS, each follower's time active, activations and switching
  * events. With keep = 0 only two rows of X are held (the current and the next state), and U
  * and the active sets are not kept: memory O(N), not O(K N).

@@ -177,13 +177,13 @@ def measure(
     """Run the closed loop and measure it on the fly: the metrics always, the trajectory only
     with ``keep_trajectory`` (else memory O(N): two state rows), the error curves over k with
     ``curves`` (O(K)). ``kernel="numpy"``: the reference loop (with ``progress``) and
-    :meth:`RunMetrics.of`."""
+    :meth:`Trajectory.metrics`."""
     scheduler_name = scheduler_name or system.config.control.scheduler
     if kernel == "numpy":
         traj = simulate(
             system, scheduler_name=scheduler_name, heard=heard, progress=progress, kernel="numpy"
         )
-        got = RunMetrics.of(traj, tolerance)
+        got = traj.metrics(tolerance)
         if not curves:
             got.error = got.rms = None
         return (traj if keep_trajectory else None), got
