@@ -205,9 +205,9 @@ def test_three_phase_across_namespaces_through_a_router(
     for arm in ARMS:
         # what an arm says while it has no route is lost with the route: the recorder counts
         # the gap in its telemetry, and the telemetry counts the arm's gaps in supervision
-        lost = recording[f"/{arm}/bus/lost_by_recorder"]
+        counted = recording[f"/{arm}/bus/lost_by_recorder"]
         shown = re.search(rf"gateway {arm}: \d+ steps recorded, (\d+) lost", rec_log)
-        assert shown is not None and lost[max(lost)] == int(shown.group(1)) > 0, arm
+        assert shown is not None and counted[max(counted)] == int(shown.group(1)) > 0, arm
         gaps = recording[f"/{arm}/bus/supervisor_gaps"]
         assert gaps[max(gaps)] >= (2 if arm == ARMS[0] else 1), (arm, gaps[max(gaps)])
         assert len(recording[f"/{arm}/x"]) > STEPS // 2

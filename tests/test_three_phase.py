@@ -88,12 +88,12 @@ def test_each_arm_has_its_own_summary_and_entity_path(three_phase: dict[str, Run
 def test_without_its_supervisor_an_arm_holds_in_safe_state_and_resumes(
     pumps_data: dict[str, Any],
 ) -> None:
-    """gateway.supervisor_timeout: the supervisor gone past it at a boundary, every module to
+    """gateway.supervisor_timeout: the supervisor gone past it before a step, every module to
     safe state and (lockstep) the step held until it is back; then START and on. The states do
     not move meanwhile, so the run is still the simulation's bit for bit."""
     pumps_data["gateway"] = {"supervisor_timeout": 0.2}
     cfg = config.parse(pumps_data)
-    steps = 450  # boundaries every M = 100 steps
+    steps = 450
     gone: dict[str, float | None] = {"since": None}
 
     def supervision() -> float | None:
@@ -121,10 +121,10 @@ def test_without_its_supervisor_an_arm_holds_in_safe_state_and_resumes(
         gw.send = spy  # type: ignore[method-assign]
         traj = gw.run(steps)
     said = [(e.kind, e.k) for e in gw.events if e.kind.startswith("supervisor")]
-    assert said == [("supervisor_lost", 200), ("supervisor_back", 200)]
-    assert "step k = 200 held" in next(e.text for e in gw.events if e.kind == "supervisor_lost")
-    assert (200, NmtCommand.ENTER_SAFE_STATE) in nmt and (200, NmtCommand.START) in nmt
-    assert nmt.index((200, NmtCommand.ENTER_SAFE_STATE)) < nmt.index((200, NmtCommand.START))
+    assert said == [("supervisor_lost", 151), ("supervisor_back", 151)]
+    assert "step k = 151 held" in next(e.text for e in gw.events if e.kind == "supervisor_lost")
+    assert (151, NmtCommand.ENTER_SAFE_STATE) in nmt and (151, NmtCommand.START) in nmt
+    assert nmt.index((151, NmtCommand.ENTER_SAFE_STATE)) < nmt.index((151, NmtCommand.START))
     assert not [e for e in gw.events if e.kind == "module_lost"]
     sim = simulate(resolve(cfg, steps), heard="float32")
     np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))

@@ -244,7 +244,7 @@ class Gateway:
         )
 
     def _watch_supervisor(self, k: int) -> None:
-        """At each boundary: past ``gateway.supervisor_timeout`` without the supervisor, every
+        """Before each step: past ``gateway.supervisor_timeout`` without the supervisor, every
         module to safe state until it is back; in lockstep the step is held meanwhile."""
         timeout = self.gw.supervisor_timeout
         if self.supervision is None or timeout is None:
@@ -281,8 +281,8 @@ class Gateway:
         """Run step k; returns its telemetry."""
         k = self.k
         decision = None
+        self._watch_supervisor(k)
         if k % self.M == 0:
-            self._watch_supervisor(k)
             decision, actions = self.desk.boundary(k, k // self.M, self._limits())
             for cmd in actions:
                 self._act(cmd, k)
