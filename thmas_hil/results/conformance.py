@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from thmas_hil.algorithm.follower import follower_input
+from thmas_hil.algorithm.follower import disagreement, follower_input
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.topology import Topology, topology
@@ -250,7 +250,7 @@ def _check_law(
             if any(j != LEADER and j not in x_now for j in ins):
                 continue  # a neighbour's state was not on the bus: the board held (bypassed)
             values = [[x_l if j == LEADER else x_now[j]] for j in ins]
-            d = float(follower_input(np.array([own]), values, 1.0, False)[0])
+            d = float(disagreement(np.array([own]), values)[0])
             applied = float(follower_input(np.array([own]), values, k_fb, quantised)[0])
             ambiguous = abs(d) <= _ulps(own) * len(ins)  # the board's own x is not rounded
             if not ambiguous and nxt.n_applied != int(np.sign(applied)):

@@ -35,6 +35,14 @@ def switch_band(max_abs_x_leader: float) -> float:
     return 1e-5 * max(max_abs_x_leader, 1e-12)
 
 
+def settling_after(last_outside: int | None, steps: int) -> int | None:
+    """The settling step, from the last k (0..K) whose consensus error is outside the band:
+    the step after it; 0 when none is; ``None`` (not settled) when x(K) itself is."""
+    if last_outside is None:
+        return 0
+    return None if last_outside == steps else last_outside + 1
+
+
 def tail_length(steps: int, M: int) -> int:
     """The final window over which limit cycles are measured: max(2M, K/10) steps (at least
     x(K) itself)."""

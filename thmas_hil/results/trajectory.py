@@ -9,7 +9,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from thmas_hil.results.metrics import RunMetrics, default_tolerance, switch_band, tail_length
+from thmas_hil.results.metrics import (
+    RunMetrics,
+    default_tolerance,
+    settling_after,
+    switch_band,
+    tail_length,
+)
 
 
 @dataclass
@@ -89,10 +95,7 @@ class Trajectory:
         tol = self.default_tolerance() if tolerance is None else tolerance
         err = self.consensus_error() if error is None else error
         outside = np.nonzero(err > tol)[0]
-        if outside.size == 0:
-            return 0
-        last = int(outside[-1])
-        return None if last == self.steps else last + 1
+        return settling_after(int(outside[-1]) if outside.size else None, self.steps)
 
     def tail(self) -> slice:
         """The final window over which limit cycles are measured (:func:`tail_length`)."""
@@ -141,6 +144,7 @@ class Trajectory:
         """The run's metrics: the numpy reference of what the compiled kernel takes on the fly
         (NaN-aware, for HIL runs)."""
         err = self.consensus_error()
+        rms = self.rms_error()
         tol = self.default_tolerance() if tolerance is None else tolerance
         with np.errstate(invalid="ignore"):
             tail = self.deviation()[self.tail()]
@@ -150,14 +154,14 @@ class Trajectory:
             tolerance=tol,
             settling_step=self.settling_step(tol, err),
             final_error=float(err[-1]),
-            final_rms_error=float(self.rms_error()[-1]),
+            final_rms_error=float(rms[-1]),
             tail_max_error=self.limit_cycle_amplitude(err),
             tail_rms=tail_rms,
             active_steps=np.asarray(self.active.sum(axis=0), dtype=np.int64),
             activations=self.activations(),
             switches=self.switches(),
             error=err,
-            rms=self.rms_error(),
+            rms=rms,
         )
 
     def summary(self, tolerance: float | None = None) -> dict[str, float | int | None]:

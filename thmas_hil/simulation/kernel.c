@@ -11,8 +11,9 @@
  * The run's metrics are taken on the fly (Trajectory.metrics in results/trajectory.py is their
  * numpy reference): the consensus error max_i |x_i - x_L| and its RMS at every k, the settling step,
  * the final window's maximum and RMS, each follower's time active, activations and switching
- * events. With keep = 0 only two rows of X are held (the current and the next state), and U
- * and the active sets are not kept: memory O(N), not O(K N).
+ * events; st = NULL measures nothing (a run kept whole is measured from its arrays). With
+ * keep = 0 only two rows of X are held (the current and the next state), and U and the active
+ * sets are not kept: memory O(N), not O(K N).
  */
 #include <math.h>
 #include <stdint.h>
@@ -144,7 +145,9 @@ int thmas_simulate(const kconf_t *c, const int32_t *sigma_k, const double *xl_k,
             xh[i] = heard(xk[i], c->round);
         }
         xk[n] = xl;
-        measure(st, c, xk, xl, k);
+        if (st) {
+            measure(st, c, xk, xl, k);
+        }
         /* the scheduler (restarts when sigma changes, as Scheduler.next) */
         if (c->scheduler == PAPER) {
             if (s != last_sigma) {
@@ -216,7 +219,7 @@ int thmas_simulate(const kconf_t *c, const int32_t *sigma_k, const double *xl_k,
             }
         }
         /* time active, activations, switching events (Trajectory.duty/activations/switches) */
-        for (int32_t i = 0; i < n; i++) {
+        for (int32_t i = 0; st && i < n; i++) {
             st->active_count[i] += on[i];
             st->activations[i] += on[i] && !was_on[i];
             if (c->quantised) {
@@ -232,7 +235,9 @@ int thmas_simulate(const kconf_t *c, const int32_t *sigma_k, const double *xl_k,
     }
     double *last = X + (size_t)(c->keep ? c->k : c->k & 1) * row;
     last[n] = c->xl_final;
-    measure(st, c, last, c->xl_final, c->k);
+    if (st) {
+        measure(st, c, last, c->xl_final, c->k);
+    }
     free(set), free(comb), free(idx), free(tmp), free(xh), free(err);
     free(now), free(before), free(turn), free(on), free(was_on);
     return 0;

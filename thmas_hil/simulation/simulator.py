@@ -21,7 +21,13 @@ import numpy as np
 
 from thmas_hil.algorithm.follower import follower_input
 from thmas_hil.native import CFLAGS, build
-from thmas_hil.results.metrics import RunMetrics, default_tolerance, switch_band, tail_length
+from thmas_hil.results.metrics import (
+    RunMetrics,
+    default_tolerance,
+    settling_after,
+    switch_band,
+    tail_length,
+)
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
 
@@ -58,9 +64,9 @@ def simulate(
         The compiled loop or the numpy reference (equal bit for bit).
     """
     if kernel == "compiled":
-        traj, _ = _compiled(system, scheduler_name or system.config.control.scheduler, heard)
-        assert traj is not None
-        return traj
+        run = _Kernel(system, scheduler_name or system.config.control.scheduler, heard, True)
+        run.run(None)
+        return run.trajectory()
     cfg = system.config
     N, M, K = system.N, system.M, system.steps
     quantised = cfg.control.quantised
@@ -187,68 +193,84 @@ def measure(
         if not curves:
             got.error = got.rms = None
         return (traj if keep_trajectory else None), got
-    return _compiled(system, scheduler_name, heard, keep_trajectory, curves, tolerance)
+    run = _Kernel(system, scheduler_name, heard, keep_trajectory)
+    got = run.measured(curves, tolerance)
+    return (run.trajectory() if keep_trajectory else None), got
 
 
-def _compiled(
-    system: ResolvedSystem,
-    scheduler_name: str,
-    heard: Heard,
-    keep: bool = True,
-    curves: bool = False,
-    tolerance: float | None = None,
-) -> tuple[Trajectory | None, RunMetrics]:
-    cfg = system.config
-    N, M, K = system.N, system.M, system.steps
-    quantised = cfg.control.quantised
-    sigma_k, xl_k, kfb_k, xl_final = leader_context(system, heard == "float32")
-    gain = np.abs(system.plant.gain(np.arange(K))).astype(np.float64)
-    X = np.empty((K + 1 if keep else 2, N + 1))
-    X[0] = system.x0
-    active = np.zeros((K, N), dtype=np.uint8) if keep else None
-    U = np.zeros((K, N)) if keep else None
-    sigma = np.empty(K, dtype=np.int32)
-    tol = (
-        default_tolerance(quantised, system.w_max, float(xl_final[0]))
-        if tolerance is None
-        else tolerance
-    )
-    band = switch_band(float(max(np.max(np.abs(xl_k), initial=0.0), abs(xl_final[0]))))
-    conf = _Conf(N, M, K, _SCHEDULERS[scheduler_name], _TOPOLOGIES[system.topology.name],
-                 int(quantised), int(heard == "float32"), int(keep), K + 1 - tail_length(K, M),
-                 float(xl_final[0]), tol, system.w_max, band)  # fmt: skip
-    err = np.empty(K + 1) if curves else None
-    rms = np.empty(K + 1) if curves else None
-    counts = [np.zeros(N, dtype=np.int64) for _ in range(3)]
+class _Kernel:
+    """One run of the compiled loop: its inputs (the leader's context per step, |w(k)|), the
+    arrays it fills (all of x, the inputs and the active sets with ``keep``, else two state
+    rows) and, when asked, the metrics it takes on the way."""
 
-    def ptr(a: np.ndarray | None) -> ctypes.c_void_p:
-        return ctypes.c_void_p(None if a is None else int(a.ctypes.data))
+    def __init__(self, system: ResolvedSystem, scheduler_name: str, heard: Heard, keep: bool):
+        self.system = system
+        N, M, K = system.N, system.M, system.steps
+        self.keep = keep
+        self.quantised = system.config.control.quantised
+        self.context = leader_context(system, heard == "float32")
+        self.xl_final = float(self.context[3][0])
+        self.gain = np.abs(system.plant.gain(np.arange(K))).astype(np.float64)
+        self.X = np.empty((K + 1 if keep else 2, N + 1))
+        self.X[0] = system.x0
+        self.active = np.zeros((K, N), dtype=np.uint8) if keep else None
+        self.U = np.zeros((K, N)) if keep else None
+        self.sigma = np.empty(K, dtype=np.int32)
+        self.codes = (N, M, K, _SCHEDULERS[scheduler_name], _TOPOLOGIES[system.topology.name],
+                      int(self.quantised), int(heard == "float32"), int(keep))  # fmt: skip
 
-    stats = _Stats(*(ptr(a) for a in (err, rms, *counts)), 0.0, 0.0, 0.0, 0.0, -1)
-    code = _library().thmas_simulate(
-        ctypes.byref(conf),
-        *(ptr(a) for a in (sigma_k, xl_k, kfb_k, gain, X, active, U, sigma)),
-        ctypes.byref(stats),
-    )
-    if code != 0:
-        raise MemoryError("the compiled kernel could not allocate its work arrays")
-    last = stats.last_outside
-    n_tail = tail_length(K, M)
-    got = RunMetrics(
-        steps=K,
-        tolerance=tol,
-        settling_step=0 if last < 0 else None if last == K else int(last) + 1,
-        final_error=stats.final_error,
-        final_rms_error=stats.final_rms,
-        tail_max_error=stats.tail_max,
-        tail_rms=float(np.sqrt(stats.tail_sum_sq / (n_tail * N))),
-        active_steps=counts[0],
-        activations=counts[1],
-        switches=counts[2],
-        error=err,
-        rms=rms,
-    )
-    if not keep:
-        return None, got
-    assert active is not None and U is not None
-    return _trajectory(system, X, active.view(bool), U, sigma.astype(np.int64)), got
+    def run(self, stats: "_Stats | None", tolerance: float = 0.0, band: float = 0.0) -> None:
+        K, M = self.system.steps, self.system.M
+        conf = _Conf(*self.codes, K + 1 - tail_length(K, M), self.xl_final, tolerance,
+                     self.system.w_max, band)  # fmt: skip
+        sigma_k, xl_k, kfb_k, _ = self.context
+        arrays = (sigma_k, xl_k, kfb_k, self.gain, self.X, self.active, self.U, self.sigma)
+        code = _library().thmas_simulate(
+            ctypes.byref(conf),
+            *(_ptr(a) for a in arrays),
+            None if stats is None else ctypes.byref(stats),
+        )
+        if code != 0:
+            raise MemoryError("the compiled kernel could not allocate its work arrays")
+
+    def measured(self, curves: bool, tolerance: float | None) -> RunMetrics:
+        """Run it taking the metrics on the fly (the error curves over k with ``curves``)."""
+        system = self.system
+        N, M, K = system.N, system.M, system.steps
+        tol = (
+            default_tolerance(self.quantised, system.w_max, self.xl_final)
+            if tolerance is None
+            else tolerance
+        )
+        xl_k = self.context[1]
+        band = switch_band(float(max(np.max(np.abs(xl_k), initial=0.0), abs(self.xl_final))))
+        err = np.empty(K + 1) if curves else None
+        rms = np.empty(K + 1) if curves else None
+        counts = [np.zeros(N, dtype=np.int64) for _ in range(3)]
+        stats = _Stats(*(_ptr(a) for a in (err, rms, *counts)), 0.0, 0.0, 0.0, 0.0, -1)
+        self.run(stats, tol, band)
+        last = int(stats.last_outside)
+        return RunMetrics(
+            steps=K,
+            tolerance=tol,
+            settling_step=settling_after(None if last < 0 else last, K),
+            final_error=stats.final_error,
+            final_rms_error=stats.final_rms,
+            tail_max_error=stats.tail_max,
+            tail_rms=float(np.sqrt(stats.tail_sum_sq / (tail_length(K, M) * N))),
+            active_steps=counts[0],
+            activations=counts[1],
+            switches=counts[2],
+            error=err,
+            rms=rms,
+        )
+
+    def trajectory(self) -> Trajectory:
+        assert self.active is not None and self.U is not None
+        return _trajectory(
+            self.system, self.X, self.active.view(bool), self.U, self.sigma.astype(np.int64)
+        )
+
+
+def _ptr(a: np.ndarray | None) -> ctypes.c_void_p:
+    return ctypes.c_void_p(None if a is None else int(a.ctypes.data))
