@@ -102,13 +102,13 @@ def test_stopping_mid_run_leaves_safe_modules_and_a_complete_recording(
     def progress(t: StepTelemetry) -> None:
         holder["k"] = t.k
 
-    result = run_system(
+    (result,) = run_system(
         cfg,
         tmp_path / "run",
         bus="virtual:stop-test",
         progress=progress,
         stop=lambda: holder["k"] >= 120,
-    )
+    ).values()
     assert result.stopped and result.trajectory.steps == 121
     assert any(e.kind == "safe_state" and "stopped" in e.text for e in result.events)
     data = read_recording(result.recording)

@@ -14,7 +14,7 @@ import pytest
 
 from tests.conftest import example
 from thmas_hil import config
-from thmas_hil.assembly import RunResult, arm_buses, run_arms
+from thmas_hil.assembly import RunResult, arm_buses, run_system
 from thmas_hil.config import MmcPlant
 from thmas_hil.errors import ConfigError
 from thmas_hil.link.messages import Event
@@ -31,7 +31,7 @@ STEPS = 600
 def three_phase(tmp_path_factory: pytest.TempPathFactory) -> dict[str, RunResult]:
     cfg = config.load("config/mmc-3phase.yaml")
     folder = tmp_path_factory.mktemp("mmc3")
-    return run_arms(cfg, folder, bus="virtual:three-phase", steps=STEPS)
+    return run_system(cfg, folder, bus="virtual:three-phase", steps=STEPS)
 
 
 def test_every_arm_equals_its_simulation(three_phase: dict[str, RunResult]) -> None:

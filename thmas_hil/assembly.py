@@ -68,7 +68,6 @@ __all__ = [
     "parse_ids",
     "rack_thread",
     "receive_ids",
-    "run_arms",
     "run_system",
 ]
 
@@ -277,31 +276,14 @@ def run_system(
     progress: Callable[[StepTelemetry], None] | None = None,
     stop: Callable[[], bool] = lambda: False,
     warn: Callable[[str], None] = lambda w: None,
-) -> RunResult:
-    """Run gateway, modules, supervisor and recorder; returns when the run ended or stopped.
-    ``warn`` gets the resolved config's warnings (Theorem 1, Remark 2) before step 0."""
-    results = run_arms(cfg, folder, bus=bus, bus_kwargs=bus_kwargs, log=log, steps=steps,
-                       connect=connect, progress=progress, stop=stop, warn=warn)  # fmt: skip
-    return results[GATEWAY]
-
-
-def run_arms(
-    cfg: Config,
-    folder: Path,
-    *,
-    bus: str,
-    bus_kwargs: dict[str, Any] | None = None,
-    log: str | None = None,
-    steps: int | None = None,
-    connect: str | None = None,
-    progress: Callable[[StepTelemetry], None] | None = None,
-    stop: Callable[[], bool] = lambda: False,
-    warn: Callable[[str], None] = lambda w: None,
 ) -> dict[str, RunResult]:
-    """Every arm of ``cfg.arms`` of a three-phase converter (each its own bus ``bus-<arm>``,
-    gateway and boards; one supervisor doing nearest-level modulation; the recorder; all
-    through a Zenoh router), or without arms the one gateway of :func:`run_system`. The arms
-    step side by side, each in lockstep. Results by gateway name."""
+    """Run gateway, modules, supervisor and recorder; returns when the run ended or stopped,
+    the results by gateway name. With ``cfg.arms`` every arm of a three-phase converter (each
+    its own bus, gateway and boards; one supervisor doing nearest-level modulation; all
+    through a Zenoh router), stepping side by side, each in lockstep. ``warn`` gets the
+    resolved configs' warnings (Theorem 1, Remark 2) before step 0."""
+    if log is not None and len(cfg.arms) > 1:
+        raise ThmasError("--log: one trace per bus; a three-phase run has one bus per arm")
     cfg = embedded(cfg, folder)
     arms = {arm.name: arm_config(cfg, arm, steps) for arm in cfg.arms} or {GATEWAY: cfg}
     systems = {name: resolve(arm, steps) for name, arm in arms.items()}

@@ -65,7 +65,7 @@ def run_folder(name: str, out: str | None, force: bool) -> Path:
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.apps.viewer import spawn_viewer
-    from thmas_hil.assembly import run_arms, run_system
+    from thmas_hil.assembly import run_system
     from thmas_hil.link.messages import Level, StepTelemetry
 
     cfg = config.load(args.config)
@@ -89,24 +89,22 @@ def run(args: argparse.Namespace) -> int:
         f"{cfg.system.name}: N = {cfg.system.N}, K = {steps}, bus {bus}, run folder {folder}",
         file=sys.stderr,
     )
-    common: dict[str, Any] = {
-        "bus": bus,
-        "steps": args.steps,
-        "connect": connect,
-        "progress": progress,
-        "stop": lambda: bool(stop),
-        "warn": lambda w: print(w, file=sys.stderr),
-    }
-    if cfg.arms:
-        if args.log:
-            raise ThmasError("--log: one trace per bus; a three-phase run has one bus per arm")
-        results = run_arms(cfg, folder, **common)
-    else:
-        results = {"": run_system(cfg, folder, bus_kwargs=bus_kwargs, log=args.log, **common)}
+    results = run_system(
+        cfg,
+        folder,
+        bus=bus,
+        bus_kwargs=bus_kwargs,
+        log=args.log,
+        steps=args.steps,
+        connect=connect,
+        progress=progress,
+        stop=lambda: bool(stop),
+        warn=lambda w: print(w, file=sys.stderr),
+    )
     failures = []
     for name, result in results.items():
         traj = result.trajectory
-        title = f"{cfg.system.name} arm {name}" if name else cfg.system.name
+        title = f"{cfg.system.name} arm {name}" if cfg.arms else cfg.system.name
         print(
             f"\n{title}: {traj.steps} of {steps} steps"
             f"{' (stopped: modules in safe state)' if result.stopped else ''}"
