@@ -19,6 +19,7 @@ from thmas_hil.config import Config
 from thmas_hil.errors import WireError
 from thmas_hil.link.keys import ROOT, SystemKeys
 from thmas_hil.link.messages import Command, Event, StepTelemetry
+from thmas_hil.link.presence import Presence
 from thmas_hil.link.wire import (
     command_json,
     decode_ack,
@@ -44,7 +45,8 @@ class Policy(Protocol):
         """A gateway came alive."""
 
     def on_period(self, sup: "Supervisor", gateway: str, rec: StepTelemetry) -> None:
-        """Telemetry of a new period m arrived from ``gateway``."""
+        """Telemetry of a new period m arrived from ``gateway`` (``sup.view[gateway].latest``
+        is still the sample before it)."""
 
 
 class ProfilePolicy:
@@ -52,7 +54,6 @@ class ProfilePolicy:
 
     def __init__(self, cfg: Config, steps: int | None = None) -> None:
         self.commands = profile_commands(resolve(cfg, steps).decisions)
-        self._last_m: dict[str, int] = {}
 
     def pending(self, gateway: str) -> int:
         """How many commands ``gateway`` gets before its first step."""
@@ -66,9 +67,9 @@ class ProfilePolicy:
             self._send(sup, gateway, after=-1)
 
     def on_period(self, sup: "Supervisor", gateway: str, rec: StepTelemetry) -> None:
-        if rec.m < self._last_m.get(gateway, -1):  # its periods started again: a new run
+        before = sup.view[gateway].latest
+        if before is not None and rec.m < before.m:  # its periods started again: a new run
             self._send(sup, gateway, after=rec.m)
-        self._last_m[gateway] = rec.m
 
     def _send(self, sup: "Supervisor", gateway: str, after: int) -> None:
         for m, cmd in sorted(self.commands.items()):
@@ -141,14 +142,9 @@ def policy_for(cfg: Config) -> Policy:
 
 
 @dataclass
-class GatewayView:
-    """What the supervisor knows of one gateway."""
+class GatewayView(Presence):
+    """What the supervisor knows of one gateway: its presence and what it said."""
 
-    alive: bool = False
-    #: its run ended (its ``run_end`` event); cleared when it comes alive again
-    ended: bool = False
-    #: when its token went (monotonic s); None while it is there
-    gone_since: float | None = None
     latest: StepTelemetry | None = None
     samples: int = 0
     #: acks heard, and how many said "applied" (over the whole run)
@@ -214,10 +210,7 @@ class Supervisor:
             if g not in self.view:
                 continue
             alive = s.kind == zenoh.SampleKind.PUT
-            self.view[g].alive = alive
-            self.view[g].gone_since = None if alive else time.monotonic()
-            if alive:
-                self.view[g].ended = False
+            self.view[g].token(alive, time.monotonic())
             self.report(f"gateway {g} {'alive' if alive else 'gone'}")
             if alive:
                 self.policy.on_gateway(self, g)
@@ -231,11 +224,10 @@ class Supervisor:
                 self.report(f"gateway {g}: bad telemetry: {e}")
                 continue
             v = self.view[g]
-            new_period = v.latest is None or rec.m != v.latest.m
+            if v.latest is None or rec.m != v.latest.m:
+                self.policy.on_period(self, g, rec)
             v.latest = rec
             v.samples += 1
-            if new_period:
-                self.policy.on_period(self, g, rec)
         for sub, kind in ((self._acks, "ack"), (self._events, "event")):
             while (s := sub.try_recv()) is not None:
                 g = SystemKeys.gateway_of(str(s.key_expr))
@@ -255,7 +247,7 @@ class Supervisor:
                     else:
                         ev = decode_event(s.payload.to_bytes())
                         self.view[g].events.append(ev)
-                        self.view[g].ended |= ev.kind == "run_end"
+                        self.view[g].event(ev.kind)
                         self.report(f"gateway {g}: {ev}")
                 except (WireError, KeyError, ValueError) as e:
                     self.report(f"gateway {g}: bad {kind}: {e}")

@@ -31,6 +31,37 @@ def positive_int(text: str) -> int:
     return value
 
 
+def add_watch_arguments(p: argparse.ArgumentParser) -> None:
+    """What the apps that watch gateways (supervisor, record) take: which gateways, for how
+    long, and ``--until-gone`` / ``--gone-after`` (:meth:`Presence.finished`)."""
+    p.add_argument(
+        "--gateways",
+        help="comma-separated gateway names (default all: the arms, or zenoh.gateways)",
+    )
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument(
+        "--until-gone",
+        action="store_true",
+        help="stop once every gateway has ended its run (or been gone for --gone-after s); "
+        "a gateway gone for a while (link cut, router restart) is waited for",
+    )
+    p.add_argument(
+        "--gone-after",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="with --until-gone: a gateway gone this long without ending its run counts as "
+        "ended (60)",
+    )
+
+
+def watched(args: argparse.Namespace, cfg: "Config") -> list[str]:
+    """The gateways ``--gateways`` names, else all of the system's."""
+    from thmas_hil.apps.zenoh_roles import gateway_names
+
+    return args.gateways.split(",") if args.gateways else gateway_names(cfg)
+
+
 def add_force(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite outputs that exist")
 

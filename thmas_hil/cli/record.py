@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from thmas_hil.cli.common import add_force, output
+from thmas_hil.cli.common import add_force, add_watch_arguments, output, watched
 from thmas_hil.cli.stopping import StopFlag
 
 
@@ -16,29 +16,11 @@ def add_parser(sub: Any, full: bool = True) -> None:
         "record", help="record gateways' telemetry (Zenoh) to Rerun", description=__doc__
     )
     p.add_argument("--config", required=True, help="system YAML (zenoh.*)")
-    p.add_argument(
-        "--gateways",
-        help="comma-separated gateway names (default all: the arms, or zenoh.gateways)",
-    )
+    add_watch_arguments(p)
     p.add_argument("--out", default="recording.rrd", help=".rrd file to write")
     view = p.add_mutually_exclusive_group()
     view.add_argument("--viewer", action="store_true", help="also stream to a viewer on 127.0.0.1")
     view.add_argument("--connect", metavar="URL", help="also stream to a running viewer")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument(
-        "--until-gone",
-        action="store_true",
-        help="stop when every gateway has ended its run and gone (or been gone for "
-        "--gone-after s); a gateway gone for a while (link cut, router restart) is waited for",
-    )
-    p.add_argument(
-        "--gone-after",
-        type=float,
-        default=60.0,
-        metavar="S",
-        help="with --until-gone: a gateway gone this long without ending its run counts as "
-        "ended (60)",
-    )
     add_force(p)
     p.set_defaults(run=run)
 
@@ -48,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
 
     from thmas_hil import config
     from thmas_hil.apps.viewer import spawn_viewer
-    from thmas_hil.apps.zenoh_roles import client_spec, gateway_names
+    from thmas_hil.apps.zenoh_roles import client_spec
     from thmas_hil.assembly import log_currents
     from thmas_hil.link.keys import SystemKeys
     from thmas_hil.results.link_recorder import LinkRecorder
@@ -57,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config.load(args.config)
     output(args.out, args.force, "recording")
-    names = args.gateways.split(",") if args.gateways else gateway_names(cfg)
+    names = watched(args, cfg)
     connect = args.connect
     if args.viewer:
         _, connect = spawn_viewer()
@@ -82,9 +64,6 @@ def run(args: argparse.Namespace) -> int:
                 zenoh.handlers.FifoChannel(1000),
                 history=True,
             )
-            now: set[str] = set()
-            seen: set[str] = set()
-            gone_at: dict[str, float] = {}
             print(f"recording {', '.join(names)}: waiting for telemetry ...", file=sys.stderr)
             while not stop and (deadline is None or time.monotonic() < deadline):
                 time.sleep(0.05)
@@ -92,22 +71,14 @@ def run(args: argparse.Namespace) -> int:
                     g = SystemKeys.gateway_of(str(sample.key_expr))
                     if g not in names:
                         continue
-                    if sample.kind == zenoh.SampleKind.PUT:
-                        now.add(g)
-                        seen.add(g)
-                        link.ended.discard(g)
-                        print(f"gateway {g} alive: recording", file=sys.stderr)
-                    else:
-                        now.discard(g)
-                        gone_at[g] = time.monotonic()
-                        print(f"gateway {g} gone", file=sys.stderr)
-                finished = {
-                    g
-                    for g in seen - now
-                    if g in link.ended or time.monotonic() - gone_at[g] > args.gone_after
-                }
-                if args.until_gone and seen and finished == seen:
-                    print(f"gateways {', '.join(sorted(seen))} gone: stopping", file=sys.stderr)
+                    alive = sample.kind == zenoh.SampleKind.PUT
+                    link.presence[g].token(alive, time.monotonic())
+                    print(f"gateway {g} {'alive: recording' if alive else 'gone'}", file=sys.stderr)
+                now = time.monotonic()
+                if args.until_gone and all(
+                    p.finished(now, args.gone_after) for p in link.presence.values()
+                ):
+                    print(f"gateways {', '.join(names)} gone: stopping", file=sys.stderr)
                     break
             tokens.undeclare()  # type: ignore[no-untyped-call]
             link.close()

@@ -10,6 +10,7 @@ import zenoh
 
 from thmas_hil.errors import WireError
 from thmas_hil.link.keys import GatewayKeys, SystemKeys
+from thmas_hil.link.presence import Presence
 from thmas_hil.link.wire import decode_event, decode_telemetry
 from thmas_hil.results.rerun_recorder import Recorder
 
@@ -43,8 +44,8 @@ class LinkRecorder:
         self._token = session.liveliness().declare_token(SystemKeys(system).recorder_alive)
         self.bad = 0
         self.last_k: dict[str, int] = {}
-        #: gateways whose run ended (their ``run_end`` event arrived)
-        self.ended: set[str] = set()
+        #: each gateway's presence, as far as its events tell (the caller follows its token)
+        self.presence = {g: Presence() for g in gateways}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -63,8 +64,7 @@ class LinkRecorder:
                     else:
                         ev = decode_event(s.payload.to_bytes())
                         rec.on_event(ev)
-                        if ev.kind == "run_end":
-                            self.ended.add(g)
+                        self.presence[g].event(ev.kind)
                 except (WireError, KeyError, ValueError):
                     self.bad += 1
         return count
