@@ -30,6 +30,9 @@ class ListSource:
     def take(self, m: int) -> list[Command]:
         return self.by_m.pop(m, [])
 
+    def silent_for(self) -> float | None:
+        return None
+
 
 @pytest.mark.parametrize(("example", "steps"), [("mmc", 3200), ("pumps", 1500)])
 def test_hil_equals_simulation_in_lockstep(

@@ -247,6 +247,9 @@ def test_operator_safe_state_holds_until_start(pumps_data: dict[str, Any]) -> No
                 5: [Command(action=Action.START, id=2)],
             }.get(m, [])
 
+        def silent_for(self) -> float | None:
+            return None
+
     with hil(cfg, 800, source=Source()) as r:
         traj = r.gateway.run(800)
     ev = list(r.gateway.events)

@@ -14,6 +14,7 @@ import pytest
 
 from tests.conftest import example
 from thmas_hil import config
+from thmas_hil.apps.commands import ProfileSource
 from thmas_hil.assembly import RunResult, arm_buses, run_system
 from thmas_hil.config import MmcPlant
 from thmas_hil.errors import ConfigError
@@ -96,17 +97,19 @@ def test_without_its_supervisor_an_arm_holds_in_safe_state_and_resumes(
     steps = 450
     gone: dict[str, float | None] = {"since": None}
 
-    def supervision() -> float | None:
-        since = gone["since"]
-        return None if since is None else time.monotonic() - since
+    class Supervised(ProfileSource):
+        """The config's decisions, from a supervisor that goes away and comes back."""
+
+        def silent_for(self) -> float | None:
+            since = gone["since"]
+            return None if since is None else time.monotonic() - since
 
     def back_soon(e: Event) -> None:
         if e.kind == "supervisor_lost":  # back 0.3 s after the gateway said so
             threading.Timer(0.3, gone.__setitem__, ("since", None)).start()
 
-    with hil(cfg, steps) as r:
+    with hil(cfg, steps, source=Supervised(resolve(cfg, steps).decisions)) as r:
         gw = r.gateway
-        gw.supervision = supervision
         gw.event_hooks.append(back_soon)
         gw.hooks.append(lambda t: gone.__setitem__("since", time.monotonic() - 1.0)
                         if t.k == 150 else None)  # fmt: skip

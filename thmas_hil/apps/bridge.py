@@ -67,11 +67,11 @@ class GatewayBridge:
         self._cmds = session.declare_subscriber(keys.cmd, self._on_command)
         self._query = session.declare_queryable(keys.status, self._on_query)
         self._token = session.liveliness().declare_token(keys.alive)
-        self._supervisor = session.liveliness().declare_subscriber(
-            SystemKeys(keys.system).supervisor_alive, zenoh.handlers.FifoChannel(64), history=True
-        )
         #: when the supervisor's token went (monotonic s); None: it is there, or never was
         self._supervisor_gone: float | None = None
+        self._supervisor = session.liveliness().declare_subscriber(
+            SystemKeys(keys.system).supervisor_alive, self._on_supervisor, history=True
+        )
         self._queue: deque[tuple[str, Any]] = deque()
         self._queued_telemetry = 0
         self._wake = threading.Condition()
@@ -80,11 +80,9 @@ class GatewayBridge:
         self._thread.start()
 
     def attach(self, gateway: Gateway) -> None:
-        """Become ``gateway``'s command source, its supervisor watch, and listen to its
-        telemetry and events."""
+        """Become ``gateway``'s command source and listen to its telemetry and events."""
         self.gateway = gateway
         gateway.source = self
-        gateway.supervision = self.supervisor_silence
         gateway.hooks.append(self.on_telemetry)
         gateway.event_hooks.append(self.on_event)
 
@@ -145,15 +143,19 @@ class GatewayBridge:
             out, self._inbox = self._inbox, []
         return out
 
-    def supervisor_silence(self) -> float | None:
-        """How long (s) the supervisor has been gone (its liveliness token undeclared, or its
-        link lost); ``None`` while it is there or before it ever was."""
-        while (sample := self._supervisor.try_recv()) is not None:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._supervisor_gone = None
-            elif self._supervisor_gone is None:
-                self._supervisor_gone = time.monotonic()
-        return None if self._supervisor_gone is None else time.monotonic() - self._supervisor_gone
+    def _on_supervisor(self, sample: zenoh.Sample) -> None:
+        """Zenoh's receive thread: the supervisor's token declared, or gone (undeclared, or
+        its link lost)."""
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._supervisor_gone = None
+        elif self._supervisor_gone is None:
+            self._supervisor_gone = time.monotonic()
+
+    def silent_for(self) -> float | None:
+        """How long (s) the supervisor has been gone; ``None`` while it is there or before it
+        ever was (the gateway asks before every step: an attribute read, nothing more)."""
+        since = self._supervisor_gone
+        return None if since is None else time.monotonic() - since
 
     def acks_heard(self) -> bool:
         """Whether some subscriber receives this gateway's acks."""

@@ -87,6 +87,10 @@ class CommandSource(Protocol):
     def take(self, m: int) -> list[Command]:
         """Commands that arrived since the last boundary, oldest first."""
 
+    def silent_for(self) -> float | None:
+        """How long (s) whoever sends the commands (the supervisor) has been gone; ``None``
+        while it is there, before it ever was, or for a source that cannot go away."""
+
 
 class ProfileSource:
     """The config's ``supervisor.profile``, one command per listed period."""
@@ -97,6 +101,9 @@ class ProfileSource:
     def take(self, m: int) -> list[Command]:
         cmd = self._by_m.get(m)
         return [cmd] if cmd is not None else []
+
+    def silent_for(self) -> float | None:
+        return None  # the config is always there
 
 
 Emit = Callable[..., None]

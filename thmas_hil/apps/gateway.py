@@ -28,6 +28,7 @@ from thmas_hil.apps.sender import BusCounters, Sender
 from thmas_hil.config import MmcPlant
 from thmas_hil.errors import ConfigError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
+from thmas_hil.link.presence import RUN_END
 from thmas_hil.protocol.bustime import step_bus_time
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import (
@@ -126,9 +127,7 @@ class Gateway:
         self._restart_at: dict[int, int] = {}
         #: an operator's stop / safe command holds until a start command: no automatic START
         self.held: Action | None = None
-        #: how long (s) the supervisor has been gone, None while it is there (set by the link
-        #: that carries its commands); past gateway.supervisor_timeout: safe state
-        self.supervision: Callable[[], float | None] | None = None
+        #: the command source's sender (the supervisor) gone past gateway.supervisor_timeout
         self.supervisor_lost = False
         self._lost_at = 0.0
         self._stop: Callable[[], bool] = lambda: False
@@ -247,9 +246,9 @@ class Gateway:
         """Before each step: past ``gateway.supervisor_timeout`` without the supervisor, every
         module to safe state until it is back; in lockstep the step is held meanwhile."""
         timeout = self.gw.supervisor_timeout
-        if self.supervision is None or timeout is None:
+        if timeout is None:
             return
-        silence = self.supervision()
+        silence = self.source.silent_for()
         if not self.supervisor_lost and silence is not None and silence > timeout:
             self.supervisor_lost = True
             self.counters.supervisor_gaps += 1
@@ -262,9 +261,10 @@ class Gateway:
                 "s): every module in safe state until it is back"
                 + (f"; step k = {k} held" if self.pacer is None else ""),
             )
-            while self.pacer is None and self.supervision() is not None and not self._stop():
+            held = self.pacer is None  # lockstep: the step waits for the supervisor
+            while held and self.source.silent_for() is not None and not self._stop():
                 time.sleep(0.05)
-        if self.supervisor_lost and self.supervision() is None:
+        if self.supervisor_lost and self.source.silent_for() is None:
             self.supervisor_lost = False
             away = time.monotonic() - self._lost_at
             self.emit(
@@ -548,4 +548,4 @@ class Gateway:
                 self.realtime.leave()
             self.running = False
             self.safe_stop(reason)
-            self.emit(Level.INFO, "run_end", f"run ended at k = {self.k}: {reason}", k=self.k)
+            self.emit(Level.INFO, RUN_END, f"run ended at k = {self.k}: {reason}", k=self.k)
