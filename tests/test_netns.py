@@ -6,8 +6,9 @@ namespaces of their own, joined by veth pairs on a bridge in the router's namesp
 Faults: the router killed and started again; one arm's link cut for longer than the Zenoh lease
 and restored; SAFE commands put on wildcard keys, from an account that may not command and
 from the supervisor's. Each arm holds in safe state while it has no supervisor
-(``gateway.supervisor_timeout``; lockstep holds its step), comes back, and ends its run equal
-to the simulation of its arm; every telemetry gap is counted by the recorder; nothing crashes.
+(``gateway.supervisor_timeout``; lockstep holds its step) and comes back; stopped (Ctrl-C) once
+the faults are over, whatever the machine's speed, each arm's run is the simulation of its
+arm for as many steps; every telemetry gap is counted by the recorder; nothing crashes.
 
 Needs root (``ip netns``); the test fails, loudly, where that is not possible."""
 
@@ -37,7 +38,8 @@ HOSTS = ["r", "s", *(f"g{i}" for i in range(1, len(ARMS) + 1))]
 NS = {role: f"thmas-{TAG}-{role}" for role in HOSTS}
 ADDR = {role: f"10.231.0.{i}" for i, role in enumerate(HOSTS, start=1)}
 GATEWAY_OF = {f"g{i}": arm for i, arm in enumerate(ARMS, start=1)}
-STEPS = 8000
+#: longer than any machine takes for the faults below: the arms are stopped (Ctrl-C) after them
+STEPS = 400_000
 
 
 def sh(*cmd: str) -> None:
@@ -132,14 +134,18 @@ def test_three_phase_across_namespaces_through_a_router(
         procs["rec"] = start(namespaces["s"], log["rec"], "record", "--config", c, "--out",
                              str(tmp_path / "rec.rrd"), "--until-gone")  # fmt: skip
         wait_for(log["rec"], "waiting for telemetry")
-        procs["sup"] = start(namespaces["s"], log["sup"], "supervisor", "--config", c,
-                             "--until-gone")  # fmt: skip
         for g, arm in GATEWAY_OF.items():
             procs[g] = start(namespaces[g], log[g], "gateway", "--config", c, "--name", arm,
                              "--bus", f"virtual:{arm}", "--zenoh", "--with-modules",
                              "--wait-supervisor", "120")  # fmt: skip
-        for arm in ARMS:
-            wait_for(log["sup"], f"gateway {arm} alive", timeout=180)
+        # the supervisor once every arm waits for it: they all start stepping together, so
+        # none can end its run (on a busy machine) before the faults below
+        for g in GATEWAY_OF:
+            wait_for(log[g], "for the supervisor on", timeout=180)
+        procs["sup"] = start(namespaces["s"], log["sup"], "supervisor", "--config", c,
+                             "--until-gone")  # fmt: skip
+        for g in GATEWAY_OF:  # every arm stepping (its decisions all there), not only alive
+            wait_for(log[g], "steps on", timeout=180)
         # the router killed and started again: every arm loses its supervisor, holds, rejoins
         procs["router"].send_signal(signal.SIGKILL)
         procs["router"].wait(10)
@@ -162,9 +168,12 @@ def test_three_phase_across_namespaces_through_a_router(
         subprocess.run(["ip", "-n", namespaces["g1"], "link", "set", link, "down"], check=True)
         time.sleep(8)
         subprocess.run(["ip", "-n", namespaces["g1"], "link", "set", link, "up"], check=True)
-        assert procs["g1"].poll() is None, "the cut arm ended while cut:\n" + log["g1"].read_text()
+        wait_for(log["sup"], f"gateway {ARMS[0]} alive", count=3, timeout=120)  # back again
+        for g in GATEWAY_OF:  # Ctrl-C: each arm stops, its modules safe, with its summary
+            assert procs[g].poll() is None, f"{g} ended before it was stopped"
+            procs[g].send_signal(signal.SIGINT)
         for g in GATEWAY_OF:
-            assert procs[g].wait(600) == 0, log[g].read_text()
+            assert procs[g].wait(120) == 130, log[g].read_text()
         assert procs["sup"].wait(120) == 0, log["sup"].read_text()
         assert procs["rec"].wait(120) == 0, log["rec"].read_text()
     finally:
@@ -175,16 +184,20 @@ def test_three_phase_across_namespaces_through_a_router(
     cfg = config.load(cfg_path)
     sup_log = log["sup"].read_text()
     rec_log = log["rec"].read_text()
+    ran_for: dict[str, int] = {}
     for g, arm in GATEWAY_OF.items():
         text = log[g].read_text()
-        assert "Traceback" not in text and f"{STEPS} steps" in text and "alive 6/6" in text, text
+        assert "Traceback" not in text and "alive 6/6" in text, text
+        ran = re.search(r"mmc3: (\d+) steps on", text)
+        assert ran is not None, text
+        steps = ran_for[arm] = int(ran.group(1))
         # held through every gap: the router restart (all), the cut (g1)
         assert text.count("supervisor_lost") >= (2 if g == "g1" else 1), text
         assert text.count("supervisor_back") == text.count("supervisor_lost"), text
         # and its states still the simulation of its arm (lockstep holds its step while safe;
         # the inputs reported around a hold show the modules bypassed, as they were)
         arm_cfg = next(a for a in cfg.arms if a.name == arm)
-        _, sim = measure(resolve(arm_config(cfg, arm_cfg)), heard="float32",
+        _, sim = measure(resolve(arm_config(cfg, arm_cfg, steps), steps), heard="float32",
                          tolerance=cfg.metrics.tolerance)  # fmt: skip
         want = sim.summary()
         for label, key in (("final consensus error", "final_error"),
@@ -192,13 +205,14 @@ def test_three_phase_across_namespaces_through_a_router(
                            ("duty min", "duty_min"), ("duty max", "duty_max")):  # fmt: skip
             shown = re.search(rf"^{re.escape(label)}.*?  ([-0-9.e+]+)", text, re.MULTILINE)
             assert shown is not None, text
-            # the boards' states are float32 on the wire: 6 digits shown
-            assert float(shown.group(1)) == pytest.approx(want[key], rel=2e-5), (arm, label)
+            # 6 digits shown; the boards' states are float32 on the wire (~100 V: 8e-6 V apart)
+            assert float(shown.group(1)) == pytest.approx(want[key], rel=2e-5, abs=5e-5), (
+                arm, label)  # fmt: skip
         # every gap in its telemetry counted by the recorder, which heard the rest
         got = re.search(rf"gateway {arm}: (\d+) steps recorded, (\d+) lost", rec_log)
         assert got is not None, rec_log
         recorded, lost = map(int, got.groups())
-        assert lost > 0 and recorded + lost == STEPS + 1, (arm, recorded, lost)
+        assert lost > 0 and recorded + lost == steps + 1, (arm, recorded, lost)
     assert sup_log.count(f"gateway {ARMS[0]} alive") >= 3, sup_log  # start, router, cut
     assert "waiting for gateways" in sup_log, sup_log
     recording = read_recording(tmp_path / "rec.rrd")
@@ -210,4 +224,4 @@ def test_three_phase_across_namespaces_through_a_router(
         assert shown is not None and counted[max(counted)] == int(shown.group(1)) > 0, arm
         gaps = recording[f"/{arm}/bus/supervisor_gaps"]
         assert gaps[max(gaps)] >= (2 if arm == ARMS[0] else 1), (arm, gaps[max(gaps)])
-        assert len(recording[f"/{arm}/x"]) > STEPS // 2
+        assert len(recording[f"/{arm}/x"]) > ran_for[arm] // 2
