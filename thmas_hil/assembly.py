@@ -382,7 +382,7 @@ def arm_buses(cfg: Config, bus: str, systems: dict[str, ResolvedSystem]) -> dict
         arm = next((a for a in cfg.arms if a.name == name), None)
         if arm is not None and arm.bus is not None:
             out[name] = arm.bus
-        elif len(systems) > 1 and bus.startswith("virtual:"):
+        elif len(systems) > 1 and BusSpec.parse(bus).interface == "virtual":
             out[name] = f"{bus}-{name}"
         else:
             out[name] = bus

@@ -112,14 +112,16 @@ def resolve_bus(
     :class:`BusError` (one line) for an unknown interface or a missing channel."""
     import can
 
+    from thmas_hil.transport.canbus import BusSpec
+
     interface = getattr(args, "interface", None)  # python-can leaves unset options out
     channel = getattr(args, "channel", None)
     if args.bus:
-        shorthand_if, sep, shorthand_ch = args.bus.partition(":")
-        if not sep or not shorthand_if or not shorthand_ch:
+        shorthand = BusSpec.parse(args.bus)
+        if shorthand.interface is None or shorthand.channel is None:
             raise BusError(f"--bus {args.bus!r}: expected INTERFACE:CHANNEL, e.g. socketcan:vcan0")
-        interface = interface or shorthand_if
-        channel = channel or shorthand_ch
+        interface = interface or shorthand.interface
+        channel = channel or shorthand.channel
     interface = interface or cfg.can.interface
     channel = channel or cfg.can.channel
     if interface is None:
