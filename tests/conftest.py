@@ -1,4 +1,5 @@
-"""Shared fixtures: example configs and a builder for small random systems."""
+"""Shared fixtures: example configs and a builder for small random systems; hypothesis
+without its per-example deadline (a wall-clock limit: a busy machine would fail it)."""
 
 import copy
 from pathlib import Path
@@ -6,8 +7,12 @@ from typing import Any
 
 import pytest
 import yaml
+from hypothesis import settings
 
 from thmas_hil import config
+
+settings.register_profile("thmas", deadline=None)
+settings.load_profile("thmas")
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = ROOT / "config"

@@ -226,7 +226,7 @@ def scenario(pair: Pair, script: Script, ops: int) -> Iterator[str]:
 EXAMPLES = int(os.environ.get("THMAS_C_EXAMPLES", "60"))
 
 
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=EXAMPLES, suppress_health_check=list(HealthCheck))
 @given(
     n=st.integers(1, 90),
     seed=st.integers(0, 2**32 - 1),

@@ -51,9 +51,7 @@ def roundtrip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return exe
 
 
-@settings(
-    max_examples=30, suppress_health_check=[HealthCheck.function_scoped_fixture], deadline=None
-)
+@settings(max_examples=30, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(batch=st.lists(frames(512), min_size=1, max_size=60))
 def test_c_decodes_and_reencodes_python_frames_byte_for_byte(
     roundtrip: Path, batch: list[Frame]

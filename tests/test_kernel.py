@@ -39,7 +39,7 @@ def _system(n: int, steps: int, m: int, seed: int, **choice: Any) -> config.Conf
     })  # fmt: skip
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=80, suppress_health_check=list(HealthCheck))
 @given(
     n=st.one_of(st.integers(1, 12), st.sampled_from([40, 41, 400, 512])),
     m=st.integers(1, 40),

@@ -38,7 +38,7 @@ def converged(
     return float(err[0]), float(err[-1]), err
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60)
 @given(systems)
 def test_paper_scheduler_reaches_the_leader(case: tuple) -> None:  # type: ignore[type-arg]
     e0, e_end, err = converged("paper", case)
@@ -46,14 +46,14 @@ def test_paper_scheduler_reaches_the_leader(case: tuple) -> None:  # type: ignor
     assert np.all(np.diff(err) <= 1e-9 * (1.0 + e0))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60)
 @given(systems)
 def test_rotating_scheduler_reaches_the_leader(case: tuple) -> None:  # type: ignore[type-arg]
     e0, e_end, _ = converged("rotating", case)
     assert e_end <= 1e-6 * (1.0 + e0)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60)
 @given(systems)
 def test_sorted_scheduler_never_increases_the_error_and_converges(case: tuple) -> None:  # type: ignore[type-arg]
     """What holds for ``sorted``: P(k) is row-stochastic and non-negative for any active set,
