@@ -19,6 +19,7 @@ import numpy as np
 from thmas_hil.algorithm.follower import follower_input, quantise
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.topology import Topology, topology
+from thmas_hil.protocol.codec import signal_range
 from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
     K_MODULO,
@@ -38,6 +39,8 @@ from thmas_hil.protocol.frames import (
 )
 
 LEADER = 0  # in-neighbour id of the leader (module ids are 1..N)
+#: what STATE.X carries (the DBC's range; a float32 on the wire)
+X_RANGE = signal_range("STATE", "X")
 
 
 @dataclass
@@ -51,6 +54,7 @@ class BoardCounters:
     watchdog_trips: int = 0
     segments_out_of_order: int = 0
     sync_rejected: int = 0
+    out_of_range: int = 0
 
 
 @dataclass
@@ -132,6 +136,12 @@ class ModuleBoard:
         windows count these; -1 before the first)."""
         return self._steps_begun - 1
 
+    def carried(self) -> bool:
+        """Whether STATE can carry the measured state (float32, within the DBC's range)."""
+        with np.errstate(over="ignore"):  # beyond float32 is inf: not carried either
+            x = np.float32(self.measured())
+        return bool(X_RANGE[0] <= x <= X_RANGE[1])
+
     def needs(self) -> tuple[int, ...]:
         """Module ids whose STATE of the current step this board still waits for."""
         p = self._pending
@@ -188,6 +198,10 @@ class ModuleBoard:
     def _on_nmt(self, command: NmtCommand, now: float) -> list[Frame]:
         if command == NmtCommand.RESET:
             return self.boot(now)
+        out_of_range = self.fault == FaultCode.STATE_RANGE and not self.carried()
+        if command == NmtCommand.START and out_of_range:
+            self._last_sync = now  # still out of range: stays in safe state, says so again
+            return [self._status(self.nmt, now)]
         if command == NmtCommand.START:
             self._expect_k = None  # a (re)started gateway may count from anywhere
         target = {
@@ -232,9 +246,9 @@ class ModuleBoard:
         self._sync_candidate = None
         self._expect_k = (seg.k + 1) % K_MODULO
         self._last_sync = now
-        return self._begin_step(seg.k, active_ids(segments))
+        return self._begin_step(seg.k, active_ids(segments), now)
 
-    def _begin_step(self, k: int, active: list[int]) -> list[Frame]:
+    def _begin_step(self, k: int, active: list[int], now: float) -> list[Frame]:
         if self._pending is not None:  # the last step's neighbours never all arrived
             self.counters.neighbour_missing += 1
             self._pending = None
@@ -244,7 +258,13 @@ class ModuleBoard:
         if self.nmt not in (NmtState.OPERATIONAL, NmtState.SAFE):
             return []  # pre-operational and stopped boards send no process data
         self.counters.steps += 1
-        out: list[Frame] = [self._state(k)]
+        out: list[Frame] = []
+        if self.carried():
+            out.append(self._state(k))
+        elif self.fault != FaultCode.STATE_RANGE:  # a fault: said by STATUS, no STATE
+            self.counters.out_of_range += 1
+            self._enter(NmtState.SAFE, FaultCode.STATE_RANGE)
+            out.append(self._status(self.nmt, now))
         if (
             self.nmt == NmtState.OPERATIONAL
             and self.module in active

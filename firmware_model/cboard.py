@@ -53,6 +53,7 @@ COUNTERS = (
     "watchdog_trips",
     "segments_out_of_order",
     "sync_rejected",
+    "out_of_range",
     "accepted",
     "alive_gaps",
 )

@@ -4,11 +4,24 @@ The rack decodes each received frame once (through the protocol's receive guard)
 the boards that need it, and sends what they answer. What it sends (as sent, faults included)
 it also hands to its own boards, after the frame that caused it, so boards in one rack hear
 each other as boards on separate nodes would; its bus handle must not echo its own frames.
+
+The rack is the boards' hardware, their timer included. On its own (``thmas-hil modules``, as
+a real board would) the boards' time is the monotonic clock, and a frame that waited in the
+receive queue longer than the watchdog was received before the boards stopped running: it is
+dropped, not replayed, and the watchdog trips. In a rig whose gateway is ours (a
+:class:`RigLink`: ``thmas-hil run``, ``gateway --with-modules``) the rack reports its progress to
+the gateway (:class:`thmas_hil.transport.evidence.RackProgress`), and the boards' time leaves
+out what the gateway cannot be blamed for: the rack's own stalls (it did not run) and the
+silences of a gateway that is still there (starved by a busy host, or holding its step). Their
+watchdog then trips only when the gateway's thread or process has halted or gone; a SYNC that a
+later one waiting in the same queue supersedes is skipped (the boards were stopped while the
+gateway went on: they resume at the present step instead of replaying the past).
 """
 
 import contextlib
 import heapq
 import itertools
+import math
 import multiprocessing
 import os
 import signal
@@ -18,6 +31,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import can
@@ -26,17 +40,29 @@ from firmware_model.board import ModuleBoard
 from firmware_model.cboard import CBoard, CBoardBank
 from firmware_model.faults import FaultInjector
 from thmas_hil.config import Config
-from thmas_hil.errors import ThmasError
+from thmas_hil.errors import FrameError, StoppedError, ThmasError
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import Frame, Gain, Nmt, Reference, State, Sync
+from thmas_hil.protocol.frames import K_MODULO, MASK_BITS, Frame, Gain, Nmt, Reference, State, Sync
 from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.system import plant_for
 from thmas_hil.transport.canbus import kernel_filters, open_bus
+from thmas_hil.transport.evidence import BoardsEvidence, RackProgress, process_halted
 from thmas_hil.transport.pairbus import PairBus
 
 Clock = Callable[[], float]
 #: how often (s) the rack runs the boards' timers (watchdog, heartbeat)
 TICK = 0.005
+#: a poll that returned this much later than it asked for (s) is a stall of the rack's own
+STALL = 0.05
+
+
+@dataclass(frozen=True)
+class RigLink:
+    """A rack in a rig whose gateway is ours: where the rack reports its progress, and whether
+    the gateway's thread or process has halted (stopped, ended or gone)."""
+
+    progress: RackProgress
+    gateway_halted: Callable[[], bool]
 
 
 def parse_ids(text: str, n_modules: int) -> list[int]:
@@ -73,11 +99,18 @@ class ModuleRack:
         codec: Codec | None = None,
         clock: Clock = time.monotonic,
         impl: Literal["python", "c"] | None = None,
+        rig: RigLink | None = None,
     ) -> None:
         self.cfg = cfg
         self.impl = impl or cfg.modules.impl
         self.bus = bus
         self.clock = clock
+        self.rig = rig
+        #: time left out of the boards' clock (see the module's docstring); with a rig only
+        self.excused = 0.0
+        self._accounted = clock()
+        self._asked = 0.0
+        self._heard = clock()  # when a frame of the gateway's last arrived
         self.codec = codec if codec is not None else Codec(cfg.system.N, cfg.can.id_offset)
         self.guard = RxGuard(self.codec)
         mc = cfg.modules
@@ -125,12 +158,27 @@ class ModuleRack:
         #: frames that waited in the receive queue longer than the watchdog (the boards did
         #: not run: a stopped or starved process), dropped instead of replayed
         self.stale_frames = 0
+        #: SYNCs skipped because a later one waited in the same queue (a rig's boards resumed)
+        self.superseded = 0
+        self._skipped = 0
         self._k: int | None = None  # step of the last SYNC (STATEs of other steps are stale)
         self._max_age = mc.watchdog
+        self._gateway_ids = frozenset(self.codec.ids(Sync, Nmt, Reference, Gain))
+        self._sync_id = self.codec.frame_id(Sync)
+        self._segments = -(-cfg.system.N // MASK_BITS)
+        #: frames taken from the queue in one poll at most
+        self._drain = 4 * cfg.system.N + 64
+
+    def now(self) -> float:
+        """The boards' time: the rack's clock, less what it leaves out in a rig (accounted
+        up to this moment, whenever the boards are told the time)."""
+        if self.rig is not None:
+            self._account()
+        return self.clock() - self.excused
 
     def start(self) -> None:
         """Power the boards on (boot-up frames)."""
-        now = self.clock()
+        now = self.now()
         for board in self.boards.values():
             self._send(board, board.boot(now))
         for i, cboard in self.cboards.items():
@@ -148,7 +196,7 @@ class ModuleRack:
 
     def _dispatch(self, msg: can.Message, sender: int) -> None:
         if self.cboards:  # every C board but the sender (a controller does not hear itself)
-            for i, out in self._bank.receive(msg, self.clock(), sender):
+            for i, out in self._bank.receive(msg, self.now(), sender):
                 self._transmit_all(out, i)
         else:
             self._dispatch_python(msg)
@@ -159,7 +207,7 @@ class ModuleRack:
             return
         if isinstance(frame, Sync):
             self._k = frame.k
-        now = self.clock()
+        now = self.now()
         if isinstance(frame, State):
             for board in self._listeners.get(frame.module, ()):
                 board.on_frame(frame, now)
@@ -173,17 +221,35 @@ class ModuleRack:
                     self._listeners.setdefault(j, []).append(board)
 
     def poll(self, timeout: float) -> None:
-        """Wait up to ``timeout`` s for a frame, handle it, run due timers and late frames."""
-        now = self.clock()
+        """Wait up to ``timeout`` s for a frame, handle it and whatever else is already
+        queued, run due timers and late frames; in a rig, report the progress."""
+        began = self.clock()
         if self._delayed:
-            timeout = max(0.0, min(timeout, self._delayed[0][0] - now))
-        msg = self.bus.recv(timeout=min(timeout, TICK))
-        if msg is not None and msg.timestamp and time.time() - msg.timestamp > self._max_age:
-            # received before a stall longer than the watchdog: the boards' timers run first
-            # (the watchdog trips, as on a board that did not run), the frame is not replayed
-            self.stale_frames += 1
-            self._next_tick = 0.0
-        elif msg is not None:
+            timeout = max(0.0, min(timeout, self._delayed[0][0] - began))
+        asked = min(timeout, TICK)
+        drained_at: float | None = began
+        batch = []
+        self._asked = asked  # a wait this long is no stall of the rack's own
+        msg = self.bus.recv(timeout=asked)
+        if msg is not None:
+            drained_at = None
+            batch.append(msg)
+            while len(batch) < self._drain:
+                t = self.clock()
+                if (msg := self.bus.recv(timeout=0.0)) is None:
+                    drained_at = t
+                    break
+                batch.append(msg)
+        if self.rig is not None:
+            self._account()
+            batch = self._current(batch)
+        else:
+            batch = self._fresh(batch)
+        syncs = 0
+        for msg in batch:
+            if msg.arbitration_id in self._gateway_ids:
+                self._heard = self.clock()
+                syncs += msg.arbitration_id == self._sync_id
             self.handle(msg)
         now = self.clock()
         while self._delayed and self._delayed[0][0] <= now:
@@ -191,8 +257,66 @@ class ModuleRack:
             self._transmit(late, sender)
         if now >= self._next_tick:
             self._next_tick = now + TICK
-            self.tick(now)
+            self.tick(self.now())
         self._drain_loopback()
+        if self.rig is not None:
+            self.rig.progress.synced(syncs + self._skipped)
+            self._skipped = 0
+            self.rig.progress.owes(self._delayed[0][0] if self._delayed else math.inf)
+            if drained_at is not None:
+                self.rig.progress.drained(drained_at)
+
+    def _fresh(self, batch: list[can.Message]) -> list[can.Message]:
+        """On its own: frames received before a stall longer than the watchdog are dropped;
+        the boards' timers run first (the watchdog trips, as on a board that did not run)."""
+        wall = time.time()
+        fresh = [m for m in batch if not m.timestamp or wall - m.timestamp <= self._max_age]
+        if len(fresh) < len(batch):
+            self.stale_frames += len(batch) - len(fresh)
+            self.tick(self.now())
+        return fresh
+
+    def _account(self) -> None:
+        """In a rig: leave out of the boards' time the rack's own stalls (time passed that
+        it did not wait for: it did not run) and any silence of a gateway that has not
+        halted."""
+        t = self.clock()
+        gap, self._accounted = t - self._accounted, t
+        left_out = max(gap - self._asked - STALL, 0.0)
+        self._asked = 0.0
+        assert self.rig is not None
+        if t - self._heard > self._max_age / 2 and not self.rig.gateway_halted():
+            left_out = gap
+        self.excused += left_out
+
+    def _current(self, batch: list[can.Message]) -> list[can.Message]:
+        """In a rig: the frames of a batch but the SYNCs of steps that a later SYNC of the next
+        step supersedes (the gateway went on while the boards did not run)."""
+        syncs = [m for m in batch if m.arbitration_id == self._sync_id]
+        if len(syncs) <= self._segments:
+            return batch
+        step: dict[int, int] = {}
+        for m in syncs:
+            try:
+                frame = self.codec.decode(m)
+            except FrameError:  # the guard drops (and counts) it
+                continue
+            if isinstance(frame, Sync):
+                step[id(m)] = frame.k
+        # step k is superseded by step k + 1 later in the batch (a stray SYNC of any other
+        # step supersedes nothing: the boards reject it themselves)
+        later: set[int] = set()
+        skip: set[int] = set()
+        for m in reversed(syncs):
+            k = step.get(id(m))
+            if k is None:
+                continue
+            if (k + 1) % K_MODULO in later:
+                skip.add(id(m))
+            later.add(k)
+        self.superseded += len(skip)
+        self._skipped += len(skip)  # handled, as far as the gateway's count goes
+        return [m for m in batch if id(m) not in skip]
 
     def tick(self, now: float) -> None:
         """Run the boards' timers (watchdog, heartbeat) at ``now``."""
@@ -236,10 +360,17 @@ class ModuleRack:
         self._loopback.append((msg, sender))
 
 
+def thread_link() -> RigLink:
+    """The link of a rack in a thread of the gateway's own process: the gateway cannot halt
+    alone (a stop of the process stops both)."""
+    return RigLink(RackProgress(), lambda: False)
+
+
 @contextmanager
-def rack_thread(rack: ModuleRack) -> Iterator[ModuleRack]:
+def rack_thread(rack: ModuleRack) -> Iterator[BoardsEvidence | None]:
     """Run ``rack``'s boards in a thread of this process; stopped (after the gateway's last
-    command) and its bus shut down when the block ends."""
+    command) and its bus shut down when the block ends. Yields the evidence of the boards'
+    progress for the gateway when the rack is linked to one (``rack.rig``)."""
     bus = rack.bus
     done = threading.Event()
     rack.start()
@@ -248,7 +379,11 @@ def rack_thread(rack: ModuleRack) -> Iterator[ModuleRack]:
     )
     thread.start()
     try:
-        yield rack
+        yield (
+            None
+            if rack.rig is None
+            else BoardsEvidence(rack.rig.progress, lambda: not thread.is_alive())
+        )
     finally:
         time.sleep(0.05)  # let the boards take the gateway's last (safe state) command
         done.set()
@@ -263,9 +398,11 @@ def _serve(
     kwargs: dict[str, Any],
     ready: Any,
     priority: int | None,
+    link: tuple[RackProgress, int] | None,
 ) -> None:
     """A rack process: the boards on ``bus`` (their end of a socket pair, or a bus they open)
-    until the gateway closes the pair or the process is stopped."""
+    until the gateway closes the pair or the process is stopped. ``link``: the progress to
+    report and the gateway's process id (a rig's boards)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the gateway stops the boards (safe state)
     if priority is not None:
         # emulated boards stand for hardware: they are not to be what is late (when refused,
@@ -281,7 +418,11 @@ def _serve(
         handle = open_bus(bus, filters=filters, **kwargs)
     stopping = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stopping.set())
-    rack = ModuleRack(cfg, ids, handle, codec=codec)
+    rig = None
+    if link is not None:
+        progress, gateway = link
+        rig = RigLink(progress, lambda: process_halted(gateway))
+    rack = ModuleRack(cfg, ids, handle, codec=codec, rig=rig)
     rack.start()
     ready.set()
     try:
@@ -296,18 +437,24 @@ def rack_process(
     ids: Iterable[int],
     bus: socket.socket | str,
     priority: int | None = None,
+    *,
+    linked: bool = False,
+    stop: Callable[[], bool] = lambda: False,
     **kwargs: Any,
-) -> Iterator[int]:
+) -> Iterator[tuple[int, BoardsEvidence | None]]:
     """Run boards ``ids`` in a process of their own (no interpreter lock shared with the
-    gateway); yields its process id. ``bus`` is either one end of a
+    gateway); yields its process id and, when ``linked`` (a rig whose gateway is this
+    process), the evidence of the boards' progress. ``bus`` is either one end of a
     :func:`thmas_hil.transport.pairbus.pair` whose other end is the gateway's (the process ends
     when the gateway's end stops sending) or a bus name the process opens (it is stopped, after
     the gateway's last command, when the block ends)."""
     ctx = multiprocessing.get_context("spawn")  # no fork of a process with Zenoh's threads
     ready = ctx.Event()
+    progress = RackProgress() if linked else None
+    link = None if progress is None else (progress, os.getpid())
     proc = ctx.Process(
         target=_serve,
-        args=(cfg, list(ids), bus, kwargs, ready, priority),
+        args=(cfg, list(ids), bus, kwargs, ready, priority, link),
         name="modules",
         daemon=True,
     )
@@ -319,8 +466,14 @@ def rack_process(
         while not ready.wait(0.1):
             if not proc.is_alive():
                 raise ThmasError(f"the boards' process ended at start (exit {proc.exitcode})")
-        assert proc.pid is not None
-        yield proc.pid
+            if stop():
+                raise StoppedError("while the boards' process started")
+        pid = proc.pid
+        assert pid is not None
+        yield (
+            pid,
+            None if progress is None else BoardsEvidence(progress, lambda: process_halted(pid)),
+        )
     finally:
         if not isinstance(bus, socket.socket):
             time.sleep(0.05)  # let the boards take the gateway's last (safe state) command

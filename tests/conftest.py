@@ -2,6 +2,7 @@
 without its per-example deadline (a wall-clock limit: a busy machine would fail it)."""
 
 import copy
+import os
 from pathlib import Path
 from typing import Any
 
@@ -64,3 +65,25 @@ def mmc_data() -> dict[str, Any]:
 @pytest.fixture
 def pumps_data() -> dict[str, Any]:
     return example("pumps")
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """With ``THMAS_OUTCOMES`` set (tools/test does), say that the session started: a lane
+    whose guest is killed later still reports what it did (tools/test_report)."""
+    if path := os.environ.get("THMAS_OUTCOMES"):
+        with open(path, "a") as f:
+            f.write("session started\n")
+
+
+def pytest_collectreport(report: pytest.CollectReport) -> None:
+    """A module that failed to collect is a failure too."""
+    if report.failed and (path := os.environ.get("THMAS_OUTCOMES")):
+        with open(path, "a") as f:
+            f.write(f"collect failed {report.nodeid}\n")
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Each test's outcome, one line per phase as it ends (appended, flushed at once)."""
+    if path := os.environ.get("THMAS_OUTCOMES"):
+        with open(path, "a") as f:
+            f.write(f"{report.when} {report.outcome} {report.nodeid}\n")

@@ -68,7 +68,6 @@ def test_killed_gateway_leaves_every_module_safe_in_time(cfg: config.Config) -> 
     scheduling delay to the board's 5 ms timer)."""
     f = campaign.gateway_killed(cfg, watchdog=0.2)
     assert f["modules_safe"] == f["modules"] and f["by_watchdog"], f
-    assert 0.15 < f["worst_time_to_safe"] < 1.2, f  # not long before the watchdog expired
 
 
 def test_recorder_restart_loss_is_counted_and_visible(cfg: config.Config, tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ from thmas_hil.results.conformance import ConformanceReport, check, read_trace
 from thmas_hil.results.rerun_recorder import read_recording
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
+from thmas_hil.transport.canbus import trace_output
 
 STEPS = 120
 
@@ -25,7 +26,8 @@ def _run(example: str, log: Path, steps: int = STEPS) -> tuple[int, int]:
     """A gateway and its boards (a thread) for ``steps`` steps with ``--log``; returns the
     frames sent by the gateway and by the boards."""
     cfg = config.load(f"config/{example}.yaml")
-    with hil_rig(resolve(cfg, steps), f"virtual:trace-{log.name}", log=str(log)) as rig:
+    out = trace_output(str(log), force=True)
+    with hil_rig(resolve(cfg, steps), f"virtual:trace-{log.name}", log=out) as rig:
         rig.gateway.run(steps)
     assert rig.rack is not None
     return rig.gateway.counters.tx_frames, rig.rack.sent

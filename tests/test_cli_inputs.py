@@ -103,7 +103,7 @@ def test_outputs_are_not_overwritten_without_force(
     assert main(["simulate", "config/pumps.yaml", "--steps", "10", "--out", str(out)]) == 0
     before = out.read_bytes()
     assert main(["simulate", "config/pumps.yaml", "--steps", "20", "--out", str(out)]) == 2
-    assert "exists; choose another or add --force" in capsys.readouterr().err
+    assert "exists (add --force to replace it)" in capsys.readouterr().err
     assert out.read_bytes() == before
     assert (
         main(["simulate", "config/pumps.yaml", "--steps", "20", "--out", str(out), "--force"]) == 0
@@ -115,7 +115,9 @@ def test_run_folders_are_never_shared(tmp_path: Path, monkeypatch: pytest.Monkey
     """Two runs started in the same second get two folders (and two buses)."""
     monkeypatch.chdir(tmp_path)
     a, b = run_folder("x", None, False), run_folder("x", None, False)
-    assert a != b and a.is_dir() and b.is_dir()
+    assert a.path != b.path and a.path.is_dir() and b.path.is_dir()
+    a.close()
+    b.close()
 
 
 def test_yaml_floats_as_yaml_1_2(tmp_path: Path) -> None:

@@ -11,6 +11,7 @@ import yaml
 
 from thmas_hil import config
 from thmas_hil.algorithm.topology import topology
+from thmas_hil.apps.clock import RealTime
 from thmas_hil.apps.commands import HORIZON, MAX_PENDING, CommandDesk, Limits
 from thmas_hil.assembly import hil_rig
 from thmas_hil.cli.main import main
@@ -203,7 +204,7 @@ def test_stop_commands_every_module_into_safe_state(pumps_data: dict[str, Any]) 
     cfg = config.parse(pumps_data)
     with hil(cfg, cfg.system.steps) as r:
         traj = r.gateway.run(10**6, stop=lambda: r.gateway.k >= 50)
-        deadline = time.monotonic() + 2
+        deadline = time.monotonic() + 60  # (returns as soon as they are)
         while time.monotonic() < deadline and any(
             b.nmt != NmtState.SAFE for b in r.rack.boards.values()
         ):
@@ -220,7 +221,7 @@ def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
         t0 = time.perf_counter()
         r.gateway.run(100)
         elapsed = time.perf_counter() - t0
-    assert r.gateway.pacer is not None
+    assert isinstance(r.gateway.clock, RealTime)
     assert elapsed >= 99 * 0.002
     timing = r.gateway.timing()
     assert timing.steps == 100 and timing.period == 0.002

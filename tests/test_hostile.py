@@ -122,7 +122,7 @@ def test_no_account_but_the_supervisor_steers_not_even_through_wildcards(
         with open_session(_as(cfg, "supervisor")) as s:
             time.sleep(0.3)
             s.put(cmd, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-            wait(lambda: bridge.poll() == 1, 10, "the supervisor's command")
+            wait(lambda: bridge.poll() == 1, 120, "the supervisor's command")
 
 
 def test_tokens_and_telemetry_of_a_wrong_account_are_denied(tmp_path: Path) -> None:
@@ -185,9 +185,9 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
         token = sup.liveliness().declare_token(SystemKeys(cfg.system.name).supervisor_alive)
         sub = sup.declare_subscriber(gk.ack, on_ack)
         pub = sup.declare_publisher(gk.cmd, congestion_control=zenoh.CongestionControl.BLOCK)
-        wait(lambda: matched(pub), 30, "the gateway's command subscriber")
+        wait(lambda: matched(pub), 120, "the gateway's command subscriber")
         pub.put(b'{"schema":1,"id":1,"sigma":999}')
-        wait(lambda: 1 in acks, 30, "the first ack (the gateway hears our ack subscriber)")
+        wait(lambda: 1 in acks, 120, "the first ack (the gateway hears our ack subscriber)")
         n = 20_000  # five batteries: 100,000 commands in all
         kinds = [
             '{{"schema":1,"id":{i},"sigma":"2"}}',
@@ -221,9 +221,12 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
         proc.wait(30)
         sub.undeclare()  # type: ignore[no-untyped-call]
         token.undeclare()  # type: ignore[no-untyped-call]
-    # one ack for each readable id; 903..905 are longer than a command may be, so they are
-    # refused unread, with no id to answer (902 is sent once a battery)
-    assert acks.pop(902) == ["refused"] * 5
+    # one ack for each readable id (each crash payload is sent once a battery): 903 is longer
+    # than a command may be, refused with its id read from a bounded prefix; 904 and 905 are
+    # longer than a Zenoh message may be (256 KB): the transport drops them, unseen
+    for crasher in (902, 903):
+        assert acks.pop(crasher) == ["refused"] * 5, crasher
+    assert 904 not in acks and 905 not in acks
     assert len(acks) == 5 * n + 7 and all(len(v) == 1 for v in acks.values())
     assert acks[424242] == ["applied"]
     assert all(acks[6 * 10**6 + i] == ["refused"] for i in range(n))
@@ -355,6 +358,8 @@ def test_through_a_router_only_the_supervisor_steers_and_the_telemetry_flows(
         bridge = GatewayBridge.from_config(gw, cfg, "gw0")
         try:
             seen = rec.declare_subscriber(gk.telemetry, zenoh.handlers.FifoChannel(10))
+            # as a recorder does: its token after its subscriptions (the gateway waits for it)
+            rec_token = rec.liveliness().declare_token(SystemKeys(cfg.system.name).recorder_alive)
             for user in ("recorder", "gateway"):
                 with open_session(client_spec(cfg, user)) as s:
                     time.sleep(0.3)
@@ -365,8 +370,8 @@ def test_through_a_router_only_the_supervisor_steers_and_the_telemetry_flows(
             with open_session(client_spec(cfg, "supervisor")) as s:
                 time.sleep(0.3)
                 s.put(gk.cmd, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-                wait(lambda: bridge.poll() == 1, 10, "the supervisor's command")
-            wait(bridge.subscribed, 10, "the recorder's subscription through the router")
+                wait(lambda: bridge.poll() == 1, 120, "the supervisor's command")
+            wait(bridge.subscribed, 120, "the recorder's subscription through the router")
             # forged telemetry from the supervisor's and the recorder's accounts, and a
             # supervisor token declared by the recorder: the router passes none of them
             for user in ("supervisor", "recorder"):  # (a session of its own, not ``rec``)
@@ -388,7 +393,8 @@ def test_through_a_router_only_the_supervisor_steers_and_the_telemetry_flows(
             with hil(cfg, 5, source=bridge) as r:
                 bridge.attach(r.gateway)
                 r.gateway.run(5)
-            wait(lambda: seen.try_recv() is not None, 10, "telemetry through the router")
+            wait(lambda: seen.try_recv() is not None, 120, "telemetry through the router")
             seen.undeclare()  # type: ignore[no-untyped-call]
+            rec_token.undeclare()  # type: ignore[no-untyped-call]
         finally:
             bridge.close()

@@ -120,6 +120,7 @@ def test_three_phase_across_namespaces_through_a_router(
     data["gateway"] = {"supervisor_timeout": 0.5, "step_timeout": 5.0}
     data["zenoh"] = {
         "router": f"tcp/{ADDR['r']}:7447",
+        "interfaces": [f"br{TAG}"],  # the router listens on its bridge, as told to
         "credentials": str(users),
         "config_file": str(lease),
     }

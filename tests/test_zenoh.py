@@ -109,7 +109,7 @@ def test_supervisor_changes_sigma_and_reference_at_the_boundary(
     with gateway_process(path, "gw0", tmp_path / "gw0.log") as proc:
         rec = supervise(path, ["gw0"], commands)
         wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
-        wait(lambda: len(rec.records["gw0"]) == 601, 10, "all telemetry", rec.poll)
+        wait(lambda: len(rec.records["gw0"]) == 601, 120, "all telemetry", rec.poll)
     assert proc.returncode == 0, (tmp_path / "gw0.log").read_text()
     acks = sorted(rec.sup.view["gw0"].acks, key=lambda a: a["id"])
     assert [(a["id"], a["status"], a["k"]) for a in acks] == [
@@ -141,7 +141,7 @@ def test_two_gateways_one_supervisor(tmp_path: Path, supervise: Any) -> None:
             "both gateways to finish",
             rec.poll,
         )
-        wait(lambda: all(len(r) == 401 for r in rec.records.values()), 10, "telemetry", rec.poll)
+        wait(lambda: all(len(r) == 401 for r in rec.records.values()), 120, "telemetry", rec.poll)
     for g in ("arm0", "arm1"):
         acks = rec.sup.view[g].acks
         assert [(a["status"], a["k"]) for a in acks] == [("applied", 200)], g
@@ -169,7 +169,7 @@ def test_only_the_supervisor_steers(tmp_path: Path, supervise: Any) -> None:
     key = GatewayKeys(cfg.system.name, "gw0").cmd
     with gateway_process(path, "gw0", tmp_path / "gw0.log") as proc:
         rec = supervise(path, ["gw0"], [Command(x_leader=13.0, m=4)])
-        wait(lambda: rec.sup.view["gw0"].alive, 30, "the gateway", rec.poll)
+        wait(lambda: rec.sup.view["gw0"].alive, 120, "the gateway", rec.poll)
         forged = {
             "another account": Credentials("recorder", USERS["recorder"]),
             "wrong password": Credentials("supervisor", "guess"),
@@ -180,7 +180,7 @@ def test_only_the_supervisor_steers(tmp_path: Path, supervise: Any) -> None:
             for who, c in forged.items()
         }
         wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
-        wait(lambda: len(rec.records["gw0"]) == 501, 10, "telemetry", rec.poll)
+        wait(lambda: len(rec.records["gw0"]) == 501, 120, "telemetry", rec.poll)
     acks = rec.sup.view["gw0"].acks
     assert [(a["id"], a["status"], a["k"]) for a in acks] == [(1, "applied", 400)]
     tel = {r.k: r for r in rec.records["gw0"]}
@@ -194,7 +194,7 @@ def test_only_the_supervisor_steers(tmp_path: Path, supervise: Any) -> None:
 @pytest.mark.parametrize(
     ("payload", "reason"),
     [
-        (b"\xff\xfe not json", "malformed command: command is not UTF-8 JSON"),
+        (b"\xff\xfe not json", "command is not UTF-8 JSON"),
         (json.dumps({"schema": 2, "id": 5, "sigma": 2}).encode(), "command schema 2, expected 1"),
         (
             json.dumps({"schema": 1, "id": 5, "sigma": 0, "m": 2}).encode(),
@@ -223,11 +223,14 @@ def test_malformed_commands_are_refused_and_change_nothing(
     cfg = config.load(path)
     with gateway_process(path, "gw0", tmp_path / "gw0.log") as proc:
         rec = supervise(path, ["gw0"], [])
-        wait(lambda: rec.sup.view["gw0"].alive, 30, "the gateway", rec.poll)
+        wait(lambda: rec.sup.view["gw0"].alive, 120, "the gateway", rec.poll)
         rec.sup._pubs["gw0"].put(payload)
         wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
-        wait(lambda: len(rec.records["gw0"]) == 301, 10, "telemetry", rec.poll)
-    events = [e for e in rec.sup.view["gw0"].events if e.kind == "command_refused"]
+        wait(lambda: len(rec.records["gw0"]) == 301, 120, "telemetry", rec.poll)
+    # one event: the command's own refusal at its boundary, or the period's summary of the
+    # malformed ones (saying the first of them)
+    kinds = ("command_refused", "commands_refused")
+    events = [e for e in rec.sup.view["gw0"].events if e.kind in kinds]
     assert len(events) == 1 and reason in events[0].text, [str(e) for e in events]
     acks = rec.sup.view["gw0"].acks
     if b'"id": 5' in payload:  # a readable id: exactly one ack, a refusal with the reason
@@ -291,7 +294,7 @@ def test_every_session_listens_on_loopback_with_scouting_off(
     assert endpoints == ["tcp/127.0.0.1:0"], endpoints
     cfg = config.parse(example("pumps"))
     assert all(e.startswith("tcp/127.0.0.1:") for e in client_spec(cfg, "supervisor").connect)
-    with pytest.raises(ZenohError, match="not every interface"):
+    with pytest.raises(ZenohError, match="is every interface"):
         build_config(SessionSpec(listen=("tcp/[::]:7447",)))
 
 

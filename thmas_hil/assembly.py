@@ -10,11 +10,11 @@ recording goes to ``<run folder>/recording.rrd``.
 """
 
 import json
-import os
 import secrets
 import socket
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
@@ -26,8 +26,17 @@ import numpy as np
 import rerun as rr
 
 from firmware_model.cboard import socketcan_command
-from firmware_model.rack import ModuleRack, parse_ids, rack_process, rack_thread, receive_ids
+from firmware_model.rack import (
+    ModuleRack,
+    RigLink,
+    parse_ids,
+    rack_process,
+    rack_thread,
+    receive_ids,
+    thread_link,
+)
 from thmas_hil.apps.bridge import GatewayBridge
+from thmas_hil.apps.clock import Lockstep
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.apps.pacing import TimingReport
@@ -42,14 +51,15 @@ from thmas_hil.apps.zenoh_roles import (
 )
 from thmas_hil.config import Config
 from thmas_hil.errors import BusError, ConfigError, ThmasError
-from thmas_hil.link.messages import Event, StepTelemetry
+from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import FRAME_TYPES, State, Status
-from thmas_hil.results.link_recorder import LinkRecorder
+from thmas_hil.results.link_recorder import LinkRecorder, RecorderPace
 from thmas_hil.results.rerun_recorder import log_series, open_stream
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem, arm_config, plant_for, resolve
 from thmas_hil.transport.canbus import BusSpec, Trace, kernel_filters, open_bus
+from thmas_hil.transport.files import Folder, Output
 from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.pairbus import PairBus, pair
 from thmas_hil.transport.zenoh_session import open_session
@@ -72,6 +82,8 @@ __all__ = [
 ]
 
 GATEWAY = "gw0"
+#: steps of the converter's currents logged at a time
+CURRENT_CHUNK = 1 << 20
 
 
 def codec_for(cfg: Config) -> Codec:
@@ -79,12 +91,18 @@ def codec_for(cfg: Config) -> Codec:
     return Codec(cfg.system.N, cfg.can.id_offset)
 
 
+def gateway_ids(codec: Codec) -> list[int]:
+    """The frame IDs a gateway listens to: the boards' STATE and STATUS, and its own frames'
+    IDs (a frame there that it did not send is someone else's: counted, reported)."""
+    return codec.ids(State, Status, *Gateway.SENDS)
+
+
 def open_gateway_bus(
     bus: str | None, codec: Codec, *, filtered: bool = True, **kwargs: Any
 ) -> can.BusABC:
-    """The gateway's bus handle: only STATE and STATUS frames wake it (unfiltered: error
-    frames pass too, which python-can otherwise filters out in software)."""
-    return open_bus(bus, filters=codec.ids(State, Status) if filtered else None, **kwargs)
+    """The gateway's bus handle: only the frames of :func:`gateway_ids` wake it (unfiltered:
+    error frames pass too, which python-can otherwise filters out in software)."""
+    return open_bus(bus, filters=gateway_ids(codec) if filtered else None, **kwargs)
 
 
 def module_rack(
@@ -93,13 +111,14 @@ def module_rack(
     codec: Codec,
     ids: Iterable[int] | None = None,
     impl: Literal["python", "c"] | None = None,
+    rig: RigLink | None = None,
     **kwargs: Any,
 ) -> ModuleRack:
     """Emulated boards (all of them by default; ``impl`` overrides ``modules.impl``) on a bus
-    handle of their own."""
+    handle of their own; ``rig`` links them to a gateway of this process."""
     handle = open_bus(bus, filters=receive_ids(codec), **kwargs)
     ids = ids if ids is not None else range(1, cfg.system.N + 1)
-    return ModuleRack(cfg, ids, handle, codec=codec, impl=impl)
+    return ModuleRack(cfg, ids, handle, codec=codec, impl=impl, rig=rig)
 
 
 def native_boards(
@@ -143,7 +162,9 @@ def hil_rig(
     filtered: bool = True,
     source: CommandSource | None = None,
     mode: Literal["lockstep", "realtime"] | None = None,
-    log: str | None = None,
+    log: Output | None = None,
+    linked: bool = True,
+    stop: Callable[[], bool] = lambda: False,
     **bus_kwargs: Any,
 ) -> Iterator[Rig]:
     """Gateway (the caller's thread) and, with ``modules``, every emulated board on ``bus``;
@@ -152,7 +173,10 @@ def hil_rig(
 
     The boards run in a thread, or with ``boards="process"`` (the default in real time,
     ``gateway.realtime.boards``) in a process of their own: on a virtual bus they then reach
-    the gateway through a socket pair. Everything is shut down when the block ends."""
+    the gateway through a socket pair. ``linked`` (the default): the boards and the gateway
+    tell each other their progress, so that a busy host never makes either look late
+    (:mod:`thmas_hil.apps.clock`, :mod:`firmware_model.rack`); unlinked boards keep time as
+    real boards do. Everything is shut down when the block ends."""
     cfg = system.config
     codec = codec_for(cfg)
     mode = mode or cfg.gateway.mode
@@ -171,6 +195,7 @@ def hil_rig(
     with ExitStack() as stack:
         rack = None
         pid = None
+        evidence = None
         if log is not None:
             if paired:
                 raise BusError(
@@ -181,24 +206,32 @@ def hil_rig(
             stack.callback(Trace(bus, log, **bus_kwargs).close)
         if paired:
             mine, theirs = pair()
-            handle: can.BusABC = PairBus(
-                mine, bus, can_filters=kernel_filters(codec.ids(State, Status))
-            )
+            handle: can.BusABC = PairBus(mine, bus, can_filters=kernel_filters(gateway_ids(codec)))
             stack.callback(handle.shutdown)
-            pid = stack.enter_context(rack_process(cfg, range(1, system.N + 1), theirs, priority))
+            pid, evidence = stack.enter_context(
+                rack_process(
+                    cfg, range(1, system.N + 1), theirs, priority, linked=linked, stop=stop
+                )
+            )
             stack.callback(mine.shutdown, socket.SHUT_WR)  # after the last command: boards end
         else:
             handle = open_gateway_bus(bus, codec, filtered=filtered, **bus_kwargs)
             stack.callback(handle.shutdown)
             if modules and boards == "process":
                 ids = range(1, system.N + 1)
-                pid = stack.enter_context(rack_process(cfg, ids, bus, priority, **bus_kwargs))
+                pid, evidence = stack.enter_context(
+                    rack_process(cfg, ids, bus, priority, linked=linked, stop=stop, **bus_kwargs)
+                )
             elif modules:
-                rack = stack.enter_context(rack_thread(module_rack(cfg, bus, codec, **bus_kwargs)))
+                link = thread_link() if linked else None
+                rack = module_rack(cfg, bus, codec, rig=link, **bus_kwargs)
+                evidence = stack.enter_context(rack_thread(rack))
         if wrap is not None:
             handle = wrap(handle)
             stack.callback(handle.shutdown)
-        gateway = Gateway(system, handle, source, mode=mode, codec=codec, bitrate=bitrate)
+        gateway = Gateway(
+            system, handle, source, mode=mode, codec=codec, bitrate=bitrate, boards=evidence
+        )
         yield Rig(system, codec, gateway, rack, bus, pid)
 
 
@@ -219,9 +252,16 @@ class RunResult:
     #: why the run failed (no module answered, all lost at the end), or None
     failure: str | None = None
 
+    @property
+    def faults(self) -> dict[str, int]:
+        """The run's faults and warnings by kind (a lost module, a board's watchdog trip,
+        rejected frames, ...): its events of level warning and above."""
+        return dict(Counter(e.kind for e in self.events if e.level >= Level.WARNING))
+
     def summary(self) -> dict[str, Any]:
         return {
             "failure": self.failure,
+            "faults": self.faults,
             **self.trajectory.summary(),
             "counters": self.counters,
             "recorded_steps": self.recorded_steps,
@@ -232,32 +272,19 @@ class RunResult:
         }
 
 
-def private_folder(folder: Path) -> Path:
-    """``folder`` created if needed and made readable by its owner only (0700): it holds
-    the run's credentials."""
-    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    os.chmod(folder, 0o700)
-    return folder
+CREDENTIALS = "zenoh-users"
 
 
-def write_secret(path: Path, text: str) -> None:
-    """Write ``text`` to a new file that is 0600 from its first byte (never readable by
-    anyone else, not even for a moment); an old file of that name is replaced."""
-    path.unlink(missing_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-
-
-def embedded(cfg: Config, folder: Path) -> Config:
-    """``cfg`` with fresh loopback endpoints and fresh credentials in ``folder`` (0600): one
-    gateway, or with ``arms`` one per arm and a Zenoh router they all go through."""
-    creds = private_folder(folder) / "zenoh-users"
-    write_secret(creds, "".join(f"{u}:{secrets.token_urlsafe(18)}\n" for u in ROLES))
+def embedded(cfg: Config, folder: Folder) -> Config:
+    """``cfg`` with fresh loopback endpoints and fresh credentials in ``folder`` (a 0600 file
+    from its first byte, in a 0700 folder of this user's; the sessions read it through the
+    folder's descriptor, so renaming the folder changes nothing): one gateway, or with
+    ``arms`` one per arm and a Zenoh router they all go through."""
+    folder.write(CREDENTIALS, "".join(f"{u}:{secrets.token_urlsafe(18)}\n" for u in ROLES))
     names = [arm.name for arm in cfg.arms] or [GATEWAY]
     update: dict[str, Any] = {
         "gateways": {name: zenoh_endpoint() for name in names},
-        "credentials": str(creds),
+        "credentials": folder.fd_path(CREDENTIALS),
     }
     if cfg.arms:
         update["router"] = zenoh_endpoint()
@@ -266,11 +293,12 @@ def embedded(cfg: Config, folder: Path) -> Config:
 
 def run_system(
     cfg: Config,
-    folder: Path,
+    folder: Folder | Path,
     *,
     bus: str,
     bus_kwargs: dict[str, Any] | None = None,
-    log: str | None = None,
+    log: Output | None = None,
+    boards: Literal["thread", "process"] | None = None,
     steps: int | None = None,
     connect: str | None = None,
     progress: Callable[[StepTelemetry], None] | None = None,
@@ -281,7 +309,14 @@ def run_system(
     the results by gateway name. With ``cfg.arms`` every arm of a three-phase converter (each
     its own bus, gateway and boards; one supervisor doing nearest-level modulation; all
     through a Zenoh router), stepping side by side, each in lockstep. ``warn`` gets the
-    resolved configs' warnings (Theorem 1, Remark 2) before step 0."""
+    resolved configs' warnings (Theorem 1, Remark 2) before step 0. ``folder``: the run
+    folder (made with :class:`Folder`; a path is made so, replacing what is in it)."""
+    if isinstance(folder, Path):
+        with Folder.create(folder, force=True) as made:
+            return run_system(
+                cfg, made, bus=bus, bus_kwargs=bus_kwargs, log=log, boards=boards, steps=steps,
+                connect=connect, progress=progress, stop=stop, warn=warn,
+            )  # fmt: skip
     if log is not None and len(cfg.arms) > 1:
         raise ThmasError("--log: one trace per bus; a three-phase run has one bus per arm")
     cfg = embedded(cfg, folder)
@@ -289,13 +324,15 @@ def run_system(
     systems = {name: resolve(arm, steps) for name, arm in arms.items()}
     for w in dict.fromkeys(w for s in systems.values() for w in s.warnings):
         warn(w)
-    (folder / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
-    recording = folder / "recording.rrd"
+    record = cfg.model_dump(mode="json")  # (the credentials by their name, for the reader)
+    record["zenoh"]["credentials"] = str(folder.path / CREDENTIALS)
+    folder.write("config.json", json.dumps(record, indent=2), 0o644)
+    recording = folder.path / "recording.rrd"
     names = list(arms)
     stream = open_stream(
-        recording,
+        folder.output("recording.rrd"),
         connect=connect,
-        recording_id=folder.name,
+        recording_id=folder.path.name,
         n_modules=cfg.system.N,
         groups=names if cfg.arms else None,
     )
@@ -316,13 +353,24 @@ def run_system(
         channels = arm_buses(cfg, bus, systems)
         for name, system in systems.items():
             rig = stack.enter_context(
-                hil_rig(system, channels[name], log=log, **(bus_kwargs or {}))
+                hil_rig(
+                    system,
+                    channels[name],
+                    log=log,
+                    boards=boards,
+                    stop=stop,
+                    **(bus_kwargs or {}),
+                )
             )
             for w in rig.gateway.warnings:
                 warn(w)
             session = stack.enter_context(open_session(gateway_spec(cfg, name)))
-            bridges[name] = GatewayBridge.from_config(session, cfg, name)
+            clock = rig.gateway.clock
+            lockstep = isinstance(clock, Lockstep)
+            bridges[name] = GatewayBridge.from_config(session, cfg, name, lossless=lockstep)
             bridges[name].attach(rig.gateway)
+            if isinstance(clock, Lockstep):  # the recorder keeps up: nothing lost to speed
+                clock.downstream = RecorderPace(link, name)
             if progress is not None and name == names[0]:
                 rig.gateway.hooks.append(progress)
             gateways[name] = rig.gateway
@@ -332,19 +380,22 @@ def run_system(
         stack.callback(supervisor.close)
         # before step 0: the recorder listens and every decision has arrived at its gateway
         deadline = time.monotonic() + 30
-        while not all(b.subscribed() and b.poll() >= wanted[g] for g, b in bridges.items()):
+        while not stop() and not all(
+            b.subscribed() and b.poll() >= wanted[g] for g, b in bridges.items()
+        ):
             supervisor.poll()
             if time.monotonic() > deadline:
                 raise ThmasError(
                     "the supervisor and recorder did not come up within 30 s on loopback Zenoh"
                 )
             time.sleep(0.01)
+        begun = not stop()  # (stopped before step 0: nothing ran, nothing to record)
         stop_supervisor = supervisor.start()  # it takes in telemetry all along (bounded)
         trajectories, errors = _step_side_by_side(gateways, systems, stop)
         for b in bridges.values():
             b.close()
-        last = {name: gw.k for name, gw in gateways.items()}
-        link.wait_for(lambda: all(link.last_k.get(n, -1) >= k for n, k in last.items()), 30)
+        if begun:  # every step's telemetry (x(K) too), as long as the recorder progresses
+            link.wait_until({name: gw.k for name, gw in gateways.items()})
         stop_supervisor()
         if errors:
             raise errors[0]
@@ -352,24 +403,29 @@ def run_system(
     for name, gw in gateways.items():
         rec = link.recorders[name]
         traj = trajectories[name]
+        lost = rec.lost + max(gw.k - link.last_k.get(name, -1), 0)  # gaps and the tail
+        failure = gw.verdict()
+        if failure is None and link.failure is not None:
+            failure = f"the recorder stopped: {link.failure}"
+        if failure is None and lost and begun and isinstance(gw.clock, Lockstep):
+            failure = f"the recorder lost {lost} of {gw.k + 1} steps (lockstep loses none)"
         results[name] = RunResult(
-            folder=folder,
+            folder=folder.path,
             recording=recording,
             trajectory=traj,
             events=list(gw.events),
             counters=gw.counters.as_dict()
             | {"rejected": gw.guard.rejected, "telemetry_dropped": bridges[name].dropped},
             recorded_steps=rec.logged,
-            lost_by_recorder=rec.lost,
+            lost_by_recorder=lost,
             stopped=traj.steps < systems[name].steps,
             timing=gw.timing(),
-            failure=gw.verdict(),
+            failure=failure,
         )
         suffix = "" if len(arms) == 1 else f"-{name}"
-        (folder / f"summary{suffix}.json").write_text(
-            json.dumps(results[name].summary(), indent=2, default=str)
-        )
-        (folder / f"events{suffix}.log").write_text("".join(f"{e}\n" for e in results[name].events))
+        summary = json.dumps(results[name].summary(), indent=2, default=str)
+        folder.write(f"summary{suffix}.json", summary, 0o644)
+        folder.write(f"events{suffix}.log", "".join(f"{e}\n" for e in results[name].events), 0o644)
     return results
 
 
@@ -408,15 +464,18 @@ def log_currents(stream: rr.RecordingStream, cfg: Config, steps: int | None = No
     ``/currents/phase/leg<degrees>``. Nothing for a config without arms."""
     if not cfg.arms:
         return
-    k = np.arange((steps or cfg.system.steps) + 1)
-    current = {arm.name: plant_for(arm_config(cfg, arm, steps)).current(k) for arm in cfg.arms}
-    for name, values in current.items():
-        log_series(stream, f"/currents/i_arm/{name}", k, values, cfg.system.Ts)
-    for leg in sorted({arm.leg for arm in cfg.arms}):
-        sides = {a.side: current[a.name] for a in cfg.arms if a.leg == leg}
-        if len(sides) == 2:
-            log_series(stream, f"/currents/phase/leg{leg:g}", k, sides["upper"] - sides["lower"],
-                       cfg.system.Ts)  # fmt: skip
+    plants = {arm.name: plant_for(arm_config(cfg, arm, steps)) for arm in cfg.arms}
+    total = (steps or cfg.system.steps) + 1
+    for start in range(0, total, CURRENT_CHUNK):  # a chunk at a time: memory O(1) in K
+        k = np.arange(start, min(start + CURRENT_CHUNK, total))
+        current = {name: plant.current(k) for name, plant in plants.items()}
+        for name, values in current.items():
+            log_series(stream, f"/currents/i_arm/{name}", k, values, cfg.system.Ts)
+        for leg in sorted({arm.leg for arm in cfg.arms}):
+            sides = {a.side: current[a.name] for a in cfg.arms if a.leg == leg}
+            if len(sides) == 2:
+                log_series(stream, f"/currents/phase/leg{leg:g}", k,
+                           sides["upper"] - sides["lower"], cfg.system.Ts)  # fmt: skip
 
 
 def _step_side_by_side(

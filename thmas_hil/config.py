@@ -26,12 +26,27 @@ from thmas_hil.algorithm.leader import leader_reference
 from thmas_hil.algorithm.schedulers import SCHEDULERS
 from thmas_hil.algorithm.topology import TOPOLOGIES
 from thmas_hil.errors import ConfigError
-from thmas_hil.protocol.frames import MAX_MODULES
+from thmas_hil.protocol.frames import MAX_MODULES, gain_refusal
 
 __all__ = ["Config", "ConfigError", "load", "parse"]
 
 
 PositiveFloat = Annotated[float, Field(gt=0)]
+#: the most steps a run may be given (31 years at 1 kHz); what a run holds of them is checked
+#: against this machine's memory where it would be allocated
+MAX_STEPS = 10**12
+#: a config file is a few KB; anything this long is refused unread
+MAX_CONFIG_BYTES = 1 << 20
+
+
+def _carried(k_fb: float) -> float:
+    if (why := gain_refusal(k_fb)) is not None:
+        raise ValueError(why)
+    return k_fb
+
+
+#: a feedback gain: positive, and one that GAIN's float32 carries as it is
+Gain = Annotated[float, Field(gt=0), AfterValidator(_carried)]
 
 
 class _Strict(BaseModel):
@@ -43,7 +58,7 @@ class SystemConfig(_Strict):
     N: int = Field(ge=1, le=MAX_MODULES)
     Ts: PositiveFloat
     M: int = Field(ge=1)
-    steps: int = Field(ge=1)
+    steps: int = Field(ge=1, le=MAX_STEPS)
 
 
 class IntegratorPlant(_Strict):
@@ -97,7 +112,7 @@ SchedulerName = Annotated[str, _one_of(SCHEDULERS, "scheduler")]
 
 
 class ControlConfig(_Strict):
-    k_fb: PositiveFloat
+    k_fb: Gain
     quantised: bool
     topology: TopologyName = "ring"
     scheduler: SchedulerName = "paper"
@@ -117,7 +132,7 @@ class ProfileEntry(_Strict):
     sigma: int | None = Field(default=None, ge=1)
     x_L: float | None = None
     v_C_sum_ref: float | None = None
-    k_fb: PositiveFloat | None = None
+    k_fb: Gain | None = None
 
     @model_validator(mode="after")
     def _one_time(self) -> Self:
@@ -194,7 +209,7 @@ class SweepConfig(_Strict):
     scheduler: list[SchedulerName] = Field(default_factory=list)
     topology: list[TopologyName] = Field(default_factory=list)
     sigma: list[Annotated[int, Field(ge=1)]] = Field(default_factory=list)
-    k_fb: list[PositiveFloat] = Field(default_factory=list)
+    k_fb: list[Gain] = Field(default_factory=list)
     seeds: int = Field(default=10, ge=1)
 
 
@@ -274,6 +289,9 @@ class GatewayConfig(_Strict):
     #: do not move: the run stays the simulation's), real time steps on with no module
     #: active. None: never; hold its decisions.
     supervisor_timeout: PositiveFloat | None = 2.0
+    #: a frame on the gateway's own IDs (SYNC, NMT, REF, GAIN) that it did not send: always
+    #: counted and reported; ``stop`` also ends the run (every module to safe state)
+    on_foreign_frame: Literal["count", "stop"] = "count"
     realtime: RealtimeConfig = RealtimeConfig()
 
 
@@ -287,6 +305,10 @@ class ZenohConfig(_Strict):
     #: a ``thmas-hil router`` every app goes through: it listens here (with the access
     #: control), gateways, supervisor and recorder connect to it as clients
     router: str | None = None
+    #: network interfaces (by name) on which listen endpoints may be, besides loopback: a
+    #: gateway's or router's endpoint elsewhere is refused unless its address is one of these
+    #: interfaces' (said with a warning); the unspecified address never is
+    interfaces: list[str] = Field(default_factory=list)
     #: a Zenoh JSON5 config file every session starts from (scouting stays off)
     config_file: str | None = None
     #: ``user:password`` dictionary file (or THMAS_ZENOH_CREDENTIALS); none: no authentication
@@ -407,13 +429,23 @@ def load(path: str | Path) -> Config:
     """Read and validate a YAML config; every problem names the file and the key path."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as e:
         raise ConfigError(f"{p}: cannot read config: {e.strerror}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: a config is at most {MAX_CONFIG_BYTES} bytes")
     try:
-        data = yaml.load(text, Loader=_Loader)
+        data = yaml.load(raw.decode("utf-8"), Loader=_Loader)
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML: {e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not UTF-8 text") from None
+    except (ValueError, OverflowError, RecursionError, MemoryError) as e:
+        # PyYAML builds numbers and nesting Python refuses (a 5000-digit integer, 20,000
+        # nested lists): still a bad config, in one line
+        text = str(e) or type(e).__name__
+        raise ConfigError(f"{p}: not a usable config: {text[:120]}") from None
     cfg = parse(data, source=str(p))
     cfg._source = str(p)
     return cfg

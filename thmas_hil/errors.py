@@ -86,6 +86,14 @@ class WireError(ThmasError):
         self.command_id = command_id
 
 
+class StoppedError(ThmasError):
+    """Stopped (Ctrl-C, SIGTERM) while starting, before step 0: nothing ran."""
+
+
+class HaltError(ThmasError):
+    """A run cannot go on: something it waits for failed (the recorder of a lockstep run)."""
+
+
 class CommandError(ThmasError):
     """A supervisor command that is not applied: ``reason`` says why, ``command_id`` is its id
     when it could be read."""

@@ -16,6 +16,9 @@ from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.config import ArmConfig, Config, MmcPlant
 from thmas_hil.errors import ConfigError, GainBoundError
 
+#: periods nearest-level modulation decides ahead at most (a profile entry each change)
+MAX_NLM_PERIODS = 10**7
+
 
 def plant_for(cfg: Config) -> Plant:
     """The plant ``cfg.plant`` describes."""
@@ -65,9 +68,17 @@ def arm_config(cfg: Config, arm: ArmConfig, steps: int | None = None) -> Config:
         n, period = cfg.system.N, cfg.system.M * cfg.system.Ts
         k_steps = steps if steps is not None else cfg.system.steps
         x_leader = leader_reference(nlm.V_dc, n)
+        periods = -(-k_steps // cfg.system.M)
+        if periods > MAX_NLM_PERIODS:
+            raise ConfigError(
+                f"system.steps = {k_steps}: nearest-level modulation decides all of its "
+                f"{readable_count(periods)} periods before step 0 (each arm gets them ahead); "
+                f"at most {readable_count(MAX_NLM_PERIODS)} (fewer steps, or a longer M)",
+                key="system.steps",
+            )
         profile = []
         last = None
-        for m in range(-(-k_steps // cfg.system.M)):
+        for m in range(periods):
             v = arm_voltage(
                 m * period, nlm.V_dc, nlm.V_ac, plant.f_ac, arm.leg, arm.side == "upper"
             )
@@ -126,7 +137,7 @@ class ResolvedSystem:
     @cached_property
     def w_max(self) -> float:
         """max_k |w(k)|: Theorem 1's w and the size of one quantised step."""
-        return float(np.max(np.abs(self.w())))
+        return self.plant.max_abs_gain(self.steps)
 
     def leader(
         self, scheduler_name: str | None = None, *, float32: bool, unheard: bool = False
@@ -151,7 +162,7 @@ def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
     used = {m: d for m, d in sorted(decisions.items()) if m <= last_m}
     sigmas = {d.sigma for d in used.values() if d.sigma is not None}
     gains = {cfg.control.k_fb} | {d.k_fb for d in used.values() if d.k_fb is not None}
-    w_max = float(np.max(np.abs(plant_for(cfg).gain(np.arange(k_steps)))))
+    w_max = plant_for(cfg).max_abs_gain(k_steps)
     topo = topology(cfg.control.topology)
     checks = [check_gain(g, w_max, topo, sigmas) for g in sorted(gains)]
     worst = max(checks, key=lambda c: c.k_fb * c.max_degree)

@@ -93,6 +93,7 @@ extern "C" {
 #define THMAS_STATUS_FAULT_CODE_NEIGHBOUR_MISSING_CHOICE (2u)
 #define THMAS_STATUS_FAULT_CODE_BAD_FRAME_CHOICE (3u)
 #define THMAS_STATUS_FAULT_CODE_PLANT_FAULT_CHOICE (4u)
+#define THMAS_STATUS_FAULT_CODE_STATE_RANGE_CHOICE (5u)
 
 /* Frame Names. */
 #define THMAS_SYNC_NAME "SYNC"
@@ -351,7 +352,7 @@ struct thmas_status_t {
     uint8_t nmt_state;
 
     /**
-     * 0 none, 1 SYNC watchdog expired, 2 neighbour state missing, 3 bad frame received, 4 plant fault.
+     * 0 none, 1 SYNC watchdog expired, 2 neighbour state missing, 3 bad frame received, 4 plant fault, 5 state outside the range STATE carries (no STATE is sent while it lasts).
      *
      * Range: 0..65535 (0..65535 -)
      * Scale: 1

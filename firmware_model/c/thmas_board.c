@@ -132,6 +132,12 @@ static void enter(thmas_board_t *b, uint8_t state, uint16_t fault)
     }
 }
 
+/* board.carried: STATE can carry the measured state (the DBC's range, in float32) */
+static bool carried(thmas_board_t *b)
+{
+    return thmas_state_x_is_in_range((float)b->hw.read_state(b->hw.ctx));
+}
+
 /* board.boot */
 void thmas_board_boot(thmas_board_t *b, double now)
 {
@@ -163,6 +169,12 @@ static void on_nmt(thmas_board_t *b, uint8_t command, double now)
     uint8_t target;
     if (command == THMAS_CMD_RESET) {
         thmas_board_boot(b, now);
+        return;
+    }
+    if (command == THMAS_CMD_START && b->fault == THMAS_FAULT_STATE_RANGE && !carried(b)) {
+        b->last_sync = now; /* still out of range: stays in safe state, says so again */
+        b->have_last_sync = true;
+        send_status(b, b->nmt, now);
         return;
     }
     if (command == THMAS_CMD_START) {
@@ -308,7 +320,7 @@ static uint8_t heard_by(const thmas_board_t *b, const active_t *a, uint16_t *out
 }
 
 /* board._begin_step */
-static void begin_step(thmas_board_t *b, uint16_t k, uint16_t n_segments)
+static void begin_step(thmas_board_t *b, uint16_t k, uint16_t n_segments, double now)
 {
     if (b->pending) { /* the last step's neighbours never all arrived */
         b->counters.neighbour_missing++;
@@ -321,7 +333,13 @@ static void begin_step(thmas_board_t *b, uint16_t k, uint16_t n_segments)
         return; /* pre-operational and stopped boards send no process data */
     }
     b->counters.steps++;
-    send_state(b, k);
+    if (carried(b)) {
+        send_state(b, k);
+    } else if (b->fault != THMAS_FAULT_STATE_RANGE) { /* a fault: said by STATUS, no STATE */
+        b->counters.out_of_range++;
+        enter(b, THMAS_SAFE, THMAS_FAULT_STATE_RANGE);
+        send_status(b, b->nmt, now);
+    }
     active_t a = active_of(b, n_segments);
     if (b->nmt == THMAS_OPERATIONAL && a.member && b->have_k_fb && b->have_x_leader) {
         b->n_heard = heard_by(b, &a, b->heard);
@@ -377,7 +395,7 @@ static void on_sync(thmas_board_t *b, const struct thmas_sync_t *seg, double now
     b->expect_k = (int32_t)((seg->k + 1u) % THMAS_K_MODULO);
     b->last_sync = now;
     b->have_last_sync = true;
-    begin_step(b, seg->k, n_segments);
+    begin_step(b, seg->k, n_segments, now);
 }
 
 /* board._on_state */

@@ -38,7 +38,7 @@ enum { THMAS_BOOT_UP = 0, THMAS_STOPPED = 4, THMAS_OPERATIONAL = 5,
 enum { THMAS_CMD_START = 1, THMAS_CMD_STOP = 2, THMAS_CMD_PREOP = 128, THMAS_CMD_RESET = 129,
        THMAS_CMD_SAFE = 144 };
 /* STATUS.FAULT_CODE */
-enum { THMAS_FAULT_NONE = 0, THMAS_FAULT_SYNC_WATCHDOG = 1 };
+enum { THMAS_FAULT_NONE = 0, THMAS_FAULT_SYNC_WATCHDOG = 1, THMAS_FAULT_STATE_RANGE = 5 };
 /* GAIN.TOPOLOGY */
 enum { THMAS_RING = 0, THMAS_BIDIRECTIONAL_RING = 1, THMAS_STAR = 2 };
 
@@ -81,7 +81,7 @@ typedef struct {
 
 typedef struct {
     uint32_t steps, active_steps, neighbour_missing, ignored_states, watchdog_trips;
-    uint32_t segments_out_of_order, sync_rejected;
+    uint32_t segments_out_of_order, sync_rejected, out_of_range;
     uint32_t accepted, alive_gaps;
     uint32_t rejected[THMAS_RX_REASONS];
 } thmas_counters_t;

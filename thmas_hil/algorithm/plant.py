@@ -17,6 +17,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
+#: steps of w(k) evaluated at a time, and at most (see :meth:`Plant.max_abs_gain`)
+CHUNK = 1 << 20
+EXACT_STEPS = 64 * CHUNK
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,21 @@ class Plant:
         if self.i_ac == 0.0:
             return np.full(ks.shape, self.i_dc * self.scale)
         return np.asarray(self.current(ks) * self.scale, dtype=np.float64)
+
+    def max_abs_gain(self, steps: int) -> float:
+        """max |w(k)| over k = 0..steps-1 (Theorem 1's w), taken a chunk of steps at a time
+        (the same number as over all of them at once, in bounded memory); past
+        :data:`EXACT_STEPS` steps of an AC current, its bound |i_dc| + |i_ac| times the scale
+        (which the steps then come as close to as float64 tells apart)."""
+        if self.i_ac == 0.0:
+            return abs(self.i_dc * self.scale)
+        if steps > EXACT_STEPS:
+            return (abs(self.i_dc) + abs(self.i_ac)) * abs(self.scale)
+        best = 0.0
+        for start in range(0, steps, CHUNK):
+            ks = np.arange(start, min(start + CHUNK, steps))
+            best = max(best, float(np.max(np.abs(self.gain(ks)))))
+        return best
 
     def abs_gain(self, k: int) -> float:
         """|w(k)|, the state's move per unit of applied input at step k."""

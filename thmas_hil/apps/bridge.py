@@ -1,9 +1,11 @@
 """The gateway's side of Zenoh: telemetry and events out, supervisor commands in.
 
-It plugs into the gateway's telemetry and event hooks and is its command source. It never
-blocks the control loop: telemetry goes through a bounded queue to a publishing thread, and
-what does not fit is counted (``telemetry_dropped``, in the telemetry itself) and reported.
-Events, acks and commands use ``CongestionControl.BLOCK``: they must arrive.
+It plugs into the gateway's telemetry and event hooks and is its command source. Telemetry
+goes through a bounded queue to a publishing thread. In real time it never blocks the control
+loop: what does not fit is counted (``telemetry_dropped``, in the telemetry itself) and
+reported. In lockstep (``lossless``) nothing forces the loop on, so nothing is dropped: the
+loop waits while the queue is full and Zenoh blocks rather than drop. Events, acks and
+commands use ``CongestionControl.BLOCK``: they must arrive.
 """
 
 import json
@@ -23,6 +25,7 @@ from thmas_hil.link.messages import Command, Event, Level, StepTelemetry
 from thmas_hil.link.wire import (
     MAX_COMMAND_BYTES,
     ack_json,
+    command_id,
     decode_command,
     encode_telemetry,
     event_json,
@@ -46,8 +49,10 @@ class GatewayBridge:
         telemetry_every: int = 1,
         json_every: int = 50,
         queue: int = 10000,
+        lossless: bool = False,
     ) -> None:
         self.keys = keys
+        self.lossless = lossless
         self.every = telemetry_every
         self.json_every = json_every
         self.limit = queue
@@ -57,13 +62,19 @@ class GatewayBridge:
         self.malformed = 0
         #: samples on keys other than exactly this gateway's command key, dropped
         self.foreign = 0
-        self._tel = session.declare_publisher(keys.telemetry)
+        self._tel = session.declare_publisher(
+            keys.telemetry,
+            congestion_control=BLOCK if lossless else zenoh.CongestionControl.DROP,
+        )
         self._json = session.declare_publisher(keys.telemetry_json)
         self._events = session.declare_publisher(keys.events, congestion_control=BLOCK)
         self._acks = session.declare_publisher(keys.ack, congestion_control=BLOCK)
         self._inbox: list[Command] = []
         self._inbox_lock = threading.Lock()
-        self._reported_malformed = 0
+        #: malformed commands refused of which no id could be read (no ack)
+        self.unanswered = 0
+        self.first_refusal: str | None = None
+        self._reported = (0, 0)
         self._cmds = session.declare_subscriber(keys.cmd, self._on_command)
         self._query = session.declare_queryable(keys.status, self._on_query)
         self._token = session.liveliness().declare_token(keys.alive)
@@ -72,10 +83,16 @@ class GatewayBridge:
         self._supervisor = session.liveliness().declare_subscriber(
             SystemKeys(keys.system).supervisor_alive, self._on_supervisor, history=True
         )
+        #: recorders whose token reached this session (declared after their subscriptions)
+        self._recorders = 0
+        self._recorder = session.liveliness().declare_subscriber(
+            SystemKeys(keys.system).recorder_alive, self._on_recorder, history=True
+        )
         self._queue: deque[tuple[str, Any]] = deque()
         self._queued_telemetry = 0
         self._wake = threading.Condition()
         self._closing = False
+        self._gone = False
         self._thread = threading.Thread(target=self._publish, name="zenoh-bridge", daemon=True)
         self._thread.start()
 
@@ -89,8 +106,12 @@ class GatewayBridge:
     # -- in: commands ----------------------------------------------------------------------
     def _on_command(self, sample: zenoh.Sample) -> None:
         """Zenoh's receive thread: every command is decoded as it arrives. A valid one waits
-        for the gateway (at most MAX_PENDING); any other is refused and answered right here,
-        so a flood is paced by the answers (BLOCK) and never piles up in memory."""
+        for the gateway (at most MAX_PENDING); any other is refused and answered (an ack,
+        when its id can be read) right here, so a flood is paced by the answers (BLOCK) and
+        never piles up in memory; the refusals are summarised in one event per period M.
+        Nothing is published once the bridge closes."""
+        if self._closing:
+            return
         if str(sample.key_expr) != self.keys.cmd:
             # defence in depth: a put on an overlapping or wildcard key (``**``) that the
             # access control let through is no command for this gateway
@@ -98,8 +119,12 @@ class GatewayBridge:
             return
         try:
             payload = sample.payload
-            if len(payload) > MAX_COMMAND_BYTES:  # refused before it is even copied
-                raise WireError(f"command of {len(payload)} bytes is longer than allowed")
+            if len(payload) > MAX_COMMAND_BYTES:  # refused with at most its prefix read
+                head = payload.to_bytes()[:MAX_COMMAND_BYTES]
+                raise WireError(
+                    f"command of {len(payload)} bytes is longer than {MAX_COMMAND_BYTES}",
+                    command_id(head),
+                )
             cmd = decode_command(payload.to_bytes(), source="zenoh")
             with self._inbox_lock:
                 if len(self._inbox) >= MAX_PENDING:
@@ -110,13 +135,26 @@ class GatewayBridge:
                     )
                 self._inbox.append(cmd)
         except WireError as e:
-            self.malformed += 1
             k = self.gateway.k if self.gateway is not None else 0
-            text = f"malformed command: {e}"
-            ev = Event(k, Level.WARNING, "command_refused", text, {"id": e.command_id})
-            self._events.put(event_json(ev, self.keys.gateway))
-            if e.command_id is not None:
-                self._acks.put(ack_json(e.command_id, False, k, text))
+            answered = e.command_id is not None
+            if answered:
+                assert e.command_id is not None
+                self._put(self._acks, ack_json(e.command_id, False, k, f"malformed: {e}"))
+            with self._inbox_lock:
+                self.malformed += 1
+                self.unanswered += not answered
+                if self.first_refusal is None:
+                    self.first_refusal = str(e)
+
+    def _put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
+        """Publish unless the publishers are gone (closed under a late command's answer)."""
+        if self._gone:
+            return
+        try:
+            publisher.put(payload)
+        except zenoh.ZError:
+            if not self._gone:
+                raise
 
     def poll(self) -> int:
         """How many valid commands wait for the gateway's next boundary."""
@@ -124,18 +162,27 @@ class GatewayBridge:
             return len(self._inbox)
 
     def _report_refusals(self, k: int) -> None:
-        """Loop thread: the refusals made on the receive thread, as one event per M steps."""
+        """Loop thread: the refusals made on the receive thread, as one event per M steps
+        (the first one at once), saying how many were answered."""
         gw = self.gateway
-        new = self.malformed - self._reported_malformed
-        if new and gw is not None and (self._reported_malformed == 0 or k % gw.M == 0):
-            self._reported_malformed = self.malformed
-            gw.emit(
-                Level.WARNING,
-                "commands_refused",
-                f"{new} malformed command(s) refused and answered (ack) since the last report; "
-                f"{self.malformed} in all",
-                count=new,
-            )
+        if gw is None or self.malformed == self._reported[0]:
+            return
+        if self._reported[0] and k % gw.M:
+            return
+        with self._inbox_lock:
+            total, silent, first = self.malformed, self.unanswered, self.first_refusal
+            self.first_refusal = None
+        new, new_silent = total - self._reported[0], silent - self._reported[1]
+        self._reported = (total, silent)
+        gw.emit(
+            Level.WARNING,
+            "commands_refused",
+            f"{new} malformed command(s) refused since the last report ({new - new_silent} "
+            f"answered with an ack, {new_silent} without a readable id, unanswered); "
+            f"{total} in all; the first: {first}",
+            count=new,
+            unanswered=new_silent,
+        )
 
     def take(self, m: int) -> list[Command]:
         """The commands that arrived since the last boundary (the gateway checks them)."""
@@ -151,6 +198,9 @@ class GatewayBridge:
         elif self._supervisor_gone is None:
             self._supervisor_gone = time.monotonic()
 
+    def _on_recorder(self, sample: zenoh.Sample) -> None:
+        self._recorders += 1 if sample.kind == zenoh.SampleKind.PUT else -1
+
     def silent_for(self) -> float | None:
         """How long (s) the supervisor has been gone; ``None`` while it is there or before it
         ever was (the gateway asks before every step: an attribute read, nothing more)."""
@@ -162,8 +212,11 @@ class GatewayBridge:
         return matched(self._acks)
 
     def subscribed(self) -> bool:
-        """Whether some subscriber receives this gateway's telemetry."""
-        return matched(self._tel)
+        """Whether a recorder receives this gateway's telemetry: its token reached this
+        session (a recorder declares it after its subscriptions, so they are known here too)
+        and the telemetry publisher matches a subscriber. (Matching alone is not enough: the
+        supervisor subscribes to telemetry as well, and may be connected first.)"""
+        return self._recorders > 0 and matched(self._tel)
 
     # -- out: telemetry and events -------------------------------------------------------------
     def on_telemetry(self, rec: StepTelemetry) -> None:
@@ -171,6 +224,8 @@ class GatewayBridge:
         if rec.k % self.every:
             return
         with self._wake:
+            while self.lossless and self._queued_telemetry >= self.limit and not self._closing:
+                self._wake.wait(0.05)  # lockstep: the loop waits for the link (bounded)
             if self._queued_telemetry >= self.limit:
                 self.dropped += 1
                 if self.dropped == 1 or self.dropped % 1000 == 0:
@@ -205,6 +260,7 @@ class GatewayBridge:
                     return
                 kind, item = self._queue.popleft()
                 self._queued_telemetry -= kind == "t"
+                self._wake.notify_all()
             if kind == "t":
                 extra = {"telemetry_dropped": self.dropped}
                 self._tel.put(encode_telemetry(item, extra))
@@ -215,17 +271,20 @@ class GatewayBridge:
                 self._events.put(event_json(item, self.keys.gateway))
                 cid = item.data.get("id")
                 if item.kind in ("command_applied", "command_refused") and cid is not None:
-                    self._acks.put(
+                    self._put(
+                        self._acks,
                         ack_json(
                             cid,
                             item.kind == "command_applied",
                             int(item.data.get("k", item.k)),
                             item.text,
-                        )
+                        ),
                     )
 
     @classmethod
-    def from_config(cls, session: zenoh.Session, cfg: Config, name: str) -> "GatewayBridge":
+    def from_config(
+        cls, session: zenoh.Session, cfg: Config, name: str, lossless: bool = False
+    ) -> "GatewayBridge":
         """The bridge of gateway ``name`` with the config's ``zenoh.*`` settings."""
         z = cfg.zenoh
         return cls(
@@ -234,6 +293,7 @@ class GatewayBridge:
             telemetry_every=z.telemetry_every,
             json_every=z.json_every,
             queue=z.queue,
+            lossless=lossless,
         )
 
     def status(self) -> dict[str, Any]:
@@ -254,18 +314,21 @@ class GatewayBridge:
         query.reply(self.keys.status, json.dumps(self.status(), default=str).encode())
 
     def close(self) -> None:
-        """Publish what is queued, then undeclare everything (once)."""
+        """Publish what is queued, then undeclare everything (once): the command subscriber
+        first, so that no command is answered after the publishers are gone."""
         if self._closing:
             return
+        self._cmds.undeclare()  # type: ignore[no-untyped-call]
         with self._wake:
             self._closing = True
             self._wake.notify()
         self._thread.join(10)
+        self._gone = True
         for entity in (
             self._token,
             self._supervisor,
+            self._recorder,
             self._query,
-            self._cmds,
             self._tel,
             self._json,
             self._events,

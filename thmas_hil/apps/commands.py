@@ -15,6 +15,7 @@ from thmas_hil.algorithm.leader import Decision, leader_reference
 from thmas_hil.algorithm.topology import Topology
 from thmas_hil.errors import CommandError
 from thmas_hil.link.messages import Command, Level
+from thmas_hil.protocol.frames import gain_refusal
 
 #: the DBC's range of X_L (REF frame)
 REFERENCE_LIMIT = 1e6
@@ -61,6 +62,8 @@ def check(cmd: Command, lim: Limits) -> Checked:
         )
     if cmd.k_fb is not None and not (math.isfinite(cmd.k_fb) and cmd.k_fb > 0):
         raise CommandError(f"k_fb = {cmd.k_fb!r} must be a finite number > 0", cmd.id)
+    if cmd.k_fb is not None and (why := gain_refusal(cmd.k_fb)) is not None:
+        raise CommandError(why, cmd.id)
     k_fb = cmd.k_fb if cmd.k_fb is not None else lim.k_fb
     sigma = cmd.sigma if cmd.sigma is not None else min(lim.sigma, lim.n_alive)
     gain = check_gain(k_fb, lim.w_max, lim.topology, [max(sigma, 1)])

@@ -11,7 +11,6 @@ with backoff, lost modules taken out of Phi(m) and let back in when they answer 
 every module is commanded into safe state.
 """
 
-import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -21,12 +20,13 @@ import can
 import numpy as np
 
 from thmas_hil.algorithm.liveness import Liveness
+from thmas_hil.apps.clock import Lockstep, RealTime, StepClock
 from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
 from thmas_hil.apps.pacing import Pacer, StepTimes, TimingReport
 from thmas_hil.apps.realtime import RealtimeThread, loop_floor
 from thmas_hil.apps.sender import BusCounters, Sender
 from thmas_hil.config import MmcPlant
-from thmas_hil.errors import ConfigError
+from thmas_hil.errors import ConfigError, HaltError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.link.presence import RUN_END
 from thmas_hil.protocol.bustime import step_bus_time
@@ -34,6 +34,7 @@ from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import (
     K_MODULO,
     M_MODULO,
+    FaultCode,
     Frame,
     Gain,
     Nmt,
@@ -42,6 +43,7 @@ from thmas_hil.protocol.frames import (
     Reference,
     State,
     Status,
+    Sync,
     TopologyCode,
     sync_frames,
 )
@@ -49,6 +51,8 @@ from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.results.collect import Hook, TrajectoryRecorder
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
+from thmas_hil.transport.evidence import BoardsEvidence
+from thmas_hil.transport.memory import room_for
 
 EventHook = Callable[[Event], None]
 #: a real-time run with more overruns than this share of its steps did not keep its period
@@ -59,6 +63,11 @@ __all__ = ["BusCounters", "CommandSource", "Gateway", "ProfileSource"]
 
 class Gateway:
     """The leader of one TH-MAS on one bus.
+
+    Frames on the IDs it sends (:attr:`SENDS`) that it did not send are someone else's: a
+    CAN controller does not hear its own frames (nor does SocketCAN's socket, nor python-can's
+    virtual bus), so each is counted (``foreign_frames``) and reported, and with
+    ``gateway.on_foreign_frame: stop`` it ends the run (modules in safe state).
 
     Parameters
     ----------
@@ -75,6 +84,9 @@ class Gateway:
     bitrate : int, optional
         The bus's bit rate, for the real-time period check; ``None``: a bus without wire
         time (python-can virtual).
+    boards : BoardsEvidence, optional
+        Evidence of how far the boards have got, when the rig emulates them: lockstep then
+        charges them only with waits they are to blame for (:mod:`thmas_hil.apps.clock`).
 
     Raises
     ------
@@ -82,6 +94,9 @@ class Gateway:
         In real time, when the period cannot carry a step's frames at ``bitrate`` or is
         shorter than the loop measurably needs here.
     """
+
+    #: the frames a gateway sends
+    SENDS = (Sync, Nmt, Reference, Gain)
 
     def __init__(
         self,
@@ -91,6 +106,7 @@ class Gateway:
         mode: Literal["lockstep", "realtime"] | None = None,
         codec: Codec | None = None,
         bitrate: int | None = None,
+        boards: BoardsEvidence | None = None,
     ) -> None:
         cfg = system.config
         self.system = system
@@ -106,6 +122,7 @@ class Gateway:
         self.event_hooks: list[EventHook] = []
         self.hooks: list[Hook] = []
         self.guard = RxGuard(self.codec, on_reject=self._on_reject)
+        self._own_ids = frozenset(self.codec.ids(*self.SENDS))
         self.sender = Sender(bus, self.codec, self.gw.send_attempts, self.counters, self.emit)
         self.desk = CommandDesk(
             source if source is not None else ProfileSource(system.decisions), self.emit
@@ -119,6 +136,7 @@ class Gateway:
         self.x = np.full(self.N, np.nan)  # last heard x_i (float32 values)
         self.n_prev = np.zeros(self.N, dtype=np.int8)
         self.nmt: dict[int, NmtState] = {}
+        self._faults: dict[int, FaultCode] = {}
         self._last_ref: tuple[float, int] | None = None
         self._last_gain: float | None = None
         self._ref_alive = 0
@@ -135,20 +153,34 @@ class Gateway:
         #: STATE frames of operational modules taken, over the run
         self.answers = 0
         self.k = 0
+        #: why the run could not go on (see :class:`HaltError`), or None
+        self.halted: str | None = None
         #: warnings about this run's timing, said before step 0
         self.warnings: list[str] = []
         self.times = StepTimes()
         self.realtime: RealtimeThread | None = None
-        self.pacer: Pacer | None = None
+        #: monotonic time when this step's last SYNC segment had been sent
+        self._sync_sent_at = 0.0
+        #: SYNC frames sent (the emulated boards count those they handled)
+        self.syncs_sent = 0
+        self.clock: StepClock
         if self.mode == "realtime":
             period = self.gw.period or cfg.system.Ts
             self._check_period(period, bitrate)
             self.realtime = RealtimeThread(self.gw.realtime)
-            self.pacer = Pacer(period, self.realtime.housekeeping)
+            self.clock = RealTime(Pacer(period, self.realtime.housekeeping))
+        else:
+            self.clock = Lockstep(self.gw.step_timeout, cfg.modules.watchdog / 4, boards)
         self.recorder = TrajectoryRecorder(
             self.N, self.M, self.w_max, cfg.control.quantised, system.plant
         )
-        if self.gw.keep_trajectory:
+        if self.gw.keep_trajectory:  # (5N + 8) B a step, doubling; x, n, u as float64 at the end
+            room_for(
+                system.steps * (34 * self.N + 32),
+                f"keeping the trajectory of K = {system.steps} steps of N = {self.N}",
+                "gateway.keep_trajectory",
+                "gateway.keep_trajectory: false (telemetry and the recorder still see every step)",
+            )
             self.hooks.append(self.recorder)
         self.running = True
 
@@ -259,9 +291,9 @@ class Gateway:
                 "supervisor_lost",
                 f"no supervisor for {silence:.1f} s (gateway.supervisor_timeout = {timeout:g} "
                 "s): every module in safe state until it is back"
-                + (f"; step k = {k} held" if self.pacer is None else ""),
+                + (f"; step k = {k} held" if self.clock.holds else ""),
             )
-            held = self.pacer is None  # lockstep: the step waits for the supervisor
+            held = self.clock.holds  # lockstep: the step waits for the supervisor
             while held and self.source.silent_for() is not None and not self._stop():
                 time.sleep(0.05)
         if self.supervisor_lost and self.source.silent_for() is None:
@@ -271,7 +303,7 @@ class Gateway:
                 Level.WARNING,
                 "supervisor_back",
                 f"the supervisor is back at k = {k} after {away:.1f} s away (modules in safe "
-                + ("state, step held)" if self.pacer is None else "state)"),
+                + ("state, step held)" if self.clock.holds else "state)"),
                 away_s=round(away, 3),
             )
             if self.held is None:
@@ -304,16 +336,13 @@ class Gateway:
             )
         self._clipped = st.clipped
         active = tuple(int(i) + 1 for i in st.active)
-        late = 0.0
-        if self.pacer is not None:
-            late = self.pacer.wait()
-            self.counters.overruns = self.pacer.overruns
-            if late > self.pacer.period:
-                self.counters.late_steps += 1
+        late = self.clock.pace(k, self._stop)
+        self.counters.overruns = self.clock.overruns
+        if self.clock.period is not None and late > self.clock.period:
+            self.counters.late_steps += 1
         began = time.perf_counter()
         self._send_parameters(k, ctx.x_leader, sigma or ctx.sigma, ctx.k_fb)
-        for seg in sync_frames(k, active, self.N):
-            self.send(seg)
+        self._send_sync(k, active)
         answered = self._collect(k)
         lost, back = self.liveness.update(answered)
         if lost or back:  # schedule over the modules alive from the next step on
@@ -345,8 +374,7 @@ class Gateway:
 
     def timing(self) -> TimingReport:
         """How this run kept time (start error in real time, loop time, overruns)."""
-        period = self.pacer.period if self.pacer is not None else None
-        return self.times.report(period, self.counters.overruns)
+        return self.times.report(self.clock.period, self.counters.overruns)
 
     def _telemetry(
         self, k: int, sigma: int, x_leader: float, answered: set[int], active: tuple[int, ...]
@@ -386,22 +414,25 @@ class Gateway:
             )
             self._last_gain = k_fb
 
+    def _send_sync(self, k: int, active: tuple[int, ...] | list[int]) -> None:
+        for seg in sync_frames(k, active, self.N):
+            self.syncs_sent += self.send(seg)
+        self._sync_sent_at = time.monotonic()
+
     def _collect(self, k: int) -> set[int]:
-        """Receive until every live module sent its STATE of step k (or time is up)."""
+        """Receive until every live module sent its STATE of step k (or its budget is spent:
+        :mod:`thmas_hil.apps.clock` says what time counts)."""
         k_wire = k % K_MODULO
         answered: set[int] = set()
         waiting = set(self.liveness.alive)  # (when every module is lost, nobody is waited for)
-        if self.pacer is not None:
-            deadline = time.perf_counter() + max(self.pacer.remaining(), 0.0)
-        else:
-            deadline = time.perf_counter() + self.gw.step_timeout
+        budget = self.clock.budget(self._sync_sent_at, self.syncs_sent)
         # lost modules are not waited for, but their answers are taken for a short grace after
         # the live ones (else a lost module whose frame comes last could never rejoin)
         lost = set(range(1, self.N + 1)) - waiting
         # lockstep: while it waits longer than a quarter of the boards' watchdog, the gateway
         # repeats REF (same values), which tells the boards it is alive: a slow step or a host
         # stall never trips them; a gateway that is gone stops repeating and they do trip
-        keepalive = self.cfg.modules.watchdog / 4 if self.pacer is None else math.inf
+        keepalive = self.clock.keepalive
         refresh = time.perf_counter() + keepalive
         grace = False
         # once time is up, the frames already received are still taken (at most this many):
@@ -413,22 +444,29 @@ class Gateway:
                 if not lost - answered:
                     break
                 if not grace:
-                    deadline, grace = min(deadline, now + self.gw.rejoin_grace), True
-            left = max(deadline - now, 0.0)
-            if left == 0.0:
+                    budget.grace(self.gw.rejoin_grace)
+                    grace = True
+            wait = 0.0
+            if budget.expired:
                 if overdue == 0:
                     break
                 overdue -= 1
+            else:
+                wait = budget.next_wait(max(refresh - now, 0.0))
             if now >= refresh and self._last_ref is not None:
                 self._send_reference(k, *self._last_ref)
                 self.counters.keepalives += 1
                 refresh = now + keepalive
-            msg = self.bus.recv(timeout=min(left, max(refresh - now, 0.0)))
+            msg = self.bus.recv(timeout=wait)
+            budget.waited(wait, time.perf_counter() - now)
             if msg is None:
-                if left == 0.0:
+                if wait == 0.0 and budget.expired:
                     break
                 continue
             self.counters.rx_frames += 1
+            if msg.arbitration_id in self._own_ids and not msg.is_extended_id:
+                self._on_foreign(msg, k)
+                continue
             if msg.is_error_frame:
                 self.counters.error_frames += 1
                 if self.counters.error_frames == 1 or k % self.M == 0:
@@ -452,6 +490,21 @@ class Gateway:
             self.counters.late_steps += 1
         return answered
 
+    def _on_foreign(self, msg: can.Message, k: int) -> None:
+        """A frame on one of this gateway's own IDs that it did not send (a forged SYNC, REF,
+        GAIN or NMT, well formed or not): counted, reported (the first, then once per M
+        steps), and with ``gateway.on_foreign_frame: stop`` the end of the run."""
+        self.counters.foreign_frames += 1
+        n = self.counters.foreign_frames
+        text = (
+            f"a frame on this gateway's own ID 0x{msg.arbitration_id:03X} that it did not send "
+            f"(data [{bytes(msg.data).hex(' ')}]): another node sends as the gateway; {n} so far"
+        )
+        if n == 1 or k % self.M == 0:
+            self.emit(Level.ERROR, "foreign_frame", text, id=msg.arbitration_id, count=n)
+        if self.gw.on_foreign_frame == "stop" and self.halted is None:
+            raise HaltError(f"gateway.on_foreign_frame = stop: {text}")
+
     def _reported(self, answered: set[int]) -> np.ndarray:
         """x_i as heard this step; NaN for the modules that did not answer."""
         x = np.full(self.N, np.nan)
@@ -468,6 +521,17 @@ class Gateway:
 
     def _on_status(self, st: Status, k: int) -> None:
         self.nmt[st.module] = st.nmt_state
+        if st.fault_code != self._faults.get(st.module, FaultCode.NONE):
+            self._faults[st.module] = st.fault_code
+            if st.fault_code != FaultCode.NONE:  # a fault of the board's own (its watchdog...)
+                self.emit(
+                    Level.WARNING,
+                    "module_fault",
+                    f"module {st.module} reports {st.fault_code.name} "
+                    f"({st.nmt_state.name.lower()})",
+                    module=st.module,
+                    fault=st.fault_code.name,
+                )
         if st.nmt_state == NmtState.BOOT_UP:
             self.guard.forget(State, st.module)
             self.emit(Level.INFO, "module_boot", f"module {st.module} booted", module=st.module)
@@ -497,8 +561,7 @@ class Gateway:
         """Read x(K) with one more SYNC (nobody active) and return the run's trajectory."""
         k = self.k
         x_leader = float(np.float32(self.leader.final(k).x_leader))
-        for seg in sync_frames(k, [], self.N):
-            self.send(seg)
+        self._send_sync(k, [])
         final = self._telemetry(k, 0, x_leader, self._collect(k), ())
         for hook in self.hooks:
             if hook is not self.recorder:
@@ -511,11 +574,16 @@ class Gateway:
     def verdict(self) -> str | None:
         """Why the run cannot be called a success (``None`` when it can): no module ever
         answered, or none was alive at the end."""
+        if self.halted is not None:
+            return self.halted
+        if self.k == 0:  # stopped before step 0: nothing to judge
+            return None
         if self.answers == 0:
             return f"no module answered in {self.k} steps (are the boards on the bus and running?)"
         if not self.liveness.alive:
             return f"every module was lost by the end (k = {self.k}); see the events"
-        if self.pacer is not None and self.counters.overruns > OVERRUN_SHARE * max(self.k, 1):
+        overran = self.counters.overruns > OVERRUN_SHARE * max(self.k, 1)
+        if self.clock.period is not None and overran:
             return (
                 f"the loop did not keep its period: {self.counters.overruns} of {self.k} steps "
                 f"overran; {self.timing()}"
@@ -531,14 +599,18 @@ class Gateway:
             for w in self.warnings:
                 self.emit(Level.WARNING, "timing", w)
             self.start()
-            if self.realtime is not None and self.pacer is not None:
+            if self.realtime is not None and isinstance(self.clock, RealTime):
                 for note in self.realtime.enter():
                     self.emit(Level.INFO, "realtime", note)
-                self.pacer.t0 = time.perf_counter()
-            while self.k < steps and not stop():
-                self.step()
-            if stop():
-                reason = "stopped"
+                self.clock.pacer.t0 = time.perf_counter()
+            try:
+                while self.k < steps and not stop():
+                    self.step()
+            except HaltError as e:  # ends the run (safe state, the final states read), said
+                self.halted = str(e)
+                self.emit(Level.ERROR, "run_halted", f"the run cannot go on: {e}")
+            if stop() or self.halted is not None:
+                reason = "stopped" if self.halted is None else f"halted: {self.halted}"
             return self.finish()
         except BaseException as e:
             reason = f"{type(e).__name__}: {e}"

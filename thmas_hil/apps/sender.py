@@ -36,6 +36,8 @@ class BusCounters:
     start_error_us: int = 0
     #: times the supervisor was gone past gateway.supervisor_timeout (modules to safe state)
     supervisor_gaps: int = 0
+    #: frames on the gateway's own IDs that it did not send (another node sending as it)
+    foreign_frames: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in _COUNTER_NAMES}

@@ -10,6 +10,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Protocol
 
 import zenoh
@@ -141,6 +142,46 @@ def policy_for(cfg: Config) -> Policy:
     return DemandPolicy(cfg) if cfg.supervisor.policy == "demand" else ProfilePolicy(cfg)
 
 
+class Throttle:
+    """Says lines through ``report``, at most ``burst`` of one kind each ``period`` s; what it
+    holds back is said as a count once the period is over (a flood of refusals, bad samples
+    or events becomes a line a second, not a line each)."""
+
+    def __init__(self, report: Report, burst: int = 5, period: float = 1.0) -> None:
+        self.report = report
+        self.burst = burst
+        self.period = period
+        #: kind -> [start of its period, lines said in it, lines held back, the last held]
+        self._kinds: dict[str, list[Any]] = {}
+
+    def say(self, kind: str, text: str, always: bool = False) -> None:
+        now = time.monotonic()
+        entry = self._kinds.get(kind)
+        if entry is None or now - entry[0] > self.period:
+            self._settle(kind)
+            if len(self._kinds) >= 1000:  # kinds come from the network: bounded too
+                self.flush(force=True)
+            entry = self._kinds[kind] = [now, 0, 0, ""]
+        if always or entry[1] < self.burst:
+            entry[1] += 1
+            self.report(text)
+        else:
+            entry[2] += 1
+            entry[3] = text
+
+    def _settle(self, kind: str) -> None:
+        entry = self._kinds.pop(kind, None)
+        if entry is not None and entry[2]:
+            self.report(f"{entry[3]} (and {entry[2] - 1} more like it in {self.period:g} s)"
+                        if entry[2] > 1 else entry[3])  # fmt: skip
+
+    def flush(self, force: bool = False) -> None:
+        """Say the counts of the periods that are over (all of them with ``force``)."""
+        now = time.monotonic()
+        for kind in [k for k, e in self._kinds.items() if force or now - e[0] > self.period]:
+            self._settle(kind)
+
+
 @dataclass
 class GatewayView(Presence):
     """What the supervisor knows of one gateway: its presence and what it said."""
@@ -186,6 +227,9 @@ class Supervisor:
         }
         #: commands sent, over the run
         self.sent = 0
+        #: samples dropped as bad (or that a policy could not take), over the run
+        self.bad = 0
+        self.throttle = Throttle(report)
 
     def send(self, gateway: str, cmd: Command) -> Command:
         """Send ``cmd`` (given a fresh id) to ``gateway``."""
@@ -204,7 +248,9 @@ class Supervisor:
         return cmd
 
     def poll(self) -> None:
-        """Take in everything that arrived."""
+        """Take in everything that arrived. Whatever arrives is checked as it is decoded; a
+        bad sample is counted and dropped (nothing raises out of here), and what is said of
+        it is throttled (:class:`Throttle`): a flood costs neither memory nor log."""
         while (s := self._alive.try_recv()) is not None:
             g = SystemKeys.gateway_of(str(s.key_expr))
             if g not in self.view:
@@ -213,50 +259,57 @@ class Supervisor:
             self.view[g].token(alive, time.monotonic())
             self.report(f"gateway {g} {'alive' if alive else 'gone'}")
             if alive:
-                self.policy.on_gateway(self, g)
-        while (s := self._tel.try_recv()) is not None:
-            g = SystemKeys.gateway_of(str(s.key_expr))
-            if g not in self.view:
-                continue
-            try:
-                rec = decode_telemetry(s.payload.to_bytes())
-            except WireError as e:
-                self.report(f"gateway {g}: bad telemetry: {e}")
-                continue
-            v = self.view[g]
+                self._guarded(g, "token", partial(self.policy.on_gateway, self, g))
+        for sub, kind in ((self._tel, "telemetry"), (self._acks, "ack"), (self._events, "event")):
+            while (s := sub.try_recv()) is not None:
+                g = SystemKeys.gateway_of(str(s.key_expr))
+                if g in self.view:
+                    self._guarded(g, kind, partial(self._take, g, kind, s))
+        self.throttle.flush()
+
+    def _guarded(self, g: str, kind: str, take: Callable[[], None]) -> None:
+        try:
+            take()
+        except WireError as e:
+            self.bad += 1
+            self.throttle.say(f"{g} bad {kind}", f"gateway {g}: bad {kind} dropped: {e}")
+        except Exception as e:  # a policy failing on odd but valid input: never the loop
+            self.bad += 1
+            self.throttle.say(
+                f"{g} failed {kind}", f"gateway {g}: {kind} not handled: {type(e).__name__}: {e}"
+            )
+
+    def _take(self, g: str, kind: str, s: zenoh.Sample) -> None:
+        v = self.view[g]
+        data = s.payload.to_bytes()
+        if kind == "telemetry":
+            rec = decode_telemetry(data)
             if v.latest is None or rec.m != v.latest.m:
                 self.policy.on_period(self, g, rec)
             v.latest = rec
             v.samples += 1
-        for sub, kind in ((self._acks, "ack"), (self._events, "event")):
-            while (s := sub.try_recv()) is not None:
-                g = SystemKeys.gateway_of(str(s.key_expr))
-                if g not in self.view:
-                    continue
-                try:
-                    if kind == "ack":
-                        ack = decode_ack(s.payload.to_bytes())
-                        v = self.view[g]
-                        v.acks.append(ack)
-                        v.acked += 1
-                        v.applied += ack.get("status") == "applied"
-                        self.report(
-                            f"gateway {g}: command {ack['id']} {ack['status']} at "
-                            f"k = {ack['k']} {ack.get('reason', '')}".rstrip()
-                        )
-                    else:
-                        ev = decode_event(s.payload.to_bytes())
-                        self.view[g].events.append(ev)
-                        self.view[g].event(ev.kind)
-                        self.report(f"gateway {g}: {ev}")
-                except (WireError, KeyError, ValueError) as e:
-                    self.report(f"gateway {g}: bad {kind}: {e}")
+        elif kind == "ack":
+            ack = decode_ack(data)
+            v.acks.append(ack)
+            v.acked += 1
+            applied = ack["status"] == "applied"
+            v.applied += applied
+            text = f"gateway {g}: command {ack['id']} {ack['status']} at k = {ack['k']}"
+            self.throttle.say(
+                f"{g} {ack['status']}", f"{text} {ack.get('reason', '')}".rstrip(), always=applied
+            )
+        else:
+            ev = decode_event(data)
+            v.events.append(ev)
+            v.event(ev.kind)
+            self.throttle.say(f"{g} {ev.kind}", f"gateway {g}: {ev}")
 
     def run(self, until: Callable[[], bool], period: float = 0.002) -> None:
         while not until():
             self.poll()
             time.sleep(period)
         self.poll()
+        self.throttle.flush(force=True)
 
     def start(self, period: float = 0.002) -> Callable[[], None]:
         """Run in a thread of its own (as it would in a process of its own); returns the

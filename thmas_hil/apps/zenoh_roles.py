@@ -136,6 +136,7 @@ def router_spec(cfg: Config) -> SessionSpec:
         config_file=Path(z.config_file) if z.config_file else None,
         credentials=creds,
         access_control=role_acl(cfg.system.name, creds) if creds is not None else None,
+        interfaces=tuple(z.interfaces),
     )
 
 
@@ -182,6 +183,7 @@ def gateway_spec(cfg: Config, name: str) -> SessionSpec:
         config_file=Path(z.config_file) if z.config_file else None,
         credentials=creds,
         access_control=acl,
+        interfaces=tuple(z.interfaces),
     )
 
 

@@ -4,6 +4,7 @@ violation. How a board maker proves a board before it joins the loop."""
 
 import argparse
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -13,6 +14,7 @@ if TYPE_CHECKING:
     from thmas_hil.config import Config
     from thmas_hil.protocol.frames import Frame
     from thmas_hil.results.conformance import ConformanceReport
+    from thmas_hil.transport.files import Output
 
 
 def add_parser(sub: Any, full: bool = True) -> None:
@@ -31,14 +33,23 @@ def add_parser(sub: Any, full: bool = True) -> None:
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.errors import ThmasError
-    from thmas_hil.protocol.codec import Codec
-    from thmas_hil.results.conformance import ConformanceReport, check, read_trace
-    from thmas_hil.system import resolve
 
     cfg = config.load(args.config)
     if not Path(args.trace).is_file():
         raise ThmasError(f"{args.trace}: no such trace file")
-    rrd = None if args.rrd is None else output(args.rrd, args.force, "recording")
+    with ExitStack() as stack:
+        rrd = None
+        if args.rrd is not None:
+            rrd = stack.enter_context(output(args.rrd, args.force, "recording"))
+        return _check(args, cfg, rrd)
+
+
+def _check(args: argparse.Namespace, cfg: "Config", rrd: "Output | None") -> int:
+    from thmas_hil.errors import ThmasError
+    from thmas_hil.protocol.codec import Codec
+    from thmas_hil.results.conformance import ConformanceReport, check, read_trace
+    from thmas_hil.system import resolve
+
     report = ConformanceReport()
     try:
         frames = read_trace(args.trace, Codec(cfg.system.N, cfg.can.id_offset), report)
@@ -59,7 +70,7 @@ def _check_recorded(
     cfg: "Config",
     frames: list[tuple[float, "Frame"]],
     report: "ConformanceReport",
-    rrd: Path,
+    rrd: "Output",
 ) -> "ConformanceReport":
     """``check`` with each step also logged to ``rrd`` under the entities of ``run``."""
     from thmas_hil.results.conformance import check
@@ -73,5 +84,5 @@ def _check_recorded(
         recorder.flush()
     finally:
         stream.disconnect()
-    print(f"wrote {rrd}  (open it with: rerun {rrd})", file=sys.stderr)
+    print(f"wrote {rrd.path}  (open it with: rerun {rrd.path})", file=sys.stderr)
     return result

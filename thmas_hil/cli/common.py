@@ -10,14 +10,13 @@ and otherwise the embedded default, a python-can virtual bus of this process.
 """
 
 import argparse
-import os
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from thmas_hil.errors import BusError, ThmasError
+from thmas_hil.errors import BusError
 
 if TYPE_CHECKING:
     from thmas_hil.config import Config
+    from thmas_hil.transport.files import Output
 
 
 def positive_int(text: str) -> int:
@@ -62,25 +61,26 @@ def watched(args: argparse.Namespace, cfg: "Config") -> list[str]:
     return args.gateways.split(",") if args.gateways else gateway_names(cfg)
 
 
+def add_boards(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--boards",
+        choices=["thread", "process"],
+        help="where the emulated boards run: a thread of this process or a process of their "
+        "own (default: gateway.realtime.boards in real time, else a thread)",
+    )
+
+
 def add_force(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite outputs that exist")
 
 
-def output(path: str, force: bool, what: str = "output") -> Path:
-    """``path`` checked as an output before anything runs: not there (or ``--force``), and its
-    folder writable; raises ThmasError in one line otherwise."""
-    p = Path(path)
-    if p.exists() and not force:
-        raise ThmasError(f"{what} {p} exists; choose another or add --force to overwrite it")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise ThmasError(f"{what} {p}: cannot create {parent}: {e.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise ThmasError(f"{what} {p}: {parent} is not writable")
-    return p
+def output(path: str, force: bool, what: str = "output") -> "Output":
+    """``path`` created as a new output before anything runs (never through a symlink;
+    ``--force`` replaces what is there): a ThmasError in one line otherwise. Use it as a
+    context: a command that fails leaves no half-written output."""
+    from thmas_hil.transport.files import new_file
+
+    return new_file(path, force, what)
 
 
 #: the bus options python-can's argument group adds, as the keyword can.Bus takes
@@ -100,8 +100,8 @@ def add_bus_arguments(p: argparse.ArgumentParser, *, log: bool = True) -> None:
         p.add_argument(
             "--log",
             metavar="FILE",
-            help="write every frame on the bus (both directions, with timestamps) to FILE "
-            "through can.Logger: .blf .asc .log (candump -L) .trc .csv .db by suffix",
+            help="write every frame on the bus (both directions, with timestamps) to FILE, "
+            "by suffix: .blf .asc .log (candump -L) .trc .csv .db (.mf4 with asammdf)",
         )
 
 

@@ -5,7 +5,7 @@ PNG (consensus error over time per case, duty per module per case)."""
 
 import argparse
 import sys
-from pathlib import Path
+from contextlib import ExitStack
 from typing import Any
 
 from thmas_hil.cli.common import add_force, output, positive_int
@@ -73,15 +73,21 @@ def run(args: argparse.Namespace) -> int:
     for s in sigmas:
         if s is not None and not 1 <= s <= cfg.system.N:
             raise ConfigError(f"--sigma {s}: expected 1..N = {cfg.system.N}")
-    csv_path = output(f"{args.out}.csv", args.force, "table")
-    png_path = output(f"{args.out}.png", args.force, "figure")
-    rrd_path = None if args.rrd is None else output(args.rrd, args.force, "recording")
-    cases = grid(schedulers, topologies, sigmas, gains)
-    bar = ProgressBar(enabled=sys.stderr.isatty())
-    result = sweep(cfg, cases, seeds, progress=lambda k, n: bar(k, n, "runs"))
-    print(f"{cfg.system.name}: {len(cases)} cases x {seeds} seeds, K = {cfg.system.steps}")
-    print(result.table())
-    print(f"wrote {result.to_csv(Path(csv_path))} and {result.to_png(Path(png_path))}")
-    if rrd_path is not None:
-        print(f"wrote {result.to_rrd(cfg, rrd_path)} (open it with: rerun {rrd_path})")
+    with ExitStack() as stack:  # made before the runs; none left half-written
+        csv = stack.enter_context(output(f"{args.out}.csv", args.force, "table"))
+        png = stack.enter_context(output(f"{args.out}.png", args.force, "figure"))
+        rrd = None
+        if args.rrd is not None:
+            rrd = stack.enter_context(output(args.rrd, args.force, "recording"))
+        cases = grid(schedulers, topologies, sigmas, gains)
+        bar = ProgressBar(enabled=sys.stderr.isatty())
+        result = sweep(cfg, cases, seeds, progress=lambda k, n: bar(k, n, "runs"))
+        print(f"{cfg.system.name}: {len(cases)} cases x {seeds} seeds, K = {cfg.system.steps}")
+        print(result.table())
+        result.to_csv(csv.file)
+        result.to_png(png.file)
+        print(f"wrote {csv.path} and {png.path}")
+        if rrd is not None:
+            result.to_rrd(cfg, rrd)
+            print(f"wrote {rrd.path} (open it with: rerun {rrd.path})")
     return 0

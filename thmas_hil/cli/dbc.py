@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
             "11-bit IDs end at 0x7FF (offset 0..0x1FF, and 0x400 + N + offset <= 0x7FF)"
         )
     if args.export:
-        output(args.export, args.force, "DBC").write_text(expanded_dbc(n, offset))
+        with output(args.export, args.force, "DBC") as out:
+            out.file.write(expanded_dbc(n, offset).encode())
         print(f"wrote {args.export}: {n} modules, ID offset 0x{offset:X}")
         return 0
     rows = frame_rows(n, offset)

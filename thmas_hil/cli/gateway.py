@@ -7,7 +7,13 @@ import time
 from contextlib import ExitStack
 from typing import TYPE_CHECKING, Any
 
-from thmas_hil.cli.common import add_bus_arguments, positive_int, resolve_bus
+from thmas_hil.cli.common import (
+    add_boards,
+    add_bus_arguments,
+    add_force,
+    positive_int,
+    resolve_bus,
+)
 from thmas_hil.cli.progress import ProgressBar
 from thmas_hil.cli.stopping import StopFlag
 
@@ -48,8 +54,10 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.add_argument(
         "--with-modules",
         action="store_true",
-        help="also emulate every module in this process (on the same bus)",
+        help="also emulate every module (on the same bus; see --boards)",
     )
+    add_boards(p)
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -60,14 +68,19 @@ def wait_for_supervisor(
     bridge: "GatewayBridge",
     policy: "Policy",
     name: str,
+    stop: "StopFlag",
 ) -> bool:
     """Up to ``timeout`` s for the supervisor, then for the decisions its policy sends a
-    gateway before its first step (so that each applies at its own boundary)."""
+    gateway before its first step (so that each applies at its own boundary); Ctrl-C or
+    SIGTERM meanwhile: :class:`StoppedError` within half a second."""
+    from thmas_hil.errors import StoppedError
     from thmas_hil.link.keys import SystemKeys
 
     key = SystemKeys(system_name).supervisor_alive
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        if stop:
+            raise StoppedError("while waiting for the supervisor")
         if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
             break
         time.sleep(0.05)
@@ -75,6 +88,8 @@ def wait_for_supervisor(
         return False
     wanted = policy.pending(name)
     while bridge.poll() < wanted:
+        if stop:
+            raise StoppedError("while waiting for the supervisor's decisions")
         if time.monotonic() > deadline:
             return False
         time.sleep(0.01)
@@ -106,8 +121,22 @@ def run(args: argparse.Namespace) -> int:
     bus, extra = resolve_bus(args, own, "virtual:thmas")
     stop = StopFlag().install()
     with ExitStack() as stack:
+        log = None
+        if args.log is not None:  # made before anything runs: a bad one is a line
+            from thmas_hil.transport.canbus import trace_output
+
+            log = stack.enter_context(trace_output(args.log, args.force))
         rig = stack.enter_context(
-            hil_rig(system, bus, modules=args.with_modules, mode=args.mode, log=args.log, **extra)
+            hil_rig(
+                system,
+                bus,
+                modules=args.with_modules,
+                boards=args.boards,
+                mode=args.mode,
+                log=log,
+                stop=lambda: bool(stop),
+                **extra,
+            )
         )
         gateway = rig.gateway
         bar = ProgressBar(enabled=sys.stderr.isatty())
@@ -129,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
             session = stack.enter_context(open_session(spec))
-            bridge = GatewayBridge.from_config(session, cfg, name)
+            lossless = gateway.clock.mode == "lockstep"
+            bridge = GatewayBridge.from_config(session, cfg, name, lossless=lossless)
             stack.callback(bridge.close)
             bridge.attach(gateway)
             if args.wait_supervisor:
@@ -139,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
             if args.wait_supervisor and not wait_for_supervisor(
-                session, cfg.system.name, args.wait_supervisor, bridge, policy_for(cfg), name
+                session, cfg.system.name, args.wait_supervisor, bridge, policy_for(cfg), name, stop
             ):
                 print(
                     f"gateway {name}: no supervisor (or not all its decisions) after "

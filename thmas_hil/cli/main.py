@@ -19,7 +19,7 @@ from thmas_hil.cli import (
     simulate,
     supervisor,
 )
-from thmas_hil.errors import ThmasError
+from thmas_hil.errors import StoppedError, ThmasError
 
 SUBCOMMANDS = (run, simulate, compare, gateway, modules, supervisor, record, router, check, dbc)
 
@@ -46,6 +46,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     bound_malloc_arenas()  # before the apps start their threads (see apps/hygiene.py)
     try:
         code: int = args.run(args)
+    except StoppedError as e:  # Ctrl-C / SIGTERM while it was starting: exit 130, one line
+        print(f"thmas-hil {args.command}: stopped: {e}", file=sys.stderr)
+        return 130
     except ThmasError as e:
         print(f"thmas-hil {args.command}: error: {e}", file=sys.stderr)
         return 2

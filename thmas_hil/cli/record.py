@@ -4,11 +4,14 @@
 import argparse
 import sys
 import time
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from thmas_hil.cli.common import add_force, add_watch_arguments, output, watched
 from thmas_hil.cli.stopping import StopFlag
+
+if TYPE_CHECKING:
+    from thmas_hil.config import Config
+    from thmas_hil.transport.files import Output
 
 
 def add_parser(sub: Any, full: bool = True) -> None:
@@ -26,9 +29,16 @@ def add_parser(sub: Any, full: bool = True) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from thmas_hil import config
+
+    cfg = config.load(args.config)
+    with output(args.out, args.force, "recording") as out:
+        return _record(args, cfg, out)
+
+
+def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
     import zenoh
 
-    from thmas_hil import config
     from thmas_hil.apps.viewer import spawn_viewer
     from thmas_hil.apps.zenoh_roles import client_spec
     from thmas_hil.assembly import log_currents
@@ -37,8 +47,6 @@ def run(args: argparse.Namespace) -> int:
     from thmas_hil.results.rerun_recorder import open_stream
     from thmas_hil.transport.zenoh_session import open_session
 
-    cfg = config.load(args.config)
-    output(args.out, args.force, "recording")
     names = watched(args, cfg)
     connect = args.connect
     if args.viewer:
@@ -47,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     deadline = None if args.duration is None else time.monotonic() + args.duration
     # several gateways (the arms of a converter): side by side, as run records them
     stream = open_stream(
-        Path(args.out),
+        out,
         connect=connect,
         n_modules=cfg.system.N,
         groups=names if len(names) > 1 else None,
@@ -85,8 +93,21 @@ def run(args: argparse.Namespace) -> int:
     finally:
         stream.disconnect()
     for g, rec in link.recorders.items():
+        end = link.ended_at.get(g)
+        tail = max(end - link.last_k.get(g, -1), 0) if end is not None else 0
         print(
-            f"gateway {g}: {rec.logged} steps recorded, {rec.lost} lost on the way", file=sys.stderr
+            f"gateway {g}: {rec.logged} steps recorded, {rec.lost + tail} lost on the way"
+            + (f" ({tail} at the end of its run, k = {end})" if tail else ""),
+            file=sys.stderr,
+        )
+    if link.bad or link.events_dropped:
+        print(
+            f"dropped: {link.bad} bad samples (the first: {link.first_bad}), "
+            f"{link.events_dropped} events beyond the rate recorded",
+            file=sys.stderr,
         )
     print(f"wrote {args.out}")
+    if link.failure is not None:
+        print(f"thmas-hil record: error: the recorder stopped: {link.failure}", file=sys.stderr)
+        return 1
     return 0

@@ -3,14 +3,26 @@ on embedded defaults (python-can virtual bus, Zenoh peers on loopback, a .rrd fi
 
 import argparse
 import datetime
+import os
 import sys
+from contextlib import ExitStack
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from thmas_hil.cli.common import add_bus_arguments, add_force, output, positive_int, resolve_bus
+from thmas_hil.cli.common import (
+    add_boards,
+    add_bus_arguments,
+    add_force,
+    positive_int,
+    resolve_bus,
+)
 from thmas_hil.cli.progress import ProgressBar
 from thmas_hil.cli.stopping import StopFlag
 from thmas_hil.errors import ThmasError
+
+if TYPE_CHECKING:
+    from thmas_hil.config import Config
+    from thmas_hil.transport.files import Folder, Output
 
 
 def add_parser(sub: Any, full: bool = True) -> None:
@@ -25,6 +37,7 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.add_argument("--steps", type=positive_int, help="override system.steps (K)")
     p.add_argument("--out", help="run folder (default runs/<system>-<time>)")
     add_force(p)
+    add_boards(p)
     p.add_argument(
         "--impl",
         choices=["python", "c"],
@@ -43,36 +56,50 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.set_defaults(run=run)
 
 
-def run_folder(name: str, out: str | None, force: bool) -> Path:
-    """The run's folder: ``--out`` (refused when it exists, unless ``--force``) or a new
+def run_folder(name: str, out: str | None, force: bool) -> "Folder":
+    """The run's folder, made and entered by descriptor (:class:`Folder`): ``--out``
+    (refused when it exists, unless ``--force``, which replaces the files it writes) or a new
     ``runs/<system>-<time>[-n]`` that no other run shares."""
+    from thmas_hil.transport.files import Folder
+
     if out is not None:
-        folder = output(out, force, "run folder")
-        folder.mkdir(parents=True, exist_ok=True)
-        return folder
+        return Folder.create(out, force)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    Path("runs").mkdir(exist_ok=True)
     for n in range(1, 1000):
         folder = Path("runs") / (f"{name}-{stamp}" + (f"-{n}" if n > 1 else ""))
-        try:
-            folder.mkdir()
-            return folder
-        except FileExistsError:
+        if os.path.lexists(folder):
             continue
+        try:
+            return Folder.create(folder)
+        except ThmasError:
+            if not os.path.lexists(folder):  # not taken meanwhile by another run: an error
+                raise
     raise ThmasError(f"runs/{name}-{stamp}: no free run folder name")
 
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
-    from thmas_hil.apps.viewer import spawn_viewer
-    from thmas_hil.assembly import run_system
-    from thmas_hil.link.messages import Level, StepTelemetry
 
     cfg = config.load(args.config)
     if args.impl:
         cfg = cfg.model_copy(update={"modules": cfg.modules.model_copy(update={"impl": args.impl})})
-    folder = run_folder(cfg.system.name, args.out, args.force)
-    bus, bus_kwargs = resolve_bus(args, cfg, f"virtual:run-{folder.name}")
+    # every output made before anything runs: a bad one is a line, not a run folder left
+    with ExitStack() as stack:
+        log = None
+        if args.log is not None:
+            from thmas_hil.transport.canbus import trace_output
+
+            log = stack.enter_context(trace_output(args.log, args.force))
+        folder = stack.enter_context(run_folder(cfg.system.name, args.out, args.force))
+        return _run(args, cfg, folder, log)
+
+
+def _run(args: argparse.Namespace, cfg: "Config", folder: "Folder", log: "Output | None") -> int:
+    from thmas_hil.apps.viewer import spawn_viewer
+    from thmas_hil.assembly import run_system
+    from thmas_hil.link.messages import StepTelemetry
+
+    bus, bus_kwargs = resolve_bus(args, cfg, f"virtual:run-{folder.path.name}")
     steps = args.steps or cfg.system.steps
     stop = StopFlag().install()
     connect = args.connect
@@ -86,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
             bar(t.k + 1, steps, f"sigma {t.sigma}  error {t.error:.4g}")
 
     print(
-        f"{cfg.system.name}: N = {cfg.system.N}, K = {steps}, bus {bus}, run folder {folder}",
+        f"{cfg.system.name}: N = {cfg.system.N}, K = {steps}, bus {bus}, run folder {folder.path}",
         file=sys.stderr,
     )
     results = run_system(
@@ -94,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
         folder,
         bus=bus,
         bus_kwargs=bus_kwargs,
-        log=args.log,
+        log=log,
+        boards=args.boards,
         steps=args.steps,
         connect=connect,
         progress=progress,
@@ -111,9 +139,11 @@ def run(args: argparse.Namespace) -> int:
         )
         print(traj.summary_table(cfg.metrics.tolerance))
         c = result.counters
-        faults = [e for e in result.events if e.level >= Level.WARNING]
+        faults = result.faults
+        kinds = ", ".join(f"{kind} {n}" for kind, n in sorted(faults.items()))
         print(
-            f"faults and warnings: {len(faults)}; frames rejected {c['rejected']}, send failures "
+            f"faults and warnings: {sum(faults.values())}{f' ({kinds})' if kinds else ''}; "
+            f"frames rejected {c['rejected']}, send failures "
             f"{c['tx_failed']}, late steps {c['late_steps']}, telemetry dropped "
             f"{c['telemetry_dropped']}, lost by the recorder {result.lost_by_recorder}"
         )

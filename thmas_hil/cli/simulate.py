@@ -2,11 +2,15 @@
 
 import argparse
 import sys
-from pathlib import Path
-from typing import Any
+from contextlib import ExitStack
+from typing import TYPE_CHECKING, Any
 
 from thmas_hil.cli.common import add_force, output, positive_int
 from thmas_hil.cli.progress import ProgressBar
+
+if TYPE_CHECKING:
+    from thmas_hil.config import Config
+    from thmas_hil.transport.files import Output
 
 
 def add_parser(sub: Any, full: bool = True) -> None:
@@ -34,13 +38,25 @@ def add_parser(sub: Any, full: bool = True) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
+
+    cfg = config.load(args.config)
+    with ExitStack() as stack:  # the outputs made before the run (none half-written after)
+        npz = None
+        if args.out:
+            name = args.out if args.out.endswith(".npz") else f"{args.out}.npz"
+            npz = stack.enter_context(output(name, args.force, "trajectory"))
+        rrd = (
+            None if not args.rrd else stack.enter_context(output(args.rrd, args.force, "recording"))
+        )
+        return _simulate(args, cfg, npz, rrd)
+
+
+def _simulate(
+    args: argparse.Namespace, cfg: "Config", npz: "Output | None", rrd: "Output | None"
+) -> int:
     from thmas_hil.simulation.simulator import measure
     from thmas_hil.system import resolve
 
-    cfg = config.load(args.config)
-    for path in (args.out, args.rrd):  # checked before the run, not after it
-        if path:
-            output(path, args.force)
     system = resolve(cfg, args.steps)
     for w in system.warnings:
         print(w, file=sys.stderr)
@@ -62,15 +78,16 @@ def run(args: argparse.Namespace) -> int:
         f"w = {system.w_max:g}, k_fb = {cfg.control.k_fb:g}"
     )
     print(got.table(cfg.model_dump(mode="json")))
-    if args.out:
+    if npz is not None:
         assert traj is not None
-        print(f"wrote {traj.save(args.out)}")
-    if args.rrd:
+        traj.save(npz.file)
+        print(f"wrote {npz.path}")
+    if rrd is not None:
         from thmas_hil.results.rerun_recorder import Recorder, open_stream  # 0.4 s: when asked
 
         assert traj is not None
-        stream = open_stream(Path(args.rrd), n_modules=cfg.system.N)
+        stream = open_stream(rrd, n_modules=cfg.system.N)
         Recorder(stream, cfg.system.N, cfg.system.Ts).log_trajectory(traj)
         stream.disconnect()
-        print(f"wrote {args.rrd} (open it with: rerun {args.rrd})")
+        print(f"wrote {rrd.path} (open it with: rerun {rrd.path})")
     return 0

@@ -20,15 +20,20 @@ with any of ``sigma``, ``x_L``, ``v_C_sum_ref``, ``k_fb``, ``action`` (start / s
 import json
 import math
 import struct
-from typing import Any
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from thmas_hil.errors import WireError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.protocol.frames import MAX_MODULES
 
 SCHEMA = 1
+#: ids, steps and periods are unsigned 32-bit numbers
+MAX_ID = 2**32 - 1
+#: numbers beyond this are refused before any conversion (x_L, k_fb are checked again later)
+MAX_MAGNITUDE = 1e15
 COUNTERS = (
     "tx_frames",
     "tx_retries",
@@ -44,8 +49,10 @@ COUNTERS = (
     "loop_us",
     "start_error_us",
     "supervisor_gaps",
+    "foreign_frames",
 )
 _HEAD = struct.Struct("<BBHIIHHddH")
+_M = TypeVar("_M", bound="_Message")
 
 
 def _bits(ids: tuple[int, ...], n: int) -> bytes:
@@ -79,11 +86,18 @@ def encode_telemetry(t: StepTelemetry, extra: dict[str, int] | None = None) -> b
 
 
 def decode_telemetry(data: bytes) -> StepTelemetry:
+    """Telemetry from its binary form, or :class:`WireError`: every number is checked before
+    it is used (N and sigma within the protocol's modules, finite reference and clock, states
+    finite or NaN, inputs in {-1, 0, 1}); it never raises anything else."""
     if len(data) < _HEAD.size:
         raise WireError(f"telemetry of {len(data)} bytes is shorter than its header")
-    schema, _, n, k, m, sigma, _, x_leader, wall, c = _HEAD.unpack_from(data)
+    schema, _, n, k, m, sigma, n_alive, x_leader, wall, c = _HEAD.unpack_from(data)
     if schema != SCHEMA:
         raise WireError(f"telemetry schema {schema}, expected {SCHEMA}")
+    if not 1 <= n <= MAX_MODULES or sigma > n or n_alive > n or c > 4 * len(COUNTERS):
+        raise WireError(f"telemetry N = {n}, sigma = {sigma}, {c} counters: out of range")
+    if not (math.isfinite(x_leader) and math.isfinite(wall)):
+        raise WireError(f"telemetry x_L = {x_leader!r}, wall = {wall!r}: not finite")
     mb = -(-n // 8)
     size = _HEAD.size + 5 * n + 2 * mb + 4 * c
     if len(data) != size:
@@ -93,6 +107,8 @@ def decode_telemetry(data: bytes) -> StepTelemetry:
     off += 4 * n
     n_prev = np.frombuffer(data, "i1", n, off).copy()
     off += n
+    if np.isinf(x).any() or (np.abs(n_prev) > 1).any():
+        raise WireError("telemetry holds an infinite state or an input outside {-1, 0, 1}")
     active = _ids(data[off : off + mb], n)
     alive = _ids(data[off + mb : off + 2 * mb], n)
     off += 2 * mb
@@ -149,15 +165,58 @@ def event_json(e: Event, source: str) -> bytes:
     ).encode()
 
 
+#: a value in an event's data: a bounded number, a short text, a flag or nothing
+_Scalar = (
+    Annotated[int, Field(strict=True, ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE)]
+    | Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_MAGNITUDE, le=MAX_MAGNITUDE)]
+    | Annotated[str, Field(strict=True, max_length=200)]
+    | bool
+    | None
+)
+#: an app's JSON message is a few hundred bytes; anything longer is refused unread
+MAX_JSON_BYTES = 16 * 1024
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid", populate_by_name=True)
+    schema_: Literal[1] = Field(alias="schema")
+
+
+class _EventWire(_Message):
+    k: Annotated[int, Field(ge=0, le=MAX_ID)]
+    level: Literal["debug", "info", "warning", "error"]
+    kind: Annotated[str, Field(max_length=64)]
+    text: Annotated[str, Field(max_length=2000)]
+    data: Annotated[dict[Annotated[str, Field(max_length=64)], _Scalar], Field(max_length=32)] = {}
+    source: Annotated[str, Field(max_length=64)] = ""
+
+
+class _AckWire(_Message):
+    id: Annotated[int, Field(ge=0, le=MAX_ID)]
+    status: Literal["applied", "refused"]
+    k: Annotated[int, Field(ge=0, le=MAX_ID)]
+    reason: Annotated[str, Field(max_length=2000)] = ""
+
+
+def _validated(model: type[_M], data: bytes, what: str) -> _M:
+    """``data`` parsed and checked by ``model`` (pydantic), or :class:`WireError` with a short
+    reason; never raises anything else, whatever the payload."""
+    if len(data) > MAX_JSON_BYTES:
+        raise WireError(f"{what} of {len(data)} bytes is longer than {MAX_JSON_BYTES}")
+    try:
+        return model.model_validate_json(data)
+    except ValidationError as e:
+        first = e.errors(include_url=False, include_input=False)[0]
+        where = ".".join(str(p) for p in first["loc"]) or what
+        raise WireError(f"{what}: {where}: {_quote(first['msg'])}") from None
+    except Exception as e:  # the parser's own limits (recursion...): still a refusal
+        raise WireError(f"{what}: {type(e).__name__}") from None
+
+
 def decode_event(data: bytes) -> Event:
-    d = _json_object(data, "event")
-    return Event(
-        int(d["k"]),
-        Level[str(d["level"]).upper()],
-        str(d["kind"]),
-        str(d["text"]),
-        dict(d.get("data", {})),
-    )
+    """An event from its JSON, or :class:`WireError` (bounded numbers, short texts)."""
+    d = _validated(_EventWire, data, "event")
+    return Event(d.k, Level[d.level.upper()], d.kind, d.text, dict(d.data))
 
 
 def command_json(cmd: Command) -> bytes:
@@ -179,10 +238,6 @@ def command_json(cmd: Command) -> bytes:
 _COMMAND_KEYS = {"schema", "id", "m", "sigma", "x_L", "v_C_sum_ref", "k_fb", "action"}
 #: a command is a small flat JSON object: anything longer is refused before it is parsed
 MAX_COMMAND_BYTES = 4096
-#: ids and periods are unsigned 32-bit numbers; sigma is at most the protocol's modules
-MAX_ID = 2**32 - 1
-#: numbers beyond this are refused before any conversion (x_L, k_fb are checked again later)
-MAX_MAGNITUDE = 1e15
 
 
 def _quote(v: object) -> str:
@@ -201,6 +256,51 @@ def _pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
             d.setdefault(_TWICE, key)
         d[key] = value
     return d
+
+
+_DECODER = json.JSONDecoder()
+_SPACE = " \t\n\r"
+
+
+def command_id(prefix: bytes) -> int | None:
+    """The id of a command too long to be read whole, from its first bytes: its top-level
+    ``"id"`` (a plain integer in 0..2^32-1, given once before the prefix ends), or ``None``.
+    Values are skipped by JSON's own scanner, so an ``"id"`` inside a string or a nested value
+    is never taken for it."""
+    text = prefix.decode("utf-8", "ignore")
+    found: list[object] = []
+    try:
+        i = len(text) - len(text.lstrip(_SPACE))
+        if text[i : i + 1] != "{":
+            return None
+        i += 1
+        while True:
+            while text[i] in _SPACE:
+                i += 1
+            if text[i] != '"':
+                return None
+            key, i = json.decoder.scanstring(text, i + 1)  # type: ignore[attr-defined]
+            while text[i] in _SPACE:
+                i += 1
+            if text[i] != ":":
+                return None
+            i += 1
+            while text[i] in _SPACE:
+                i += 1
+            value, i = _DECODER.raw_decode(text, i)
+            if key == "id":
+                found.append(value)
+            while text[i] in _SPACE:
+                i += 1
+            if text[i] != ",":
+                break
+            i += 1
+    except (ValueError, IndexError, RecursionError):  # the prefix ended inside it
+        pass
+    if len(found) != 1:
+        return None
+    cid = found[0]
+    return cid if type(cid) is int and 0 <= cid <= MAX_ID else None
 
 
 def decode_command(data: bytes, source: str) -> Command:
@@ -278,18 +378,5 @@ def ack_json(cmd_id: int, applied: bool, k: int, reason: str = "") -> bytes:
 
 
 def decode_ack(data: bytes) -> dict[str, Any]:
-    return _json_object(data, "ack")
-
-
-def _json_object(data: bytes, what: str) -> dict[str, Any]:
-    if len(data) > 1 << 20:
-        raise WireError(f"{what} of {len(data)} bytes is too long")
-    try:
-        d = json.loads(data.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError, RecursionError) as e:
-        raise WireError(f"{what} is not UTF-8 JSON: {_quote(str(e))}") from None
-    if not isinstance(d, dict):
-        raise WireError(f"{what} is not a JSON object")
-    if d.get("schema") != SCHEMA:
-        raise WireError(f"{what} schema {d.get('schema')!r}, expected {SCHEMA}")
-    return d
+    """An ack from its JSON, or :class:`WireError`."""
+    return _validated(_AckWire, data, "ack").model_dump(exclude={"schema_"})

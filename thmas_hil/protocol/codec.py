@@ -60,6 +60,14 @@ def database(path: Path | None = None) -> Any:
     return cantools.database.load_file(str(path or dbc_path()), strict=True)
 
 
+@cache
+def signal_range(message: str, signal: str) -> tuple[float, float]:
+    """The [minimum, maximum] the DBC gives a signal (the board checks its state against
+    STATE.X's before it sends it)."""
+    s = database().get_message_by_name(message).get_signal_by_name(signal)
+    return float(s.minimum), float(s.maximum)
+
+
 @dataclass(frozen=True)
 class _Layout:
     cls: type[Frame]

@@ -2,10 +2,13 @@
 (lower case) plus ``module`` for per-module messages, holding the values as on the wire
 (step counters mod 4096, alive counters mod 16)."""
 
+import math
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
 from typing import ClassVar
+
+import numpy as np
 
 #: the most modules one system has (STATE IDs 0x401..0x600, ceil(512 / 40) SYNC segments)
 MAX_MODULES = 512
@@ -45,6 +48,8 @@ class FaultCode(IntEnum):
     NEIGHBOUR_MISSING = 2
     BAD_FRAME = 3
     PLANT_FAULT = 4
+    #: the board's state is outside what STATE carries: no STATE while it lasts (safe state)
+    STATE_RANGE = 5
 
 
 class TopologyCode(IntEnum):
@@ -133,6 +138,22 @@ class State:
 Frame = Sync | Nmt | Reference | Gain | Status | State
 FRAME_TYPES: tuple[type[Frame], ...] = (Sync, Nmt, Reference, Gain, Status, State)
 PER_MODULE: tuple[type[Frame], ...] = (Status, State)
+
+
+#: GAIN.K_FB is a float32: a gain it carries is a normal float32 within the DBC's range
+GAIN_MAX = 1.0e6
+
+
+def gain_refusal(k_fb: float) -> str | None:
+    """Why GAIN cannot carry ``k_fb`` as it is (``None`` when it can): the boards would use a
+    different number (1e-320 becomes 0.0 in float32; beyond the DBC's range it is refused)."""
+    f32 = np.float32(k_fb) if math.isfinite(k_fb) and abs(k_fb) <= GAIN_MAX else None
+    if f32 is None or f32 < np.finfo(np.float32).tiny:
+        return (
+            f"k_fb = {k_fb!r}: GAIN carries a float32 between "
+            f"{float(np.finfo(np.float32).tiny):.3g} and {GAIN_MAX:g}"
+        )
+    return None
 
 
 def sync_frames(k: int, active_ids: list[int] | tuple[int, ...], n_modules: int) -> list[Sync]:

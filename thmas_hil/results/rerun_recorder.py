@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.results.trajectory import Trajectory
+from thmas_hil.transport.files import Output, new_file
 
 APP_ID = "thmas-hil"
 LEVELS = {
@@ -325,7 +326,7 @@ class Recorder:
 
 
 def open_stream(
-    path: Path | None,
+    file: Output | Path | None,
     *,
     connect: str | None = None,
     recording_id: str | None = None,
@@ -333,15 +334,21 @@ def open_stream(
     groups: list[str] | None = None,
 ) -> rr.RecordingStream:
     """A recording stream to an .rrd file and/or a viewer at ``connect`` (a gRPC URL), with the
-    :func:`blueprint` of one system or of ``groups`` side by side."""
+    :func:`blueprint` of one system or of ``groups`` side by side. ``file``: an output made by
+    :mod:`thmas_hil.transport.files` (closed here once Rerun has opened it), or a path that is
+    replaced (made there the same way)."""
     stream = rr.RecordingStream(APP_ID, recording_id=recording_id)
     sinks: list[rr.FileSink | rr.GrpcSink] = []
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(path)))
+    out = new_file(file, force=True, what="recording") if isinstance(file, Path) else file
+    if out is not None:
+        sinks.append(rr.FileSink(out.fd_path))  # Rerun opens the file made here, by its fd
     if connect is not None:
         sinks.append(rr.GrpcSink(connect))
-    stream.set_sinks(*sinks, default_blueprint=blueprint(n_modules, groups))
+    try:
+        stream.set_sinks(*sinks, default_blueprint=blueprint(n_modules, groups))
+    finally:
+        if out is not None:
+            out.close()
     return stream
 
 

@@ -4,7 +4,7 @@ import json
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,6 +16,7 @@ from thmas_hil.results.metrics import (
     switch_band,
     tail_length,
 )
+from thmas_hil.transport.files import new_file
 
 
 @dataclass
@@ -172,10 +173,20 @@ class Trajectory:
         """The summary as an aligned two-column text table."""
         return self.metrics(tolerance).table(self.config)
 
-    def save(self, path: str | Path) -> Path:
-        """Write ``x``, ``active``, ``u``, ``sigma`` and the resolved config (JSON) to .npz."""
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
+    def save(self, file: BinaryIO | str | Path) -> Path | None:
+        """Write ``x``, ``active``, ``u``, ``sigma`` and the resolved config (JSON) to .npz:
+        to an open file (an output of :mod:`thmas_hil.transport.files`), or to a path, which
+        is replaced (``.npz`` added when missing); returns the path written, if it is one."""
+        if not isinstance(file, str | Path):
+            self._save(file)
+            return None
+        p = Path(file)
+        p = p if p.suffix == ".npz" else p.with_name(p.name + ".npz")
+        with new_file(p, force=True, what="trajectory") as out:
+            self._save(out.file)
+        return p
+
+    def _save(self, file: BinaryIO) -> None:
         meta = {
             "w": self.w,
             "quantised": self.quantised,
@@ -184,14 +195,13 @@ class Trajectory:
             "warnings": self.warnings,
         }
         np.savez_compressed(
-            p,
+            file,
             x=self.x,
             active=self.active,
             u=self.u,
             sigma=self.sigma,
             meta=np.array(json.dumps(meta)),
         )
-        return p if p.suffix == ".npz" else p.with_name(p.name + ".npz")
 
     @classmethod
     def load(cls, path: str | Path) -> "Trajectory":

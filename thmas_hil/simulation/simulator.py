@@ -30,6 +30,7 @@ from thmas_hil.results.metrics import (
 )
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
+from thmas_hil.transport.memory import room_for
 
 Heard = Literal["float64", "float32"]
 Kernel = Literal["compiled", "numpy"]
@@ -185,6 +186,14 @@ def measure(
     ``curves`` (O(K)). ``kernel="numpy"``: the reference loop (with ``progress``) and
     :meth:`Trajectory.metrics`."""
     scheduler_name = scheduler_name or system.config.control.scheduler
+    K, N = system.steps, system.N
+    kept = (K + 1) * (N + 1) * 8 + K * N * 9 if keep_trajectory or kernel == "numpy" else 0
+    room_for(
+        K * (36 + 16 * curves) + kept,
+        f"K = {K} steps of N = {N}" + (" kept whole" if kept else " (the leader's context)"),
+        "system.steps",
+        "fewer steps (--steps)" + (", or no --out / --rrd" if kept else ""),
+    )
     if kernel == "numpy":
         traj = simulate(
             system, scheduler_name=scheduler_name, heard=heard, progress=progress, kernel="numpy"

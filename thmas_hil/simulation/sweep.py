@@ -7,19 +7,23 @@ CSV and PNG (consensus error over time per case, duty per module per case).
 """
 
 import csv
+import io
 import itertools
 import math
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 
 from thmas_hil.config import Config
 from thmas_hil.simulation.simulator import measure, simulate
 from thmas_hil.system import resolve
+
+if TYPE_CHECKING:
+    from thmas_hil.transport.files import Output
 
 #: (name, unit, what) of each metric, in table order
 METRICS = (
@@ -141,19 +145,21 @@ class SweepResult:
         lines.insert(1, "  ".join("-" * w for w in widths))
         return "\n".join(lines) + f"\n(mean ± standard deviation over {self.seeds} seeds)"
 
-    def to_csv(self, path: Path) -> Path:
-        with path.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=["case", "seed", *(n for n, _, _ in METRICS)])
-            writer.writeheader()
-            writer.writerows(self.rows)
-        return path
+    def to_csv(self, file: BinaryIO) -> None:
+        """Every run, a row each, to an open file (:mod:`thmas_hil.transport.files`)."""
+        text = io.TextIOWrapper(file, encoding="utf-8", newline="")
+        writer = csv.DictWriter(text, fieldnames=["case", "seed", *(n for n, _, _ in METRICS)])
+        writer.writeheader()
+        writer.writerows(self.rows)
+        text.flush()
+        text.detach()
 
-    def to_rrd(self, cfg: Config, path: Path) -> Path:
+    def to_rrd(self, cfg: Config, file: "Output | Path") -> None:
         """Each case's run on the config's own x(0) (seed 0), kept whole this once, under
         ``/<case>/`` with the entities of ``thmas-hil run``."""
         from thmas_hil.results.rerun_recorder import Recorder, open_stream  # noqa: PLC0415
 
-        stream = open_stream(path, n_modules=cfg.system.N, groups=[c.path() for c in self.cases])
+        stream = open_stream(file, n_modules=cfg.system.N, groups=[c.path() for c in self.cases])
         try:
             for case in self.cases:
                 traj = simulate(resolve(with_case(cfg, case, 0)))
@@ -162,9 +168,9 @@ class SweepResult:
                 ).log_trajectory(traj)
         finally:
             stream.disconnect()
-        return path
 
-    def to_png(self, path: Path) -> Path:
+    def to_png(self, file: BinaryIO) -> None:
+        """The figure (error over time per case, duty per module per case) as PNG."""
         import matplotlib  # noqa: PLC0415 - 0.5 s to import: only where a figure is made
 
         matplotlib.use("Agg")
@@ -186,9 +192,8 @@ class SweepResult:
         bx.set_ylabel("duty (time active / K, mean over seeds)")
         bx.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
+        fig.savefig(file, format="png", dpi=110)
         plt.close(fig)
-        return path
 
 
 def grid(

@@ -27,7 +27,7 @@ from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.apps.zenoh_roles import RECORDER_USER, SUPERVISOR_USER, client_spec, gateway_spec
-from thmas_hil.assembly import GATEWAY, ModuleRack, embedded, hil_rig, receive_ids
+from thmas_hil.assembly import GATEWAY, ModuleRack, embedded, gateway_ids, hil_rig, receive_ids
 from thmas_hil.config import Config
 from thmas_hil.errors import ZenohError
 from thmas_hil.link.keys import GatewayKeys
@@ -40,13 +40,13 @@ from thmas_hil.protocol.frames import (
     NmtState,
     Reference,
     State,
-    Status,
     Sync,
 )
 from thmas_hil.results.link_recorder import LinkRecorder
 from thmas_hil.results.rerun_recorder import open_stream
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import open_bus
+from thmas_hil.transport.files import Folder
 from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, open_session
 
 Figures = dict[str, Any]
@@ -76,9 +76,11 @@ def hil(
     wrap: Callable[[can.BusABC], can.BusABC] | None = None,
     filtered: bool = True,
     source: CommandSource | None = None,
+    linked: bool = True,
 ) -> Iterator[CampaignRig]:
     """Gateway (this thread) and every emulated board (a thread) on a fresh virtual bus;
-    ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's profile."""
+    ``wrap`` wraps the gateway's bus handle, ``source`` replaces the config's profile;
+    unlinked boards keep time as real ones (their watchdog sees a silent gateway)."""
     with hil_rig(
         resolve(cfg, steps),
         f"virtual:campaign-{next(_runs)}",
@@ -86,6 +88,7 @@ def hil(
         wrap=wrap,
         filtered=filtered,
         source=source,
+        linked=linked,
     ) as rig:
         assert rig.rack is not None
         yield CampaignRig(rig.gateway, rig.rack, rig.bus, rig.codec)
@@ -171,7 +174,7 @@ class Injector:
         self.n = cfg.system.N
         self.bus = open_bus(bus)
         self.system_ids = set(self.codec.ids(*FRAME_TYPES))
-        self.gateway_ids = set(self.codec.ids(State, Status))
+        self.gateway_ids = set(gateway_ids(self.codec))
         self.rack_ids = set(receive_ids(codec))
         self.last: dict[int, bytes] = {}
         self.last_k = 0
@@ -271,10 +274,12 @@ def frame_flood(cfg: Config, n_frames: int, seed: int, steps: int = 600) -> Figu
             "by_kind": dict(inj.sent),
             "kept_away_by_filters": sum(inj.sent.values()) - max(inj.to_gateway, inj.to_rack),
             "reached_gateway": inj.to_gateway,
-            "gateway_rejected": r.gateway.guard.rejected,
+            # (a frame on the gateway's own IDs is foreign to it: counted apart)
+            "gateway_rejected": r.gateway.guard.rejected + r.gateway.counters.foreign_frames,
+            "gateway_foreign": r.gateway.counters.foreign_frames,
             "gateway_reasons": {k.value: v for k, v in r.gateway.guard.counts.items()},
             "reached_boards": inj.to_rack,
-            "boards_rejected": r.rack.guard.rejected + max(sync_rejected),
+            "boards_rejected": r.rack.guard.rejected + max(sync_rejected) + r.rack.superseded,
             "forged_syncs": inj.forged_syncs,
             "each_board_dropped_syncs": sorted(sync_rejected),
             "steps": faulty.steps,
@@ -446,7 +451,7 @@ def bad_commands(cfg: Config, folder: Path, flood: int, seed: int, steps: int = 
     account, plus a few valid ones: every bad one refused with an event, none applied, the
     valid ones applied at their boundary, and the loop's pace measured against a quiet run."""
     rng = random.Random(seed)
-    cfg = with_(embedded(cfg, folder), gateway={"step_timeout": 5.0})
+    cfg = with_(embedded(cfg, Folder.create(folder, force=True)), gateway={"step_timeout": 5.0})
     payloads = _bad_commands(rng, cfg.system.N)
     good = [
         Command(sigma=2, x_leader=11.0, m=3, id=100_001),
@@ -548,7 +553,7 @@ def _command_run(
 
 def unauthenticated(cfg: Config, folder: Path) -> Figures:
     """Peers without valid credentials try to connect and command; none gets through."""
-    cfg = embedded(cfg, folder)
+    cfg = embedded(cfg, Folder.create(folder, force=True))
     outcome = {}
     with open_session(gateway_spec(cfg, GATEWAY)) as gw:
         sub = gw.declare_subscriber(
@@ -583,7 +588,8 @@ def gateway_killed(cfg: Config, watchdog: float, steps: int = 200) -> Figures:
     """The gateway stops dead mid-run (no safe-state command, as after SIGKILL): every module
     must reach safe state within its watchdog time (+ one timer tick)."""
     cfg = with_(cfg, modules={"watchdog": watchdog}, gateway={"step_timeout": 5.0})
-    with hil(cfg, steps) as r:
+    # the boards' own watchdog is under test: they keep time as real boards do
+    with hil(cfg, steps, linked=False) as r:
         r.gateway.start()
         for _ in range(steps):
             r.gateway.step()
@@ -616,7 +622,8 @@ def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
     recorder's session is closed and opened from the loop's own hook, which holds the loop
     while Zenoh does it, up to a second: the boards' watchdog is set above that, as it would
     not matter for a recorder in a process of its own.)"""
-    cfg = with_(embedded(cfg, folder), gateway={"step_timeout": 5.0}, modules={"watchdog": 5.0})
+    own = Folder.create(folder, force=True)
+    cfg = with_(embedded(cfg, own), gateway={"step_timeout": 5.0}, modules={"watchdog": 5.0})
     path = folder / "restart.rrd"
     stream = open_stream(path, n_modules=cfg.system.N)
     with ExitStack() as stack, hil(cfg, steps) as r:
@@ -693,7 +700,8 @@ def recording_texts(path: Path) -> list[str]:
 def load(cfg: Config, folder: Path, seconds: float) -> Figures:
     """The loop as fast as it goes for ``seconds`` with telemetry and recording on: memory,
     missed steps, drops."""
-    cfg = with_(embedded(cfg, folder), gateway={"step_timeout": 5.0, "keep_trajectory": False})
+    own = Folder.create(folder, force=True)
+    cfg = with_(embedded(cfg, own), gateway={"step_timeout": 5.0, "keep_trajectory": False})
     steps = 10**9
     stream = open_stream(folder / "load.rrd", n_modules=cfg.system.N)
     samples: list[tuple[float, float]] = []

@@ -1,20 +1,26 @@
 """Every Zenoh session is opened here, with this place's rules applied whatever else is given:
-listen endpoints on loopback unless the config names others, multicast scouting and gossip off,
+listen endpoints on loopback unless the config names others, multicast scouting, gossip and
+shared memory off, messages larger than :data:`MAX_MESSAGE_SIZE` dropped by the transport,
 user/password authentication when credentials are given, and the session closed on exit (a
 session left open with Python callbacks hangs the interpreter at exit)."""
 
 import ipaddress
 import json
+import logging
 import os
+import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import psutil
 import zenoh
 
 from thmas_hil.errors import ZenohError
+
+log = logging.getLogger(__name__)
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 #: the largest message a session reassembles (Zenoh's default is 1 GiB): the apps' messages
@@ -64,16 +70,77 @@ class SessionSpec:
     credentials: Credentials | None = None
     #: the ``access_control`` block (a listening session's rules), if any
     access_control: dict[str, Any] | None = None
+    #: network interfaces (by name) a listen endpoint may be on besides loopback
+    interfaces: tuple[str, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _every_interface(endpoint: str) -> bool:
-    """Whether a ``proto/host:port`` endpoint names the unspecified address (all interfaces)."""
-    host = endpoint.partition("/")[2].rpartition(":")[0].strip("[]")
+#: Zenoh link protocols over IP (the only ones a session of this project listens on)
+IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+
+
+def _addresses(endpoint: str) -> list[ipaddress.IPv4Address | ipaddress.IPv6Address]:
+    """The addresses a ``proto/host:port[?meta][#config]`` listen endpoint binds, resolved as
+    the OS resolves them (``0`` and ``0x0`` are 0.0.0.0, ``127.1`` is 127.0.0.1; an IPv4-mapped
+    IPv6 address is its IPv4 address)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in IP_PROTOCOLS:
+        raise ZenohError(
+            f"listen endpoint {endpoint!r}: only {', '.join(sorted(IP_PROTOCOLS))} endpoints "
+            "are listened on"
+        )
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    host, sep, port = address.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not sep or not host or not port.isdigit() or int(port) > 0xFFFF:
+        raise ZenohError(f"listen endpoint {endpoint!r}: expected {proto}/HOST:PORT")
     try:
-        return ipaddress.ip_address(host).is_unspecified
-    except ValueError:
-        return False  # a host name: resolved by Zenoh to one address
+        infos = socket.getaddrinfo(host, int(port), proto=socket.IPPROTO_TCP)
+    except (OSError, UnicodeError) as e:
+        raise ZenohError(f"listen endpoint {endpoint!r}: cannot resolve {host!r}: {e}") from None
+    out = []
+    for info in infos:
+        ip = ipaddress.ip_address(str(info[4][0]).split("%", 1)[0])
+        if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+            ip = ip.ipv4_mapped
+        out.append(ip)
+    return out
+
+
+def interface_addresses(name: str) -> set[ipaddress.IPv4Address | ipaddress.IPv6Address]:
+    """The IP addresses of network interface ``name`` (none when there is no such one)."""
+    out = set()
+    for a in psutil.net_if_addrs().get(name, []):
+        if a.family in (socket.AF_INET, socket.AF_INET6):
+            out.add(ipaddress.ip_address(a.address.split("%", 1)[0]))
+    return out
+
+
+def check_listen(endpoint: str, interfaces: tuple[str, ...] = ()) -> str | None:
+    """Refuse (:class:`ZenohError`) a listen endpoint that would be reachable beyond this
+    machine: every address it resolves to must be loopback (127.0.0.0/8, ::1), or an address
+    of one of the ``interfaces`` a config names explicitly; then the warning to say is
+    returned. The unspecified address (every interface) is always refused."""
+    beyond = []
+    for ip in _addresses(endpoint):
+        if ip.is_loopback:
+            continue
+        if ip.is_unspecified:
+            raise ZenohError(
+                f"listen endpoint {endpoint}: {ip} is every interface; name one address "
+                "(e.g. tcp/127.0.0.1:7447)"
+            )
+        named = [i for i in interfaces if ip in interface_addresses(i)]
+        if not named:
+            raise ZenohError(
+                f"listen endpoint {endpoint}: {ip} is not loopback (127.0.0.0/8, ::1); to "
+                "listen on a network, name its interface in zenoh.interfaces"
+            )
+        beyond.append(f"{ip} ({named[0]})")
+    if not beyond:
+        return None
+    return f"Zenoh listens beyond loopback on {', '.join(beyond)} ({endpoint}), as configured"
 
 
 def build_config(spec: SessionSpec) -> zenoh.Config:
@@ -87,13 +154,14 @@ def build_config(spec: SessionSpec) -> zenoh.Config:
             "scouting/gossip/enabled": False,
             "connect/endpoints": list(spec.connect),
             "transport/link/rx/max_message_size": MAX_MESSAGE_SIZE,
+            # off: with it on (Zenoh's default), a local peer's payloads over 3 KB travel in a
+            # shared-memory pool that the size limit above never sees (a 10 MB command was
+            # taken whole); the apps' messages are small, and /dev/shm is shared by every user
+            "transport/shared_memory/enabled": False,
         }
         for endpoint in spec.listen:
-            if _every_interface(endpoint):
-                raise ZenohError(
-                    f"listen endpoint {endpoint}: name one interface's address "
-                    "(e.g. tcp/127.0.0.1:7447), not every interface"
-                )
+            if (warning := check_listen(endpoint, spec.interfaces)) is not None:
+                log.warning("%s", warning)
         settings["listen/endpoints"] = list(spec.listen)  # a config file's are replaced
         if spec.credentials is not None:
             settings["transport/auth/usrpwd/user"] = spec.credentials.user

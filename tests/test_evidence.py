@@ -1,0 +1,230 @@
+"""Deterministic under load: liveness by evidence where the boards are ours.
+
+A busy host starves one side of a rig while the other runs. Where the rig emulates the boards,
+the gateway charges them only with waits they are to blame for, and their watchdog trips only
+when the gateway has halted; a side that really stopped (SIGSTOP of the boards' process alone)
+is still lost and rejoins. The starvation is made here on purpose (a thread that does not run
+for seconds), so these tests do not depend on how busy the machine is."""
+
+import json
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT
+from thmas_hil import config
+from thmas_hil.assembly import hil_rig, run_system
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import Sync
+from thmas_hil.results.rerun_recorder import Recorder, read_recording
+from thmas_hil.simulation.simulator import simulate
+from thmas_hil.system import resolve
+from thmas_hil.transport.evidence import RackProgress, process_halted
+
+
+class StarvedRack(can.BusABC):
+    """The boards' bus handle, with the boards' thread kept off the CPU for ``stall`` s right
+    after it receives the SYNC of step ``at`` (as a busy host would keep it)."""
+
+    def __init__(self, inner: can.BusABC, codec: Codec, at: int, stall: float) -> None:
+        self.inner, self.codec, self.at, self.stall = inner, codec, at, stall
+        self.stalled = False
+        super().__init__(channel=inner.channel_info)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self.inner.recv(timeout)
+        if msg is not None and msg.arbitration_id == self.codec.frame_id(Sync):
+            frame = self.codec.decode(msg)
+            if isinstance(frame, Sync) and frame.k == self.at and not self.stalled:
+                self.stalled = True
+                time.sleep(self.stall)
+        return msg, False
+
+
+def _starved_run(cfg: config.Config, linked: bool, steps: int = 150) -> Any:
+    with hil_rig(resolve(cfg, steps), f"virtual:starved-{linked}", linked=linked) as rig:
+        assert rig.rack is not None
+        starved = StarvedRack(rig.rack.bus, rig.codec, at=60, stall=1.5)
+        rig.rack.bus = starved
+        traj = rig.gateway.run(steps)
+        return traj, rig.gateway, rig.rack, starved
+
+
+def test_boards_that_do_not_get_the_cpu_for_seconds_are_neither_late_nor_lost(
+    pumps_data: dict[str, Any],
+) -> None:
+    """The boards' thread is off the CPU for 5x the step timeout and 3x their watchdog:
+    linked to the gateway, nobody is late or lost, no watchdog trips, the trajectory is the
+    simulator's; unlinked (the wall clock), the same stall makes every module late and lost."""
+    pumps_data["gateway"] = {"step_timeout": 0.3}
+    pumps_data["modules"] = {"watchdog": 0.5}
+    cfg = config.parse(pumps_data)
+    traj, gw, rack, starved = _starved_run(cfg, linked=True)
+    assert starved.stalled
+    assert gw.counters.late_steps == 0 and not [e for e in gw.events if e.kind == "module_lost"]
+    assert all(b.counters.watchdog_trips == 0 for b in rack.boards.values())
+    assert rack.excused >= 1.0  # the stall was left out of the boards' time
+    sim = simulate(resolve(cfg, 150), heard="float32")
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
+    _, gw, _, starved = _starved_run(cfg, linked=False)
+    assert starved.stalled and gw.counters.late_steps > 0
+    assert len({e.data["module"] for e in gw.events if e.kind == "module_lost"}) == 4
+
+
+def test_a_halted_boards_process_is_lost_and_rejoins(
+    tmp_path: Path, pumps_data: dict[str, Any]
+) -> None:
+    """``run`` with the boards in a process of their own, that process alone stopped (SIGSTOP:
+    it halted, which is evidence) for 3 s: every module is lost, and back once it runs again
+    (the boards resume at the present step); the run's summary says so."""
+    pumps_data["gateway"] = {"step_timeout": 0.2}
+    stopped = threading.Event()
+
+    def freeze(t: Any) -> None:
+        if t.k == 100 and not stopped.is_set():
+            (boards,) = [p for p in multiprocessing.active_children() if p.name == "modules"]
+            assert boards.pid is not None
+            os.kill(boards.pid, signal.SIGSTOP)
+            stopped.set()
+            threading.Timer(3.0, os.kill, (boards.pid, signal.SIGCONT)).start()
+
+    (result,) = run_system(
+        config.parse(pumps_data),
+        tmp_path,
+        bus="virtual:halted",
+        boards="process",
+        steps=400,
+        progress=freeze,
+    ).values()
+    lost = [e for e in result.events if e.kind == "module_lost"]
+    back = [e for e in result.events if e.kind == "module_rejoined"]
+    assert {e.data["module"] for e in lost} == {1, 2, 3, 4}
+    assert {e.data["module"] for e in back} == {1, 2, 3, 4}
+    assert all(b.k > e.k for b in back for e in lost)
+    assert result.failure is None and result.lost_by_recorder == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["faults"]["module_lost"] == 4
+
+
+def test_process_halted_reads_proc() -> None:
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert not process_halted(proc.pid)
+        proc.send_signal(signal.SIGSTOP)
+        for _ in range(200):  # the state changes when the kernel has stopped it
+            if process_halted(proc.pid):
+                break
+            time.sleep(0.01)
+        assert process_halted(proc.pid)
+        proc.send_signal(signal.SIGCONT)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert process_halted(proc.pid)  # gone
+
+
+def test_rack_progress_says_what_was_handled() -> None:
+    p = RackProgress()
+    assert p.behind(sent_at=1.0, syncs=0)  # nothing drained yet
+    p.drained(2.0)
+    assert not p.behind(sent_at=1.5, syncs=0) and p.behind(sent_at=2.5, syncs=0)
+    # a SYNC not yet handled: behind while it may still be on its way, not once lost
+    p.drained(10.0)
+    assert p.behind(sent_at=9.0, syncs=1) and not p.behind(sent_at=1.0, syncs=1)
+    p.synced(1)
+    assert not p.behind(sent_at=9.0, syncs=1)
+    p.owes(time.monotonic() - 1.0)  # a delayed answer overdue: still owed
+    assert p.behind(sent_at=1.5, syncs=1)
+
+
+def test_rack_progress_crosses_processes() -> None:
+    p = RackProgress()
+    ctx = multiprocessing.get_context("spawn")
+    child = ctx.Process(target=p.drained, args=(123.0,))
+    child.start()
+    child.join(60)
+    assert child.exitcode == 0 and not p.behind(122.0, 0) and p.behind(124.0, 0)
+
+
+def _slow(delay: float) -> Any:
+    original = Recorder.on_telemetry
+
+    def slow(self: Recorder, t: Any) -> None:
+        time.sleep(delay)
+        original(self, t)
+
+    return slow
+
+
+def test_lockstep_waits_for_a_slow_recorder_and_loses_nothing(
+    tmp_path: Path, pumps_data: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A recorder far slower than the loop: the loop waits for it (bounded backpressure) and
+    the recording holds every step."""
+    monkeypatch.setattr(Recorder, "on_telemetry", _slow(0.002))
+    cfg = config.parse(pumps_data)
+    (result,) = run_system(cfg, tmp_path, bus="virtual:slow-recorder", steps=600).values()
+    assert result.failure is None and result.lost_by_recorder == 0
+    assert result.counters["telemetry_dropped"] == 0
+    rows = read_recording(result.recording)["/x"]
+    assert sorted(rows) == list(range(601))
+
+
+def test_a_recorder_that_dies_fails_the_run(
+    tmp_path: Path, pumps_data: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    original = Recorder.on_telemetry
+
+    def dies(self: Recorder, t: Any) -> None:
+        if t.k == 200:
+            raise MemoryError("the recorder ran out of memory")
+        original(self, t)
+
+    monkeypatch.setattr(Recorder, "on_telemetry", dies)
+    (result,) = run_system(
+        config.parse(pumps_data), tmp_path, bus="virtual:dying-recorder", steps=600
+    ).values()
+    assert result.failure is not None and "the recorder stopped: MemoryError" in result.failure
+    assert result.stopped  # the loop did not outrun a recorder that was gone
+
+
+def test_a_whole_rig_frozen_twice_loses_nothing(tmp_path: Path) -> None:
+    """``thmas-hil run`` (boards in a process of their own) frozen whole (SIGSTOP of every
+    process of its session) twice while it steps: nothing is lost, the recording is the
+    simulator's bit for bit."""
+    steps = 6000
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "thmas_hil.cli", "run", "config/pumps.yaml", "--boards",
+         "process", "--steps", str(steps), "--out", str(tmp_path / "run")],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    assert proc.stderr is not None
+    assert "run folder" in proc.stderr.readline()
+    for pause in (1.0, 1.0):
+        time.sleep(pause)
+        os.killpg(proc.pid, signal.SIGSTOP)
+        time.sleep(2.0)
+        os.killpg(proc.pid, signal.SIGCONT)
+    running = proc.poll() is None  # the freezes came while it stepped (else they prove nothing)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    assert running, "the run ended before it was frozen: make it longer"
+    assert "module_lost" not in (tmp_path / "run" / "events.log").read_text()
+    rows = read_recording(tmp_path / "run" / "recording.rrd")["/x"]
+    got = np.array([rows[k] for k in sorted(rows)], dtype=np.float64)[:, :4]
+    sim = simulate(resolve(config.load(ROOT / "config" / "pumps.yaml"), steps), heard="float32")
+    np.testing.assert_array_equal(got, sim.followers.astype(np.float32).astype(np.float64))

@@ -1,0 +1,91 @@
+"""Evidence, not the wall clock, of whether the other side of a rig could have acted.
+
+On a busy host one thread or process of a rig can wait seconds for the CPU while the other
+runs; a wall-clock timeout then blames a healthy board (or a healthy gateway). Where both sides
+are ours (the boards a rig emulates, in a thread or a process of their own), each side tells
+the other what it has done instead:
+
+- :class:`RackProgress`, shared memory written by the boards' rack: when it last found its
+  receive queue empty *after having handled everything before* (so every frame sent before that
+  moment has been handled and answered), how many SYNC frames it has handled, and when its
+  earliest delayed answer falls due. The gateway charges waiting time to the boards only while
+  they have nothing left to do.
+- :func:`process_halted`: whether a process is stopped (SIGSTOP), ended or gone, read from
+  ``/proc``. A halted side is charged: that is a board (or gateway) that really stopped.
+
+Real boards on a real bus give no such evidence: there the wall clock is right, less the
+gateway's own stalls (see :mod:`thmas_hil.apps.waiting`).
+"""
+
+import ctypes
+import math
+import multiprocessing
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+#: /proc states of a process that cannot act: stopped, traced-stopped, zombie, dead
+HALTED_STATES = frozenset("TtZX")
+#: a SYNC that the rack has not seen this long (s) after it was sent, while the rack was idle,
+#: was lost on the way (a kernel bus delivers in microseconds, but a busy kernel may delay
+#: its soft interrupts): waiting is charged again
+TRANSIT = 5.0
+
+
+def process_halted(pid: int) -> bool:
+    """Whether process ``pid`` is stopped, ended or gone (its ``/proc/<pid>/stat`` state)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return True
+    # the state follows the command name, which is in parentheses and may hold anything
+    state = stat[stat.rfind(b")") + 2 : stat.rfind(b")") + 3].decode("ascii", "replace")
+    return state in HALTED_STATES
+
+
+class RackProgress:
+    """How far emulated boards have got: three doubles in shared memory (a thread rack and a
+    process rack alike), written by the rack, read by the gateway. Single aligned 8-byte
+    stores: no lock needed on the platforms this runs on."""
+
+    def __init__(self) -> None:
+        self._v = multiprocessing.RawArray(ctypes.c_double, [-math.inf, math.inf, 0.0])
+
+    # -- the rack's side -------------------------------------------------------------------
+    def drained(self, since: float) -> None:
+        """Every frame that reached the rack before monotonic time ``since`` is handled and
+        answered (``since`` is taken before a receive that then found nothing)."""
+        self._v[0] = since
+
+    def owes(self, due: float) -> None:
+        """The earliest delayed answer falls due at ``due`` (monotonic s; inf: none)."""
+        self._v[1] = due
+
+    def synced(self, count: int) -> None:
+        """``count`` more SYNC frames handled."""
+        self._v[2] += count
+
+    # -- the gateway's side -----------------------------------------------------------------
+    def behind(self, sent_at: float, syncs: int) -> bool:
+        """Whether the boards still have something to do of what was sent to them by
+        monotonic time ``sent_at`` (``syncs`` SYNC frames in all): not drained since, a SYNC
+        not yet handled (unless lost on the way), or a delayed answer overdue."""
+        drained, due, handled = self._v
+        if drained < sent_at or due <= time.monotonic():
+            return True
+        return handled < syncs and drained < sent_at + TRANSIT
+
+
+@dataclass(frozen=True)
+class BoardsEvidence:
+    """What the gateway knows of the boards a rig emulates: their progress, and whether their
+    thread or process has halted (then waiting for them is charged to them)."""
+
+    progress: RackProgress
+    halted: Callable[[], bool]
+
+    def behind(self, sent_at: float, syncs: int) -> bool:
+        """Whether a wait for the boards since ``sent_at`` (``syncs`` SYNC frames sent by
+        then) is the host's doing (they are runnable and have work left), not theirs."""
+        return self.progress.behind(sent_at, syncs) and not self.halted()
