@@ -1,5 +1,7 @@
 """The firmware of one module board (a follower agent of the TH-MAS), as a reference for the C
-implementation: frames in, frames out, no bus I/O and no clock of its own (``now`` is given).
+implementation: raw frames in (checked as the C core checks them: :class:`RxGuard`), raw frames
+out, no bus I/O and no clock of its own (``now`` is given). A :class:`~firmware_model.interface.
+Board`, as the C core in this process is.
 
 State machine, as CANopen NMT: boot-up -> pre-operational -> (START) operational; STOP,
 ENTER_SAFE_STATE and the SYNC watchdog lead to stopped / safe state (bypassed, n = 0); START
@@ -11,15 +13,18 @@ from REF), computes u_i with the consensus protocol (eq. 23), quantises it to n_
 when told to (eq. 30), and applies it to its plant. Inactive boards hold (bypassed).
 """
 
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cache
+from typing import cast
 
+import can
 import numpy as np
 
+from firmware_model.interface import Board, BoardCounters, BoardSpec, Measure
 from thmas_hil.algorithm.follower import follower_input, quantise
-from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.topology import Topology, topology
-from thmas_hil.protocol.codec import signal_range
+from thmas_hil.protocol.codec import Codec, Rejected, RejectReason, signal_range
 from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
     K_MODULO,
@@ -34,27 +39,15 @@ from thmas_hil.protocol.frames import (
     State,
     Status,
     Sync,
-    TopologyCode,
     active_ids,
+    topology_name,
 )
+from thmas_hil.protocol.rx import RxGuard
 
 LEADER = 0  # in-neighbour id of the leader (module ids are 1..N)
+WRONG_FORMAT = RejectReason.WRONG_FORMAT
 #: what STATE.X carries (the DBC's range; a float32 on the wire)
 X_RANGE = signal_range("STATE", "X")
-
-
-@dataclass
-class BoardCounters:
-    """What a board counts about its own life (reported by the emulator CLI)."""
-
-    steps: int = 0
-    active_steps: int = 0
-    neighbour_missing: int = 0
-    ignored_states: int = 0
-    watchdog_trips: int = 0
-    segments_out_of_order: int = 0
-    sync_rejected: int = 0
-    out_of_range: int = 0
 
 
 @dataclass
@@ -66,47 +59,26 @@ class _Step:
     needed: dict[int, float | None] = field(default_factory=dict)  # module id -> x_j heard
 
 
-class ModuleBoard:
-    """One module board.
+@cache
+def _codec(n_modules: int, id_offset: int) -> Codec:
+    """One codec per system for all its boards (its frame layouts compiled once)."""
+    return Codec(n_modules, id_offset)
 
-    Parameters
-    ----------
-    module : int
-        Module id, 1..N.
-    n_modules : int
-        N of the system (how many SYNC segments a step has).
-    x0 : float
-        Initial state x_i(0) (capacitor voltage, flow).
-    plant : Plant
-        What an applied input does to the state.
-    watchdog : float
-        Seconds without a valid SYNC before entering safe state.
-    heartbeat : float
-        Seconds between STATUS heartbeats.
-    """
 
-    def __init__(
-        self,
-        module: int,
-        n_modules: int,
-        x0: float,
-        plant: Plant,
-        *,
-        watchdog: float,
-        heartbeat: float,
-        autostart: bool = False,
-        measure: Callable[[float, int], float] | None = None,
-    ) -> None:
-        self.module = module
-        self.n_modules = n_modules
-        self.x = x0
-        self.plant = plant
-        self.watchdog = watchdog
-        self.heartbeat = heartbeat
-        self.autostart = autostart
-        self.nmt = NmtState.BOOT_UP
-        self.fault = FaultCode.NONE
-        self.counters = BoardCounters()
+class ModuleBoard(Board):
+    """One module board, the Python reference (see the module's docstring)."""
+
+    impl = "python"
+
+    def __init__(self, spec: BoardSpec, measure: Measure | None = None) -> None:
+        super().__init__(spec, measure)
+        self._x = spec.x0
+        self.codec = _codec(spec.n_modules, spec.id_offset)
+        self.guard = RxGuard(self.codec)
+        self._own_ids = frozenset(self.codec.frame_id(f, self.module) for f in (State, Status))
+        self._nmt = NmtState.BOOT_UP
+        self._fault = FaultCode.NONE
+        self._counters = BoardCounters()
         self.k_fb: float | None = None
         self.topology: Topology = topology("ring")
         self.quantised = True
@@ -114,9 +86,9 @@ class ModuleBoard:
         self.n_applied = 0
         self._segments: dict[int, Sync] = {}
         self._pending: _Step | None = None
-        self._measure = measure
         self._k_abs = 0  # steps applied to the plant (the plant's own time base)
         self._k_wire = 0  # K of the last SYNC
+        self._rx_k: int | None = None  # K of the last SYNC its checks took (STATEs must match)
         self._steps_begun = 0
         self._expect_k: int | None = None  # K of the next SYNC
         self._sync_candidate: int | None = None
@@ -125,11 +97,70 @@ class ModuleBoard:
         self._alive_state = 0
         self._alive_status = 0
 
-    # -- measurement (fault injection overrides it) -----------------------------------------
-    def measured(self) -> float:
-        """x_i as the board measures it: what it reports and uses in its own protocol."""
-        return self.x if self._measure is None else self._measure(self.x, self.step_index)
+    # -- the Board interface: raw frames ------------------------------------------------------
+    @property
+    def x(self) -> float:
+        return self._x
 
+    @property
+    def nmt(self) -> NmtState:
+        return self._nmt
+
+    @property
+    def fault(self) -> FaultCode:
+        return self._fault
+
+    @property
+    def counters(self) -> BoardCounters:
+        c = self._counters
+        c.accepted, c.alive_gaps = self.guard.accepted, self.guard.alive_gaps
+        c.rejected = {r.value: n for r, n in self.guard.counts.items()}
+        return c
+
+    def boot(self, now: float) -> list[can.Message]:
+        return self._encode(self._boot(now))
+
+    def tick(self, now: float) -> list[can.Message]:
+        return self._encode(self._tick(now))
+
+    def receive(self, msg: can.Message, now: float) -> list[can.Message]:
+        return self.take(self.guard.decode(msg), msg, now)
+
+    def take(self, decoded: Frame | Rejected, msg: can.Message, now: float) -> list[can.Message]:
+        """A frame its decoding already gave (:meth:`RxGuard.decode`): this board's own
+        checks (its own IDs, step, alive), then what it answers."""
+        own = msg.arbitration_id in self._own_ids and len(msg.data) <= 8
+        if own and not (isinstance(decoded, Rejected) and decoded.reason == WRONG_FORMAT):
+            decoded = Rejected(
+                RejectReason.OWN_ID, msg.arbitration_id, bytes(msg.data),
+                f"a frame on module {self.module}'s own ID from another node",
+            )  # fmt: skip
+        frame = self.guard.check(msg, decoded, step=self._rx_k)
+        if frame is None:
+            return []
+        if isinstance(frame, Sync):
+            self._rx_k = frame.k
+        return self._encode(self.on_frame(frame, now))
+
+    @classmethod
+    def receive_all(
+        cls, boards: Sequence[Board], msg: can.Message, now: float, sender: int
+    ) -> list[tuple[Board, list[can.Message]]]:
+        """Decoded once for all of them; each board's own checks after that."""
+        if not boards:
+            return []
+        decoded = cast(ModuleBoard, boards[0]).guard.decode(msg)
+        answers: list[tuple[Board, list[can.Message]]] = []
+        for board in boards:
+            assert isinstance(board, ModuleBoard)
+            if board.module != sender and (out := board.take(decoded, msg, now)):
+                answers.append((board, out))
+        return answers
+
+    def _encode(self, frames: list[Frame]) -> list[can.Message]:
+        return [self.codec.encode(f) for f in frames]
+
+    # -- measurement (fault injection overrides it) -----------------------------------------
     @property
     def step_index(self) -> int:
         """Index of the step in progress, counting every SYNC since power-on from 0 (fault
@@ -139,7 +170,7 @@ class ModuleBoard:
     def carried(self) -> bool:
         """Whether STATE can carry the measured state (float32, within the DBC's range)."""
         with np.errstate(over="ignore"):  # beyond float32 is inf: not carried either
-            x = np.float32(self.measured())
+            x = np.float32(self.measured(self._x))
         return bool(X_RANGE[0] <= x <= X_RANGE[1])
 
     def needs(self) -> tuple[int, ...]:
@@ -148,29 +179,29 @@ class ModuleBoard:
         return () if p is None else tuple(j for j, v in p.needed.items() if v is None)
 
     # -- life cycle ----------------------------------------------------------------------------
-    def boot(self, now: float) -> list[Frame]:
+    def _boot(self, now: float) -> list[Frame]:
         """Power-on: send boot-up, enter pre-operational (or operational with autostart)."""
         self._segments.clear()
         self._pending = None
         self._expect_k = None
         self._last_sync = now
         out: list[Frame] = [self._status(NmtState.BOOT_UP, now)]
-        self.nmt = NmtState.OPERATIONAL if self.autostart else NmtState.PRE_OPERATIONAL
+        self._nmt = NmtState.OPERATIONAL if self.spec.autostart else NmtState.PRE_OPERATIONAL
         out.append(self._status(self.nmt, now))
         return out
 
-    def tick(self, now: float) -> list[Frame]:
+    def _tick(self, now: float) -> list[Frame]:
         """Timers: the SYNC watchdog and the heartbeat."""
         out: list[Frame] = []
         if (
             self.nmt == NmtState.OPERATIONAL
             and self._last_sync is not None
-            and now - self._last_sync > self.watchdog
+            and now - self._last_sync > self.spec.watchdog
         ):
-            self.counters.watchdog_trips += 1
+            self._counters.watchdog_trips += 1
             self._enter(NmtState.SAFE, FaultCode.SYNC_WATCHDOG)
             out.append(self._status(self.nmt, now))
-        elif now - self._last_status >= self.heartbeat:
+        elif now - self._last_status >= self.spec.heartbeat:
             out.append(self._status(self.nmt, now))
         return out
 
@@ -187,7 +218,7 @@ class ModuleBoard:
             return []
         if isinstance(frame, Gain):
             self.k_fb = frame.k_fb
-            self.topology = topology(TopologyCode(frame.topology).topology_name)
+            self.topology = topology(topology_name(frame.topology))
             self.quantised = frame.quantised
             return []
         if isinstance(frame, Nmt) and frame.node in (0, self.module):
@@ -197,8 +228,8 @@ class ModuleBoard:
     # -- NMT -----------------------------------------------------------------------------------
     def _on_nmt(self, command: NmtCommand, now: float) -> list[Frame]:
         if command == NmtCommand.RESET:
-            return self.boot(now)
-        out_of_range = self.fault == FaultCode.STATE_RANGE and not self.carried()
+            return self._boot(now)
+        out_of_range = self._fault == FaultCode.STATE_RANGE and not self.carried()
         if command == NmtCommand.START and out_of_range:
             self._last_sync = now  # still out of range: stays in safe state, says so again
             return [self._status(self.nmt, now)]
@@ -217,8 +248,8 @@ class ModuleBoard:
         return [self._status(self.nmt, now)]
 
     def _enter(self, state: NmtState, fault: FaultCode) -> None:
-        self.nmt = state
-        self.fault = fault
+        self._nmt = state
+        self._fault = fault
         self._pending = None
         if state != NmtState.OPERATIONAL:
             self.n_applied = 0
@@ -228,20 +259,20 @@ class ModuleBoard:
         if self._segments and next(iter(self._segments.values())).k != seg.k:
             self._segments.clear()
         self._segments[seg.segment] = seg
-        n_segments = -(-self.n_modules // MASK_BITS)
+        n_segments = -(-self.spec.n_modules // MASK_BITS)
         if len(self._segments) < n_segments:
             return []
         segments = [self._segments[s] for s in sorted(self._segments)]
         self._segments.clear()
         if [s.segment for s in segments] != list(range(n_segments)):
-            self.counters.segments_out_of_order += 1
+            self._counters.segments_out_of_order += 1
             return []
         resync = self._sync_candidate is not None and seg.k == (self._sync_candidate + 1) % K_MODULO
         if self._expect_k is not None and seg.k != self._expect_k and not resync:
             # not the next step: a forged or stray SYNC, unless the next one follows on from it
             # (the gateway restarted its count)
             self._sync_candidate = seg.k
-            self.counters.sync_rejected += 1
+            self._counters.sync_rejected += 1
             return []
         self._sync_candidate = None
         self._expect_k = (seg.k + 1) % K_MODULO
@@ -250,19 +281,19 @@ class ModuleBoard:
 
     def _begin_step(self, k: int, active: list[int], now: float) -> list[Frame]:
         if self._pending is not None:  # the last step's neighbours never all arrived
-            self.counters.neighbour_missing += 1
+            self._counters.neighbour_missing += 1
             self._pending = None
             self._apply(0.0)
         self._k_wire = k
         self._steps_begun += 1
         if self.nmt not in (NmtState.OPERATIONAL, NmtState.SAFE):
             return []  # pre-operational and stopped boards send no process data
-        self.counters.steps += 1
+        self._counters.steps += 1
         out: list[Frame] = []
         if self.carried():
             out.append(self._state(k))
-        elif self.fault != FaultCode.STATE_RANGE:  # a fault: said by STATUS, no STATE
-            self.counters.out_of_range += 1
+        elif self._fault != FaultCode.STATE_RANGE:  # a fault: said by STATUS, no STATE
+            self._counters.out_of_range += 1
             self._enter(NmtState.SAFE, FaultCode.STATE_RANGE)
             out.append(self._status(self.nmt, now))
         if (
@@ -274,7 +305,7 @@ class ModuleBoard:
             pos = active.index(self.module)
             heard = self.topology.heard_by(active, pos, LEADER)
             self._pending = _Step(k, heard, {j: None for j in heard if j != LEADER})
-            self.counters.active_steps += 1
+            self._counters.active_steps += 1
             self._try_compute()
         else:
             self.n_applied = 0
@@ -288,7 +319,7 @@ class ModuleBoard:
         if st.module not in p.needed:
             return
         if st.k != p.k:
-            self.counters.ignored_states += 1
+            self._counters.ignored_states += 1
             return
         p.needed[st.module] = st.x
         self._try_compute()
@@ -299,12 +330,14 @@ class ModuleBoard:
         if any(v is None for v in p.needed.values()):
             return
         heard = [[self.x_leader if j == LEADER else p.needed[j] or 0.0] for j in p.order]
-        applied = follower_input(np.array([self.measured()]), heard, self.k_fb, self.quantised)
+        applied = follower_input(
+            np.array([self.measured(self._x)]), heard, self.k_fb, self.quantised
+        )
         self._pending = None
         self._apply(float(applied[0]))
 
     def _apply(self, applied: float) -> None:
-        self.x = float(self.plant.step(self.x, applied, self._k_abs))
+        self._x = float(self.spec.plant.step(self._x, applied, self._k_abs))
         self.n_applied = int(quantise(applied))
         self._k_abs += 1
 
@@ -313,12 +346,12 @@ class ModuleBoard:
         self._alive_state = (self._alive_state + 1) % ALIVE_MODULO
         return State(
             module=self.module,
-            x=self.measured(),
+            x=self.measured(self._x),
             k=k,
             n_applied=self.n_applied,
             operational=self.nmt == NmtState.OPERATIONAL,
             safe=self.nmt == NmtState.SAFE,
-            fault=self.fault != FaultCode.NONE,
+            fault=self._fault != FaultCode.NONE,
             alive=self._alive_state,
         )
 
@@ -328,7 +361,7 @@ class ModuleBoard:
         return Status(
             module=self.module,
             nmt_state=state,
-            fault_code=self.fault,
+            fault_code=self._fault,
             k=self._k_wire,
             alive=self._alive_status,
         )

@@ -11,19 +11,22 @@ same :class:`~thmas_hil.algorithm.plant.Plant` as the Python board's.
 
 import ctypes
 import os
+from collections.abc import Sequence
 from functools import cache
 from pathlib import Path
 
 import can
 
-from thmas_hil.algorithm.plant import Plant
+from firmware_model.interface import Board, BoardCounters, BoardSpec, Measure
 from thmas_hil.config import Config
 from thmas_hil.errors import ThmasError
 from thmas_hil.native import CFLAGS, SANITIZE, build
-from thmas_hil.protocol.frames import NmtState
+from thmas_hil.protocol.frames import FaultCode, NmtState
 from thmas_hil.system import plant_for
 
 SOURCE = Path(__file__).parent / "c"
+#: what the core's sources include (a change to any of them rebuilds it)
+HEADERS = [SOURCE / "thmas_board.h", SOURCE / "thmas.h", SOURCE / "thmas_topology.h"]
 
 _SEND = ctypes.CFUNCTYPE(
     None, ctypes.c_void_p, ctypes.c_uint32, ctypes.POINTER(ctypes.c_uint8), ctypes.c_uint8
@@ -57,7 +60,11 @@ COUNTERS = (
     "accepted",
     "alive_gaps",
 )
-REASONS = 10  # THMAS_RX_REASONS
+#: thmas_rx_t in order (thmas_board.h), as RejectReason's values (THMAS_RX_OK first)
+REJECT_REASONS = ("ok", "wrong_format", "unknown_id", "wrong_length", "bad_crc", "out_of_range",
+                  "non_finite", "stale_step", "repeated_alive", "stale_alive",
+                  "own_id")  # fmt: skip
+REASONS = len(REJECT_REASONS)
 
 
 class _Counters(ctypes.Structure):
@@ -77,7 +84,7 @@ def library() -> ctypes.CDLL:
     name = "libthmas_board-asan.so" if sanitized() else "libthmas_board.so"
     sources = [SOURCE / "thmas_board.c", SOURCE / "thmas.c", SOURCE / "host" / "bank.c"]
     path = build(SOURCE / "build" / name, flags, sources,
-                 [SOURCE / "thmas_board.h", SOURCE / "thmas.h"])  # fmt: skip
+                 HEADERS)  # fmt: skip
     lib = ctypes.CDLL(str(path))
     lib.thmas_board_size.restype = ctypes.c_uint32
     lib.thmas_board_init.restype = ctypes.c_bool
@@ -92,30 +99,25 @@ def library() -> ctypes.CDLL:
     lib.thmas_bank_rx.argtypes = [ctypes.c_void_p, ctypes.c_void_p, u16, u16,
                                   ctypes.POINTER(_Frame), ctypes.c_double]  # fmt: skip
     lib.thmas_board_nmt.argtypes = [ctypes.c_void_p]
+    lib.thmas_board_step.argtypes = [ctypes.c_void_p]
+    lib.thmas_board_step.restype = ctypes.c_int32
+    lib.thmas_board_fault.argtypes = [ctypes.c_void_p]
+    lib.thmas_board_fault.restype = ctypes.c_uint16
     lib.thmas_board_nmt.restype = ctypes.c_uint8
     lib.thmas_board_counters.argtypes = [ctypes.c_void_p]
     lib.thmas_board_counters.restype = ctypes.POINTER(_Counters)
     return lib
 
 
-class CBoard:
-    """One board running the C core; ``x`` is its plant's state (driven by ``plant``)."""
+class CBoard(Board):
+    """One board running the C core; its plant's state driven by the spec's plant."""
 
-    def __init__(
-        self,
-        module: int,
-        n_modules: int,
-        x0: float,
-        plant: Plant,
-        *,
-        watchdog: float,
-        heartbeat: float,
-        autostart: bool = False,
-        id_offset: int = 0,
-    ) -> None:
-        self.module = module
-        self.x = x0
-        self.plant = plant
+    impl = "c"
+
+    def __init__(self, spec: BoardSpec, measure: Measure | None = None) -> None:
+        super().__init__(spec, measure)
+        self._x = spec.x0
+        self.plant = spec.plant
         self.out: list[can.Message] = []
         self._lib = library()
         self._mem = ctypes.create_string_buffer(self._lib.thmas_board_size())
@@ -123,10 +125,13 @@ class CBoard:
         self._hw = _Hw(None, _SEND(self._send), _READ(self._read), _APPLY(self._apply),
                        _SAFE(lambda _ctx: None))  # fmt: skip
         if not self._lib.thmas_board_init(
-            self._mem, module, n_modules, id_offset, watchdog, heartbeat, autostart, self._hw
-        ):
-            raise ThmasError(f"C board {module} of N = {n_modules}: ids out of range")
+            self._mem, spec.module, spec.n_modules, spec.id_offset, spec.watchdog,
+            spec.heartbeat, spec.autostart, self._hw,
+        ):  # fmt: skip
+            raise ThmasError(f"C board {spec.module} of N = {spec.n_modules}: ids out of range")
         self._frame = _Frame()
+        #: the bank of the rack it is in (:func:`_bank`)
+        self.bank: CBoardBank | None = None
 
     # -- the hardware seam ----------------------------------------------------------------------
     def _send(
@@ -136,12 +141,12 @@ class CBoard:
         self.out.append(can.Message(arbitration_id=frame_id, data=raw, is_extended_id=False))
 
     def _read(self, _ctx: int) -> float:
-        return self.x
+        return self.measured(self._x)
 
     def _apply(self, _ctx: int, applied: float, step: int) -> None:
-        self.x = float(self.plant.step(self.x, applied, step))
+        self._x = float(self.plant.step(self._x, applied, step))
 
-    # -- frames ---------------------------------------------------------------------------------
+    # -- the Board interface --------------------------------------------------------------------
     def _take(self) -> list[can.Message]:
         out, self.out = self.out, []
         return out
@@ -160,14 +165,37 @@ class CBoard:
         self.last_rx = self._lib.thmas_board_rx(self._mem, ctypes.byref(f), now)
         return self._take()
 
+    @classmethod
+    def receive_all(
+        cls, boards: Sequence[Board], msg: can.Message, now: float, sender: int
+    ) -> list[tuple[Board, list[can.Message]]]:
+        """Every board in one call into C (host/bank.c), not one ctypes call each."""
+        return _bank(boards).receive(msg, now, sender)
+
+    @property
+    def x(self) -> float:
+        return self._x
+
     @property
     def nmt(self) -> NmtState:
         return NmtState(self._lib.thmas_board_nmt(self._mem))
 
     @property
-    def counters(self) -> dict[str, int]:
+    def step_index(self) -> int:
+        return int(self._lib.thmas_board_step(self._mem))
+
+    @property
+    def fault(self) -> FaultCode:
+        return FaultCode(self._lib.thmas_board_fault(self._mem))
+
+    @property
+    def counters(self) -> BoardCounters:
         c = self._lib.thmas_board_counters(self._mem).contents
-        return {name: int(getattr(c, name)) for name in COUNTERS} | {"rejected": sum(c.rejected)}
+        rejected = {name: int(c.rejected[i]) for i, name in enumerate(REJECT_REASONS) if i}
+        return BoardCounters(
+            **{name: int(getattr(c, name)) for name in COUNTERS},
+            rejected={name: n for name, n in rejected.items() if n},
+        )
 
 
 def socketcan_program() -> Path:
@@ -176,7 +204,7 @@ def socketcan_program() -> Path:
     sources = [SOURCE / "host" / "thmas_board_socketcan.c", SOURCE / "thmas_board.c",
                SOURCE / "thmas.c"]  # fmt: skip
     return build(SOURCE / "build" / "thmas_board_socketcan", flags, sources,
-                 [SOURCE / "thmas_board.h", SOURCE / "thmas.h"])  # fmt: skip
+                 HEADERS)  # fmt: skip
 
 
 def socketcan_command(cfg: Config, iface: str, ids: list[int]) -> list[str]:
@@ -209,19 +237,32 @@ class CBoardBank:
     """The C boards of one rack: a received frame goes to all of them (but its sender) in one
     call into C; what each sent back, in board order."""
 
-    def __init__(self, boards: dict[int, CBoard]) -> None:
-        self.boards = boards
+    def __init__(self, boards: Sequence[CBoard]) -> None:
+        self.boards = list(boards)
         self._lib = library()
-        n = len(boards)
-        self._ptrs = (ctypes.c_void_p * n)(*(ctypes.addressof(b._mem) for b in boards.values()))
-        self._ids = (ctypes.c_uint16 * n)(*boards)
+        n = len(self.boards)
+        self._ptrs = (ctypes.c_void_p * n)(*(ctypes.addressof(b._mem) for b in self.boards))
+        self._ids = (ctypes.c_uint16 * n)(*(b.module for b in self.boards))
         self._frame = _Frame()
 
     def receive(
         self, msg: can.Message, now: float, sender: int
-    ) -> list[tuple[int, list[can.Message]]]:
+    ) -> list[tuple[Board, list[can.Message]]]:
         f = to_frame(msg, self._frame)
         self._lib.thmas_bank_rx(
             self._ptrs, self._ids, len(self.boards), sender, ctypes.byref(f), now
         )
-        return [(i, b._take()) for i, b in self.boards.items() if b.out]
+        return [(b, b._take()) for b in self.boards if b.out]
+
+
+def _bank(boards: Sequence[Board]) -> CBoardBank:
+    """The bank of these boards: made once, and kept by the boards themselves (it lives as
+    long as they do)."""
+    cboards = [b for b in boards if isinstance(b, CBoard)]
+    assert len(cboards) == len(boards), "a bank holds C boards only"
+    bank = cboards[0].bank if cboards else None
+    if bank is None or bank.boards != cboards:
+        bank = CBoardBank(cboards)
+        for b in cboards:
+            b.bank = bank
+    return bank

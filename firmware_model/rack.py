@@ -21,6 +21,7 @@ gateway went on: they resume at the present step instead of replaying the past).
 import contextlib
 import heapq
 import itertools
+import logging
 import math
 import multiprocessing
 import os
@@ -28,7 +29,7 @@ import signal
 import socket
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -37,18 +38,20 @@ from typing import Any, Literal
 import can
 
 from firmware_model.board import ModuleBoard
-from firmware_model.cboard import CBoard, CBoardBank
+from firmware_model.cboard import CBoard
 from firmware_model.faults import FaultInjector
+from firmware_model.interface import Board, BoardSpec
 from thmas_hil.config import Config
 from thmas_hil.errors import FrameError, StoppedError, ThmasError
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import K_MODULO, MASK_BITS, Frame, Gain, Nmt, Reference, State, Sync
-from thmas_hil.protocol.rx import RxGuard
+from thmas_hil.protocol.frames import K_MODULO, MASK_BITS, Gain, Nmt, Reference, State, Sync
 from thmas_hil.system import plant_for
+from thmas_hil.transport import canbus
 from thmas_hil.transport.canbus import kernel_filters, open_bus
 from thmas_hil.transport.evidence import BoardsEvidence, RackProgress, process_halted
 from thmas_hil.transport.pairbus import PairBus
 
+log = logging.getLogger(__name__)
 Clock = Callable[[], float]
 #: how often (s) the rack runs the boards' timers (watchdog, heartbeat)
 TICK = 0.005
@@ -86,88 +89,92 @@ def receive_ids(codec: Codec) -> list[int]:
 
 
 class ModuleRack:
-    """Emulated boards ``ids`` of the system ``cfg`` on ``bus``: the Python reference boards,
-    or with ``impl="c"`` (``modules.impl``) the C firmware core, which checks every raw frame
-    itself as a board on the bus does."""
+    """Emulated boards behind one bus handle: a list of :class:`Board` of one implementation
+    (the Python reference or the C core, which check every raw frame themselves as a board on
+    the bus does), the fault injectors of some of them, and the timing of all (see the
+    module's docstring). :meth:`from_config` builds it from a config."""
 
     def __init__(
         self,
-        cfg: Config,
-        ids: Iterable[int],
+        boards: list[Board],
         bus: can.BusABC,
         *,
-        codec: Codec | None = None,
+        watchdog: float,
+        codec: Codec,
+        injectors: dict[int, FaultInjector] | None = None,
         clock: Clock = time.monotonic,
-        impl: Literal["python", "c"] | None = None,
         rig: RigLink | None = None,
     ) -> None:
-        self.cfg = cfg
-        self.impl = impl or cfg.modules.impl
+        if len({type(b) for b in boards}) > 1:
+            raise ThmasError("a rack runs boards of one implementation")
+        self.boards = boards
         self.bus = bus
+        self.codec = codec
+        self.injectors = injectors or {}
         self.clock = clock
         self.rig = rig
+        self._kind = type(boards[0]) if boards else Board
         #: time left out of the boards' clock (see the module's docstring); with a rig only
         self.excused = 0.0
         self._accounted = clock()
         self._asked = 0.0
         self._heard = clock()  # when a frame of the gateway's last arrived
-        self.codec = codec if codec is not None else Codec(cfg.system.N, cfg.can.id_offset)
-        self.guard = RxGuard(self.codec)
-        mc = cfg.modules
-        plant = plant_for(cfg)
-        self.injectors: dict[int, FaultInjector] = {}
-        self.boards: dict[int, ModuleBoard] = {}
-        self.cboards: dict[int, CBoard] = {}
-        if self.impl == "c":
-            if mc.faults:
-                raise ThmasError(
-                    "modules.faults: fault injection runs on the Python boards "
-                    "(modules.impl: python)"
-                )
-            self.cboards = {
-                i: CBoard(i, cfg.system.N, cfg.initial.x[i - 1], plant, watchdog=mc.watchdog,
-                          heartbeat=mc.heartbeat, autostart=mc.autostart,
-                          id_offset=cfg.can.id_offset)
-                for i in ids
-            }  # fmt: skip
-            self._bank = CBoardBank(self.cboards)
-            ids = ()
-        for i in ids:
-            faults = [f for f in mc.faults if f.module == i]
-            inj = FaultInjector(faults) if faults else None
-            if inj is not None:
-                self.injectors[i] = inj
-            self.boards[i] = ModuleBoard(
-                i,
-                cfg.system.N,
-                cfg.initial.x[i - 1],
-                plant,
-                watchdog=mc.watchdog,
-                heartbeat=mc.heartbeat,
-                autostart=mc.autostart,
-                measure=inj.measure if inj is not None else None,
-            )
-        self._listeners: dict[int, list[ModuleBoard]] = {}
         self._delayed: list[tuple[float, int, can.Message, int]] = []
         #: frames this rack sent (and by which board), still to be heard by its other boards
         self._loopback: deque[tuple[can.Message, int]] = deque()
+        self._by_module = {b.module: b for b in boards}
         self._seq = itertools.count()
         self._next_tick = 0.0
         self.tx_errors = 0
         self.sent = 0
+        self.received = 0
         #: frames that waited in the receive queue longer than the watchdog (the boards did
         #: not run: a stopped or starved process), dropped instead of replayed
         self.stale_frames = 0
         #: SYNCs skipped because a later one waited in the same queue (a rig's boards resumed)
         self.superseded = 0
         self._skipped = 0
-        self._k: int | None = None  # step of the last SYNC (STATEs of other steps are stale)
-        self._max_age = mc.watchdog
-        self._gateway_ids = frozenset(self.codec.ids(Sync, Nmt, Reference, Gain))
-        self._sync_id = self.codec.frame_id(Sync)
-        self._segments = -(-cfg.system.N // MASK_BITS)
+        self._max_age = watchdog
+        self._gateway_ids = frozenset(codec.ids(Sync, Nmt, Reference, Gain))
+        self._sync_id = codec.frame_id(Sync)
+        self._segments = -(-codec.n_modules // MASK_BITS)
         #: frames taken from the queue in one poll at most
-        self._drain = 4 * cfg.system.N + 64
+        self._drain = 4 * codec.n_modules + 64
+
+    @classmethod
+    def from_config(
+        cls,
+        cfg: Config,
+        ids: Iterable[int],
+        bus: can.BusABC,
+        *,
+        codec: Codec | None = None,
+        impl: Literal["python", "c"] | None = None,
+        clock: Clock = time.monotonic,
+        rig: RigLink | None = None,
+    ) -> "ModuleRack":
+        """Boards ``ids`` of ``cfg``: ``impl`` (default ``modules.impl``), each with the
+        faults ``modules.faults`` gives it."""
+        kind: type[Board] = CBoard if (impl or cfg.modules.impl) == "c" else ModuleBoard
+        plant = plant_for(cfg)
+        mc = cfg.modules
+        boards: list[Board] = []
+        injectors = {}
+        for i in ids:
+            spec = BoardSpec(i, cfg.system.N, cfg.initial.x[i - 1], plant, mc.watchdog,
+                             mc.heartbeat, mc.autostart, cfg.can.id_offset)  # fmt: skip
+            faults = [f for f in mc.faults if f.module == i]
+            inj = FaultInjector(faults) if faults else None
+            if inj is not None:
+                injectors[i] = inj
+            boards.append(kind(spec, inj.measure if inj is not None else None))
+        codec = codec if codec is not None else Codec(cfg.system.N, cfg.can.id_offset)
+        return cls(boards, bus, watchdog=mc.watchdog, codec=codec, injectors=injectors,
+                   clock=clock, rig=rig)  # fmt: skip
+
+    def board(self, module: int) -> Board:
+        """The board of module ``module``."""
+        return self._by_module[module]
 
     def now(self) -> float:
         """The boards' time: the rack's clock, less what it leaves out in a rig (accounted
@@ -179,14 +186,13 @@ class ModuleRack:
     def start(self) -> None:
         """Power the boards on (boot-up frames)."""
         now = self.now()
-        for board in self.boards.values():
+        for board in self.boards:
             self._send(board, board.boot(now))
-        for i, cboard in self.cboards.items():
-            self._transmit_all(cboard.boot(now), i)
 
     def handle(self, msg: can.Message) -> None:
         """Process one received frame, then the frames the rack's own boards sent meanwhile
         (delivered here, as the bus would deliver them to other nodes)."""
+        self.received += 1
         self._dispatch(msg, 0)
         self._drain_loopback()
 
@@ -195,30 +201,8 @@ class ModuleRack:
             self._dispatch(*self._loopback.popleft())
 
     def _dispatch(self, msg: can.Message, sender: int) -> None:
-        if self.cboards:  # every C board but the sender (a controller does not hear itself)
-            for i, out in self._bank.receive(msg, self.now(), sender):
-                self._transmit_all(out, i)
-        else:
-            self._dispatch_python(msg)
-
-    def _dispatch_python(self, msg: can.Message) -> None:
-        frame = self.guard.accept(msg, step=self._k)
-        if frame is None:
-            return
-        if isinstance(frame, Sync):
-            self._k = frame.k
-        now = self.now()
-        if isinstance(frame, State):
-            for board in self._listeners.get(frame.module, ()):
-                board.on_frame(frame, now)
-            return
-        for board in self.boards.values():
-            self._send(board, board.on_frame(frame, now))
-        if isinstance(frame, Sync):
-            self._listeners = {}
-            for board in self.boards.values():
-                for j in board.needs():
-                    self._listeners.setdefault(j, []).append(board)
+        for board, out in self._kind.receive_all(self.boards, msg, self.now(), sender):
+            self._send(board, out)
 
     def poll(self, timeout: float) -> None:
         """Wait up to ``timeout`` s for a frame, handle it and whatever else is already
@@ -272,6 +256,7 @@ class ModuleRack:
         wall = time.time()
         fresh = [m for m in batch if not m.timestamp or wall - m.timestamp <= self._max_age]
         if len(fresh) < len(batch):
+            log.info("%d frames older than the watchdog dropped", len(batch) - len(fresh))
             self.stale_frames += len(batch) - len(fresh)
             self.tick(self.now())
         return fresh
@@ -314,49 +299,60 @@ class ModuleRack:
             if (k + 1) % K_MODULO in later:
                 skip.add(id(m))
             later.add(k)
+        if skip:
+            log.info("%d SYNC frames superseded by later ones in the queue: skipped", len(skip))
         self.superseded += len(skip)
         self._skipped += len(skip)  # handled, as far as the gateway's count goes
         return [m for m in batch if id(m) not in skip]
 
     def tick(self, now: float) -> None:
         """Run the boards' timers (watchdog, heartbeat) at ``now``."""
-        for board in self.boards.values():
+        for board in self.boards:
             self._send(board, board.tick(now))
-        for i, cboard in self.cboards.items():
-            self._transmit_all(cboard.tick(now), i)
 
     def run(self, until: Callable[[], bool], timeout: float = 0.05) -> None:
         """Poll until ``until()`` is true."""
         while not until():
             self.poll(timeout)
 
-    def _send(self, board: ModuleBoard, frames: list[Frame]) -> None:
+    def _send(self, board: Board, msgs: list[can.Message]) -> None:
+        """What ``board`` sends, through its fault injector if it has one (frames dropped,
+        corrupted, or held back for a while)."""
         inj = self.injectors.get(board.module)
-        for frame in frames:
-            msg = self.codec.encode(frame)
-            if inj is not None:
-                out, delay = inj.outgoing(msg, board.step_index)
-                if out is None:
-                    continue
-                if delay > 0:
-                    heapq.heappush(
-                        self._delayed, (self.clock() + delay, next(self._seq), out, board.module)
-                    )
-                    continue
-                msg = out
-            self._transmit(msg, board.module)
-
-    def _transmit_all(self, msgs: list[can.Message], sender: int) -> None:
         for msg in msgs:
-            self._transmit(msg, sender)
+            out, delay = (msg, 0.0) if inj is None else inj.outgoing(msg, board.step_index)
+            if out is None:
+                continue
+            if delay > 0:
+                heapq.heappush(
+                    self._delayed, (self.clock() + delay, next(self._seq), out, board.module)
+                )
+                continue
+            self._transmit(out, board.module)
+
+    def describe(self) -> str:
+        """``received R, sent S (send errors E); the boards' checks: accepted A, dropped D
+        (reason n, ...)`` for reports: what the boards' own checks did, summed over them."""
+        dropped: Counter[str] = Counter()
+        accepted = 0
+        for board in self.boards:
+            c = board.counters
+            accepted += c.accepted
+            dropped.update(c.rejected)
+        kinds = ", ".join(f"{r} {n}" for r, n in sorted(dropped.items()))
+        return (
+            f"received {self.received}, sent {self.sent} (send errors {self.tx_errors}); the "
+            f"boards' checks: accepted {accepted}, dropped {sum(dropped.values())}"
+            + (f" ({kinds})" if kinds else "")
+        )
 
     def _transmit(self, msg: can.Message, sender: int) -> None:
-        try:
-            self.bus.send(msg)
-            self.sent += 1
-        except can.CanError:
+        if canbus.send(self.bus, msg)[1] is not None:
             self.tx_errors += 1
             return
+        self.sent += 1
+        if self.rig is not None:
+            self.rig.progress.sent()
         self._loopback.append((msg, sender))
 
 
@@ -422,7 +418,7 @@ def _serve(
     if link is not None:
         progress, gateway = link
         rig = RigLink(progress, lambda: process_halted(gateway))
-    rack = ModuleRack(cfg, ids, handle, codec=codec, rig=rig)
+    rack = ModuleRack.from_config(cfg, ids, handle, codec=codec, rig=rig)
     rack.start()
     ready.set()
     try:

@@ -244,3 +244,20 @@ def test_the_status_line_keeps_other_lines_whole(capsys: pytest.CaptureFixture[s
     quiet.say("gateway g1 gone")
     quiet.end()
     assert capsys.readouterr().err == "gateway g1 gone\n"
+
+
+def test_debug_prints_the_traceback_and_verbose_the_loggers(tmp_path: Path) -> None:
+    """``-d``: an error's traceback before its one line (as cantools' ``-d``); ``-v``: each
+    module's logger on stderr (the gateway's events among them); neither by default."""
+    code, err = cli("-d", "simulate", str(tmp_path / "missing.yaml"))
+    assert (
+        code == 2
+        and "Traceback" in err
+        and err.strip().splitlines()[-1].startswith("thmas-hil simulate: error:")
+    ), err
+    out = tmp_path / "run"
+    code, err = cli("-v", "run", "config/pumps.yaml", "--steps", "20", "--out", str(out))
+    assert code == 0, err
+    assert "thmas_hil.apps.gateway INFO: k=0 info module_boot: module 1 booted" in err, err
+    code, err = cli("run", "config/pumps.yaml", "--steps", "20", "--out", str(out), "--force")
+    assert code == 0 and "thmas_hil.apps.gateway" not in err, err

@@ -91,3 +91,15 @@ def test_gain_bound_uses_the_topology_in_use(pumps_data: dict[str, Any]) -> None
     pumps_data["control"]["topology"] = "bidirectional-ring"
     with pytest.raises(GainBoundError, match=r"max d_i = 3 at sigma = 3"):
         resolve(config.parse(pumps_data))
+
+
+def test_a_changed_config_is_derived_validated_and_keeps_its_source(tmp_path: Path) -> None:
+    """``Config.derive``: sections merged, the whole validated again (a bad value is refused
+    naming the file), the source kept (with a note); the original is unchanged."""
+    cfg = config.load("config/pumps.yaml")
+    out = cfg.derive("test", gateway={"step_timeout": 2.5}, modules={"impl": "c"})
+    assert out.gateway.step_timeout == 2.5 and out.modules.impl == "c"
+    assert out.gateway.lost_after == cfg.gateway.lost_after  # merged, not replaced
+    assert cfg.gateway.step_timeout != 2.5 and out.source == "config/pumps.yaml (test)"
+    with pytest.raises(ConfigError, match=r"^config/pumps.yaml: gateway.step_timeout"):
+        cfg.derive(gateway={"step_timeout": -1})

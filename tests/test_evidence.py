@@ -23,13 +23,14 @@ import pytest
 
 from tests.conftest import ROOT
 from thmas_hil import config
-from thmas_hil.assembly import hil_rig, run_system
+from thmas_hil.assembly import hil_rig
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Sync
 from thmas_hil.results.rerun_recorder import Recorder, read_recording
+from thmas_hil.runner import run_system
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
-from thmas_hil.transport.evidence import RackProgress, process_halted
+from thmas_hil.transport.evidence import TRANSIT, BoardsEvidence, RackProgress, process_halted
 
 
 class StarvedRack(can.BusABC):
@@ -75,7 +76,7 @@ def test_boards_that_do_not_get_the_cpu_for_seconds_are_neither_late_nor_lost(
     traj, gw, rack, starved = _starved_run(cfg, linked=True)
     assert starved.stalled
     assert gw.counters.late_steps == 0 and not [e for e in gw.events if e.kind == "module_lost"]
-    assert all(b.counters.watchdog_trips == 0 for b in rack.boards.values())
+    assert all(b.counters.watchdog_trips == 0 for b in rack.boards)
     assert rack.excused >= 1.0  # the stall was left out of the boards' time
     sim = simulate(resolve(cfg, 150), heard="float32")
     np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
@@ -148,6 +149,26 @@ def test_rack_progress_says_what_was_handled() -> None:
     assert not p.behind(sent_at=9.0, syncs=1)
     p.owes(time.monotonic() - 1.0)  # a delayed answer overdue: still owed
     assert p.behind(sent_at=1.5, syncs=1)
+
+
+def test_frames_on_their_way_are_the_hosts_doing_until_written_off() -> None:
+    """Boards that handled everything but whose answers the gateway has not received yet (a
+    busy kernel delivers late) are not charged; once the rack has sent nothing for TRANSIT s,
+    what never arrived is written off as lost (and waiting is charged again)."""
+    p = RackProgress()
+    p.drained(time.monotonic() + 1.0)
+    p.synced(1)
+    ev = BoardsEvidence(p, lambda: False)
+    assert not ev.behind(sent_at=0.0, syncs=1, heard=0)  # nothing sent: nothing owed
+    p.sent()
+    p.sent()
+    assert ev.behind(0.0, 1, heard=1) and not ev.behind(0.0, 1, heard=2)
+    assert not ev.behind(0.0, 1, heard=5)  # more heard (another node on their IDs): charged
+    assert not BoardsEvidence(p, lambda: True).behind(0.0, 1, heard=1)  # halted: charged
+    p._v[4] = time.monotonic() - TRANSIT - 1.0  # the last send long ago
+    assert not ev.behind(0.0, 1, heard=1) and ev.lost == 1
+    p.sent()
+    assert ev.behind(0.0, 1, heard=1) and not ev.behind(0.0, 1, heard=2) and ev.lost == 1
 
 
 def test_rack_progress_crosses_processes() -> None:

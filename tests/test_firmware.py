@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from firmware_model.board import ModuleBoard
+from firmware_model.interface import BoardSpec
 from firmware_model.rack import ModuleRack, parse_ids
 from thmas_hil import config
 from thmas_hil.algorithm.plant import Plant
@@ -24,6 +25,7 @@ from thmas_hil.protocol.frames import (
     Status,
     TopologyCode,
     sync_frames,
+    topology_code,
 )
 from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.results.trajectory import Trajectory
@@ -50,7 +52,9 @@ class Stub:
         self.clock = FakeClock()
         rack_bus = can.Bus(interface="virtual", channel=channel)
         n = cfg.system.N
-        self.rack = ModuleRack(cfg, ids or list(range(1, n + 1)), rack_bus, clock=self.clock)
+        self.rack = ModuleRack.from_config(
+            cfg, ids or list(range(1, n + 1)), rack_bus, clock=self.clock
+        )
         self.codec = Codec(n, cfg.can.id_offset)
         self.guard = RxGuard(self.codec)
         self.cfg = cfg
@@ -85,7 +89,7 @@ def replay(cfg: config.Config, traj: Trajectory) -> tuple[np.ndarray, Stub]:
     stub.rack.start()
     stub.send(Nmt(NmtCommand.START, 0))
     stub.send(
-        Gain(cfg.control.k_fb, n, TopologyCode.of(cfg.control.topology), cfg.control.quantised, 1)
+        Gain(cfg.control.k_fb, n, topology_code(cfg.control.topology), cfg.control.quantised, 1)
     )
     stub.pump()
     x = np.empty((traj.steps, n))
@@ -115,7 +119,8 @@ def test_boards_match_the_simulator_step_by_step(
     try:
         expected = traj.followers[:-1].astype(np.float32)
         np.testing.assert_array_equal(x.astype(np.float32), expected)
-        assert stub.guard.rejected == 0 and stub.rack.guard.rejected == 0
+        assert stub.guard.rejected == 0
+        assert all(not b.counters.rejected for b in stub.rack.boards)
     finally:
         stub.close()
 
@@ -166,7 +171,7 @@ def test_watchdog_puts_every_module_in_safe_state_in_time(mmc_data: dict[str, An
         stub.pump()
         stub.clock.t = 0.04
         stub.rack.poll(0)
-        assert all(b.nmt == NmtState.OPERATIONAL for b in stub.rack.boards.values())
+        assert all(b.nmt == NmtState.OPERATIONAL for b in stub.rack.boards)
         stub.clock.t = 0.051
         stub.rack.poll(0)
         reports = [stub.guard.accept(m) for m in stub.pump()]
@@ -310,7 +315,7 @@ def test_parse_ids() -> None:
 
 
 def test_board_without_gain_holds() -> None:
-    board = ModuleBoard(1, 1, 5.0, Plant(1.0), watchdog=1, heartbeat=1, autostart=True)
+    board = ModuleBoard(BoardSpec(1, 1, 5.0, Plant(1.0), 1, 1, autostart=True))
     board.boot(0.0)
     out = board.on_frame(sync_frames(0, [1], 1)[0], 0.0)
     assert isinstance(out[0], State) and board.x == 5.0
@@ -334,8 +339,8 @@ def test_modules_cli_boots_the_requested_boards(capsys: pytest.CaptureFixture[st
         == 0
     )
     out = capsys.readouterr().out
-    assert "module 2: pre_operational, x = 4" in out and "module 3:" in out
-    assert "module 1:" not in out and "frames sent 4" in out
+    assert "module 2: pre_operational (python), x = 4" in out and "module 3:" in out
+    assert "module 1:" not in out and "sent 4 " in out
     assert main(["modules", "--config", "config/pumps.yaml", "--ids", "0-9"]) == 2
 
 
@@ -359,6 +364,6 @@ def test_a_sync_that_does_not_follow_on_is_rejected_until_two_agree(
             answered.append(bool(stub.pump()))
         # 3000 is a stray SYNC; 7 does not follow 4 and is rejected, 8 follows on from it
         assert answered == [True, True, True, False, True, True, False, True, True]
-        assert stub.rack.boards[1].counters.sync_rejected == 2
+        assert stub.rack.board(1).counters.sync_rejected == 2
     finally:
         stub.close()

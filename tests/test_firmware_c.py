@@ -18,8 +18,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from firmware_model.board import ModuleBoard
 from firmware_model.cboard import SOURCE, CBoard, socketcan_command
-from firmware_model.rack import ModuleRack
+from firmware_model.interface import BoardSpec
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.errors import ThmasError
@@ -36,6 +37,7 @@ from thmas_hil.protocol.frames import (
     State,
     TopologyCode,
     sync_frames,
+    topology_code,
 )
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import plant_for, resolve
@@ -65,44 +67,42 @@ class Clock:
 
 @dataclass
 class Pair:
-    """The Python board (in a rack of one, as ``thmas-hil modules`` runs it) and the C board,
-    fed alike."""
+    """The Python board and the C board (two implementations of one :class:`Board`), made
+    from one spec and fed alike."""
 
     cfg: config.Config
     module: int
     clock: Clock = field(default_factory=Clock)
 
     def __post_init__(self) -> None:
-        self.bus = Collect()
-        self.py = ModuleRack(self.cfg, [self.module], self.bus, clock=self.clock)
         mc = self.cfg.modules
-        self.c = CBoard(self.module, self.cfg.system.N, self.cfg.initial.x[self.module - 1],
-                        plant_for(self.cfg), watchdog=mc.watchdog, heartbeat=mc.heartbeat,
-                        autostart=mc.autostart, id_offset=self.cfg.can.id_offset)  # fmt: skip
+        spec = BoardSpec(self.module, self.cfg.system.N, self.cfg.initial.x[self.module - 1],
+                         plant_for(self.cfg), mc.watchdog, mc.heartbeat, mc.autostart,
+                         self.cfg.can.id_offset)  # fmt: skip
+        self.py = ModuleBoard(spec)
+        self.c = CBoard(spec)
         self.frames = 0
 
-    def check(self, c_out: list[can.Message], what: str) -> None:
-        py_out, self.bus.sent = self.bus.sent, []
+    def check(self, py_out: list[can.Message], c_out: list[can.Message], what: str) -> None:
         got = [(m.arbitration_id, bytes(m.data)) for m in c_out]
         want = [(m.arbitration_id, bytes(m.data)) for m in py_out]
         assert got == want, f"{what}: frames differ"
-        board = self.py.boards[self.module]
-        assert struct.pack("<d", self.c.x) == struct.pack("<d", board.x), f"{what}: x differs"
-        assert self.c.nmt == board.nmt, what
+        assert struct.pack("<d", self.c.x) == struct.pack("<d", self.py.x), f"{what}: x differs"
+        assert self.c.nmt == self.py.nmt, what
+        assert self.c.fault == self.py.fault and self.c.step_index == self.py.step_index, what
         self.frames += len(got)
 
     def boot(self) -> None:
-        self.py.start()
-        self.check(self.c.boot(self.clock.t), "boot")
+        self.check(self.py.boot(self.clock.t), self.c.boot(self.clock.t), "boot")
 
     def frame(self, msg: can.Message) -> None:
-        self.py.handle(msg)
-        self.check(self.c.receive(msg, self.clock.t), f"frame {msg}")
+        t = self.clock.t
+        self.check(self.py.receive(msg, t), self.c.receive(msg, t), f"frame {msg}")
 
     def wait(self, dt: float) -> None:
         self.clock.t += dt
-        self.py.tick(self.clock.t)
-        self.check(self.c.tick(self.clock.t), f"tick at {self.clock.t}")
+        t = self.clock.t
+        self.check(self.py.tick(t), self.c.tick(t), f"tick at {t}")
 
 
 def system(n: int, quantised: bool, topology: str, mmc: bool, x0: list[float]) -> config.Config:
@@ -142,7 +142,7 @@ class Script:
         return [
             self.codec.encode(Reference(r.uniform(-500, 500), 0, 1, self._next("ref"))),
             self.codec.encode(Gain(r.choice([0.001, 0.01, 0.1, 0.25]), self.n,
-                                   TopologyCode.of(topo), r.random() < 0.6,
+                                   topology_code(topo), r.random() < 0.6,
                                    self._next("gain"))),
         ]  # fmt: skip
 
@@ -262,8 +262,8 @@ def test_c_board_steps_a_valid_run_and_rejects_what_python_rejects() -> None:
             pair.frame(script.codec.encode(seg))
         pair.frame(script.codec.encode(State(1, 100.0 + k, k, 0, True, False, False, k + 1)))
     # n_2 = sign(x_1 - x_2) moves x_2 by w = 0.5: 104 -> 103.5 -> 103 -> 102.5 -> 103 -> 103.5
-    assert pair.c.x == pair.py.boards[2].x == 103.5
-    assert pair.c.counters["active_steps"] == 5
+    assert pair.c.x == pair.py.x == 103.5
+    assert pair.c.counters.active_steps == 5
     good = script.codec.encode(State(1, 99.0, 5, 0, True, False, False, 6))
     bad = can.Message(
         arbitration_id=good.arbitration_id,
@@ -273,7 +273,8 @@ def test_c_board_steps_a_valid_run_and_rejects_what_python_rejects() -> None:
     for msg, reason in ((bad, 4), (good, 7)):  # BAD_CRC; STALE_STEP (no SYNC of step 5)
         pair.frame(msg)
         assert pair.c.last_rx == reason
-    assert pair.c.counters["rejected"] == 2
+    assert sum(pair.c.counters.rejected.values()) == 2
+    assert pair.c.counters.rejected == pair.py.counters.rejected
 
 
 @pytest.mark.parametrize("n", [1, 40, 41, 512])
@@ -331,7 +332,8 @@ def test_a_rack_of_c_boards_runs_the_hil_loop_as_the_simulator(example: str) -> 
     cfg = config.parse(data)
     system = resolve(cfg, 400)
     with hil_rig(system, f"virtual:c-rack-{example}") as rig:
-        assert rig.rack is not None and len(rig.rack.cboards) == cfg.system.N
+        assert rig.rack is not None and len(rig.rack.boards) == cfg.system.N
+        assert all(isinstance(b, CBoard) for b in rig.rack.boards)
         traj = rig.gateway.run(400)
     sim = simulate(system, heard="float32")
     np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))

@@ -5,6 +5,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import can
 import numpy as np
 import pytest
 import yaml
@@ -205,12 +206,10 @@ def test_stop_commands_every_module_into_safe_state(pumps_data: dict[str, Any]) 
     with hil(cfg, cfg.system.steps) as r:
         traj = r.gateway.run(10**6, stop=lambda: r.gateway.k >= 50)
         deadline = time.monotonic() + 60  # (returns as soon as they are)
-        while time.monotonic() < deadline and any(
-            b.nmt != NmtState.SAFE for b in r.rack.boards.values()
-        ):
+        while time.monotonic() < deadline and any(b.nmt != NmtState.SAFE for b in r.rack.boards):
             time.sleep(0.01)
         assert traj.steps == 50
-        assert all(b.nmt == NmtState.SAFE for b in r.rack.boards.values())
+        assert all(b.nmt == NmtState.SAFE for b in r.rack.boards)
     assert any(e.kind == "safe_state" for e in r.gateway.events)
 
 
@@ -266,3 +265,23 @@ def test_commands_for_the_past_beyond_the_horizon_or_too_many_are_refused() -> N
     desk.boundary(500, 5, lim)
     answered = [i for _, i in events]
     assert sorted(answered) == sorted(c.id for c in incoming)
+
+
+def test_the_boards_retry_a_refused_send_as_the_gateway_does(pumps_data: dict[str, Any]) -> None:
+    """Every second send of the rack refused once (ENOBUFS): each is sent on the next try
+    (:func:`thmas_hil.transport.canbus.send`), none lost, and the run is the simulation's."""
+    cfg = config.parse(pumps_data)
+    system = resolve(cfg, 200)
+    with hil(cfg, system.steps) as r:
+        before, inner = r.rack.sent, r.rack.bus
+        flaky = FlakyBus(inner, lambda call: call % 2 == 0)
+        r.rack.bus = flaky
+        traj = r.gateway.run(200)
+        r.rack.bus = inner  # (the rig shuts its own handle down)
+        can.BusABC.shutdown(flaky)
+    assert flaky.calls > 400 and r.rack.tx_errors == 0
+    # every refused try (the even calls) sent on the next: as many frames went out as tries
+    # were taken (a few more through the handle itself, before it was swapped)
+    assert r.rack.sent - before >= flaky.calls - flaky.calls // 2
+    sim = simulate(system, heard="float32")
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))

@@ -19,10 +19,13 @@ C_DIR = ROOT / "firmware_model" / "c"
 
 
 def test_generated_code_is_up_to_date(tmp_path: Path) -> None:
-    subprocess.run([str(ROOT / "tools" / "gen_c"), str(tmp_path)], check=True)
-    for name in ("thmas.c", "thmas.h"):
-        assert (tmp_path / name).read_text() == (C_DIR / name).read_text(), (
-            f"firmware_model/c/{name} is stale: run tools/gen_c"
+    """The C packing code and the Python enums of the DBC's value tables (the one list of
+    codes: C and Python use them as generated)."""
+    subprocess.run([str(ROOT / "tools" / "gen_c"), str(tmp_path), str(tmp_path)], check=True)
+    generated = {"thmas.c": C_DIR, "thmas.h": C_DIR, "codes.py": ROOT / "thmas_hil" / "protocol"}
+    for name, where in generated.items():
+        assert (tmp_path / name).read_text() == (where / name).read_text(), (
+            f"{where / name} is stale: run tools/gen_c"
         )
 
 

@@ -20,10 +20,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from tests.zenoh_rig import USERS, gateway_process, wait, write_system
+from tests.zenoh_rig import USERS, gateway_process, wait, wait_progress, write_system
 from thmas_hil import config
 from thmas_hil.apps.bridge import GatewayBridge
-from thmas_hil.apps.zenoh_roles import client_spec, gateway_spec, router_spec
 from thmas_hil.errors import WireError
 from thmas_hil.link.keys import GatewayKeys, SystemKeys
 from thmas_hil.link.messages import Action, Command
@@ -31,6 +30,7 @@ from thmas_hil.link.wire import decode_command
 from thmas_hil.protocol.frames import NmtState
 from thmas_hil.testing.campaign import hil
 from thmas_hil.transport.loopback import zenoh_endpoint
+from thmas_hil.transport.zenoh_roles import client_spec, gateway_spec, router_spec
 from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, matched, open_session
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -155,6 +155,7 @@ def _rss_mb(pid: int) -> float:
     raise AssertionError(f"no VmRSS for process {pid}")
 
 
+@pytest.mark.timeout(3600)  # (its waits are by evidence: acks keep coming)
 def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
     tmp_path: Path,
 ) -> None:
@@ -210,7 +211,7 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
         for w in range(2, 7):
             battery(w * 10**6)
             last = w * 10**6 - 1
-            wait(lambda last=last: last in acks, 300, "the battery's acks")
+            wait_progress(lambda last=last: last in acks, acks.__len__, 120, "the acks")
             time.sleep(0.5)
             rss.append(_rss_mb(proc.pid))
         pub.put(b'{"schema":1,"id":424242,"sigma":2}')
@@ -262,7 +263,7 @@ def test_operator_safe_state_holds_until_start(pumps_data: dict[str, Any]) -> No
     np.testing.assert_array_equal(traj.sigma[210:500], 0)  # every module held safe: nobody
     assert traj.sigma[-1] == 4 and r.gateway.verdict() is None  # back, at sigma(0) = 4
     assert any(e.kind == "no_module_alive" and 200 <= e.k < 210 for e in ev)
-    assert all(b.nmt == NmtState.SAFE for b in r.rack.boards.values())  # the final safe stop
+    assert all(b.nmt == NmtState.SAFE for b in r.rack.boards)  # the final safe stop
 
 
 def test_credentials_are_never_readable_by_another_user(tmp_path: Path) -> None:
@@ -344,7 +345,7 @@ def test_through_a_router_only_the_supervisor_steers_and_the_telemetry_flows(
     from the wrong accounts reach nobody."""
     router = zenoh_endpoint()
     cfg = config.load(write_system(tmp_path, ["gw0"], steps=400))
-    cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"router": router})})
+    cfg = cfg.derive(zenoh={"router": router})
     gk = GatewayKeys(cfg.system.name, "gw0")
     spec = router_spec(cfg)
     assert spec.mode == "router" and spec.access_control is not None

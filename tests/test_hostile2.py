@@ -25,13 +25,12 @@ import zenoh
 
 from tests.conftest import ROOT, example
 from tests.test_firmware_c import Pair
-from tests.zenoh_rig import gateway_process, wait, write_system
+from tests.zenoh_rig import gateway_process, wait, wait_progress, write_system
 from thmas_hil import config
 from thmas_hil.algorithm.topology import topology
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.commands import Limits
 from thmas_hil.apps.commands import check as check_command
-from thmas_hil.apps.zenoh_roles import client_spec, gateway_spec, router_spec
 from thmas_hil.cli.main import main
 from thmas_hil.errors import CommandError, ConfigError, ThmasError, WireError, ZenohError
 from thmas_hil.link.keys import GatewayKeys
@@ -54,6 +53,7 @@ from thmas_hil.testing.campaign import hil
 from thmas_hil.transport.canbus import open_bus
 from thmas_hil.transport.files import Folder
 from thmas_hil.transport.loopback import zenoh_endpoint
+from thmas_hil.transport.zenoh_roles import client_spec, gateway_spec, router_spec
 from thmas_hil.transport.zenoh_session import (
     SessionSpec,
     build_config,
@@ -183,9 +183,9 @@ def test_python_and_c_boards_fault_alike_frame_for_frame() -> None:
     for k in range(12):
         for seg in sync_frames(k, [1], 2):
             pair.frame(codec.encode(seg))
-    board = pair.py.boards[1]
+    board = pair.py
     assert board.fault == FaultCode.STATE_RANGE and board.nmt == NmtState.SAFE
-    assert board.counters.out_of_range == 1 and pair.c.counters["out_of_range"] == 1
+    assert board.counters.out_of_range == 1 and pair.c.counters.out_of_range == 1
     pair.frame(codec.encode(Nmt(NmtCommand.START, 1)))  # refused: still out of range
     assert board.nmt == NmtState.SAFE and pair.c.nmt == NmtState.SAFE
 
@@ -413,12 +413,17 @@ def _rss(pid: int) -> float:
     return psutil.Process(pid).memory_info().rss / 1e6
 
 
+BATCHES = 8
+
+
+@pytest.mark.timeout(3600)  # (its waits are by evidence: acks keep coming)
 def test_a_flood_of_malformed_commands_leaves_every_process_flat(tmp_path: Path) -> None:
-    """200,000 malformed commands from the supervisor's account: the gateway answers each
+    """400,000 malformed commands from the supervisor's account: the gateway answers each
     readable one (an ack) and summarises them in one event per period instead of an event
     each, so the supervisor (which throttles what it says) and the recorder (which records
-    the summaries) stay flat too: every process's RSS within 10 MB of what it was after the
-    first 50,000 (warm-up); the supervisor's output is a few lines, not one per refusal."""
+    the summaries) stay flat too: after the first 200,000 (warm-up), no process's RSS grows
+    with the commands (see below); the supervisor's output is a few lines, not one per
+    refusal."""
     path = write_system(
         tmp_path, ["gw0"], steps=10**6, gateway={"mode": "realtime", "keep_trajectory": False}
     )
@@ -449,10 +454,12 @@ def test_a_flood_of_malformed_commands_leaves_every_process_flat(tmp_path: Path)
             wait(lambda: matched(pub), 120, "the gateway's command subscriber")
             wait(lambda: "recording gw0" in (tmp_path / "rec.log").read_text(), 120, "the recorder")
             rss: list[dict[str, float]] = []
-            for batch in range(4):
+            for batch in range(BATCHES):
                 for i in range(50_000):
                     pub.put(b'{"schema":1,"id":%d,"sigma":"two"}' % (10**6 + batch * 50_000 + i))
-                wait(lambda b=batch: len(acks) >= (b + 1) * 50_000, 600, "the acks")
+                wait_progress(
+                    lambda b=batch: len(acks) >= (b + 1) * 50_000, acks.__len__, 120, "the acks"
+                )
                 time.sleep(1.0)
                 rss.append({n: _rss(p.pid) for n, p in procs.items()})
             sub.undeclare()  # type: ignore[no-untyped-call]
@@ -465,9 +472,12 @@ def test_a_flood_of_malformed_commands_leaves_every_process_flat(tmp_path: Path)
         for f in logs.values():
             f.close()
     print("RSS (MB) after each 50,000:", rss)
-    assert sorted(a for a in acks if a >= 10**6) == list(range(10**6, 10**6 + 200_000))
+    assert sorted(a for a in acks if a >= 10**6) == list(range(10**6, 10**6 + BATCHES * 50_000))
     for name in procs:
-        assert rss[-1][name] - rss[0][name] < 10, (name, rss)
+        # after four batches of warm-up (Zenoh's buffers grow in steps, so do glibc's arenas),
+        # the last 200,000 commands add under 10 MB: 50 bytes a command (the bug this guards
+        # against kept 7 KB a command)
+        assert rss[-1][name] - rss[3][name] < 10, (name, rss)
     said = (tmp_path / "sup.log").read_text().splitlines()
     assert len(said) < 1000, f"{len(said)} lines from the supervisor"
     assert any("more like it" in line for line in said), said[-5:]
@@ -565,8 +575,14 @@ def test_forged_events_leave_the_supervisor_and_the_recorder_running(tmp_path: P
         try:
             with gateway_process(path, "gw0", tmp_path / "gw0.log") as gw:
                 wait(lambda: "alive" in (tmp_path / "sup.log").read_text(), 120, "the supervisor")
+                wait(lambda: "alive: recording" in (tmp_path / "rec.log").read_text(), 300,
+                     "the recorder to see the gateway")  # fmt: skip
                 with open_session(client_spec(cfg, "gateway")) as forger:
-                    time.sleep(1.0)
+                    # the run's telemetry flows (the recorder subscribed before it said
+                    # "recording", and this later): the forgery comes while it is recorded
+                    samples: list[int] = []
+                    sub = forger.declare_subscriber(gk.telemetry, lambda s: samples.append(1))
+                    wait(lambda: len(samples) > 100, 300, "the gateway's telemetry")
                     for payload in (
                         EVENT.replace(b'"k":3', b'"k":1e400'),
                         EVENT.replace(b'"k":3', b'"k":' + b"9" * 5000),
@@ -574,7 +590,9 @@ def test_forged_events_leave_the_supervisor_and_the_recorder_running(tmp_path: P
                     ):
                         for _ in range(100):
                             forger.put(gk.events, payload, congestion_control=BLOCK)  # fmt: skip
-                    time.sleep(1.0)
+                    after = len(samples)
+                    wait(lambda: len(samples) > after + 100, 300, "telemetry after the forgery")
+                    sub.undeclare()  # type: ignore[no-untyped-call]
                 assert gw.poll() is None  # still stepping when the forgery came
                 gw.send_signal(signal.SIGTERM)
                 wait(lambda: gw.poll() is not None, 300, "the gateway to finish")
@@ -605,4 +623,4 @@ def test_a_command_during_shutdown_is_ignored_not_a_traceback(tmp_path: Path) ->
         )
         bridge.close()
         bridge._on_command(late)  # type: ignore[arg-type]
-        assert bridge.malformed == 0 and bridge.poll() == 0
+        assert bridge.refusals.malformed == 0 and bridge.poll() == 0

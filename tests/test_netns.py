@@ -92,7 +92,7 @@ def wait_for(log: Path, what: str, count: int = 1, timeout: float = 120) -> None
 PUT_AS = """
 import sys, time, zenoh
 from thmas_hil import config
-from thmas_hil.apps.zenoh_roles import client_spec
+from thmas_hil.transport.zenoh_roles import client_spec
 from thmas_hil.link.messages import Action, Command
 from thmas_hil.link.wire import command_json
 from thmas_hil.transport.zenoh_session import open_session

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from thmas_hil import config
-from thmas_hil.assembly import run_system
 from thmas_hil.cli.main import main
 from thmas_hil.link.messages import StepTelemetry
 from thmas_hil.results.rerun_recorder import Recorder, open_stream, read_recording
+from thmas_hil.runner import run_system
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing.campaign import hil
@@ -124,3 +124,27 @@ def test_simulate_writes_the_same_signals(tmp_path: Path) -> None:
         assert len(data[signal]) in (300, 301), signal
     np.testing.assert_allclose(data["/x"][150], traj.x[150])
     assert data["/n"][10] == list(traj.u[10])
+
+
+def test_run_with_the_demand_policy_ends_at_the_total_over_n(
+    tmp_path: Path, pumps_data: dict[str, Any]
+) -> None:
+    """``supervisor.policy: demand`` through ``thmas-hil run``: x_L = total / N (40 L/s over
+    four pumps, then 56), not the profile's 12; the pumps follow it; and the run is
+    reproducible."""
+    pumps_data["supervisor"] |= {
+        "policy": "demand",
+        "demand": [{"m": 0, "total": 40.0}, {"m": 6, "total": 56.0}],
+    }
+    cfg = config.parse(pumps_data)
+    (result,) = run_system(cfg, tmp_path / "run", bus="virtual:demand", steps=1200).values()
+    assert result.failure is None
+    x_leader = result.trajectory.x_leader
+    assert x_leader[-1] == pytest.approx(14.0)
+    assert x_leader[300] == pytest.approx(10.0)  # period 3: the first total
+    assert float(np.max(np.abs(result.trajectory.followers[-1] - 14.0))) < 1.0
+    # in lockstep each period's decision is waited for at its boundary: the same run again
+    # is the same, bit for bit (sigma too: it depends on the error the supervisor saw)
+    (again,) = run_system(cfg, tmp_path / "again", bus="virtual:demand", steps=1200).values()
+    np.testing.assert_array_equal(again.trajectory.x, result.trajectory.x)
+    np.testing.assert_array_equal(again.trajectory.sigma, result.trajectory.sigma)

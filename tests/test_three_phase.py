@@ -15,12 +15,13 @@ import pytest
 from tests.conftest import example
 from thmas_hil import config
 from thmas_hil.apps.commands import ProfileSource
-from thmas_hil.assembly import RunResult, arm_buses, run_system
+from thmas_hil.assembly import arm_buses
 from thmas_hil.config import MmcPlant
 from thmas_hil.errors import ConfigError
 from thmas_hil.link.messages import Event
 from thmas_hil.protocol.frames import Frame, Nmt, NmtCommand
 from thmas_hil.results.rerun_recorder import blueprint, read_recording
+from thmas_hil.runner import RunResult, run_system
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import arm_config, resolve
 from thmas_hil.testing.campaign import hil
@@ -114,14 +115,15 @@ def test_without_its_supervisor_an_arm_holds_in_safe_state_and_resumes(
         gw.hooks.append(lambda t: gone.__setitem__("since", time.monotonic() - 1.0)
                         if t.k == 150 else None)  # fmt: skip
         nmt: list[tuple[int, NmtCommand]] = []
-        sent = gw.send
+        sender = gw.out.sender
+        sent = sender.send
 
         def spy(frame: Frame) -> bool:
             if isinstance(frame, Nmt):
                 nmt.append((gw.k, frame.command))
             return sent(frame)
 
-        gw.send = spy  # type: ignore[method-assign]
+        sender.send = spy  # type: ignore[method-assign]
         traj = gw.run(steps)
     said = [(e.kind, e.k) for e in gw.events if e.kind.startswith("supervisor")]
     assert said == [("supervisor_lost", 151), ("supervisor_back", 151)]

@@ -246,9 +246,9 @@ def test_a_random_frame_flood_leaves_the_trajectory_as_the_simulators(
 ) -> None:
     """cangen floods the bus alongside the schedule, from processes of their own: random IDs,
     lengths and data over the whole ID space at 100 Hz, and random 8-byte payloads on the
-    modules' STATE and STATUS IDs at 10 Hz each (180 frames/s in all: what the Python boards
-    in the emulated guest work through beside the schedule even when the host is busy; at
-    600 frames/s they fell behind for good there; a real bus carries far more). Every frame
+    modules' STATE and STATUS IDs at 10 Hz each (180 frames/s in all, 5,400 frames; at
+    600 frames/s the Python boards in the emulated guest fell behind for good; a real bus
+    carries far more). Every frame
     must fail the E2E CRC (1 in 256 passes it) or the step, alive or range checks behind it;
     the trajectory stays the simulator's, bit for bit. (On STATE IDs a frame that passes the
     CRC must also carry the step in progress, 1 in 4096: far below one such frame a run. On
@@ -259,10 +259,13 @@ def test_a_random_frame_flood_leaves_the_trajectory_as_the_simulators(
     gateway, modules, cfg = gateway_of(
         f"flood-{impl}", vcan0, impl, gateway={"step_timeout": 30.0, "lost_after": 5}
     )
+    # a flood of so many frames (30 s of it), not so many a second: how much the boards must
+    # work through does not grow with how slow the machine is (a busy emulated guest runs the
+    # steps many times slower; a rate would bury its Python boards in a backlog for good)
     floods = [
-        ["cangen", vcan0, "-g", "10", "-I", "r", "-L", "r", "-D", "r"],
+        ["cangen", vcan0, "-g", "10", "-n", "3000", "-I", "r", "-L", "r", "-D", "r"],
         *(
-            ["cangen", vcan0, "-g", "100", "-I", ident, "-L", "8", "-D", "r"]
+            ["cangen", vcan0, "-g", "100", "-n", "300", "-I", ident, "-L", "8", "-D", "r"]
             for ident in ("401", "402", "403", "404", "101", "102", "103", "104")
         ),
     ]
@@ -457,9 +460,10 @@ def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
     assert done.returncode == 0, done.stdout + done.stderr
     summary = json.loads((out / "summary.json").read_text())
     sim = simulate(resolve(config.load(ROOT / "config/pumps.yaml"), 300), heard="float32")
-    assert summary["steps"] == 300 and summary["lost_by_recorder"] == 0
-    assert summary["switches_total"] == sim.summary()["switches_total"]
-    assert summary["final_error"] == pytest.approx(sim.summary()["final_error"], abs=1e-6)
+    why = _explain(out, "", done)
+    assert summary["steps"] == 300 and summary["lost_by_recorder"] == 0, why
+    assert summary["switches_total"] == sim.summary()["switches_total"], why
+    assert summary["final_error"] == pytest.approx(sim.summary()["final_error"], abs=1e-6), why
     checked = subprocess.run(
         [sys.executable, "-m", "thmas_hil.cli.main", "check", str(trace), "--config",
          "config/pumps.yaml"],
@@ -468,6 +472,21 @@ def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
     print(checked.stdout)
     assert checked.returncode == 0, checked.stdout + checked.stderr
     assert "301 steps" in checked.stdout and "conforms" in checked.stdout
+
+
+def _explain(out: Path, suffix: str, done: subprocess.CompletedProcess[str]) -> str:
+    """What a run that differs from the simulation said: its counters, faults and first
+    events (and the kernel's own drop counts), for the assertion's message."""
+    summary = json.loads((out / f"summary{suffix}.json").read_text())
+    events = [
+        e for e in (out / f"events{suffix}.log").read_text().splitlines() if " info " not in e
+    ]
+    softnet = Path("/proc/net/softnet_stat").read_text().split()
+    return (
+        f"counters {summary['counters']}; faults {summary['faults']}; timing "
+        f"{summary['timing']}; first warnings {events[:12]}; softnet {softnet}; "
+        f"output {done.stdout[-2000:]}"
+    )
 
 
 def _run_over(vcan0: str, out: Path) -> subprocess.CompletedProcess[str]:
@@ -514,6 +533,7 @@ def test_three_phase_on_one_socketcan_bus(vcan0: str, tmp_path: Path) -> None:
     for arm in cfg.arms:
         summary = json.loads((out / f"summary-{arm.name}.json").read_text())
         sim = simulate(resolve(arm_config(cfg, arm, steps), steps), heard="float32").summary()
-        assert summary["steps"] == steps and summary["counters"]["rejected"] == 0, arm.name
-        assert summary["switches_total"] == sim["switches_total"], arm.name
-        assert summary["final_error"] == pytest.approx(sim["final_error"], abs=1e-5), arm.name
+        why = f"{arm.name}: {_explain(out, f'-{arm.name}', done)}"
+        assert summary["steps"] == steps and summary["counters"]["rejected"] == 0, why
+        assert summary["switches_total"] == sim["switches_total"], why
+        assert summary["final_error"] == pytest.approx(sim["final_error"], abs=1e-5), why

@@ -18,7 +18,6 @@ from tests.zenoh_rig import USERS, gateway_process, wait, write_system
 from thmas_hil import config
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.supervisor import Supervisor
-from thmas_hil.apps.zenoh_roles import client_spec, gateway_spec
 from thmas_hil.errors import ZenohError
 from thmas_hil.link.keys import GatewayKeys
 from thmas_hil.link.messages import Command, StepTelemetry
@@ -31,6 +30,7 @@ from thmas_hil.link.wire import (
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing import campaign
+from thmas_hil.transport.zenoh_roles import client_spec, gateway_spec
 from thmas_hil.transport.zenoh_session import (
     Credentials,
     SessionSpec,
@@ -41,6 +41,8 @@ from thmas_hil.transport.zenoh_session import (
 
 class Scripted:
     """A policy that sends given commands when a gateway comes alive."""
+
+    every_period = False
 
     def __init__(self, commands: list[Command]) -> None:
         self.commands = commands

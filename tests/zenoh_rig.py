@@ -67,6 +67,19 @@ def gateway_process(cfg_path: Path, name: str, log: Path) -> Iterator[subprocess
             proc.wait(30)
 
 
+def wait_progress(cond: Any, progress: Any, idle: float, what: str) -> None:
+    """Wait until ``cond()``, for as long as ``progress()`` (a count) keeps growing: liveness
+    by evidence, so a busy host that answers slowly still passes, and one that stopped
+    answering fails after ``idle`` s without progress."""
+    seen, since = progress(), time.monotonic()
+    while not cond():
+        if (now := progress()) != seen:
+            seen, since = now, time.monotonic()
+        elif time.monotonic() - since > idle:
+            raise AssertionError(f"no progress for {idle} s (at {seen}) waiting for {what}")
+        time.sleep(0.01)
+
+
 def wait(cond: Any, timeout: float, what: str, poll: Any = None) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -8,6 +8,7 @@ The paper's symbols map to keys as follows (see README): N -> ``system.N``, T_s 
 
 import math
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
@@ -281,8 +282,9 @@ class GatewayConfig(_Strict):
     keep_trajectory: bool = True
     #: after the live modules answered, how long (s) to wait for lost ones (to rejoin)
     rejoin_grace: PositiveFloat = 0.002
-    #: attempts per frame when the bus refuses a send (ENOBUFS, bus-off), with backoff
-    send_attempts: int = Field(default=5, ge=1)
+    #: attempts per frame when the bus refuses a send (ENOBUFS, bus-off), with a backoff
+    #: that doubles from 100 us (14: 0.8 s in all; at most 20, 105 s)
+    send_attempts: int = Field(default=14, ge=1, le=20)
     #: with a supervisor (gateway --zenoh): once it has been gone this long (s; its token
     #: undeclared or its link lost), every module to safe state until it is back (then START);
     #: until then the decisions it sent hold. Lockstep holds its step meanwhile (the states
@@ -320,6 +322,25 @@ class ZenohConfig(_Strict):
     queue: int = Field(default=10000, ge=1)
 
 
+@dataclass(frozen=True)
+class BusSpec:
+    """A bus as ``INTERFACE:CHANNEL`` (``virtual:hil``, ``socketcan:vcan0``); either part may
+    be missing (python-can's own configuration fills it in): the one parser of that form."""
+
+    interface: str | None
+    channel: str | None
+
+    @classmethod
+    def parse(cls, text: str | None) -> "BusSpec":
+        if not text:
+            return cls(None, None)
+        interface, _, channel = text.partition(":")
+        return cls(interface or None, channel or None)
+
+    def __str__(self) -> str:
+        return f"{self.interface or '(config)'}:{self.channel or '(config)'}"
+
+
 class CanConfig(_Strict):
     #: python-can interface and channel of the bus (the command line's -i / -c win; neither:
     #: python-can's own configuration, else an in-process virtual bus)
@@ -332,7 +353,8 @@ class CanConfig(_Strict):
 
 
 class Config(_Strict):
-    #: the file it was read from (for messages), not a key
+    #: the file it was read from (for messages), not a key: set once, while it is validated
+    #: (:func:`parse`'s ``source``)
     _source: str = PrivateAttr(default="<config>")
     system: SystemConfig
     plant: Plant
@@ -388,6 +410,24 @@ class Config(_Strict):
             if fault.module > n:
                 raise ValueError(f"modules.faults[{i}].module = {fault.module} exceeds N = {n}")
         return self
+
+    def model_post_init(self, context: Any) -> None:
+        if isinstance(context, dict) and isinstance(context.get("source"), str):
+            self._source = context["source"]
+
+    @property
+    def source(self) -> str:
+        """Where it was read from (a file, ``<config>``; an arm's names the arm too)."""
+        return self._source
+
+    def derive(self, note: str | None = None, **sections: Any) -> "Config":
+        """The one way to a changed config: ``cfg.derive(gateway={"step_timeout": 5.0})``
+        merges each mapping into its section (anything else replaces the section) and
+        validates the whole again; its source is this one's, with ``note`` in parentheses."""
+        data = self.model_dump(mode="json")
+        for key, value in sections.items():
+            data[key] = {**data[key], **value} if isinstance(value, dict) else value
+        return parse(data, f"{self._source} ({note})" if note else self._source)
 
     def period_of(self, entry: ProfileEntry) -> int:
         """Period index m of a profile entry (the first boundary k = mM at or after t)."""
@@ -446,19 +486,17 @@ def load(path: str | Path) -> Config:
         # nested lists): still a bad config, in one line
         text = str(e) or type(e).__name__
         raise ConfigError(f"{p}: not a usable config: {text[:120]}") from None
-    cfg = parse(data, source=str(p))
-    cfg._source = str(p)
-    return cfg
+    return parse(data, source=str(p))
 
 
 def parse(data: Any, source: str = "<config>") -> Config:
-    """Validate already-loaded data (a mapping) as a :class:`Config`."""
+    """Validate already-loaded data (a mapping) as a :class:`Config` read from ``source``."""
     if not isinstance(data, dict):
         raise ConfigError(
             f"{source}: expected a mapping at the top level, got {type(data).__name__}"
         )
     try:
-        return Config.model_validate(data)
+        return Config.model_validate(data, context={"source": source})
     except ValidationError as e:
         raise ConfigError(f"{source}: " + "; ".join(_describe(err) for err in e.errors())) from None
 

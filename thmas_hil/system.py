@@ -7,6 +7,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
+from thmas_hil import config
 from thmas_hil.algorithm.consensus import GainCheck, check_gain, require_gain
 from thmas_hil.algorithm.leader import Decision, Leader, leader_reference
 from thmas_hil.algorithm.modulation import arm_voltage, nearest_level
@@ -60,7 +61,8 @@ def arm_config(cfg: Config, arm: ArmConfig, steps: int | None = None) -> Config:
     data["arms"] = []
     data["plant"]["phase"] = phase
     if arm.bus is not None:  # the arm's bus is its system's can.interface / can.channel
-        data["can"]["interface"], _, data["can"]["channel"] = arm.bus.partition(":")
+        spec = config.BusSpec.parse(arm.bus)
+        data["can"]["interface"], data["can"]["channel"] = spec.interface, spec.channel
     if arm.id_offset is not None:
         data["can"]["id_offset"] = arm.id_offset
     nlm = cfg.supervisor.nlm
@@ -87,9 +89,8 @@ def arm_config(cfg: Config, arm: ArmConfig, steps: int | None = None) -> Config:
                 profile.append({"m": m, "sigma": sigma} | ({"x_L": x_leader} if m == 0 else {}))
                 last = sigma
         data["supervisor"] = {"profile": profile, "policy": "profile"}
-    out = Config.model_validate(data)
-    out._source = f"{cfg._source} (arm {arm.name})"  # its messages name the file and the arm
-    return out
+    # (its messages name the file and the arm)
+    return config.parse(data, source=f"{cfg.source} (arm {arm.name})")
 
 
 def readable_count(n: int) -> str:
@@ -173,7 +174,7 @@ def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
         m = cfg.period_of(entry)
         if m > last_m and steps is None:  # (a shorter run asked for leaves them out knowingly)
             late.append(
-                f"{cfg._source}: supervisor.profile[{i}] is for period m = {m}, after the run's "
+                f"{cfg.source}: supervisor.profile[{i}] is for period m = {m}, after the run's "
                 f"last one (m = {last_m}, K = {k_steps}): never applied"
             )
         elif entry.k_fb is not None:
@@ -185,9 +186,9 @@ def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
         except GainBoundError as e:
             key = where.get(c.k_fb, "control.k_fb")
             raise GainBoundError(
-                f"{cfg._source}: {key} = {c.k_fb:g}: {e}",
+                f"{cfg.source}: {key} = {c.k_fb:g}: {e}",
                 bound=e.bound,
-                source=cfg._source,
+                source=cfg.source,
                 key=key,
             ) from None
         if w:

@@ -12,7 +12,7 @@ CORE = $(BUILD)/thmas_board.o $(BUILD)/thmas.o $(BUILD)/board.o
 size: $(CORE) $(BUILD)/core.elf
 	arm-none-eabi-size $(CORE) $(BUILD)/core.elf
 
-$(BUILD)/%.o: %.c thmas_board.h thmas.h | $(BUILD)
+$(BUILD)/%.o: %.c thmas_board.h thmas.h thmas_topology.h | $(BUILD)
 	$(ARM) $(WARN) -I. -c $< -o $@
 
 $(BUILD)/board.o: arm/board.c thmas_board.h | $(BUILD)
@@ -23,7 +23,7 @@ $(BUILD):
 
 host: build/thmas_board_socketcan
 
-build/thmas_board_socketcan: host/thmas_board_socketcan.c thmas_board.c thmas.c thmas_board.h thmas.h
+build/thmas_board_socketcan: host/thmas_board_socketcan.c thmas_board.c thmas.c thmas_board.h thmas.h thmas_topology.h
 	mkdir -p build
 	$(CC) $(WARN) -D_DEFAULT_SOURCE -O2 -I. host/thmas_board_socketcan.c thmas_board.c thmas.c -o $@ -lm
 

@@ -5,6 +5,7 @@
 #include "thmas_board.h"
 
 #include "thmas.h"
+#include "thmas_topology.h"
 
 #define NONE8 0xFFu
 #define LEADER 0u
@@ -91,7 +92,7 @@ bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uin
     b->hw = hw;
     b->nmt = THMAS_BOOT_UP;
     b->quantised = true;
-    b->topology = THMAS_RING;
+    b->topology = THMAS_GAIN_TOPOLOGY_RING_CHOICE;
     b->expect_k = -1;
     b->sync_candidate = -1;
     b->last_sync_k = -1;
@@ -111,6 +112,16 @@ uint32_t thmas_board_size(void)
 uint8_t thmas_board_nmt(const thmas_board_t *b)
 {
     return b->nmt;
+}
+
+int32_t thmas_board_step(const thmas_board_t *b)
+{
+    return (int32_t)b->steps_begun - 1;
+}
+
+uint16_t thmas_board_fault(const thmas_board_t *b)
+{
+    return b->fault;
 }
 
 const thmas_counters_t *thmas_board_counters(const thmas_board_t *b)
@@ -235,88 +246,56 @@ static void try_compute(thmas_board_t *b)
                             b->quantised));
 }
 
-/* the active set of the step (bits of the SYNC segments, module 40 s + j + 1) */
+/* the board's place in the step's active set (bits of the SYNC segments, module 40 s + j + 1) */
 typedef struct {
     uint32_t count, pos; /* how many are active; the board's position among them */
     bool member;
-    uint16_t first, second, last, before, after; /* 0 where there is none */
 } active_t;
 
 static active_t active_of(const thmas_board_t *b, uint16_t n_segments)
 {
     active_t a = {0};
-    bool after_me = false;
     for (uint16_t s = 0; s < n_segments; s++) {
         uint64_t mask = b->seg_mask[s];
         for (uint16_t j = 0; mask != 0u; j++, mask >>= 1) {
-            if (!(mask & 1u)) {
-                continue;
+            if (mask & 1u) {
+                if ((uint16_t)(s * THMAS_MASK_BITS + j + 1u) == b->module) {
+                    a.member = true;
+                    a.pos = a.count;
+                }
+                a.count++;
             }
-            uint16_t id = (uint16_t)(s * THMAS_MASK_BITS + j + 1u);
-            if (a.count == 0u) {
-                a.first = id;
-            } else if (a.count == 1u) {
-                a.second = id;
-            }
-            if (id == b->module) {
-                a.member = true;
-                a.pos = a.count;
-                a.before = a.last;
-                after_me = true;
-            } else if (after_me) {
-                a.after = id;
-                after_me = false;
-            }
-            a.last = id;
-            a.count++;
         }
     }
     return a;
 }
 
-/* topology.heard_by: the in-neighbours of the board's position, in summation order */
-static uint8_t heard_by(const thmas_board_t *b, const active_t *a, uint16_t *out)
+/* the module id at position p (0-based) of the step's active set */
+static uint16_t id_at(const thmas_board_t *b, uint16_t n_segments, uint32_t p)
 {
-    uint32_t n = a->count;
-    if (b->topology == THMAS_STAR) {
-        out[0] = LEADER;
-        return 1;
-    }
-    if (b->topology == THMAS_BIDIRECTIONAL_RING) {
-        uint16_t next = a->after != 0u ? a->after : a->first;
-        if (n == 1u) {
-            out[0] = LEADER;
-            return 1;
-        }
-        if (n == 2u) {
-            if (a->pos == 0u) {
-                out[0] = LEADER;
-                out[1] = a->second;
-                return 2;
+    uint32_t seen = 0;
+    for (uint16_t s = 0; s < n_segments; s++) {
+        uint64_t mask = b->seg_mask[s];
+        for (uint16_t j = 0; mask != 0u; j++, mask >>= 1) {
+            if ((mask & 1u) && seen++ == p) {
+                return (uint16_t)(s * THMAS_MASK_BITS + j + 1u);
             }
-            out[0] = a->first;
-            return 1;
         }
-        if (a->pos == 0u) {
-            out[0] = LEADER;
-            out[1] = a->second;
-            out[2] = a->last;
-            return 3;
-        }
-        out[0] = a->before;
-        out[1] = next;
-        return 2;
     }
-    if (a->pos == 0u) { /* ring */
-        out[0] = LEADER;
-        if (n >= 2u) {
-            out[1] = a->last;
-            return 2;
-        }
-        return 1;
+    return LEADER;
+}
+
+/* topology.heard_by: the in-neighbours of the board's position, in summation order
+   (thmas_topology.h's positions, as module ids) */
+static uint8_t heard_by(const thmas_board_t *b, const active_t *a, uint16_t n_segments,
+                        uint16_t *out)
+{
+    uint32_t pos[THMAS_MAX_HEARD] = {THMAS_HEARD_LEADER, 0u, 0u};
+    uint32_t n = thmas_heard(b->topology, a->count, a->pos, pos);
+    for (uint32_t c = 0; c < n; c++) {
+        out[c] = pos[c] == THMAS_HEARD_LEADER ? LEADER : id_at(b, n_segments, pos[c]);
     }
-    out[0] = a->before;
-    return 1;
+    return (uint8_t)n;
 }
 
 /* board._begin_step */
@@ -342,7 +321,7 @@ static void begin_step(thmas_board_t *b, uint16_t k, uint16_t n_segments, double
     }
     active_t a = active_of(b, n_segments);
     if (b->nmt == THMAS_OPERATIONAL && a.member && b->have_k_fb && b->have_x_leader) {
-        b->n_heard = heard_by(b, &a, b->heard);
+        b->n_heard = heard_by(b, &a, n_segments, b->heard);
         for (uint8_t c = 0; c < b->n_heard; c++) {
             b->got[c] = false;
         }
@@ -472,6 +451,9 @@ thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
         module = (uint16_t)(id - THMAS_STATUS_FRAME_ID);
         id = THMAS_STATUS_FRAME_ID;
     }
+    if (module == b->module) {
+        return reject(b, THMAS_RX_OWN_ID);
+    }
     switch (id) {
     case THMAS_SYNC_FRAME_ID: expect_len = THMAS_SYNC_LENGTH; break;
     case THMAS_NMT_FRAME_ID: expect_len = THMAS_NMT_LENGTH; break;
@@ -532,8 +514,9 @@ thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
         if (!finite(s.k_fb)) {
             return reject(b, THMAS_RX_NON_FINITE);
         }
+        uint32_t probe[THMAS_MAX_HEARD];
         if (!thmas_gain_k_fb_is_in_range(s.k_fb) || s.n_followers < 1u || s.n_followers > 512u ||
-            s.topology > 2u) {
+            thmas_heard(s.topology, 1u, 0u, probe) == 0u) { /* (0: a topology it does not know) */
             return reject(b, THMAS_RX_OUT_OF_RANGE);
         }
         why = check_alive(b, &b->alive_gain, &b->cand_gain, s.alive);

@@ -22,6 +22,8 @@
 #include <stdbool.h>
 #include <stdint.h>
 
+#include "thmas.h"
+
 #ifdef __cplusplus
 extern "C" {
 #endif
@@ -32,15 +34,22 @@ extern "C" {
 #define THMAS_K_MODULO 4096u
 #define THMAS_ALIVE_MODULO 16u
 
-/* NMT states (STATUS.NMT_STATE) and commands (NMT.COMMAND), as CANopen. */
-enum { THMAS_BOOT_UP = 0, THMAS_STOPPED = 4, THMAS_OPERATIONAL = 5,
-       THMAS_PRE_OPERATIONAL = 127, THMAS_SAFE = 144 };
-enum { THMAS_CMD_START = 1, THMAS_CMD_STOP = 2, THMAS_CMD_PREOP = 128, THMAS_CMD_RESET = 129,
-       THMAS_CMD_SAFE = 144 };
-/* STATUS.FAULT_CODE */
-enum { THMAS_FAULT_NONE = 0, THMAS_FAULT_SYNC_WATCHDOG = 1, THMAS_FAULT_STATE_RANGE = 5 };
-/* GAIN.TOPOLOGY */
-enum { THMAS_RING = 0, THMAS_BIDIRECTIONAL_RING = 1, THMAS_STAR = 2 };
+/* The DBC's value tables, by short names (the codes are thmas.h's, generated from the DBC):
+   NMT states (STATUS.NMT_STATE) and commands (NMT.COMMAND), as CANopen, and STATUS.FAULT_CODE.
+   GAIN.TOPOLOGY's codes are used as generated (thmas_topology.h). */
+enum { THMAS_BOOT_UP = THMAS_STATUS_NMT_STATE_BOOT_UP_CHOICE,
+       THMAS_STOPPED = THMAS_STATUS_NMT_STATE_STOPPED_CHOICE,
+       THMAS_OPERATIONAL = THMAS_STATUS_NMT_STATE_OPERATIONAL_CHOICE,
+       THMAS_PRE_OPERATIONAL = THMAS_STATUS_NMT_STATE_PRE_OPERATIONAL_CHOICE,
+       THMAS_SAFE = THMAS_STATUS_NMT_STATE_SAFE_CHOICE };
+enum { THMAS_CMD_START = THMAS_NMT_COMMAND_START_CHOICE,
+       THMAS_CMD_STOP = THMAS_NMT_COMMAND_STOP_CHOICE,
+       THMAS_CMD_PREOP = THMAS_NMT_COMMAND_ENTER_PREOPERATIONAL_CHOICE,
+       THMAS_CMD_RESET = THMAS_NMT_COMMAND_RESET_CHOICE,
+       THMAS_CMD_SAFE = THMAS_NMT_COMMAND_ENTER_SAFE_STATE_CHOICE };
+enum { THMAS_FAULT_NONE = THMAS_STATUS_FAULT_CODE_NONE_CHOICE,
+       THMAS_FAULT_SYNC_WATCHDOG = THMAS_STATUS_FAULT_CODE_SYNC_WATCHDOG_CHOICE,
+       THMAS_FAULT_STATE_RANGE = THMAS_STATUS_FAULT_CODE_STATE_RANGE_CHOICE };
 
 /* Why a received frame was dropped (as thmas_hil.protocol.codec.RejectReason). */
 typedef enum {
@@ -54,6 +63,7 @@ typedef enum {
     THMAS_RX_STALE_STEP,
     THMAS_RX_REPEATED_ALIVE,
     THMAS_RX_STALE_ALIVE,
+    THMAS_RX_OWN_ID, /* on the board's own STATE or STATUS ID: another node sends as it */
     THMAS_RX_REASONS
 } thmas_rx_t;
 
@@ -134,6 +144,10 @@ thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now);
 /* What a host (tests, the ctypes binding) reads of a board without knowing its layout. */
 uint32_t thmas_board_size(void);
 uint8_t thmas_board_nmt(const thmas_board_t *b);
+/* index of the step in progress: SYNCs begun since power-on, from 0 (-1 before the first) */
+int32_t thmas_board_step(const thmas_board_t *b);
+/* the fault it reports (STATUS.FAULT_CODE; 0: none) */
+uint16_t thmas_board_fault(const thmas_board_t *b);
 const thmas_counters_t *thmas_board_counters(const thmas_board_t *b);
 /* CRC-8 SAE J1850 of a frame's data ID and data bytes but `crc_byte` (the E2E check). */
 uint8_t thmas_frame_crc(uint32_t id, const uint8_t *data, uint8_t len, uint8_t crc_byte);

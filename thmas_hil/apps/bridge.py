@@ -12,14 +12,16 @@ import json
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
+from thmas_hil.apps.clock import Lockstep
 from thmas_hil.apps.commands import MAX_PENDING
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.config import Config
-from thmas_hil.errors import WireError
+from thmas_hil.errors import HaltError, StoppedError, WireError
 from thmas_hil.link.keys import GatewayKeys, SystemKeys
 from thmas_hil.link.messages import Command, Event, Level, StepTelemetry
 from thmas_hil.link.wire import (
@@ -34,6 +36,45 @@ from thmas_hil.link.wire import (
 from thmas_hil.transport.zenoh_session import matched
 
 BLOCK = zenoh.CongestionControl.BLOCK
+
+
+class Refusals:
+    """Malformed commands refused on Zenoh's receive thread (each answered there when its id
+    can be read), said on the loop's thread as one event per period M (the first at once)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.malformed = 0
+        #: of them, those of which no id could be read (no ack)
+        self.unanswered = 0
+        self._first: str | None = None
+        self._reported = (0, 0)
+
+    def refused(self, e: WireError, answered: bool) -> None:
+        with self._lock:
+            self.malformed += 1
+            self.unanswered += not answered
+            if self._first is None:
+                self._first = str(e)
+
+    def report(self, gw: Gateway, k: int) -> None:
+        """The refusals since the last report, as an event of ``gw``'s, when one is due."""
+        if self.malformed == self._reported[0] or (self._reported[0] and k % gw.M):
+            return
+        with self._lock:
+            total, silent, first = self.malformed, self.unanswered, self._first
+            self._first = None
+        new, new_silent = total - self._reported[0], silent - self._reported[1]
+        self._reported = (total, silent)
+        gw.emit(
+            Level.WARNING,
+            "commands_refused",
+            f"{new} malformed command(s) refused since the last report ({new - new_silent} "
+            f"answered with an ack, {new_silent} without a readable id, unanswered); "
+            f"{total} in all; the first: {first}",
+            count=new,
+            unanswered=new_silent,
+        )
 
 
 class GatewayBridge:
@@ -59,7 +100,8 @@ class GatewayBridge:
         self.gateway: Gateway | None = None
         self.dropped = 0
         self.published = 0
-        self.malformed = 0
+        #: malformed commands refused (on Zenoh's receive thread), reported per period
+        self.refusals = Refusals()
         #: samples on keys other than exactly this gateway's command key, dropped
         self.foreign = 0
         self._tel = session.declare_publisher(
@@ -70,16 +112,16 @@ class GatewayBridge:
         self._events = session.declare_publisher(keys.events, congestion_control=BLOCK)
         self._acks = session.declare_publisher(keys.ack, congestion_control=BLOCK)
         self._inbox: list[Command] = []
+        #: the latest period a valid command was received for (-1: none yet)
+        self.decided = -1
         self._inbox_lock = threading.Lock()
-        #: malformed commands refused of which no id could be read (no ack)
-        self.unanswered = 0
-        self.first_refusal: str | None = None
-        self._reported = (0, 0)
         self._cmds = session.declare_subscriber(keys.cmd, self._on_command)
         self._query = session.declare_queryable(keys.status, self._on_query)
         self._token = session.liveliness().declare_token(keys.alive)
         #: when the supervisor's token went (monotonic s); None: it is there, or never was
         self._supervisor_gone: float | None = None
+        #: whether the supervisor's token ever reached this session
+        self.supervised = False
         self._supervisor = session.liveliness().declare_subscriber(
             SystemKeys(keys.system).supervisor_alive, self._on_supervisor, history=True
         )
@@ -96,12 +138,17 @@ class GatewayBridge:
         self._thread = threading.Thread(target=self._publish, name="zenoh-bridge", daemon=True)
         self._thread.start()
 
-    def attach(self, gateway: Gateway) -> None:
-        """Become ``gateway``'s command source and listen to its telemetry and events."""
+    def attach(self, gateway: Gateway, every_period: bool = False) -> None:
+        """Become ``gateway``'s command source and listen to its telemetry and events; with
+        ``every_period`` (the supervisor's policy decides each period from the last one's
+        telemetry) a lockstep gateway waits for each decision at its boundary
+        (:class:`DecisionPace`)."""
         self.gateway = gateway
         gateway.source = self
         gateway.hooks.append(self.on_telemetry)
         gateway.event_hooks.append(self.on_event)
+        if every_period and isinstance(gateway.clock, Lockstep):
+            gateway.clock.paced_by.append(DecisionPace(self, gateway.M))
 
     # -- in: commands ----------------------------------------------------------------------
     def _on_command(self, sample: zenoh.Sample) -> None:
@@ -134,17 +181,15 @@ class GatewayBridge:
                         cmd.id,
                     )
                 self._inbox.append(cmd)
+                if cmd.m is not None:
+                    self.decided = max(self.decided, cmd.m)
         except WireError as e:
             k = self.gateway.k if self.gateway is not None else 0
             answered = e.command_id is not None
             if answered:
                 assert e.command_id is not None
                 self._put(self._acks, ack_json(e.command_id, False, k, f"malformed: {e}"))
-            with self._inbox_lock:
-                self.malformed += 1
-                self.unanswered += not answered
-                if self.first_refusal is None:
-                    self.first_refusal = str(e)
+            self.refusals.refused(e, answered)
 
     def _put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
         """Publish unless the publishers are gone (closed under a late command's answer)."""
@@ -161,29 +206,6 @@ class GatewayBridge:
         with self._inbox_lock:
             return len(self._inbox)
 
-    def _report_refusals(self, k: int) -> None:
-        """Loop thread: the refusals made on the receive thread, as one event per M steps
-        (the first one at once), saying how many were answered."""
-        gw = self.gateway
-        if gw is None or self.malformed == self._reported[0]:
-            return
-        if self._reported[0] and k % gw.M:
-            return
-        with self._inbox_lock:
-            total, silent, first = self.malformed, self.unanswered, self.first_refusal
-            self.first_refusal = None
-        new, new_silent = total - self._reported[0], silent - self._reported[1]
-        self._reported = (total, silent)
-        gw.emit(
-            Level.WARNING,
-            "commands_refused",
-            f"{new} malformed command(s) refused since the last report ({new - new_silent} "
-            f"answered with an ack, {new_silent} without a readable id, unanswered); "
-            f"{total} in all; the first: {first}",
-            count=new,
-            unanswered=new_silent,
-        )
-
     def take(self, m: int) -> list[Command]:
         """The commands that arrived since the last boundary (the gateway checks them)."""
         with self._inbox_lock:
@@ -195,6 +217,7 @@ class GatewayBridge:
         its link lost)."""
         if sample.kind == zenoh.SampleKind.PUT:
             self._supervisor_gone = None
+            self.supervised = True  # (it declares the token after its subscriptions)
         elif self._supervisor_gone is None:
             self._supervisor_gone = time.monotonic()
 
@@ -207,10 +230,6 @@ class GatewayBridge:
         since = self._supervisor_gone
         return None if since is None else time.monotonic() - since
 
-    def acks_heard(self) -> bool:
-        """Whether some subscriber receives this gateway's acks."""
-        return matched(self._acks)
-
     def subscribed(self) -> bool:
         """Whether a recorder receives this gateway's telemetry: its token reached this
         session (a recorder declares it after its subscriptions, so they are known here too)
@@ -220,7 +239,8 @@ class GatewayBridge:
 
     # -- out: telemetry and events -------------------------------------------------------------
     def on_telemetry(self, rec: StepTelemetry) -> None:
-        self._report_refusals(rec.k)
+        if self.gateway is not None:
+            self.refusals.report(self.gateway, rec.k)
         if rec.k % self.every:
             return
         with self._wake:
@@ -335,3 +355,51 @@ class GatewayBridge:
             self._acks,
         ):
             entity.undeclare()  # type: ignore[no-untyped-call]
+
+
+class DecisionPace:
+    """A lockstep loop that waits, at each boundary k = mM after the first, for the decision
+    of period m from a supervisor that decides as the telemetry comes (``supervisor.policy:
+    demand`` decides m from period m - 1): the run then applies each at its own boundary,
+    however busy the host, as the simulation would. A supervisor that is gone is the gateway's
+    hold to handle (``gateway.supervisor_timeout``); one that is there but sends nothing for
+    ``idle`` s ends the run (:class:`HaltError`)."""
+
+    def __init__(self, bridge: GatewayBridge, M: int, idle: float = 60.0) -> None:
+        self.bridge = bridge
+        self.M = M
+        self.idle = idle
+
+    def wait_for(self, k: int, stop: Callable[[], bool]) -> None:
+        m, into = divmod(k, self.M)
+        since = time.monotonic()
+        while m > 0 and not into and self.bridge.decided < m and not stop():
+            if self.bridge.silent_for() is not None:
+                return
+            if time.monotonic() - since > self.idle:
+                raise HaltError(
+                    f"the supervisor sent no decision for period m = {m} in {self.idle:g} s "
+                    "(its policy decides every period)"
+                )
+            time.sleep(0.001)
+
+
+def wait_for(
+    ready: Callable[[], bool],
+    timeout: float,
+    stop: Callable[[], bool],
+    what: str,
+    tick: Callable[[], object] = lambda: None,
+) -> bool:
+    """Wait (polling every 10 ms, calling ``tick`` each time) until ``ready()``: ``True``;
+    ``False`` after ``timeout`` s; :class:`StoppedError` once ``stop()`` (Ctrl-C, SIGTERM),
+    within one poll. The one wait of every app for its peers before step 0."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if stop():
+            raise StoppedError(f"while waiting for {what}")
+        if time.monotonic() > deadline:
+            return False
+        tick()
+        time.sleep(0.01)
+    return True

@@ -1,8 +1,12 @@
 """How the gateway keeps time: lockstep or real time, one strategy object each.
 
-A strategy says how a step starts (:meth:`pace`: real time waits for the period, lockstep for
-whatever must keep up with it, such as the recorder of ``thmas-hil run``) and how long the step
-waits for its answers (:meth:`budget`). The two differ in what time counts:
+A strategy says when a step may begin (:meth:`admit`: lockstep waits for whatever paces it,
+the recorder of ``thmas-hil run`` or a supervisor deciding as the telemetry comes), when its
+frames go out (:meth:`pace`: real time waits for the period), how long the step
+waits for its answers (:meth:`budget`), how often REF is repeated meanwhile (``keepalive``),
+whether a step is held while the supervisor is gone (``holds``), and how the run kept time
+(:meth:`report`, and :meth:`verdict`: a real-time run that overran too often failed). The two
+differ in what time counts:
 
 - **Real time** is the wall clock: a step has its period, and an answer after it is late.
 - **Lockstep** charges the boards only with time they are to blame for. Each wait in receive
@@ -20,12 +24,19 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-from thmas_hil.apps.pacing import Pacer
+from thmas_hil.apps.pacing import Pacer, StepTimes, TimingReport
+from thmas_hil.apps.realtime import RealtimeThread, loop_floor
+from thmas_hil.config import Config, RealtimeConfig
+from thmas_hil.errors import ConfigError
+from thmas_hil.protocol.bustime import step_bus_time
+from thmas_hil.protocol.codec import Codec
 from thmas_hil.transport.evidence import BoardsEvidence
 
 #: lockstep waits in receive for at most this long at a time (s), so that a stall of the
 #: gateway's own process shows as a wait that took longer than it asked for
 SLICE = 0.05
+#: a real-time run with more overruns than this share of its steps did not keep its period
+OVERRUN_SHARE = 0.01
 
 
 class Budget(Protocol):
@@ -49,12 +60,18 @@ class ChargedBudget:
     """Lockstep's budget: ``limit`` s of waiting that the boards are to blame for."""
 
     def __init__(
-        self, limit: float, boards: BoardsEvidence | None, sent_at: float, syncs: int
+        self,
+        limit: float,
+        boards: BoardsEvidence | None,
+        sent_at: float,
+        syncs: int,
+        heard: Callable[[], int],
     ) -> None:
         self.left = limit
         self.boards = boards
         self.sent_at = sent_at
         self.syncs = syncs
+        self.heard = heard
 
     @property
     def expired(self) -> bool:
@@ -69,9 +86,9 @@ class ChargedBudget:
         if (
             charge > 1e-3
             and self.boards is not None
-            and self.boards.behind(self.sent_at, self.syncs)
+            and self.boards.behind(self.sent_at, self.syncs, self.heard())
         ):
-            return  # they are runnable with work left: the host's doing, not theirs
+            return  # runnable with work left, or their answers on the way: the host's doing
         self.left -= charge
 
     def grace(self, seconds: float) -> None:
@@ -98,15 +115,16 @@ class DeadlineBudget:
         self.deadline = min(self.deadline, time.perf_counter() + seconds)
 
 
-class Downstream(Protocol):
-    """What must keep up with a lockstep loop (the recorder of ``thmas-hil run``)."""
+class Pace(Protocol):
+    """What a lockstep loop waits for before a step: the recorder of ``thmas-hil run``
+    keeping up, a supervisor's decision of the period that begins."""
 
     def wait_for(self, k: int, stop: Callable[[], bool]) -> None:
-        """Return once step ``k`` may start (raises when the consumer failed)."""
+        """Return once step ``k`` may start (raises when the other side failed)."""
 
 
 class Lockstep:
-    """The next step as soon as every live module answered (and the downstream keeps up)."""
+    """The next step as soon as every live module answered (and what paces it is ready)."""
 
     mode = "lockstep"
     #: the step is held while the supervisor is gone (the states do not move)
@@ -117,39 +135,136 @@ class Lockstep:
         #: REF is repeated this often (s) while a step waits: the boards see a live gateway
         self.keepalive = keepalive
         self.boards = boards
-        self.downstream: Downstream | None = None
+        #: what each step waits for first (:class:`Pace`), in order
+        self.paced_by: list[Pace] = []
         self.period: float | None = None
         self.overruns = 0
+        self.times = StepTimes()
+        self.warnings: list[str] = []
+
+    def enter(self) -> list[str]:
+        """Before step 0 (nothing to set up)."""
+        return []
+
+    def leave(self) -> None:
+        pass
+
+    def admit(self, k: int, stop: Callable[[], bool]) -> None:
+        """Step k may begin once what paces the loop is ready (its recorder has kept up, the
+        decision of the period it begins is there)."""
+        for pace in self.paced_by:
+            pace.wait_for(k, stop)
 
     def pace(self, k: int, stop: Callable[[], bool]) -> float:
-        if self.downstream is not None:
-            self.downstream.wait_for(k, stop)
         return 0.0
 
-    def budget(self, sent_at: float, syncs: int) -> Budget:
-        return ChargedBudget(self.step_timeout, self.boards, sent_at, syncs)
+    def budget(self, sent_at: float, syncs: int, heard: Callable[[], int]) -> Budget:
+        """A step's wait, for the answers to what was sent by ``sent_at`` (``syncs`` SYNCs in
+        all; ``heard``: how many frames of the boards the gateway has received)."""
+        return ChargedBudget(self.step_timeout, self.boards, sent_at, syncs, heard)
+
+    def report(self) -> TimingReport:
+        """How the loop kept time (its loop time per step)."""
+        return self.times.report(None, 0)
+
+    def verdict(self, steps: int) -> str | None:
+        """Lockstep keeps no period: nothing to fail."""
+        return None
 
 
 class RealTime:
-    """A fixed period (sleep-then-spin); overruns counted, never made up for."""
+    """A fixed period (sleep-then-spin); overruns counted, never made up for. The loop runs as
+    Linux real-time practice has it (:class:`~thmas_hil.apps.realtime.RealtimeThread`)."""
 
     mode = "realtime"
     holds = False
     keepalive = math.inf
 
-    def __init__(self, pacer: Pacer) -> None:
-        self.pacer = pacer
-        self.period: float | None = pacer.period
+    def __init__(self, period: float, realtime: RealtimeConfig) -> None:
+        self.thread = RealtimeThread(realtime)
+        self.pacer = Pacer(period, self.thread.housekeeping)
+        self.period: float | None = period
+        self.times = StepTimes()
+        #: said before step 0 (a period that only worst-case bit stuffing overflows)
+        self.warnings: list[str] = []
+
+    @classmethod
+    def checked(
+        cls, period: float, key: str, realtime: RealtimeConfig, codec: Codec, n_modules: int,
+        bitrate: int | None, nominal: int,
+    ) -> "RealTime":  # fmt: skip
+        """The clock of ``period`` s, refused (:class:`ConfigError` naming ``key``) when the bus
+        cannot carry a step's frames at ``bitrate`` (``None``: a bus without wire time) or the
+        loop measurably needs longer here."""
+        clock = cls(period, realtime)
+        bus = step_bus_time(codec, n_modules, bitrate or nominal)
+        if bitrate is not None:
+            refusal, warning = bus.verdict(period)
+            if refusal is not None:
+                raise ConfigError(f"{key} = {period:g} s: {refusal}", key=key)
+            if warning is not None:
+                clock.warnings.append(f"{key} = {period:g} s: {warning}")
+        floor = loop_floor(codec, bus.frames)
+        if period < floor:
+            raise ConfigError(
+                f"{key} = {period:g} s: the gateway's loop needs at least {floor * 1e6:.0f} us "
+                f"a step for {bus.frames} frames on this machine (measured: encoding and "
+                "decoding them); use a longer period or lockstep",
+                key=key,
+            )
+        return clock
 
     @property
     def overruns(self) -> int:
         return self.pacer.overruns
 
+    def enter(self) -> list[str]:
+        """The loop thread made real time (what was done, or refused), the pace from now."""
+        notes = self.thread.enter()
+        self.pacer.t0 = time.perf_counter()
+        return notes
+
+    def leave(self) -> None:
+        self.thread.leave()
+
+    def admit(self, k: int, stop: Callable[[], bool]) -> None:
+        """Every step begins in its period: nothing to wait for before it."""
+
     def pace(self, k: int, stop: Callable[[], bool]) -> float:
         return self.pacer.wait()
 
-    def budget(self, sent_at: float, syncs: int) -> Budget:
+    def budget(self, sent_at: float, syncs: int, heard: Callable[[], int]) -> Budget:
         return DeadlineBudget(time.perf_counter() + max(self.pacer.remaining(), 0.0))
+
+    def report(self) -> TimingReport:
+        """Start error, loop time per step and overruns."""
+        return self.times.report(self.period, self.overruns)
+
+    def verdict(self, steps: int) -> str | None:
+        """Why the run did not keep its period (more than 1 % of its steps overran)."""
+        if self.overruns > OVERRUN_SHARE * max(steps, 1):
+            return (
+                f"the loop did not keep its period: {self.overruns} of {steps} steps "
+                f"overran; {self.report()}"
+            )
+        return None
 
 
 StepClock = Lockstep | RealTime
+
+
+def clock_for(
+    cfg: Config,
+    mode: str,
+    codec: Codec,
+    bitrate: int | None,
+    boards: BoardsEvidence | None,
+) -> StepClock:
+    """The strategy of ``mode`` for ``cfg``'s gateway (real time checked against the bus and
+    the loop's floor: :meth:`RealTime.checked`)."""
+    gw = cfg.gateway
+    if mode != "realtime":
+        return Lockstep(gw.step_timeout, cfg.modules.watchdog / 4, boards)
+    key = "gateway.period" if gw.period else "system.Ts"
+    return RealTime.checked(gw.period or cfg.system.Ts, key, gw.realtime, codec, cfg.system.N,
+                            bitrate, cfg.can.bitrate)  # fmt: skip

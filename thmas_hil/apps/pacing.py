@@ -83,8 +83,10 @@ class StepTimes:
     """Start error and loop time of the last :data:`KEEP` steps."""
 
     def __init__(self, keep: int = KEEP) -> None:
-        self.late = np.zeros(keep)
-        self.loop = np.zeros(keep)
+        # written once here (np.full, not the lazily mapped np.zeros): the ring's memory is
+        # the process's from the start, not a growth over its first KEEP steps
+        self.late = np.full(keep, 0.0)
+        self.loop = np.full(keep, 0.0)
         self.n = 0
 
     def record(self, late: float, loop: float) -> None:

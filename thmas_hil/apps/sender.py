@@ -1,8 +1,8 @@
 """The gateway's sending side: one frame at a time onto the bus, retried with backoff when the
-bus refuses it (ENOBUFS, bus-off), counted, never raising."""
+bus refuses it (ENOBUFS, bus-off; :func:`thmas_hil.transport.canbus.send`), counted, never
+raising."""
 
 import errno
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
@@ -11,9 +11,7 @@ import can
 from thmas_hil.link.messages import Level
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Frame
-
-#: first wait after a refused send (s); doubles each attempt
-BACKOFF = 100e-6
+from thmas_hil.transport import canbus
 
 
 @dataclass
@@ -38,6 +36,9 @@ class BusCounters:
     supervisor_gaps: int = 0
     #: frames on the gateway's own IDs that it did not send (another node sending as it)
     foreign_frames: int = 0
+    #: frames the emulated boards sent that never reached the gateway (lockstep's evidence,
+    #: :class:`thmas_hil.transport.evidence.BoardsEvidence`)
+    lost_in_transit: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in _COUNTER_NAMES}
@@ -65,19 +66,11 @@ class Sender:
 
     def send(self, frame: Frame) -> bool:
         """Send one frame; ``False`` (counted and reported) when every attempt failed."""
-        msg = self.codec.encode(frame)
-        delay = BACKOFF
-        last: Exception | None = None
-        for attempt in range(self.attempts):
-            try:
-                self.bus.send(msg)
-                self.counters.tx_frames += 1
-                return True
-            except (can.CanError, OSError) as e:
-                self.counters.tx_retries += attempt < self.attempts - 1
-                last = e
-                time.sleep(delay)
-                delay *= 2
+        retried, last = canbus.send(self.bus, self.codec.encode(frame), self.attempts)
+        self.counters.tx_retries += retried
+        if last is None:
+            self.counters.tx_frames += 1
+            return True
         self.counters.tx_failed += 1
         code = getattr(last, "errno", None) or getattr(last, "error_code", None)
         why = "transmit buffer full (ENOBUFS)" if code == errno.ENOBUFS else str(last)

@@ -18,7 +18,7 @@ import zenoh
 from thmas_hil.apps.commands import profile_commands
 from thmas_hil.config import Config
 from thmas_hil.errors import WireError
-from thmas_hil.link.keys import ROOT, SystemKeys
+from thmas_hil.link.keys import SystemKeys
 from thmas_hil.link.messages import Command, Event, StepTelemetry
 from thmas_hil.link.presence import Presence
 from thmas_hil.link.wire import (
@@ -30,6 +30,13 @@ from thmas_hil.link.wire import (
 from thmas_hil.system import arm_config, resolve
 
 BLOCK = zenoh.CongestionControl.BLOCK
+#: telemetry samples waiting for the supervisor at most: this many periods of them (a
+#: lockstep gateway is never more than two periods ahead of a policy that decides every
+#: period), and at least RING_MIN
+RING_PERIODS = 4
+RING_MIN = 1000
+#: acks and events waiting for the supervisor at most (then Zenoh holds the sender back)
+BACKLOG = 1000
 #: acks and events kept per gateway (the last ones)
 KEEP = 1000
 Report = Callable[[str], None]
@@ -37,6 +44,10 @@ Report = Callable[[str], None]
 
 class Policy(Protocol):
     """How the supervisor decides."""
+
+    #: it decides period m + 1 from the telemetry of period m (a lockstep gateway waits for
+    #: each decision at its boundary: :class:`~thmas_hil.apps.bridge.DecisionPace`)
+    every_period: bool
 
     def pending(self, gateway: str) -> int:
         """How many commands ``gateway`` gets as soon as it is alive (before its first step:
@@ -52,6 +63,8 @@ class Policy(Protocol):
 
 class ProfilePolicy:
     """Replay the config's ``supervisor.profile``: every command, each for its period."""
+
+    every_period = False
 
     def __init__(self, cfg: Config, steps: int | None = None) -> None:
         self.commands = profile_commands(resolve(cfg, steps).decisions)
@@ -83,6 +96,8 @@ class ProfilePolicy:
 class DemandPolicy:
     """Meet a total demand (e.g. the pumps' total flow Q*): x_L = total / N; all followers
     active while the error is above ``band``, ``sigma_min`` once it is within."""
+
+    every_period = True
 
     def __init__(self, cfg: Config) -> None:
         sc = cfg.supervisor
@@ -118,6 +133,8 @@ class NlmPolicy:
     alive (they depend on time alone, so each is there before its boundary: in lockstep every
     arm applies the decision of period m at k = mM)."""
 
+    every_period = False
+
     def __init__(self, cfg: Config, steps: int | None = None) -> None:
         self.arms = {
             arm.name: ProfilePolicy(arm_config(cfg, arm, steps), steps) for arm in cfg.arms
@@ -136,10 +153,14 @@ class NlmPolicy:
             self.arms[gateway].on_period(sup, gateway, rec)
 
 
-def policy_for(cfg: Config) -> Policy:
+def policy_for(cfg: Config, steps: int | None = None) -> Policy:
+    """The higher layer ``supervisor.policy`` names, for every app that decides (the
+    supervisor, ``thmas-hil run``); ``steps`` bounds the periods a timed policy lays out."""
     if cfg.supervisor.policy == "nlm":
-        return NlmPolicy(cfg)
-    return DemandPolicy(cfg) if cfg.supervisor.policy == "demand" else ProfilePolicy(cfg)
+        return NlmPolicy(cfg, steps)
+    if cfg.supervisor.policy == "demand":
+        return DemandPolicy(cfg)
+    return ProfilePolicy(cfg, steps)
 
 
 class Throttle:
@@ -212,11 +233,16 @@ class Supervisor:
         self.report = report
         self.view = {g: GatewayView() for g in gateways}
         self._ids = itertools.count(1)
-        base = f"{ROOT}/{cfg.system.name}/gw"
         fifo = zenoh.handlers.FifoChannel
-        self._tel = session.declare_subscriber(self.keys.all_telemetry, fifo(100_000))
-        self._acks = session.declare_subscriber(f"{base}/*/ack", fifo(10_000))
-        self._events = session.declare_subscriber(f"{base}/*/events", fifo(10_000))
+        # telemetry in a ring (the oldest dropped when the supervisor falls behind: it decides
+        # on the latest, and on the first sample of each period it sees): its memory is
+        # bounded and small, and a slow supervisor never holds up Zenoh's receive thread
+        ring: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(
+            max(RING_PERIODS * cfg.system.M, RING_MIN)
+        )
+        self._tel = session.declare_subscriber(self.keys.all_telemetry, ring)
+        self._acks = session.declare_subscriber(self.keys.all_acks, fifo(BACKLOG))
+        self._events = session.declare_subscriber(self.keys.all_events, fifo(BACKLOG))
         self._alive = session.liveliness().declare_subscriber(
             self.keys.gateways_alive, fifo(1000), history=True
         )

@@ -56,7 +56,7 @@ def add_watch_arguments(p: argparse.ArgumentParser) -> None:
 
 def watched(args: argparse.Namespace, cfg: "Config") -> list[str]:
     """The gateways ``--gateways`` names, else all of the system's."""
-    from thmas_hil.apps.zenoh_roles import gateway_names
+    from thmas_hil.transport.zenoh_roles import gateway_names
 
     return args.gateways.split(",") if args.gateways else gateway_names(cfg)
 
@@ -112,7 +112,7 @@ def resolve_bus(
     :class:`BusError` (one line) for an unknown interface or a missing channel."""
     import can
 
-    from thmas_hil.transport.canbus import BusSpec
+    from thmas_hil.config import BusSpec
 
     interface = getattr(args, "interface", None)  # python-can leaves unset options out
     channel = getattr(args, "channel", None)
@@ -135,8 +135,8 @@ def resolve_bus(
                 f"{interface!r}, which python-can does not have"
             )
     if interface is None:
-        interface, _, default_channel = default.partition(":")
-        channel = channel or default_channel
+        fallback = BusSpec.parse(default)
+        interface, channel = fallback.interface, channel or fallback.channel
     if interface not in can.VALID_INTERFACES:
         raise BusError(
             f"unknown CAN interface {interface!r}; python-can has "

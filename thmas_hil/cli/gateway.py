@@ -21,7 +21,10 @@ if TYPE_CHECKING:
     import zenoh
 
     from thmas_hil.apps.bridge import GatewayBridge
+    from thmas_hil.apps.gateway import Gateway
     from thmas_hil.apps.supervisor import Policy
+    from thmas_hil.config import Config
+    from thmas_hil.results.trajectory import Trajectory
 
 
 def add_parser(sub: Any, full: bool = True) -> None:
@@ -73,39 +76,32 @@ def wait_for_supervisor(
     """Up to ``timeout`` s for the supervisor, then for the decisions its policy sends a
     gateway before its first step (so that each applies at its own boundary); Ctrl-C or
     SIGTERM meanwhile: :class:`StoppedError` within half a second."""
-    from thmas_hil.errors import StoppedError
+    from thmas_hil.apps.bridge import wait_for
     from thmas_hil.link.keys import SystemKeys
 
     key = SystemKeys(system_name).supervisor_alive
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if stop:
-            raise StoppedError("while waiting for the supervisor")
-        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
-            break
-        time.sleep(0.05)
-    else:
+    began = time.monotonic()
+    if not wait_for(
+        lambda: any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)),
+        timeout,
+        lambda: bool(stop),
+        "the supervisor",
+    ):
         return False
     wanted = policy.pending(name)
-    while bridge.poll() < wanted:
-        if stop:
-            raise StoppedError("while waiting for the supervisor's decisions")
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
+    left = timeout - (time.monotonic() - began)
+    return wait_for(
+        lambda: bridge.poll() >= wanted, left, lambda: bool(stop), "the supervisor's decisions"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
-    from thmas_hil.apps.bridge import GatewayBridge
-    from thmas_hil.apps.supervisor import policy_for
-    from thmas_hil.apps.zenoh_roles import gateway_names, gateway_spec
     from thmas_hil.assembly import hil_rig
     from thmas_hil.errors import ConfigError
     from thmas_hil.link.messages import Level
     from thmas_hil.system import arm_named, resolve
-    from thmas_hil.transport.zenoh_session import open_session
+    from thmas_hil.transport.zenoh_roles import gateway_names
 
     cfg = config.load(args.config)
     names = gateway_names(cfg)
@@ -149,33 +145,7 @@ def run(args: argparse.Namespace) -> int:
             )
         )
         if args.zenoh:
-            spec = gateway_spec(cfg, name)
-            if spec.credentials is None:
-                print(
-                    f"gateway {name}: WARNING: Zenoh authentication is off (no "
-                    "zenoh.credentials / THMAS_ZENOH_CREDENTIALS): any peer that reaches "
-                    f"{cfg.zenoh.router or cfg.zenoh.gateways.get(name)} can command this gateway",
-                    file=sys.stderr,
-                )
-            session = stack.enter_context(open_session(spec))
-            lossless = gateway.clock.mode == "lockstep"
-            bridge = GatewayBridge.from_config(session, cfg, name, lossless=lossless)
-            stack.callback(bridge.close)
-            bridge.attach(gateway)
-            if args.wait_supervisor:
-                print(
-                    f"gateway {name}: waiting up to {args.wait_supervisor} s for the supervisor "
-                    f"on {cfg.zenoh.router or cfg.zenoh.gateways.get(name)} ...",
-                    file=sys.stderr,
-                )
-            if args.wait_supervisor and not wait_for_supervisor(
-                session, cfg.system.name, args.wait_supervisor, bridge, policy_for(cfg), name, stop
-            ):
-                print(
-                    f"gateway {name}: no supervisor (or not all its decisions) after "
-                    f"{args.wait_supervisor} s; running on the config's first decisions",
-                    file=sys.stderr,
-                )
+            _link(args, cfg, name, gateway, stack, stop)
         print(
             f"gateway {name}: {system.steps} steps on {bus} ({gateway.mode})"
             + ("" if args.with_modules else f", waiting for the {system.N} modules' answers")
@@ -184,19 +154,69 @@ def run(args: argparse.Namespace) -> int:
         )
         traj = gateway.run(system.steps, stop=lambda: bool(stop))
         bar.end()
-    print(
-        f"{cfg.system.name}: {traj.steps} steps on {bus} ({gateway.mode}); "
-        f"alive {len(gateway.liveness.alive)}/{system.N}"
-    )
-    print(traj.summary_table(cfg.metrics.tolerance))
-    c = gateway.counters
-    print(
-        f"bus: sent {c.tx_frames} (retries {c.tx_retries}, failed {c.tx_failed}), received "
-        f"{c.rx_frames}, error frames {c.error_frames}, late steps {c.late_steps}, overruns "
-        f"{c.overruns}; frames {gateway.guard.describe()}"
-    )
-    print(gateway.timing())
+    print(_report(cfg.system.name, bus, gateway, traj, cfg.metrics.tolerance))
     if (failure := gateway.verdict()) is not None:
         print(f"thmas-hil gateway: error: {failure}", file=sys.stderr)
         return 1
     return 130 if stop else 0
+
+
+def _link(
+    args: argparse.Namespace,
+    cfg: "Config",
+    name: str,
+    gateway: "Gateway",
+    stack: ExitStack,
+    stop: StopFlag,
+) -> None:
+    """``--zenoh``: the gateway's session, its bridge (telemetry out, commands in), and with
+    ``--wait-supervisor`` the wait for the supervisor and the decisions it sends ahead."""
+    from thmas_hil.apps.bridge import GatewayBridge
+    from thmas_hil.apps.supervisor import policy_for
+    from thmas_hil.transport.zenoh_roles import gateway_spec
+    from thmas_hil.transport.zenoh_session import open_session
+
+    where = cfg.zenoh.router or cfg.zenoh.gateways.get(name)
+    spec = gateway_spec(cfg, name)
+    if spec.credentials is None:
+        print(
+            f"gateway {name}: WARNING: Zenoh authentication is off (no zenoh.credentials / "
+            f"THMAS_ZENOH_CREDENTIALS): any peer that reaches {where} can command this gateway",
+            file=sys.stderr,
+        )
+    session = stack.enter_context(open_session(spec))
+    lossless = gateway.clock.mode == "lockstep"
+    bridge = GatewayBridge.from_config(session, cfg, name, lossless=lossless)
+    stack.callback(bridge.close)
+    policy = policy_for(cfg)
+    bridge.attach(gateway, policy.every_period)
+    if not args.wait_supervisor:
+        return
+    print(
+        f"gateway {name}: waiting up to {args.wait_supervisor} s for the supervisor on {where} ...",
+        file=sys.stderr,
+    )
+    if not wait_for_supervisor(
+        session, cfg.system.name, args.wait_supervisor, bridge, policy, name, stop
+    ):
+        print(
+            f"gateway {name}: no supervisor (or not all its decisions) after "
+            f"{args.wait_supervisor} s; running on the config's first decisions",
+            file=sys.stderr,
+        )
+
+
+def _report(
+    system: str, bus: str, gateway: "Gateway", traj: "Trajectory", tolerance: float | None
+) -> str:
+    """What ``thmas-hil gateway`` prints at the end."""
+    c = gateway.counters
+    return "\n".join((
+        f"{system}: {traj.steps} steps on {bus} ({gateway.mode}); "
+        f"alive {len(gateway.liveness.alive)}/{gateway.N}",
+        traj.summary_table(tolerance),
+        f"bus: sent {c.tx_frames} (retries {c.tx_retries}, failed {c.tx_failed}), received "
+        f"{c.rx_frames}, error frames {c.error_frames}, late steps {c.late_steps}, overruns "
+        f"{c.overruns}; frames {gateway.guard.describe()}",
+        str(gateway.timing()),
+    ))  # fmt: skip

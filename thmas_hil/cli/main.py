@@ -1,8 +1,10 @@
 """Entry point of ``thmas-hil``: dispatches to the subcommand modules."""
 
 import argparse
+import logging
 import os
 import sys
+import traceback
 from collections.abc import Sequence
 
 from thmas_hil import __version__
@@ -35,6 +37,16 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
         "time-varying set of active agents.",
     )
     parser.add_argument("--version", action="version", version=f"thmas-hil {__version__}")
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="say more on stderr, through each module's logger (-v info, -vv debug)",
+    )
+    parser.add_argument(
+        "-d", "--debug", action="store_true", help="print the traceback of an error"
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in SUBCOMMANDS:
         module.add_parser(sub, full=module.__name__.rsplit(".", 1)[-1] == chosen)
@@ -43,6 +55,10 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser(argv).parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+    )
     bound_malloc_arenas()  # before the apps start their threads (see apps/hygiene.py)
     try:
         code: int = args.run(args)
@@ -50,12 +66,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"thmas-hil {args.command}: stopped: {e}", file=sys.stderr)
         return 130
     except ThmasError as e:
+        if args.debug:
+            traceback.print_exc()
         print(f"thmas-hil {args.command}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a file the user named that cannot be written or read
         if isinstance(e, BrokenPipeError):
             sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - silence the flush at exit
             return 141
+        if args.debug:
+            traceback.print_exc()
         where = f"{e.filename}: " if e.filename else ""
         print(f"thmas-hil {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2

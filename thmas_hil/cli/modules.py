@@ -63,23 +63,16 @@ def run(args: argparse.Namespace) -> int:
         rack.run(lambda: bool(stop) or (deadline is not None and time.monotonic() > deadline))
     finally:
         bus.shutdown()
-    for board in rack.boards.values():
+    for board in rack.boards:
         c = board.counters
         print(
-            f"module {board.module}: {board.nmt.name.lower()}, x = {board.x:.6g}, "
+            f"module {board.module}: {board.nmt.name.lower()} ({board.impl}), x = {board.x:.6g}, "
             f"steps {c.steps}, active {c.active_steps}, neighbour missing "
-            f"{c.neighbour_missing}, watchdog trips {c.watchdog_trips}"
-        )
-    for i, cboard in rack.cboards.items():
-        cc = cboard.counters
-        print(
-            f"module {i}: {cboard.nmt.name.lower()} (C core), x = {cboard.x:.6g}, steps "
-            f"{cc['steps']}, active {cc['active_steps']}, neighbour missing "
-            f"{cc['neighbour_missing']}, watchdog trips {cc['watchdog_trips']}, frames "
-            f"rejected {cc['rejected']}"
+            f"{c.neighbour_missing}, watchdog trips {c.watchdog_trips}, frames dropped "
+            f"{sum(c.rejected.values())}"
         )
     print(
-        f"frames sent {rack.sent}, send errors {rack.tx_errors}; received: {rack.guard.describe()}"
-        f"; older than the watchdog (dropped, not replayed) {rack.stale_frames}"
+        f"frames {rack.describe()}; older than the watchdog (dropped, not replayed) "
+        f"{rack.stale_frames}"
     )
     return 0

@@ -40,11 +40,10 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
     import zenoh
 
     from thmas_hil.apps.viewer import spawn_viewer
-    from thmas_hil.apps.zenoh_roles import client_spec
-    from thmas_hil.assembly import log_currents
     from thmas_hil.link.keys import SystemKeys
     from thmas_hil.results.link_recorder import LinkRecorder
-    from thmas_hil.results.rerun_recorder import open_stream
+    from thmas_hil.results.rerun_recorder import log_currents, open_stream
+    from thmas_hil.transport.zenoh_roles import client_spec
     from thmas_hil.transport.zenoh_session import open_session
 
     names = watched(args, cfg)

@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config.load(args.config)
     if args.impl:
-        cfg = cfg.model_copy(update={"modules": cfg.modules.model_copy(update={"impl": args.impl})})
+        cfg = cfg.derive(modules={"impl": args.impl})
     # every output made before anything runs: a bad one is a line, not a run folder left
     with ExitStack() as stack:
         log = None
@@ -96,8 +96,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, cfg: "Config", folder: "Folder", log: "Output | None") -> int:
     from thmas_hil.apps.viewer import spawn_viewer
-    from thmas_hil.assembly import run_system
     from thmas_hil.link.messages import StepTelemetry
+    from thmas_hil.runner import run_system
 
     bus, bus_kwargs = resolve_bus(args, cfg, f"virtual:run-{folder.path.name}")
     steps = args.steps or cfg.system.steps
@@ -131,23 +131,8 @@ def _run(args: argparse.Namespace, cfg: "Config", folder: "Folder", log: "Output
     )
     failures = []
     for name, result in results.items():
-        traj = result.trajectory
         title = f"{cfg.system.name} arm {name}" if cfg.arms else cfg.system.name
-        print(
-            f"\n{title}: {traj.steps} of {steps} steps"
-            f"{' (stopped: modules in safe state)' if result.stopped else ''}"
-        )
-        print(traj.summary_table(cfg.metrics.tolerance))
-        c = result.counters
-        faults = result.faults
-        kinds = ", ".join(f"{kind} {n}" for kind, n in sorted(faults.items()))
-        print(
-            f"faults and warnings: {sum(faults.values())}{f' ({kinds})' if kinds else ''}; "
-            f"frames rejected {c['rejected']}, send failures "
-            f"{c['tx_failed']}, late steps {c['late_steps']}, telemetry dropped "
-            f"{c['telemetry_dropped']}, lost by the recorder {result.lost_by_recorder}"
-        )
-        print(result.timing)
+        print(f"\n{result.report(title, steps, cfg.metrics.tolerance)}")
         if result.failure is not None:
             failures.append(f"{title}: {result.failure}")
     first = next(iter(results.values()))

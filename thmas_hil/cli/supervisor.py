@@ -24,7 +24,7 @@ def add_parser(sub: Any, full: bool = True) -> None:
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.apps.supervisor import Supervisor
-    from thmas_hil.apps.zenoh_roles import SUPERVISOR_USER, client_spec
+    from thmas_hil.transport.zenoh_roles import SUPERVISOR_USER, client_spec
     from thmas_hil.transport.zenoh_session import open_session
 
     cfg = config.load(args.config)

@@ -66,9 +66,33 @@ class SystemKeys:
         return GatewayKeys(self.system, name)
 
     @property
+    def everything(self) -> str:
+        """Every key of the system."""
+        return f"{ROOT}/{self.system}/**"
+
+    @property
+    def all_published(self) -> list[str]:
+        """Every gateway's telemetry (binary and JSON), events and acks."""
+        gw = f"{ROOT}/{self.system}/gw/*"
+        return [f"{gw}/telemetry", f"{gw}/telemetry/json", f"{gw}/events", f"{gw}/ack"]
+
+    @property
+    def all_status(self) -> str:
+        """Every gateway's status queryable."""
+        return f"{ROOT}/{self.system}/gw/*/status"
+
+    @property
     def all_commands(self) -> str:
         """Every gateway's command key (what access control guards)."""
         return f"{ROOT}/{self.system}/gw/*/cmd"
+
+    @property
+    def all_acks(self) -> str:
+        return f"{ROOT}/{self.system}/gw/*/ack"
+
+    @property
+    def all_events(self) -> str:
+        return f"{ROOT}/{self.system}/gw/*/events"
 
     @property
     def all_telemetry(self) -> str:

@@ -50,6 +50,7 @@ COUNTERS = (
     "start_error_us",
     "supervisor_gaps",
     "foreign_frames",
+    "lost_in_transit",
 )
 _HEAD = struct.Struct("<BBHIIHHddH")
 _M = TypeVar("_M", bound="_Message")

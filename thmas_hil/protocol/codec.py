@@ -36,6 +36,9 @@ class RejectReason(Enum):
     REPEATED_ALIVE = "repeated_alive"
     STALE_ALIVE = "stale_alive"
     STALE_STEP = "stale_step"
+    #: a frame on one of the receiver's own IDs: another node sends as it (a board's STATE or
+    #: STATUS ID, heard from the bus)
+    OWN_ID = "own_id"
 
 
 @dataclass(frozen=True)

@@ -4,11 +4,39 @@
 
 import math
 from dataclasses import dataclass
-from enum import IntEnum
 from functools import lru_cache
 from typing import ClassVar
 
 import numpy as np
+
+from thmas_hil.protocol.codes import FaultCode, NmtCommand, NmtState, TopologyCode
+
+__all__ = [
+    "ALIVE_MODULO",
+    "FRAME_TYPES",
+    "GAIN_MAX",
+    "K_MODULO",
+    "MASK_BITS",
+    "MAX_MODULES",
+    "M_MODULO",
+    "PER_MODULE",
+    "FaultCode",
+    "Frame",
+    "Gain",
+    "Nmt",
+    "NmtCommand",
+    "NmtState",
+    "Reference",
+    "State",
+    "Status",
+    "Sync",
+    "TopologyCode",
+    "active_ids",
+    "gain_refusal",
+    "sync_frames",
+    "topology_code",
+    "topology_name",
+]
 
 #: the most modules one system has (STATE IDs 0x401..0x600, ceil(512 / 40) SYNC segments)
 MAX_MODULES = 512
@@ -20,52 +48,15 @@ M_MODULO = 256
 MASK_BITS = 40
 
 
-class NmtCommand(IntEnum):
-    """NMT.COMMAND (as CANopen NMT)."""
-
-    START = 1
-    STOP = 2
-    ENTER_PREOPERATIONAL = 128
-    RESET = 129
-    ENTER_SAFE_STATE = 144
+def topology_code(name: str) -> TopologyCode:
+    """GAIN.TOPOLOGY's code of a topology (``bidirectional-ring`` -> BIDIRECTIONAL_RING)."""
+    return TopologyCode[name.upper().replace("-", "_")]
 
 
-class NmtState(IntEnum):
-    """STATUS.NMT_STATE (as a CANopen heartbeat)."""
-
-    BOOT_UP = 0
-    STOPPED = 4
-    OPERATIONAL = 5
-    PRE_OPERATIONAL = 127
-    SAFE = 144
-
-
-class FaultCode(IntEnum):
-    """STATUS.FAULT_CODE (as a CANopen EMCY code)."""
-
-    NONE = 0
-    SYNC_WATCHDOG = 1
-    NEIGHBOUR_MISSING = 2
-    BAD_FRAME = 3
-    PLANT_FAULT = 4
-    #: the board's state is outside what STATE carries: no STATE while it lasts (safe state)
-    STATE_RANGE = 5
-
-
-class TopologyCode(IntEnum):
-    """GAIN.TOPOLOGY: the wiring of each active set."""
-
-    RING = 0
-    BIDIRECTIONAL_RING = 1
-    STAR = 2
-
-    @property
-    def topology_name(self) -> str:
-        return self.name.lower().replace("_", "-")
-
-    @classmethod
-    def of(cls, topology_name: str) -> "TopologyCode":
-        return cls[topology_name.upper().replace("-", "_")]
+def topology_name(code: int) -> str:
+    """The topology a GAIN.TOPOLOGY code names (what :func:`thmas_hil.algorithm.topology.
+    topology` takes)."""
+    return TopologyCode(code).name.lower().replace("_", "-")
 
 
 @dataclass(slots=True)

@@ -39,12 +39,27 @@ class RxGuard:
 
         Every check comes first; only a frame that passes them all updates the sender's
         alive-counter tracking, so a rejected frame never costs the genuine one after it."""
+        return self.check(msg, self.decode(msg), step)
+
+    def decode(self, msg: can.Message) -> Frame | Rejected:
+        """The checks that depend on the frame alone (format, ID, length, CRC, ranges): its
+        frame, or why it is rejected. The same for every receiver: several guards may share
+        one decoding (:meth:`check` each)."""
         try:
-            frame = self.codec.decode(msg)
+            return self.codec.decode(msg)
         except FrameError as e:
             assert isinstance(e.rejected, Rejected)
-            self.reject(e.rejected)
+            return e.rejected
+
+    def check(
+        self, msg: can.Message, decoded: Frame | Rejected, step: int | None = None
+    ) -> Frame | None:
+        """This receiver's checks of a decoded frame (step, alive counters): see
+        :meth:`accept`."""
+        if isinstance(decoded, Rejected):
+            self.reject(decoded)
             return None
+        frame = decoded
         if step is not None and isinstance(frame, State) and frame.k != step:
             self.reject(
                 Rejected(

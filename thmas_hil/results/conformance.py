@@ -38,8 +38,8 @@ from thmas_hil.protocol.frames import (
     Reference,
     State,
     Sync,
-    TopologyCode,
     active_ids,
+    topology_name,
 )
 from thmas_hil.system import ResolvedSystem
 
@@ -169,7 +169,7 @@ def check(
             x_l = step.ref.x_l
         if step.gain is not None:
             k_fb = step.gain.k_fb
-            topo = topology(TopologyCode(step.gain.topology).topology_name)
+            topo = topology(topology_name(step.gain.topology))
             quantised = step.gain.quantised
         got = active_ids(sorted(step.segments, key=lambda s: s.segment))
         if len(step.segments) != -(-n // MASK_BITS):

@@ -27,8 +27,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
+from thmas_hil.config import Config
 from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.results.trajectory import Trajectory
+from thmas_hil.system import arm_config, plant_for
 from thmas_hil.transport.files import Output, new_file
 
 APP_ID = "thmas-hil"
@@ -365,3 +367,27 @@ def read_recording(path: Path) -> dict[str, dict[int, Any]]:
         for k, v in zip(ks, batch.column(name).to_pylist(), strict=True):
             rows.setdefault(int(k), v if not isinstance(v, list) or len(v) > 1 else v[0])
     return out
+
+
+#: steps of the converter's currents logged at a time
+CURRENT_CHUNK = 1 << 20
+
+
+def log_currents(stream: rr.RecordingStream, cfg: Config, steps: int | None = None) -> None:
+    """A three-phase converter's currents over the run, from each arm's plant: the arm
+    currents ``/currents/i_arm/<arm>`` and each leg's phase current (upper minus lower arm)
+    ``/currents/phase/leg<degrees>``. Nothing for a config without arms."""
+    if not cfg.arms:
+        return
+    plants = {arm.name: plant_for(arm_config(cfg, arm, steps)) for arm in cfg.arms}
+    total = (steps or cfg.system.steps) + 1
+    for start in range(0, total, CURRENT_CHUNK):  # a chunk at a time: memory O(1) in K
+        k = np.arange(start, min(start + CURRENT_CHUNK, total))
+        current = {name: plant.current(k) for name, plant in plants.items()}
+        for name, values in current.items():
+            log_series(stream, f"/currents/i_arm/{name}", k, values, cfg.system.Ts)
+        for leg in sorted({arm.leg for arm in cfg.arms}):
+            sides = {a.side: current[a.name] for a in cfg.arms if a.leg == leg}
+            if len(sides) == 2:
+                log_series(stream, f"/currents/phase/leg{leg:g}", k,
+                           sides["upper"] - sides["lower"], cfg.system.Ts)  # fmt: skip

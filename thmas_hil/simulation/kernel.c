@@ -20,8 +20,9 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "thmas_topology.h" /* who hears whom: the board core's one function (firmware_model/c) */
+
 enum { PAPER = 0, ROTATING = 1, SORTED = 2 };
-enum { RING = 0, BIDIRECTIONAL = 1, STAR = 2 };
 
 typedef struct {
     int32_t n, m, k, scheduler, topology, quantised, round, keep, tail_start;
@@ -181,30 +182,11 @@ int thmas_simulate(const kconf_t *c, const int32_t *sigma_k, const double *xl_k,
         for (int32_t p = 0; p < s; p++) {
             const int32_t i = set[p];
             const double own = xk[i];
-            double d;
-            if (c->topology == STAR || s == 1) {
-                d = xlh - own;
-            } else if (c->topology == RING) {
-                if (p == 0) {
-                    d = xlh - own;
-                    d += xh[set[s - 1]] - own;
-                } else {
-                    d = xh[set[p - 1]] - own;
-                }
-            } else if (s == 2) {
-                if (p == 0) {
-                    d = xlh - own;
-                    d += xh[set[1]] - own;
-                } else {
-                    d = xh[set[0]] - own;
-                }
-            } else if (p == 0) {
-                d = xlh - own;
-                d += xh[set[1]] - own;
-                d += xh[set[s - 1]] - own;
-            } else {
-                d = xh[set[p - 1]] - own;
-                d += xh[set[(p + 1) % s]] - own;
+            uint32_t h[THMAS_MAX_HEARD] = {THMAS_HEARD_LEADER, 0u, 0u};
+            const uint32_t heard = thmas_heard((uint32_t)c->topology, (uint32_t)s, (uint32_t)p, h);
+            double d = (h[0] == THMAS_HEARD_LEADER ? xlh : xh[set[h[0]]]) - own;
+            for (uint32_t j = 1; j < heard; j++) {
+                d += (h[j] == THMAS_HEARD_LEADER ? xlh : xh[set[h[j]]]) - own;
             }
             double u = d * kfb;
             double applied = c->quantised ? (double)((u > 0.0) - (u < 0.0)) : u;

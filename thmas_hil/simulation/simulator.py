@@ -21,6 +21,7 @@ import numpy as np
 
 from thmas_hil.algorithm.follower import follower_input
 from thmas_hil.native import CFLAGS, build
+from thmas_hil.protocol.frames import topology_code
 from thmas_hil.results.metrics import (
     RunMetrics,
     default_tolerance,
@@ -37,7 +38,6 @@ Kernel = Literal["compiled", "numpy"]
 Progress = Callable[[int, int], None]
 #: the compiled kernel's codes (kernel.c)
 _SCHEDULERS = {"paper": 0, "rotating": 1, "sorted": 2}
-_TOPOLOGIES = {"ring": 0, "bidirectional-ring": 1, "star": 2}
 
 
 def simulate(
@@ -143,11 +143,16 @@ class _Stats(ctypes.Structure):
                 ("last_outside", ctypes.c_int64)]  # fmt: skip
 
 
+#: the board core's C, whose topology function the kernel shares (firmware_model/c)
+BOARD_C = Path(__file__).resolve().parents[2] / "firmware_model" / "c"
+
+
 @cache
 def _library() -> ctypes.CDLL:
     here = Path(__file__).parent
+    headers = [BOARD_C / "thmas_topology.h", BOARD_C / "thmas.h"]
     lib = ctypes.CDLL(str(build(here / "build" / "libthmas_kernel.so", CFLAGS,
-                                [here / "kernel.c"], [])))  # fmt: skip
+                                [here / "kernel.c"], headers)))  # fmt: skip
     lib.thmas_simulate.restype = ctypes.c_int
     return lib
 
@@ -225,7 +230,7 @@ class _Kernel:
         self.active = np.zeros((K, N), dtype=np.uint8) if keep else None
         self.U = np.zeros((K, N)) if keep else None
         self.sigma = np.empty(K, dtype=np.int32)
-        self.codes = (N, M, K, _SCHEDULERS[scheduler_name], _TOPOLOGIES[system.topology.name],
+        self.codes = (N, M, K, _SCHEDULERS[scheduler_name], topology_code(system.topology.name),
                       int(self.quantised), int(heard == "float32"), int(keep))  # fmt: skip
 
     def run(self, stats: "_Stats | None", tolerance: float = 0.0, band: float = 0.0) -> None:

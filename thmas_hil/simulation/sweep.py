@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 
+from thmas_hil import config
 from thmas_hil.config import Config
 from thmas_hil.simulation.simulator import measure, simulate
 from thmas_hil.system import resolve
@@ -73,7 +74,7 @@ def with_case(cfg: Config, case: Case, seed: int) -> Config:
         x0 = cfg.initial.x
         rng = np.random.default_rng(seed)
         data["initial"]["x"] = [float(v) for v in rng.uniform(min(x0), max(x0), len(x0))]
-    return Config.model_validate(data)
+    return config.parse(data, f"{cfg.source} (case {case}, seed {seed})")
 
 
 def metrics(

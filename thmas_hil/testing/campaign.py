@@ -26,8 +26,14 @@ import zenoh
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
-from thmas_hil.apps.zenoh_roles import RECORDER_USER, SUPERVISOR_USER, client_spec, gateway_spec
-from thmas_hil.assembly import GATEWAY, ModuleRack, embedded, gateway_ids, hil_rig, receive_ids
+from thmas_hil.assembly import (
+    GATEWAY,
+    ModuleRack,
+    gateway_ids,
+    hil_rig,
+    loopback_deployment,
+    receive_ids,
+)
 from thmas_hil.config import Config
 from thmas_hil.errors import ZenohError
 from thmas_hil.link.keys import GatewayKeys
@@ -47,18 +53,16 @@ from thmas_hil.results.rerun_recorder import open_stream
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import open_bus
 from thmas_hil.transport.files import Folder
+from thmas_hil.transport.zenoh_roles import (
+    RECORDER_USER,
+    SUPERVISOR_USER,
+    client_spec,
+    gateway_spec,
+)
 from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, open_session
 
 Figures = dict[str, Any]
 _runs = iter(range(10**9))
-
-
-def with_(cfg: Config, **sections: dict[str, Any]) -> Config:
-    """``cfg`` with some sections replaced (validated again)."""
-    data = cfg.model_dump(mode="json")
-    for key, value in sections.items():
-        data[key] = {**data.get(key, {}), **value}
-    return Config.model_validate(data)
 
 
 @dataclass
@@ -118,8 +122,7 @@ def dropout(cfg: Config, n_drop: int, seed: int, steps: int = 1200) -> Figures:
                 "to_step": start + rng.randrange(steps // 6, steps // 3),
             }
         )
-    cfg = with_(
-        cfg,
+    cfg = cfg.derive(
         modules={"faults": faults},
         gateway={"step_timeout": 0.5, "lost_after": 3, "rejoin_after": 5},
     )
@@ -242,7 +245,7 @@ class Injector:
 def frame_flood(cfg: Config, n_frames: int, seed: int, steps: int = 600) -> Figures:
     """``n_frames`` random and corrupt frames injected during a run, compared with a clean run
     of the same config: who dropped what, and whether the trajectory changed."""
-    cfg = with_(cfg, gateway={"step_timeout": 5.0})
+    cfg = cfg.derive(gateway={"step_timeout": 5.0})
     with hil(cfg, steps) as r:
         clean = r.gateway.run(steps)
     with hil(cfg, steps) as r:
@@ -267,8 +270,10 @@ def frame_flood(cfg: Config, n_frames: int, seed: int, steps: int = 600) -> Figu
         done.set()
         thread.join(30)
         inj.bus.shutdown()
-        boards = list(r.rack.boards.values())
+        boards = r.rack.boards
         sync_rejected = {b.counters.sync_rejected for b in boards}
+        # what each board's own checks dropped of what reached it (they all heard the same)
+        dropped = max(sum(b.counters.rejected.values()) + b.counters.sync_rejected for b in boards)
         figures = {
             "injected": sum(inj.sent.values()),
             "by_kind": dict(inj.sent),
@@ -279,7 +284,7 @@ def frame_flood(cfg: Config, n_frames: int, seed: int, steps: int = 600) -> Figu
             "gateway_foreign": r.gateway.counters.foreign_frames,
             "gateway_reasons": {k.value: v for k, v in r.gateway.guard.counts.items()},
             "reached_boards": inj.to_rack,
-            "boards_rejected": r.rack.guard.rejected + max(sync_rejected) + r.rack.superseded,
+            "boards_rejected": dropped + r.rack.superseded,
             "forged_syncs": inj.forged_syncs,
             "each_board_dropped_syncs": sorted(sync_rejected),
             "steps": faulty.steps,
@@ -297,7 +302,7 @@ def forged_states(cfg: Config, count: int, seed: int, steps: int = 600) -> Figur
     well-formed STATE for module 2 with that step, the next alive counter and x + 5. CAN has
     no sender authentication: whichever of the forged and the real frame comes first is taken,
     the other is dropped as a repeated alive counter. This measures what that does."""
-    cfg = with_(cfg, gateway={"step_timeout": 5.0})
+    cfg = cfg.derive(gateway={"step_timeout": 5.0})
     with hil(cfg, steps) as r:
         clean = r.gateway.run(steps)
     rng = random.Random(seed)
@@ -389,7 +394,7 @@ def bus_errors(cfg: Config, seed: int, steps: int = 800) -> Figures:
     on the bus: the loop goes on, everything is counted."""
     rng = random.Random(seed)
     burst = rng.randrange(200, 400)
-    cfg = with_(cfg, gateway={"step_timeout": 0.3, "send_attempts": 4})
+    cfg = cfg.derive(gateway={"step_timeout": 0.3, "send_attempts": 4})
 
     def fail(n: int) -> bool:
         return n % 37 == 0 or burst <= n < burst + 30
@@ -451,7 +456,9 @@ def bad_commands(cfg: Config, folder: Path, flood: int, seed: int, steps: int = 
     account, plus a few valid ones: every bad one refused with an event, none applied, the
     valid ones applied at their boundary, and the loop's pace measured against a quiet run."""
     rng = random.Random(seed)
-    cfg = with_(embedded(cfg, Folder.create(folder, force=True)), gateway={"step_timeout": 5.0})
+    cfg = loopback_deployment(cfg, Folder.create(folder, force=True)).derive(
+        gateway={"step_timeout": 5.0}
+    )
     payloads = _bad_commands(rng, cfg.system.N)
     good = [
         Command(sigma=2, x_leader=11.0, m=3, id=100_001),
@@ -532,7 +539,7 @@ def _command_run(
                 r.gateway.k >= steps
                 and bool(finished_at)
                 and r.gateway.k >= finished_at[0] + 2 * r.gateway.M
-                and bridge.malformed + len(refusals) >= sent
+                and bridge.refusals.malformed + len(refusals) >= sent
             )
 
         thread = threading.Thread(target=flood_it, daemon=True)
@@ -545,15 +552,15 @@ def _command_run(
             "traj": traj,
             "pace": pace,
             "sent": sent,
-            "refused": len(refusals) + bridge.malformed,
-            "malformed": bridge.malformed,
+            "refused": len(refusals) + bridge.refusals.malformed,
+            "malformed": bridge.refusals.malformed,
             "events": refusals + applied,
         }
 
 
 def unauthenticated(cfg: Config, folder: Path) -> Figures:
     """Peers without valid credentials try to connect and command; none gets through."""
-    cfg = embedded(cfg, Folder.create(folder, force=True))
+    cfg = loopback_deployment(cfg, Folder.create(folder, force=True))
     outcome = {}
     with open_session(gateway_spec(cfg, GATEWAY)) as gw:
         sub = gw.declare_subscriber(
@@ -587,14 +594,14 @@ def unauthenticated(cfg: Config, folder: Path) -> Figures:
 def gateway_killed(cfg: Config, watchdog: float, steps: int = 200) -> Figures:
     """The gateway stops dead mid-run (no safe-state command, as after SIGKILL): every module
     must reach safe state within its watchdog time (+ one timer tick)."""
-    cfg = with_(cfg, modules={"watchdog": watchdog}, gateway={"step_timeout": 5.0})
+    cfg = cfg.derive(modules={"watchdog": watchdog}, gateway={"step_timeout": 5.0})
     # the boards' own watchdog is under test: they keep time as real boards do
     with hil(cfg, steps, linked=False) as r:
         r.gateway.start()
         for _ in range(steps):
             r.gateway.step()
         killed = time.monotonic()
-        boards = list(r.rack.boards.values())
+        boards = r.rack.boards
         safe_at: dict[int, float] = {}
         while len(safe_at) < len(boards) and time.monotonic() - killed < watchdog * 5 + 1:
             for b in boards:
@@ -623,7 +630,9 @@ def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
     while Zenoh does it, up to a second: the boards' watchdog is set above that, as it would
     not matter for a recorder in a process of its own.)"""
     own = Folder.create(folder, force=True)
-    cfg = with_(embedded(cfg, own), gateway={"step_timeout": 5.0}, modules={"watchdog": 5.0})
+    cfg = loopback_deployment(cfg, own).derive(
+        gateway={"step_timeout": 5.0}, modules={"watchdog": 5.0}
+    )
     path = folder / "restart.rrd"
     stream = open_stream(path, n_modules=cfg.system.N)
     with ExitStack() as stack, hil(cfg, steps) as r:
@@ -701,7 +710,9 @@ def load(cfg: Config, folder: Path, seconds: float) -> Figures:
     """The loop as fast as it goes for ``seconds`` with telemetry and recording on: memory,
     missed steps, drops."""
     own = Folder.create(folder, force=True)
-    cfg = with_(embedded(cfg, own), gateway={"step_timeout": 5.0, "keep_trajectory": False})
+    cfg = loopback_deployment(cfg, own).derive(
+        gateway={"step_timeout": 5.0, "keep_trajectory": False}
+    )
     steps = 10**9
     stream = open_stream(folder / "load.rrd", n_modules=cfg.system.N)
     samples: list[tuple[float, float]] = []

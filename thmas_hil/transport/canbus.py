@@ -6,39 +6,35 @@ and ``CAN_*`` environment variables. ``bitrate`` and ``fd`` are passed through.
 """
 
 import importlib.util
+import logging
 import socket
-from dataclasses import dataclass
+import time
 from pathlib import Path
 from typing import Any
 
 import can
 
+from thmas_hil.config import BusSpec
 from thmas_hil.errors import BusError
 from thmas_hil.transport.files import Output, new_file
+
+log = logging.getLogger(__name__)
 
 #: interfaces that would leave loopback or listen on every address: never opened here
 FORBIDDEN = {"udp_multicast"}
 #: bytes of a SocketCAN socket's receive queue (the kernel counts ~1 KB a frame)
 RECEIVE_QUEUE = 16 * 1024 * 1024
+#: bytes of a SocketCAN socket's send queue: a burst of frames waits there, not refused
+SEND_QUEUE = 4 * 1024 * 1024
+#: tries of one frame the bus refuses (ENOBUFS while the kernel is busy, bus-off), and the
+#: first wait between them (s; it doubles: 100 us ... 0.4 s, 0.8 s in all)
+SEND_ATTEMPTS = 14
+BACKOFF = 100e-6
+#: how long (s) a trace's reader thread may take to end (it ends within one receive)
+TRACE_JOIN = 60.0
 #: more exact IDs than this and the kernel filter is left off (the receive guard still drops
 #: foreign frames); CAN_RAW_FILTER_MAX is 512
 MAX_KERNEL_FILTERS = 256
-
-
-@dataclass(frozen=True)
-class BusSpec:
-    interface: str | None
-    channel: str | None
-
-    @classmethod
-    def parse(cls, text: str | None) -> "BusSpec":
-        if not text:
-            return cls(None, None)
-        interface, _, channel = text.partition(":")
-        return cls(interface or None, channel or None)
-
-    def __str__(self) -> str:
-        return f"{self.interface or '(config)'}:{self.channel or '(config)'}"
 
 
 def kernel_filters(ids: list[int]) -> list[can.typechecking.CanFilter] | None:
@@ -81,25 +77,53 @@ def open_bus(
         if isinstance(e, OSError) and e.errno == 97:
             hint = " (this kernel has no SocketCAN: modprobe can-raw vcan, or another interface)"
         raise BusError(f"cannot open CAN bus {s}: {type(e).__name__}: {e}{hint}") from None
-    _deep_receive_queue(bus)
+    _deep_queues(bus)
+    log.debug("opened %s (%s kernel filters)", s, "no" if can_filters is None else len(can_filters))
     return bus
 
 
-def _deep_receive_queue(bus: can.BusABC) -> None:
-    """A SocketCAN socket's receive queue made room for seconds of a busy bus: a process that
-    does not get the CPU for a while must find its frames there, not dropped by the kernel
-    (SO_RCVBUFFORCE where permitted, else SO_RCVBUF up to net.core.rmem_max)."""
+def _deep_queues(bus: can.BusABC) -> None:
+    """A SocketCAN socket's queues made room for seconds of a busy bus: a process that does
+    not get the CPU for a while must find its frames there, not dropped by the kernel, and a
+    burst it sends waits there instead of being refused (SO_RCVBUFFORCE / SO_SNDBUFFORCE
+    where permitted, else up to net.core.rmem_max / wmem_max)."""
     sock = getattr(bus, "socket", None)
     if not isinstance(sock, socket.socket):
         return
-    for option in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
-        if option is None:
-            continue
+    for force, plain, size in (
+        ("SO_RCVBUFFORCE", socket.SO_RCVBUF, RECEIVE_QUEUE),
+        ("SO_SNDBUFFORCE", socket.SO_SNDBUF, SEND_QUEUE),
+    ):
+        for option in (getattr(socket, force, None), plain):
+            if option is None:
+                continue
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, option, size)
+                break
+            except OSError:
+                continue
+
+
+def send(
+    bus: can.BusABC, msg: can.Message, attempts: int = SEND_ATTEMPTS
+) -> tuple[int, Exception | None]:
+    """Send ``msg``, tried up to ``attempts`` times with doubling waits while the bus refuses
+    it (the transmit queue is full while a busy kernel delivers, or the controller is
+    bus-off): how many tries were retried, and ``None`` once sent, else the last refusal
+    (never raised: a send path counts and reports)."""
+    delay = BACKOFF
+    for attempt in range(attempts):
         try:
-            sock.setsockopt(socket.SOL_SOCKET, option, RECEIVE_QUEUE)
-            return
-        except OSError:
-            continue
+            bus.send(msg)
+            return attempt, None
+        except (can.CanError, OSError) as e:
+            log.debug("send of 0x%03X refused (try %d of %d): %s", msg.arbitration_id,
+                      attempt + 1, attempts, e)  # fmt: skip
+            if attempt == attempts - 1:
+                return attempt, e
+            time.sleep(delay)
+            delay *= 2
+    raise ValueError("attempts must be 1 or more")
 
 
 def trace_formats() -> list[str]:
@@ -142,9 +166,15 @@ class Trace:
             raise BusError(f"--log {out.path}: {e}") from None
         self.path = out.path
         self.bus = open_bus(spec, **kwargs)
-        self.notifier = can.Notifier(self.bus, [self.logger])
+        # (a plain callable: the notifier does not stop the writer, close() does)
+        self.notifier = can.Notifier(self.bus, [self.logger.on_message_received])
 
     def close(self) -> None:
-        self.notifier.stop()  # stops (flushes, closes) the logger too
+        """The notifier's thread stopped, then whatever it had not read yet (on a busy host
+        it lags behind the bus) written too, then the writer flushed and closed."""
+        self.notifier.stop(timeout=TRACE_JOIN)
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            self.logger.on_message_received(msg)
+        self.logger.stop()
         self.bus.shutdown()
         self.out.close()

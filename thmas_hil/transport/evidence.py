@@ -7,9 +7,11 @@ the other what it has done instead:
 
 - :class:`RackProgress`, shared memory written by the boards' rack: when it last found its
   receive queue empty *after having handled everything before* (so every frame sent before that
-  moment has been handled and answered), how many SYNC frames it has handled, and when its
-  earliest delayed answer falls due. The gateway charges waiting time to the boards only while
-  they have nothing left to do.
+  moment has been handled and answered), how many SYNC frames it has handled, when its
+  earliest delayed answer falls due, and how many frames it has sent (and when it last did).
+  The gateway charges waiting time to the boards only while they have nothing left to do and
+  nothing they sent is still on its way (a busy kernel delivers a frame late: its soft
+  interrupts wait for the CPU like any process).
 - :func:`process_halted`: whether a process is stopped (SIGSTOP), ended or gone, read from
   ``/proc``. A halted side is charged: that is a board (or gateway) that really stopped.
 
@@ -18,6 +20,7 @@ gateway's own stalls (see :mod:`thmas_hil.apps.waiting`).
 """
 
 import ctypes
+import logging
 import math
 import multiprocessing
 import time
@@ -32,6 +35,8 @@ HALTED_STATES = frozenset("TtZX")
 #: its soft interrupts): waiting is charged again
 TRANSIT = 5.0
 
+log = logging.getLogger(__name__)
+
 
 def process_halted(pid: int) -> bool:
     """Whether process ``pid`` is stopped, ended or gone (its ``/proc/<pid>/stat`` state)."""
@@ -45,12 +50,14 @@ def process_halted(pid: int) -> bool:
 
 
 class RackProgress:
-    """How far emulated boards have got: three doubles in shared memory (a thread rack and a
+    """How far emulated boards have got: five doubles in shared memory (a thread rack and a
     process rack alike), written by the rack, read by the gateway. Single aligned 8-byte
     stores: no lock needed on the platforms this runs on."""
 
     def __init__(self) -> None:
-        self._v = multiprocessing.RawArray(ctypes.c_double, [-math.inf, math.inf, 0.0])
+        self._v = multiprocessing.RawArray(
+            ctypes.c_double, [-math.inf, math.inf, 0.0, 0.0, -math.inf]
+        )
 
     # -- the rack's side -------------------------------------------------------------------
     def drained(self, since: float) -> None:
@@ -66,26 +73,56 @@ class RackProgress:
         """``count`` more SYNC frames handled."""
         self._v[2] += count
 
+    def sent(self) -> None:
+        """One more frame sent (handed to the bus)."""
+        self._v[3] += 1
+        self._v[4] = time.monotonic()
+
     # -- the gateway's side -----------------------------------------------------------------
     def behind(self, sent_at: float, syncs: int) -> bool:
         """Whether the boards still have something to do of what was sent to them by
         monotonic time ``sent_at`` (``syncs`` SYNC frames in all): not drained since, a SYNC
         not yet handled (unless lost on the way), or a delayed answer overdue."""
-        drained, due, handled = self._v
+        drained, due, handled, _, _ = self._v
         if drained < sent_at or due <= time.monotonic():
             return True
         return handled < syncs and drained < sent_at + TRANSIT
 
+    def frames_sent(self) -> tuple[int, float]:
+        """How many frames the rack has sent, and when it sent the last (monotonic s)."""
+        return int(self._v[3]), self._v[4]
 
-@dataclass(frozen=True)
+
+@dataclass
 class BoardsEvidence:
     """What the gateway knows of the boards a rig emulates: their progress, and whether their
     thread or process has halted (then waiting for them is charged to them)."""
 
     progress: RackProgress
     halted: Callable[[], bool]
+    #: frames the rack sent that never reached the gateway: written off once the rack has
+    #: sent nothing for TRANSIT s (a frame dropped on the way, or filtered out)
+    lost: int = 0
 
-    def behind(self, sent_at: float, syncs: int) -> bool:
+    def behind(self, sent_at: float, syncs: int, heard: int) -> bool:
         """Whether a wait for the boards since ``sent_at`` (``syncs`` SYNC frames sent by
-        then) is the host's doing (they are runnable and have work left), not theirs."""
-        return self.progress.behind(sent_at, syncs) and not self.halted()
+        then; ``heard``: frames of the boards the gateway has received in all) is the host's
+        doing (they are runnable and have work left, or what they sent is on its way), not
+        theirs."""
+        busy = self.progress.behind(sent_at, syncs) or self._in_transit(heard)
+        return busy and not self.halted()
+
+    def _in_transit(self, heard: int) -> bool:
+        sent, last = self.progress.frames_sent()
+        missing = sent - self.lost - heard
+        if missing <= 0:
+            return False
+        if time.monotonic() - last < TRANSIT:
+            return True
+        self.lost += missing
+        log.warning(
+            "%d frames the boards sent never reached the gateway (written off after %.0f s)",
+            missing,
+            TRANSIT,
+        )
+        return False

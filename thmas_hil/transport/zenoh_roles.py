@@ -21,7 +21,7 @@ from typing import Any
 
 from thmas_hil.config import Config
 from thmas_hil.errors import ConfigError
-from thmas_hil.link.keys import ROOT, SystemKeys
+from thmas_hil.link.keys import SystemKeys
 from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, credentials_for
 
 SUPERVISOR_USER = "supervisor"
@@ -42,19 +42,29 @@ def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str
     }
 
 
-def role_acl(system: str, creds: Credentials) -> dict[str, Any]:
-    """Access control for a listening session of ``system``: deny by default; each role may
-    do what it needs and nothing more (see the module's table)."""
+#: the rules of :func:`rules` each role is granted
+GRANTS = {
+    SUPERVISOR_USER: ["command-subscriber", "watch", "ask-status", "hear", "hear-status",
+                      "hear-tokens", "command", "supervisor-token"],
+    RECORDER_USER: ["watch", "ask-status", "hear", "hear-status", "hear-tokens",
+                    "recorder-token"],
+    GATEWAY_USER: ["watch", "ask-status", "hear", "hear-status", "hear-tokens", "publish",
+                   "answer-status", "gateway-token", "take-commands", "declare-status",
+                   "learn-interest"],
+}  # fmt: skip
+
+
+def rules(system: str) -> list[dict[str, Any]]:
+    """Every allow rule of ``system``'s access control, by id (:data:`GRANTS` says whose)."""
     k = SystemKeys(system)
-    gw = f"{ROOT}/{system}/gw/*"
-    out_keys = [f"{gw}/telemetry", f"{gw}/telemetry/json", f"{gw}/events", f"{gw}/ack"]
-    everything = [f"{ROOT}/{system}/**"]
+    out_keys = k.all_published
+    everything = [k.everything]
     watch = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
-    rules = [
+    return [
         _rule("watch", "ingress", watch, everything),
-        _rule("ask-status", "ingress", ["query"], [f"{gw}/status"]),
+        _rule("ask-status", "ingress", ["query"], [k.all_status]),
         _rule("hear", "egress", ["put", "delete"], out_keys),
-        _rule("hear-status", "egress", ["reply", "declare_queryable"], [f"{gw}/status"]),
+        _rule("hear-status", "egress", ["reply", "declare_queryable"], [k.all_status]),
         _rule("hear-tokens", "egress", ["liveliness_token"], everything),
         _rule("command", "ingress", ["put", "delete"], [k.all_commands]),
         # the gateway's command subscriber must be declared to the supervisor, or its puts
@@ -63,12 +73,12 @@ def role_acl(system: str, creds: Credentials) -> dict[str, Any]:
         _rule("supervisor-token", "ingress", ["liveliness_token"], [k.supervisor_alive]),
         _rule("recorder-token", "ingress", ["liveliness_token"], [k.recorder_alive]),
         _rule("publish", "ingress", ["put", "delete"], out_keys),
-        _rule("answer-status", "ingress", ["reply"], [f"{gw}/status"]),
+        _rule("answer-status", "ingress", ["reply"], [k.all_status]),
         _rule("gateway-token", "ingress", ["liveliness_token"], [k.gateways_alive]),
         _rule("take-commands", "egress", ["put", "delete"], [k.all_commands]),
         # through a router, a gateway also declares its status queryable there and learns the
         # others' interest (subscribers, liveliness, status queries) from it
-        _rule("declare-status", "ingress", ["declare_queryable"], [f"{gw}/status"]),
+        _rule("declare-status", "ingress", ["declare_queryable"], [k.all_status]),
         _rule(
             "learn-interest",
             "egress",
@@ -76,48 +86,20 @@ def role_acl(system: str, creds: Credentials) -> dict[str, Any]:
             everything,
         ),
     ]
+
+
+def role_acl(system: str, creds: Credentials) -> dict[str, Any]:
+    """Access control for a listening session of ``system``: deny by default; each role may
+    do what it needs and nothing more (see the module's table)."""
     users = set(creds.users())
     roles = [role for role in ROLES if role in users]
-    grants = {
-        SUPERVISOR_USER: [
-            "command-subscriber",
-            "watch",
-            "ask-status",
-            "hear",
-            "hear-status",
-            "hear-tokens",
-            "command",
-            "supervisor-token",
-        ],
-        RECORDER_USER: [
-            "watch",
-            "ask-status",
-            "hear",
-            "hear-status",
-            "hear-tokens",
-            "recorder-token",
-        ],
-        GATEWAY_USER: [
-            "watch",
-            "ask-status",
-            "hear",
-            "hear-status",
-            "hear-tokens",
-            "publish",
-            "answer-status",
-            "gateway-token",
-            "take-commands",
-            "declare-status",
-            "learn-interest",
-        ],
-    }
     return {
         "enabled": True,
         "default_permission": "deny",
-        "rules": rules,
+        "rules": rules(system),
         "subjects": [{"id": role, "usernames": [role]} for role in roles],
         "policies": [
-            {"id": f"{role}-role", "rules": grants[role], "subjects": [role]} for role in roles
+            {"id": f"{role}-role", "rules": GRANTS[role], "subjects": [role]} for role in roles
         ],
     }
 

@@ -1,0 +1,32 @@
+"""Every Python tool in ``tools/`` loads and says how it is used: a tool that imports what
+moved or was renamed fails here, not the first time someone runs it."""
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+#: the tools that are Python programs, but test_report (it takes positional files only)
+TOOLS = sorted(
+    p.name
+    for p in (ROOT / "tools").iterdir()
+    if p.is_file()
+    and p.read_text(errors="replace").startswith("#!/usr/bin/env python")
+    and p.name != "test_report"
+)
+
+
+def test_the_tools_are_found() -> None:
+    assert {"bench_sim", "exactness", "load", "soak", "fault_campaign"} <= set(TOOLS), TOOLS
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_every_tool_loads_and_prints_its_usage(tool: str) -> None:
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / tool), "--help"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "usage" in (done.stdout + done.stderr).lower(), done.stdout

@@ -1,0 +1,133 @@
+"""The modules as the gateway knows them: what each said last (x_i(k) as its STATE carried it,
+the input it applied, its NMT state and fault), which are alive (:class:`~thmas_hil.algorithm.
+liveness.Liveness`), and bringing back those that are not operational (an NMT START at most
+once per M steps, never while an operator's stop or safe holds or the supervisor is gone)."""
+
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from thmas_hil.algorithm.liveness import Liveness
+from thmas_hil.apps.broadcast import Broadcaster
+from thmas_hil.link.messages import Level
+from thmas_hil.protocol.frames import FaultCode, NmtCommand, NmtState, State, Status
+
+Emit = Callable[..., None]
+
+
+class Roster:
+    """One gateway's view of its N modules."""
+
+    def __init__(
+        self, n_modules: int, M: int, lost_after: int, rejoin_after: int, out: Broadcaster,
+        emit: Emit,
+    ) -> None:  # fmt: skip
+        self.N = n_modules
+        self.M = M
+        self.out = out
+        self.emit = emit
+        self.liveness = Liveness(list(range(1, n_modules + 1)), lost_after, rejoin_after)
+        #: x_i as last heard (float32 values; NaN: never) and the inputs they applied
+        self.x = np.full(n_modules, np.nan)
+        self.n_prev = np.zeros(n_modules, dtype=np.int8)
+        self.nmt: dict[int, NmtState] = {}
+        self.faults: dict[int, FaultCode] = {}
+        #: STATE frames of operational modules taken, over the run
+        self.answers = 0
+        #: no automatic START (an operator's stop or safe holds; the supervisor is gone)
+        self.paused: Callable[[], bool] = lambda: False
+        self._restart_at: dict[int, int] = {}
+        self._nobody = self._clipped = False
+
+    def say_schedule(self, nobody: bool, clipped: bool, sigma: int, scheduled: int) -> None:
+        """Events when nobody is alive to schedule, and when sigma is clipped to N_alive."""
+        if nobody and not self._nobody:
+            self.emit(
+                Level.ERROR,
+                "no_module_alive",
+                "no module is alive: scheduling nobody until one answers again",
+            )
+        self._nobody = nobody
+        if clipped and not self._clipped and not nobody:
+            self.emit(
+                Level.WARNING,
+                "sigma_clipped",
+                f"sigma = {sigma} clipped to N_alive = {scheduled}",
+                sigma=scheduled,
+            )
+        self._clipped = clipped
+
+    def on_state(self, st: State, k: int) -> bool:
+        """A STATE of step k; whether it counts as the module's answer (it is operational)."""
+        i = st.module - 1
+        self.x[i] = st.x
+        self.n_prev[i] = st.n_applied
+        if not st.operational:
+            self._restart(st.module, k, "safe" if st.safe else "not operational")
+            return False
+        self.answers += 1
+        return True
+
+    def on_status(self, st: Status, k: int) -> bool:
+        """A STATUS (boot-up, heartbeat, fault); whether the module booted (its alive counter
+        tracking starts again)."""
+        self.nmt[st.module] = st.nmt_state
+        if st.fault_code != self.faults.get(st.module, FaultCode.NONE):
+            self.faults[st.module] = st.fault_code
+            if st.fault_code != FaultCode.NONE:  # a fault of the board's own (its watchdog...)
+                self.emit(
+                    Level.WARNING,
+                    "module_fault",
+                    f"module {st.module} reports {st.fault_code.name} "
+                    f"({st.nmt_state.name.lower()})",
+                    module=st.module,
+                    fault=st.fault_code.name,
+                )
+        booted = st.nmt_state == NmtState.BOOT_UP
+        if booted:
+            self.emit(Level.INFO, "module_boot", f"module {st.module} booted", module=st.module)
+        if st.nmt_state in (NmtState.PRE_OPERATIONAL, NmtState.SAFE, NmtState.STOPPED):
+            self._restart(st.module, k, st.nmt_state.name.lower())
+        return booted
+
+    def _restart(self, module: int, k: int, why: str) -> None:
+        """Bring a module that is not operational back, at most once per M steps (a START the
+        bus refused is tried again at the next step)."""
+        if self.paused() or k - self._restart_at.get(module, -self.M) < self.M:
+            return
+        if self.out.command(NmtCommand.START, module):
+            self._restart_at[module] = k
+            self.emit(
+                Level.INFO,
+                "module_restart",
+                f"module {module} was {why}: NMT START sent",
+                module=module,
+            )
+
+    def update(self, answered: set[int]) -> tuple[list[int], list[int]]:
+        """One step's answers into the liveness (an event for each module lost or back);
+        the modules newly lost and those back (their alive counter tracking starts again)."""
+        lost, back = self.liveness.update(answered)
+        for i in lost:
+            self.emit(
+                Level.WARNING,
+                "module_lost",
+                f"module {i} missed {self.liveness.lost_after} states: out of Phi",
+                module=i,
+            )
+        for i in back:
+            self.emit(
+                Level.INFO,
+                "module_rejoined",
+                f"module {i} answered {self.liveness.rejoin_after} steps: back in Phi",
+                module=i,
+            )
+        return lost, back
+
+    def reported(self, answered: set[int]) -> NDArray[np.float64]:
+        """x_i as heard this step; NaN for the modules that did not answer."""
+        x = np.full(self.N, np.nan)
+        idx = [i - 1 for i in answered]
+        x[idx] = self.x[idx]
+        return x
