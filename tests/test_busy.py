@@ -25,7 +25,7 @@ from thmas_hil.protocol.bustime import frame_bits, step_bus_time
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
-from thmas_hil.testing.campaign import hil
+from thmas_hil.testing.campaign import emulated_rig
 from thmas_hil.transport.pairbus import PairBus, pair
 
 
@@ -120,7 +120,7 @@ def test_lockstep_stall_longer_than_the_step_timeout_changes_nothing(
         holder.append(StallingBus(inner, 60, 1.2, step))
         return holder[0]
 
-    with hil(cfg, steps, wrap=wrap) as r:
+    with emulated_rig(cfg, steps, wrap=wrap) as r:
         r.gateway.hooks.append(lambda t: step.__setitem__(0, t.k + 1))
         traj = r.gateway.run(steps)
     assert holder[0].stalled == 2
@@ -191,7 +191,7 @@ def test_realtime_boards_run_in_their_own_process(pumps_data: dict[str, Any]) ->
 def test_lockstep_timing_report_and_telemetry_gauges(pumps_data: dict[str, Any]) -> None:
     cfg = config.parse(pumps_data)
     seen: list[dict[str, int]] = []
-    with hil(cfg, 30) as r:
+    with emulated_rig(cfg, 30) as r:
         r.gateway.hooks.append(lambda t: seen.append(t.counters))
         r.gateway.run(30)
     timing = r.gateway.timing()

@@ -26,7 +26,7 @@ from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Sync
-from thmas_hil.results.rerun_recorder import Recorder, read_recording
+from thmas_hil.results.rerun_recorder import RerunRecorder, read_recording
 from thmas_hil.runner import run_system
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
@@ -181,9 +181,9 @@ def test_rack_progress_crosses_processes() -> None:
 
 
 def _slow(delay: float) -> Any:
-    original = Recorder.on_telemetry
+    original = RerunRecorder.on_telemetry
 
-    def slow(self: Recorder, t: Any) -> None:
+    def slow(self: RerunRecorder, t: Any) -> None:
         time.sleep(delay)
         original(self, t)
 
@@ -195,7 +195,7 @@ def test_lockstep_waits_for_a_slow_recorder_and_loses_nothing(
 ) -> None:
     """A recorder far slower than the loop: the loop waits for it (bounded backpressure) and
     the recording holds every step."""
-    monkeypatch.setattr(Recorder, "on_telemetry", _slow(0.002))
+    monkeypatch.setattr(RerunRecorder, "on_telemetry", _slow(0.002))
     cfg = config.parse(pumps_data)
     (result,) = run_system(cfg, tmp_path, bus="virtual:slow-recorder", steps=600).values()
     assert result.failure is None and result.lost_by_recorder == 0
@@ -207,14 +207,14 @@ def test_lockstep_waits_for_a_slow_recorder_and_loses_nothing(
 def test_a_recorder_that_dies_fails_the_run(
     tmp_path: Path, pumps_data: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    original = Recorder.on_telemetry
+    original = RerunRecorder.on_telemetry
 
-    def dies(self: Recorder, t: Any) -> None:
+    def dies(self: RerunRecorder, t: Any) -> None:
         if t.k == 200:
             raise MemoryError("the recorder ran out of memory")
         original(self, t)
 
-    monkeypatch.setattr(Recorder, "on_telemetry", dies)
+    monkeypatch.setattr(RerunRecorder, "on_telemetry", dies)
     (result,) = run_system(
         config.parse(pumps_data), tmp_path, bus="virtual:dying-recorder", steps=600
     ).values()

@@ -20,7 +20,7 @@ from thmas_hil.link.messages import Command
 from thmas_hil.protocol.frames import NmtState
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
-from thmas_hil.testing.campaign import FlakyBus, hil
+from thmas_hil.testing.campaign import FlakyBus, emulated_rig
 
 
 class ListSource:
@@ -46,7 +46,7 @@ def test_hil_equals_simulation_in_lockstep(
     cfg = config.parse(data)
     system = resolve(cfg, steps)
     sim = simulate(system, heard="float32")
-    with hil(cfg, system.steps) as r:
+    with emulated_rig(cfg, system.steps) as r:
         got = r.gateway.run(steps)
     np.testing.assert_array_equal(got.x.astype(np.float32), sim.x.astype(np.float32))
     np.testing.assert_array_equal(got.active, sim.active)
@@ -73,7 +73,7 @@ def test_allow_unstable_gain_holds_for_the_gateway_as_for_the_simulator(
     system = resolve(cfg, 1200)
     assert system.warnings and "Theorem 1" in system.warnings[0]
     sim = simulate(system, heard="float32")
-    with hil(cfg, system.steps) as r:
+    with emulated_rig(cfg, system.steps) as r:
         got = r.gateway.run(system.steps)
     np.testing.assert_array_equal(got.x.astype(np.float32), sim.x.astype(np.float32))
     kinds = [e.kind for e in r.gateway.events]
@@ -107,7 +107,7 @@ def test_killed_module_is_lost_the_rest_converge_and_it_rejoins(pumps_data: dict
     pumps_data["gateway"] = {"lost_after": 3, "rejoin_after": 5, "step_timeout": 0.5}
     cfg = config.parse(pumps_data)
     system = resolve(cfg)
-    with hil(cfg, system.steps) as r:
+    with emulated_rig(cfg, system.steps) as r:
         traj = r.gateway.run(1500)
     events = list(r.gateway.events)
     lost = [e for e in events if e.kind == "module_lost"]
@@ -130,7 +130,7 @@ def test_sigma_is_clipped_to_the_live_modules(pumps_data: dict[str, Any]) -> Non
     pumps_data["modules"] = {"faults": [{"module": 4, "kind": "dropout", "from_step": 10}]}
     pumps_data["gateway"] = {"step_timeout": 0.5}
     cfg = config.parse(pumps_data)
-    with hil(cfg, 60) as r:
+    with emulated_rig(cfg, 60) as r:
         traj = r.gateway.run(60)
     assert traj.sigma[5] == 4 and traj.sigma[20] == 3
     assert any(e.kind == "sigma_clipped" for e in r.gateway.events)
@@ -154,7 +154,7 @@ def test_bad_supervisor_input_is_refused_and_changes_nothing(
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
     source = ListSource({1: [command]})
-    with hil(cfg, system.steps, source=source) as r:
+    with emulated_rig(cfg, system.steps, source=source) as r:
         traj = r.gateway.run(300)
     refused = [e for e in r.gateway.events if e.kind == "command_refused"]
     assert len(refused) == 1 and reason in refused[0].text and refused[0].k == 100
@@ -167,7 +167,7 @@ def test_good_supervisor_input_applies_at_the_boundary(pumps_data: dict[str, Any
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
     source = ListSource({1: [Command(sigma=2, x_leader=11.0, id=7, source="test")]})
-    with hil(cfg, system.steps, source=source) as r:
+    with emulated_rig(cfg, system.steps, source=source) as r:
         traj = r.gateway.run(300)
     assert traj.sigma[99] == 4 and traj.sigma[100] == 2
     assert traj.x_leader[100] == 10.0 and traj.x_leader[101] == 11.0
@@ -189,7 +189,7 @@ def test_send_failures_are_retried_counted_and_survived(
     pumps_data["gateway"] = {"step_timeout": 0.5 if failed else 5.0, "send_attempts": 4}
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 300)
-    with hil(cfg, system.steps, wrap=lambda bus: FlakyBus(bus, fail)) as r:
+    with emulated_rig(cfg, system.steps, wrap=lambda bus: FlakyBus(bus, fail)) as r:
         traj = r.gateway.run(300)
     c = r.gateway.counters
     assert (c.tx_retries > 0) == retries and (c.tx_failed > 0) == failed
@@ -203,7 +203,7 @@ def test_send_failures_are_retried_counted_and_survived(
 
 def test_stop_commands_every_module_into_safe_state(pumps_data: dict[str, Any]) -> None:
     cfg = config.parse(pumps_data)
-    with hil(cfg, cfg.system.steps) as r:
+    with emulated_rig(cfg, cfg.system.steps) as r:
         traj = r.gateway.run(10**6, stop=lambda: r.gateway.k >= 50)
         deadline = time.monotonic() + 60  # (returns as soon as they are)
         while time.monotonic() < deadline and any(b.nmt != NmtState.SAFE for b in r.rack.boards):
@@ -272,7 +272,7 @@ def test_the_boards_retry_a_refused_send_as_the_gateway_does(pumps_data: dict[st
     (:func:`thmas_hil.transport.canbus.send`), none lost, and the run is the simulation's."""
     cfg = config.parse(pumps_data)
     system = resolve(cfg, 200)
-    with hil(cfg, system.steps) as r:
+    with emulated_rig(cfg, system.steps) as r:
         before, inner = r.rack.sent, r.rack.bus
         flaky = FlakyBus(inner, lambda call: call % 2 == 0)
         r.rack.bus = flaky

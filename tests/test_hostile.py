@@ -28,7 +28,7 @@ from thmas_hil.link.keys import GatewayKeys, SystemKeys
 from thmas_hil.link.messages import Action, Command
 from thmas_hil.link.wire import decode_command
 from thmas_hil.protocol.frames import NmtState
-from thmas_hil.testing.campaign import hil
+from thmas_hil.testing.campaign import emulated_rig
 from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.zenoh_roles import client_spec, gateway_spec, router_spec
 from thmas_hil.transport.zenoh_session import Credentials, SessionSpec, matched, open_session
@@ -254,7 +254,7 @@ def test_operator_safe_state_holds_until_start(pumps_data: dict[str, Any]) -> No
         def silent_for(self) -> float | None:
             return None
 
-    with hil(cfg, 800, source=Source()) as r:
+    with emulated_rig(cfg, 800, source=Source()) as r:
         traj = r.gateway.run(800)
     ev = list(r.gateway.events)
     restarts = [e.k for e in ev if e.kind == "module_restart"]
@@ -391,7 +391,7 @@ def test_through_a_router_only_the_supervisor_steers_and_the_telemetry_flows(
                         token.undeclare()  # type: ignore[no-untyped-call]
             time.sleep(0.3)
             assert seen.try_recv() is None
-            with hil(cfg, 5, source=bridge) as r:
+            with emulated_rig(cfg, 5, source=bridge) as r:
                 bridge.attach(r.gateway)
                 r.gateway.run(5)
             wait(lambda: seen.try_recv() is not None, 120, "telemetry through the router")

@@ -49,7 +49,7 @@ from thmas_hil.protocol.frames import (
     sync_frames,
 )
 from thmas_hil.system import resolve
-from thmas_hil.testing.campaign import hil
+from thmas_hil.testing.campaign import emulated_rig
 from thmas_hil.transport.canbus import open_bus
 from thmas_hil.transport.files import Folder
 from thmas_hil.transport.loopback import zenoh_endpoint
@@ -151,7 +151,7 @@ def test_a_state_the_frame_cannot_carry_is_a_board_fault(impl: str) -> None:
     states the gateway rejected. Now each board reports STATE_RANGE (STATUS), goes to safe
     state and sends no STATE; the gateway counts no rejected frame and loses them."""
     cfg = _diverging(impl)
-    with hil(cfg, 400) as r:
+    with emulated_rig(cfg, 400) as r:
         r.gateway.run(400)
     faults = [e for e in r.gateway.events if e.kind == "module_fault"]
     assert {e.data["module"] for e in faults} == {1, 2, 3, 4}
@@ -194,7 +194,7 @@ def test_python_and_c_boards_fault_alike_frame_for_frame() -> None:
 def _forge_during(cfg: config.Config, steps: int) -> tuple[Any, list[str]]:
     """A run in which another node sends, at k = 50, a REF with x_L + 40, a GAIN with 400 x
     k_fb, an NMT STOP and a SYNC for the next step, each well formed (a valid CRC)."""
-    with hil(cfg, steps) as r:
+    with emulated_rig(cfg, steps) as r:
         codec = r.codec
         tap = open_bus(r.bus)
         sent: list[str] = []

@@ -29,8 +29,8 @@ def test_no_second_sign_sum_or_update() -> None:
         assert not re.search(r"x\s*\+\s*\(?\s*\w*\s*\*", code), f"{path}: eq. (2) written again"
 
 
-def test_the_law_and_the_plant_are_where_the_readme_says() -> None:
-    readme = (ROOT / "README.md").read_text()
+def test_the_law_and_the_plant_are_where_the_user_guide_says() -> None:
+    readme = (ROOT / "docs" / "user-guide.md").read_text()
     for where in (
         "algorithm/follower.py:disagreement",
         "algorithm/follower.py:quantise",

@@ -11,11 +11,11 @@ import pytest
 from thmas_hil import config
 from thmas_hil.cli.main import main
 from thmas_hil.link.messages import StepTelemetry
-from thmas_hil.results.rerun_recorder import Recorder, open_stream, read_recording
+from thmas_hil.results.rerun_recorder import RerunRecorder, open_stream, read_recording
 from thmas_hil.runner import run_system
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
-from thmas_hil.testing.campaign import hil
+from thmas_hil.testing.campaign import emulated_rig
 
 SIGNALS = [
     "/x",
@@ -42,9 +42,9 @@ def test_every_step_of_every_signal_is_in_the_recording(
     K = 400
     path = tmp_path / "run.rrd"
     stream = open_stream(path, n_modules=4)
-    recorder = Recorder(stream, 4, cfg.system.Ts, batch=64)
+    recorder = RerunRecorder(stream, 4, cfg.system.Ts, batch=64)
     seen: list[StepTelemetry] = []
-    with hil(cfg, K) as r:
+    with emulated_rig(cfg, K) as r:
         r.gateway.hooks += [seen.append, recorder.on_telemetry]
         r.gateway.event_hooks.append(recorder.on_event)
         r.gateway.run(K)

@@ -24,7 +24,7 @@ from thmas_hil.results.rerun_recorder import blueprint, read_recording
 from thmas_hil.runner import RunResult, run_system
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import arm_config, resolve
-from thmas_hil.testing.campaign import hil
+from thmas_hil.testing.campaign import emulated_rig
 
 STEPS = 600
 
@@ -109,7 +109,7 @@ def test_without_its_supervisor_an_arm_holds_in_safe_state_and_resumes(
         if e.kind == "supervisor_lost":  # back 0.3 s after the gateway said so
             threading.Timer(0.3, gone.__setitem__, ("since", None)).start()
 
-    with hil(cfg, steps, source=Supervised(resolve(cfg, steps).decisions)) as r:
+    with emulated_rig(cfg, steps, source=Supervised(resolve(cfg, steps).decisions)) as r:
         gw = r.gateway
         gw.event_hooks.append(back_soon)
         gw.hooks.append(lambda t: gone.__setitem__("since", time.monotonic() - 1.0)

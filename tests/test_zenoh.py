@@ -58,7 +58,7 @@ class Scripted:
         return
 
 
-class Recorder:
+class SupervisorLog:
     """Everything a supervisor sees, kept per gateway."""
 
     def __init__(
@@ -89,12 +89,12 @@ def supervise(tmp_path: Path) -> Iterator[Any]:
     """Open a supervisor session (closed at the end) for a system file."""
     closers: list[Any] = []
 
-    def make(cfg_path: Path, gateways: list[str], commands: list[Command]) -> Recorder:
+    def make(cfg_path: Path, gateways: list[str], commands: list[Command]) -> SupervisorLog:
         cfg = config.load(cfg_path)
         ctx = open_session(client_spec(cfg, "supervisor", gateways))
         session = ctx.__enter__()
         sup = Supervisor(session, cfg, gateways, policy=Scripted(commands), report=lambda s: None)
-        rec = Recorder(sup, session, gateways, cfg.system.name)
+        rec = SupervisorLog(sup, session, gateways, cfg.system.name)
         closers.extend([rec.close, sup.close, lambda: ctx.__exit__(None, None, None)])
         return rec
 
@@ -303,7 +303,7 @@ def test_every_session_listens_on_loopback_with_scouting_off(
 def test_status_queryable_answers_with_the_gateways_state(tmp_path: Path) -> None:
     cfg = config.load(write_system(tmp_path, ["gw0"], steps=50))
     with (
-        campaign.hil(cfg, 50) as r,
+        campaign.emulated_rig(cfg, 50) as r,
         open_session(gateway_spec(cfg, "gw0")) as gw,
         open_session(client_spec(cfg, "supervisor")) as sup,
     ):

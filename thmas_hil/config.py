@@ -1,6 +1,6 @@
 """Configuration: one YAML file per system, validated in full before anything runs.
 
-The paper's symbols map to keys as follows (see README): N -> ``system.N``, T_s ->
+The paper's symbols map to keys as follows (see docs/user-guide.md): N -> ``system.N``, T_s ->
 ``system.Ts``, M -> ``system.M`` (eq. 11), w -> ``plant.w`` or derived for an MMC
 (w = i N T_s / C, Sec. 4.1), k_fb -> ``control.k_fb`` (eq. 23), sigma(m) and u_L(m) ->
 ``supervisor.profile`` (eq. 1), x_i(0) -> ``initial.x``.

@@ -141,13 +141,13 @@ class ResolvedSystem:
         return self.plant.max_abs_gain(self.steps)
 
     def leader(
-        self, scheduler_name: str | None = None, *, float32: bool, unheard: bool = False
+        self, scheduler_name: str | None = None, *, float32: bool, nan_heard: bool = False
     ) -> Leader:
         """The leader of this system (the simulator's and the gateway's)."""
         cfg = self.config
         sched = scheduler(scheduler_name or cfg.control.scheduler, self.N)
         return Leader(
-            self.M, self.decisions[0], cfg.control.k_fb, sched, float32=float32, unheard=unheard
+            self.M, self.decisions[0], cfg.control.k_fb, sched, float32=float32, nan_heard=nan_heard
         )
 
 

@@ -128,7 +128,7 @@ class Leader:
         Chooses the active set.
     float32 : bool
         Whether the followers hear x_L, k_fb and each other as float32 (the CAN frames).
-    unheard : bool
+    nan_heard : bool
         Whether ``heard`` may hold NaN (a follower never heard, on a bus); it counts as at x_L.
     """
 
@@ -140,14 +140,14 @@ class Leader:
         scheduler: Scheduler,
         *,
         float32: bool,
-        unheard: bool = False,
+        nan_heard: bool = False,
     ) -> None:
         assert first.sigma is not None and first.x_leader is not None
         self.layer = LeaderLayer(M, first.sigma, first.x_leader, k_fb)
         self.scheduler = scheduler
         self.M = M
         self.hear = _float32 if float32 else float
-        self.unheard = unheard
+        self.nan_heard = nan_heard
         n = scheduler.n_followers
         self._available: tuple[int, ...] = tuple(range(n))
         self._x = np.empty(n + 1)
@@ -181,7 +181,7 @@ class Leader:
             if self.scheduler.state_dependent:
                 x[:-1] = heard
                 x[-1] = xl
-                if self.unheard:
+                if self.nan_heard:
                     np.nan_to_num(x, copy=False, nan=xl)
             active = self.scheduler.next(sigma, x)
         return LeaderStep(k, ctx, sigma, active, xl, cached[2])

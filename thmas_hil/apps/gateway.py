@@ -40,7 +40,7 @@ from thmas_hil.link.presence import RUN_END
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import Gain, Nmt, NmtCommand, Reference, State, Sync
 from thmas_hil.protocol.rx import RxGuard
-from thmas_hil.results.collect import Hook, TrajectoryRecorder
+from thmas_hil.results.collect import Hook, TrajectoryCollector
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
 from thmas_hil.transport.evidence import BoardsEvidence
@@ -131,14 +131,14 @@ class Gateway:
         self.desk = CommandDesk(
             source if source is not None else ProfileSource(system.decisions), self.emit
         )
-        self.leader = system.leader(float32=True, unheard=True)
+        self.leader = system.leader(float32=True, nan_heard=True)
         #: an operator's stop / safe command holds until a start command: no automatic START
         self.held: Action | None = None
         #: why the run could not go on (see :class:`HaltError`), or None
         self.halted: str | None = None
         self.running = True
         self._stop: Callable[[], bool] = lambda: False
-        self.recorder = TrajectoryRecorder(
+        self.collector = TrajectoryCollector(
             self.N, self.M, system.w_max, cfg.control.quantised, system.plant
         )
         if gw.keep_trajectory:  # (5N + 8) B a step, doubling; x, n, u as float64 at the end
@@ -148,7 +148,7 @@ class Gateway:
                 "gateway.keep_trajectory",
                 "gateway.keep_trajectory: false (telemetry and the recorder still see every step)",
             )
-            self.hooks.append(self.recorder)
+            self.hooks.append(self.collector)
 
     @property
     def source(self) -> CommandSource:
@@ -308,9 +308,9 @@ class Gateway:
         self.out.sync(k, [])
         final = self._telemetry(k, 0, x_leader, self._answers(k), ())
         for hook in self.hooks:
-            if hook is not self.recorder:
+            if hook is not self.collector:
                 hook(final)
-        traj = self.recorder.trajectory(final)
+        traj = self.collector.trajectory(final)
         traj.config = self.cfg.model_dump(mode="json")
         traj.warnings = list(self.system.warnings)
         return traj

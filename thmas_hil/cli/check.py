@@ -74,11 +74,11 @@ def _check_recorded(
 ) -> "ConformanceReport":
     """``check`` with each step also logged to ``rrd`` under the entities of ``run``."""
     from thmas_hil.results.conformance import check
-    from thmas_hil.results.rerun_recorder import Recorder, open_stream
+    from thmas_hil.results.rerun_recorder import RerunRecorder, open_stream
     from thmas_hil.system import resolve
 
     stream = open_stream(rrd, n_modules=cfg.system.N)
-    recorder = Recorder(stream, cfg.system.N, cfg.system.Ts)
+    recorder = RerunRecorder(stream, cfg.system.N, cfg.system.Ts)
     try:
         result = check(resolve(cfg), frames, report, on_step=recorder.on_telemetry)
         recorder.flush()

@@ -83,11 +83,11 @@ def _simulate(
         traj.save(npz.file)
         print(f"wrote {npz.path}")
     if rrd is not None:
-        from thmas_hil.results.rerun_recorder import Recorder, open_stream  # 0.4 s: when asked
+        from thmas_hil.results.rerun_recorder import RerunRecorder, open_stream  # 0.4 s: when asked
 
         assert traj is not None
         stream = open_stream(rrd, n_modules=cfg.system.N)
-        Recorder(stream, cfg.system.N, cfg.system.Ts).log_trajectory(traj)
+        RerunRecorder(stream, cfg.system.N, cfg.system.Ts).log_trajectory(traj)
         stream.disconnect()
         print(f"wrote {rrd.path} (open it with: rerun {rrd.path})")
     return 0

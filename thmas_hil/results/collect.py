@@ -12,7 +12,7 @@ from thmas_hil.results.trajectory import Trajectory
 Hook = Callable[[StepTelemetry], None]
 
 
-class TrajectoryRecorder:
+class TrajectoryCollector:
     """Collects telemetry into a :class:`Trajectory` (x(k), q(k), n(k), sigma(k)), compactly:
     (5N + 8) bytes a step in arrays that double when full (the frames carry float32, so x
     is kept as float32 without loss).

@@ -146,7 +146,7 @@ def check(
     cfg = system.config
     n, M = system.N, system.M
     steps = _steps(frames, report)
-    leader = system.leader(float32=True, unheard=True)
+    leader = system.leader(float32=True, nan_heard=True)
     gw = cfg.gateway
     liveness = Liveness(list(range(1, n + 1)), gw.lost_after, gw.rejoin_after)
     heard = np.full(n, np.nan)

@@ -13,14 +13,14 @@ from thmas_hil.link.keys import GatewayKeys, SystemKeys
 from thmas_hil.link.messages import Event, Level
 from thmas_hil.link.presence import RUN_END, Presence
 from thmas_hil.link.wire import decode_event, decode_telemetry
-from thmas_hil.results.rerun_recorder import Recorder
+from thmas_hil.results.rerun_recorder import RerunRecorder
 
 #: events a gateway gets recorded a second at most (its own are far fewer: a flood is not)
 EVENTS_PER_S = 200
 
 
 class LinkRecorder:
-    """One :class:`Recorder` per gateway (entity prefix ``/<gateway>`` when there are several),
+    """One :class:`RerunRecorder` per gateway (entity prefix ``/<gateway>`` when there are several),
     fed from Zenoh by a polling thread (channels, not callbacks: no exit hang). Pass the
     ``recorders`` of an earlier link to carry on after a restart (gaps are then counted)."""
 
@@ -32,16 +32,16 @@ class LinkRecorder:
         stream: rr.RecordingStream,
         n_modules: int,
         Ts: float,
-        recorders: dict[str, Recorder] | None = None,
+        recorders: dict[str, RerunRecorder] | None = None,
     ) -> None:
         fifo = zenoh.handlers.FifoChannel
-        self.recorders: dict[str, Recorder] = {}
+        self.recorders: dict[str, RerunRecorder] = {}
         self._subs = []
         for g in gateways:
             keys = GatewayKeys(system, g)
             prefix = f"/{g}" if len(gateways) > 1 else ""
             self.recorders[g] = (
-                recorders[g] if recorders else Recorder(stream, n_modules, Ts, prefix=prefix)
+                recorders[g] if recorders else RerunRecorder(stream, n_modules, Ts, prefix=prefix)
             )
             self._subs.append((g, "t", session.declare_subscriber(keys.telemetry, fifo(1_000_000))))
             self._subs.append((g, "e", session.declare_subscriber(keys.events, fifo(100_000))))

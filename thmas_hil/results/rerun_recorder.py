@@ -127,7 +127,7 @@ class _Block:
     counters: list[dict[str, int]] = field(default_factory=list)
 
 
-class Recorder:
+class RerunRecorder:
     """Logs runs of one system to a Rerun recording stream.
 
     Parameters

@@ -33,7 +33,7 @@ class Trajectory:
         The applied input: n_i(k) in {-1, 0, 1} when quantised (eq. 30), u_i(k) (eq. 23)
         otherwise; 0 for inactive followers. The same quantity in simulation and HIL (a HIL
         run derives continuous u_i from the reported states, see
-        :class:`thmas_hil.results.collect.TrajectoryRecorder`).
+        :class:`thmas_hil.results.collect.TrajectoryCollector`).
     sigma : (K,) int
         sigma(m) in force at step k (eq. 6).
     w : float

@@ -158,13 +158,13 @@ class SweepResult:
     def to_rrd(self, cfg: Config, file: "Output | Path") -> None:
         """Each case's run on the config's own x(0) (seed 0), kept whole this once, under
         ``/<case>/`` with the entities of ``thmas-hil run``."""
-        from thmas_hil.results.rerun_recorder import Recorder, open_stream  # noqa: PLC0415
+        from thmas_hil.results.rerun_recorder import RerunRecorder, open_stream  # noqa: PLC0415
 
         stream = open_stream(file, n_modules=cfg.system.N, groups=[c.path() for c in self.cases])
         try:
             for case in self.cases:
                 traj = simulate(resolve(with_case(cfg, case, 0)))
-                Recorder(
+                RerunRecorder(
                     stream, cfg.system.N, cfg.system.Ts, prefix=f"/{case.path()}"
                 ).log_trajectory(traj)
         finally:

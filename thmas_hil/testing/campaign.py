@@ -74,7 +74,7 @@ class CampaignRig:
 
 
 @contextmanager
-def hil(
+def emulated_rig(
     cfg: Config,
     steps: int,
     wrap: Callable[[can.BusABC], can.BusABC] | None = None,
@@ -126,7 +126,7 @@ def dropout(cfg: Config, n_drop: int, seed: int, steps: int = 1200) -> Figures:
         modules={"faults": faults},
         gateway={"step_timeout": 0.5, "lost_after": 3, "rejoin_after": 5},
     )
-    with hil(cfg, steps) as r:
+    with emulated_rig(cfg, steps) as r:
         traj = r.gateway.run(steps)
     ev = list(r.gateway.events)
     detect, rejoin, rest_error = [], [], []
@@ -246,9 +246,9 @@ def frame_flood(cfg: Config, n_frames: int, seed: int, steps: int = 600) -> Figu
     """``n_frames`` random and corrupt frames injected during a run, compared with a clean run
     of the same config: who dropped what, and whether the trajectory changed."""
     cfg = cfg.derive(gateway={"step_timeout": 5.0})
-    with hil(cfg, steps) as r:
+    with emulated_rig(cfg, steps) as r:
         clean = r.gateway.run(steps)
-    with hil(cfg, steps) as r:
+    with emulated_rig(cfg, steps) as r:
         inj = Injector(cfg, r.codec, r.bus, seed)
         done = threading.Event()
         per_step = max(1, n_frames // steps)
@@ -303,10 +303,10 @@ def forged_states(cfg: Config, count: int, seed: int, steps: int = 600) -> Figur
     no sender authentication: whichever of the forged and the real frame comes first is taken,
     the other is dropped as a repeated alive counter. This measures what that does."""
     cfg = cfg.derive(gateway={"step_timeout": 5.0})
-    with hil(cfg, steps) as r:
+    with emulated_rig(cfg, steps) as r:
         clean = r.gateway.run(steps)
     rng = random.Random(seed)
-    with hil(cfg, steps) as r:
+    with emulated_rig(cfg, steps) as r:
         codec = r.codec
         tap = open_bus(r.bus)
         forged = 0
@@ -399,7 +399,7 @@ def bus_errors(cfg: Config, seed: int, steps: int = 800) -> Figures:
     def fail(n: int) -> bool:
         return n % 37 == 0 or burst <= n < burst + 30
 
-    with hil(cfg, steps, wrap=lambda b: FlakyBus(b, fail), filtered=False) as r:
+    with emulated_rig(cfg, steps, wrap=lambda b: FlakyBus(b, fail), filtered=False) as r:
         tap = open_bus(r.bus)
         errors = 0
 
@@ -494,7 +494,7 @@ def bad_commands(cfg: Config, folder: Path, flood: int, seed: int, steps: int = 
 def _command_run(
     cfg: Config, steps: int, good: list[Command], payloads: list[bytes], flood: int
 ) -> dict[str, Any]:
-    with ExitStack() as stack, hil(cfg, 10 * steps) as r:
+    with ExitStack() as stack, emulated_rig(cfg, 10 * steps) as r:
         gw = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
         sup = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
         bridge = GatewayBridge.from_config(gw, cfg, GATEWAY)
@@ -596,7 +596,7 @@ def gateway_killed(cfg: Config, watchdog: float, steps: int = 200) -> Figures:
     must reach safe state within its watchdog time (+ one timer tick)."""
     cfg = cfg.derive(modules={"watchdog": watchdog}, gateway={"step_timeout": 5.0})
     # the boards' own watchdog is under test: they keep time as real boards do
-    with hil(cfg, steps, linked=False) as r:
+    with emulated_rig(cfg, steps, linked=False) as r:
         r.gateway.start()
         for _ in range(steps):
             r.gateway.step()
@@ -635,7 +635,7 @@ def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
     )
     path = folder / "restart.rrd"
     stream = open_stream(path, n_modules=cfg.system.N)
-    with ExitStack() as stack, hil(cfg, steps) as r:
+    with ExitStack() as stack, emulated_rig(cfg, steps) as r:
         gw = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
         bridge = GatewayBridge.from_config(gw, cfg, GATEWAY)
         stack.callback(bridge.close)
@@ -716,7 +716,7 @@ def load(cfg: Config, folder: Path, seconds: float) -> Figures:
     steps = 10**9
     stream = open_stream(folder / "load.rrd", n_modules=cfg.system.N)
     samples: list[tuple[float, float]] = []
-    with ExitStack() as stack, hil(cfg, 10**6) as r:
+    with ExitStack() as stack, emulated_rig(cfg, 10**6) as r:
         gw = stack.enter_context(open_session(gateway_spec(cfg, GATEWAY)))
         rec_s = stack.enter_context(open_session(client_spec(cfg, RECORDER_USER)))
         bridge = GatewayBridge.from_config(gw, cfg, GATEWAY)
