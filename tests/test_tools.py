@@ -1,6 +1,7 @@
 """Every Python tool in ``tools/`` loads and says how it is used: a tool that imports what
 moved or was renamed fails here, not the first time someone runs it."""
 
+import os
 import subprocess
 import sys
 
@@ -27,6 +28,7 @@ def test_every_tool_loads_and_prints_its_usage(tool: str) -> None:
     done = subprocess.run(
         [sys.executable, str(ROOT / "tools" / tool), "--help"],
         cwd=ROOT, capture_output=True, text=True, timeout=120, check=False,
+        env=os.environ | {"PYTHONPATH": str(ROOT)},  # (this tree, whatever is installed)
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "usage" in (done.stdout + done.stderr).lower(), done.stdout

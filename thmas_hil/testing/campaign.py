@@ -24,6 +24,7 @@ import rerun as rr
 import zenoh
 
 from thmas_hil.apps.bridge import GatewayBridge
+from thmas_hil.apps.clock import Lockstep
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.assembly import (
@@ -48,7 +49,7 @@ from thmas_hil.protocol.frames import (
     State,
     Sync,
 )
-from thmas_hil.results.link_recorder import LinkRecorder
+from thmas_hil.results.link_recorder import LinkRecorder, RecorderPace
 from thmas_hil.results.rerun_recorder import open_stream
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import open_bus
@@ -707,8 +708,8 @@ def recording_texts(path: Path) -> list[str]:
 
 # -- 8. load -------------------------------------------------------------------------------------
 def load(cfg: Config, folder: Path, seconds: float) -> Figures:
-    """The loop as fast as it goes for ``seconds`` with telemetry and recording on: memory,
-    missed steps, drops."""
+    """The loop as fast as it goes for ``seconds`` with telemetry and recording on, paced by
+    its recorder as ``thmas-hil run`` is (lockstep): memory, missed steps, drops."""
     own = Folder.create(folder, force=True)
     cfg = loopback_deployment(cfg, own).derive(
         gateway={"step_timeout": 5.0, "keep_trajectory": False}
@@ -724,6 +725,8 @@ def load(cfg: Config, folder: Path, seconds: float) -> Figures:
         bridge.attach(r.gateway)
         link = LinkRecorder(rec_s, cfg.system.name, [GATEWAY], stream, cfg.system.N, cfg.system.Ts)
         link.start()
+        if isinstance(r.gateway.clock, Lockstep):  # as in run: the recorder keeps up, no backlog
+            r.gateway.clock.paced_by.append(RecorderPace(link, GATEWAY))
         while not bridge.subscribed():
             time.sleep(0.01)
         t0 = time.monotonic()
