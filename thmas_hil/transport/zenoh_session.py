@@ -81,8 +81,8 @@ IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 
 def _addresses(endpoint: str) -> list[ipaddress.IPv4Address | ipaddress.IPv6Address]:
     """The addresses a ``proto/host:port[?meta][#config]`` listen endpoint binds, resolved as
-    the OS resolves them (``0`` and ``0x0`` are 0.0.0.0, ``127.1`` is 127.0.0.1; an IPv4-mapped
-    IPv6 address is its IPv4 address)."""
+    the OS resolves them (``0`` and ``0x0`` are the unspecified IPv4 address, which the caller
+    refuses; ``127.1`` is 127.0.0.1; an IPv4-mapped IPv6 address is its IPv4 address)."""
     proto, _, rest = endpoint.partition("/")
     if proto not in IP_PROTOCOLS:
         raise ZenohError(
