@@ -157,15 +157,7 @@ def run_system(
     stream = _recording(cfg, folder, list(arms), connect, steps)
     with ExitStack() as stack:
         stack.callback(stream.disconnect)
-        if cfg.zenoh.router is not None:  # the router first: every app is its client
-            stack.enter_context(open_session(router_spec(cfg)))
-        sup_session = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
-        rec_session = stack.enter_context(open_session(client_spec(cfg, RECORDER_USER)))
-        link = LinkRecorder(
-            rec_session, cfg.system.name, list(arms), stream, cfg.system.N, cfg.system.Ts
-        )
-        stack.callback(link.close)
-        link.start()
+        sup_session, link = _sessions(stack, cfg, list(arms), stream)
         policy = policy_for(cfg, steps)
         run = _wire(stack, cfg, systems, link, bus, policy, log=log, boards=boards, stop=stop,
                     progress=progress, bus_kwargs=bus_kwargs or {}, warn=warn)  # fmt: skip
@@ -185,6 +177,21 @@ def run_system(
     for name, result in results.items():
         result.write(folder, "" if len(arms) == 1 else f"-{name}")
     return results
+
+
+def _sessions(
+    stack: ExitStack, cfg: Config, names: list[str], stream: rr.RecordingStream
+) -> tuple[Any, LinkRecorder]:
+    """The router (when the config has one: every app is its client), the supervisor's
+    session and the recorder, started on its own session."""
+    if cfg.zenoh.router is not None:
+        stack.enter_context(open_session(router_spec(cfg)))
+    sup_session = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
+    rec_session = stack.enter_context(open_session(client_spec(cfg, RECORDER_USER)))
+    link = LinkRecorder(rec_session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts)
+    stack.callback(link.close)
+    link.start()
+    return sup_session, link
 
 
 def _recording(

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from thmas_hil.apps.supervisor import Policy
     from thmas_hil.config import Config
     from thmas_hil.results.trajectory import Trajectory
+    from thmas_hil.system import ResolvedSystem
 
 
 def add_parser(sub: Any, full: bool = True) -> None:
@@ -96,24 +97,9 @@ def wait_for_supervisor(
 
 
 def run(args: argparse.Namespace) -> int:
-    from thmas_hil import config
     from thmas_hil.assembly import hil_rig
-    from thmas_hil.errors import ConfigError
-    from thmas_hil.link.messages import Level
-    from thmas_hil.system import arm_named, resolve
-    from thmas_hil.transport.zenoh_roles import gateway_names
 
-    cfg = config.load(args.config)
-    names = gateway_names(cfg)
-    name = args.name or names[0]
-    if name not in names:
-        raise ConfigError(f"--name {name}: the system's gateways are {', '.join(names)}")
-    # an arm's gateway runs its arm's system: its plant's phase, modulation, bus, ID offset
-    own = arm_named(cfg, name if cfg.arms else None, args.steps)
-    system = resolve(own, args.steps)
-    for w in system.warnings:
-        print(w, file=sys.stderr)
-
+    cfg, name, own, system = _own_system(args)
     bus, extra = resolve_bus(args, own, "virtual:thmas")
     stop = StopFlag().install()
     with ExitStack() as stack:
@@ -135,15 +121,7 @@ def run(args: argparse.Namespace) -> int:
             )
         )
         gateway = rig.gateway
-        bar = ProgressBar(enabled=sys.stderr.isatty())
-        gateway.event_hooks.append(lambda e: bar.say(str(e)) if e.level >= Level.WARNING else None)
-        gateway.hooks.append(
-            lambda t: (
-                bar(t.k + 1, system.steps, f"sigma {t.sigma}  alive {len(t.alive)}")
-                if t.k < system.steps and bar.due()
-                else None
-            )
-        )
+        bar = _progress(gateway, system.steps)
         if args.zenoh:
             _link(args, cfg, name, gateway, stack, stop)
         print(
@@ -159,6 +137,44 @@ def run(args: argparse.Namespace) -> int:
         print(f"thmas-hil gateway: error: {failure}", file=sys.stderr)
         return 1
     return 130 if stop else 0
+
+
+def _own_system(
+    args: argparse.Namespace,
+) -> tuple["Config", str, "Config", "ResolvedSystem"]:
+    """The config, the gateway's name, its own (arm's) config and its system resolved: an
+    arm's gateway runs its arm's system (its plant's phase, modulation, bus, ID offset)."""
+    from thmas_hil import config
+    from thmas_hil.errors import ConfigError
+    from thmas_hil.system import arm_named, resolve
+    from thmas_hil.transport.zenoh_roles import gateway_names
+
+    cfg = config.load(args.config)
+    names = gateway_names(cfg)
+    name = args.name or names[0]
+    if name not in names:
+        raise ConfigError(f"--name {name}: the system's gateways are {', '.join(names)}")
+    own = arm_named(cfg, name if cfg.arms else None, args.steps)
+    system = resolve(own, args.steps)
+    for w in system.warnings:
+        print(w, file=sys.stderr)
+    return cfg, name, own, system
+
+
+def _progress(gateway: "Gateway", steps: int) -> ProgressBar:
+    """A progress bar on a terminal, fed by the gateway's telemetry, its warnings above it."""
+    from thmas_hil.link.messages import Level
+
+    bar = ProgressBar(enabled=sys.stderr.isatty())
+    gateway.event_hooks.append(lambda e: bar.say(str(e)) if e.level >= Level.WARNING else None)
+    gateway.hooks.append(
+        lambda t: (
+            bar(t.k + 1, steps, f"sigma {t.sigma}  alive {len(t.alive)}")
+            if t.k < steps and bar.due()
+            else None
+        )
+    )
+    return bar
 
 
 def _link(

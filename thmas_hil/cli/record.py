@@ -10,7 +10,10 @@ from thmas_hil.cli.common import add_force, add_watch_arguments, output, watched
 from thmas_hil.cli.stopping import StopFlag
 
 if TYPE_CHECKING:
+    import zenoh
+
     from thmas_hil.config import Config
+    from thmas_hil.results.link_recorder import LinkRecorder
     from thmas_hil.transport.files import Output
 
 
@@ -37,10 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
-    import zenoh
-
     from thmas_hil.apps.viewer import spawn_viewer
-    from thmas_hil.link.keys import SystemKeys
     from thmas_hil.results.link_recorder import LinkRecorder
     from thmas_hil.results.rerun_recorder import log_currents, open_stream
     from thmas_hil.transport.zenoh_roles import client_spec
@@ -51,7 +51,6 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
     if args.viewer:
         _, connect = spawn_viewer()
     stop = StopFlag().install()
-    deadline = None if args.duration is None else time.monotonic() + args.duration
     # several gateways (the arms of a converter): side by side, as run records them
     stream = open_stream(
         out,
@@ -66,31 +65,54 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
                 session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts
             )
             link.start()
-            tokens = session.liveliness().declare_subscriber(
-                SystemKeys(cfg.system.name).gateways_alive,
-                zenoh.handlers.FifoChannel(1000),
-                history=True,
-            )
-            print(f"recording {', '.join(names)}: waiting for telemetry ...", file=sys.stderr)
-            while not stop and (deadline is None or time.monotonic() < deadline):
-                time.sleep(0.05)
-                while (sample := tokens.try_recv()) is not None:
-                    g = SystemKeys.gateway_of(str(sample.key_expr))
-                    if g not in names:
-                        continue
-                    alive = sample.kind == zenoh.SampleKind.PUT
-                    link.presence[g].token(alive, time.monotonic())
-                    print(f"gateway {g} {'alive: recording' if alive else 'gone'}", file=sys.stderr)
-                now = time.monotonic()
-                if args.until_gone and all(
-                    p.finished(now, args.gone_after) for p in link.presence.values()
-                ):
-                    print(f"gateways {', '.join(names)} gone: stopping", file=sys.stderr)
-                    break
-            tokens.undeclare()  # type: ignore[no-untyped-call]
+            _follow(session, link, cfg.system.name, names, args, stop)
             link.close()
     finally:
         stream.disconnect()
+    return _report(link, args.out)
+
+
+def _follow(
+    session: "zenoh.Session",
+    link: "LinkRecorder",
+    system: str,
+    names: list[str],
+    args: argparse.Namespace,
+    stop: StopFlag,
+) -> None:
+    """Record until stopped, ``--duration`` is over or (``--until-gone``) every gateway has
+    finished; the gateways' liveliness tokens say who is there."""
+    import zenoh
+
+    from thmas_hil.link.keys import SystemKeys
+
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    tokens = session.liveliness().declare_subscriber(
+        SystemKeys(system).gateways_alive,
+        zenoh.handlers.FifoChannel(1000),
+        history=True,
+    )
+    print(f"recording {', '.join(names)}: waiting for telemetry ...", file=sys.stderr)
+    while not stop and (deadline is None or time.monotonic() < deadline):
+        time.sleep(0.05)
+        while (sample := tokens.try_recv()) is not None:
+            g = SystemKeys.gateway_of(str(sample.key_expr))
+            if g not in names:
+                continue
+            alive = sample.kind == zenoh.SampleKind.PUT
+            link.presence[g].token(alive, time.monotonic())
+            print(f"gateway {g} {'alive: recording' if alive else 'gone'}", file=sys.stderr)
+        now = time.monotonic()
+        if args.until_gone and all(
+            p.finished(now, args.gone_after) for p in link.presence.values()
+        ):
+            print(f"gateways {', '.join(names)} gone: stopping", file=sys.stderr)
+            break
+    tokens.undeclare()  # type: ignore[no-untyped-call]
+
+
+def _report(link: "LinkRecorder", out: str) -> int:
+    """What was recorded and lost per gateway; 1 when the recorder stopped on an error."""
     for g, rec in link.recorders.items():
         end = link.ended_at.get(g)
         tail = max(end - link.last_k.get(g, -1), 0) if end is not None else 0
@@ -105,7 +127,7 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
             f"{link.events_dropped} events beyond the rate recorded",
             file=sys.stderr,
         )
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     if link.failure is not None:
         print(f"thmas-hil record: error: the recorder stopped: {link.failure}", file=sys.stderr)
         return 1

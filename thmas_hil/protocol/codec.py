@@ -176,87 +176,60 @@ class Codec:
         return bytes(out)
 
     @staticmethod
-    def _bad_value(
-        msg: can.Message, data: bytes, layout: MessageLayout, values: list[float]
-    ) -> FrameError:
-        """The rejection for the first value outside its signal's range (or not finite)."""
+    def _bad_value(layout: MessageLayout, values: list[float]) -> tuple[RejectReason, str]:
+        """Why the first value outside its signal's range (or not finite) is refused."""
         for s, v in zip(layout.signals, values, strict=True):
             if s.is_float and not math.isfinite(v):
-                return FrameError(
-                    Rejected(
-                        RejectReason.NON_FINITE,
-                        msg.arbitration_id,
-                        data,
-                        f"{layout.name}.{s.name} = {v}",
-                    )
-                )
+                return RejectReason.NON_FINITE, f"{layout.name}.{s.name} = {v}"
             if not s.minimum <= v <= s.maximum:
-                return FrameError(
-                    Rejected(
-                        RejectReason.OUT_OF_RANGE,
-                        msg.arbitration_id,
-                        data,
-                        f"{layout.name}.{s.name} = {v:g} outside [{s.minimum:g}, {s.maximum:g}]",
-                    )
+                return (
+                    RejectReason.OUT_OF_RANGE,
+                    f"{layout.name}.{s.name} = {v:g} outside [{s.minimum:g}, {s.maximum:g}]",
                 )
         raise AssertionError("no value out of range")
 
-    def decode(self, msg: can.Message) -> Frame:
-        """The typed frame in ``msg``; raises :class:`FrameError` saying why it is rejected."""
-        data = bytes(msg.data)
-        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
-            kind = (
-                "extended ID"
-                if msg.is_extended_id
-                else "remote frame"
-                if msg.is_remote_frame
-                else "error frame"
-                if msg.is_error_frame
-                else "CAN FD frame"
-            )
-            raise FrameError(
-                Rejected(
-                    RejectReason.WRONG_FORMAT,
-                    msg.arbitration_id,
-                    data,
-                    f"{kind}; the protocol uses classic data frames",
+    def _checked(self, msg: can.Message, data: bytes) -> tuple[_Layout, int, list[float]]:
+        """The layout, module and values of ``msg``, every check passed; raises
+        :class:`FrameError` with the first that fails (format, ID, length, CRC, range)."""
+
+        def reject(reason: RejectReason, detail: str) -> FrameError:
+            return FrameError(Rejected(reason, msg.arbitration_id, data, detail))
+
+        for wrong, kind in (
+            (msg.is_extended_id, "extended ID"),
+            (msg.is_remote_frame, "remote frame"),
+            (msg.is_error_frame, "error frame"),
+            (msg.is_fd, "CAN FD frame"),
+        ):
+            if wrong:
+                raise reject(
+                    RejectReason.WRONG_FORMAT, f"{kind}; the protocol uses classic data frames"
                 )
-            )
-        try:
-            lay, module = self._by_id[msg.arbitration_id]
-        except KeyError:
-            raise FrameError(
-                Rejected(
-                    RejectReason.UNKNOWN_ID,
-                    msg.arbitration_id,
-                    data,
-                    "no frame of this system has this ID",
-                )
-            ) from None
+        if msg.arbitration_id not in self._by_id:
+            raise reject(RejectReason.UNKNOWN_ID, "no frame of this system has this ID")
+        lay, module = self._by_id[msg.arbitration_id]
         layout = lay.layout
         if len(data) != layout.length:
-            raise FrameError(
-                Rejected(
-                    RejectReason.WRONG_LENGTH,
-                    msg.arbitration_id,
-                    data,
-                    f"{layout.name} has {len(data)} bytes; expected {layout.length}",
-                )
+            raise reject(
+                RejectReason.WRONG_LENGTH,
+                f"{layout.name} has {len(data)} bytes; expected {layout.length}",
             )
-        if data[lay.crc_byte] != frame_crc(msg.arbitration_id, data, lay.crc_byte):
-            raise FrameError(
-                Rejected(
-                    RejectReason.BAD_CRC,
-                    msg.arbitration_id,
-                    data,
-                    f"{layout.name} CRC 0x{data[lay.crc_byte]:02X}, expected "
-                    f"0x{frame_crc(msg.arbitration_id, data, lay.crc_byte):02X}",
-                )
+        expected = frame_crc(msg.arbitration_id, data, lay.crc_byte)
+        if data[lay.crc_byte] != expected:
+            raise reject(
+                RejectReason.BAD_CRC,
+                f"{layout.name} CRC 0x{data[lay.crc_byte]:02X}, expected 0x{expected:02X}",
             )
         values = layout.unpack(data)
         for (lo, hi), v in zip(layout.limits, values, strict=True):
             if not lo <= v <= hi:  # false for NaN too
-                raise self._bad_value(msg, data, layout, values)
+                raise reject(*self._bad_value(layout, values))
+        return lay, module, values
+
+    def decode(self, msg: can.Message) -> Frame:
+        """The typed frame in ``msg``; raises :class:`FrameError` saying why it is rejected."""
+        data = bytes(msg.data)
+        lay, module, values = self._checked(msg, data)
         try:
             args = [
                 module if i < 0 else (values[i] if conv is None else conv(values[i]))
@@ -264,6 +237,11 @@ class Codec:
             ]
         except ValueError as e:  # an integer that is in range but not a defined choice
             raise FrameError(
-                Rejected(RejectReason.OUT_OF_RANGE, msg.arbitration_id, data, f"{layout.name}: {e}")
+                Rejected(
+                    RejectReason.OUT_OF_RANGE,
+                    msg.arbitration_id,
+                    data,
+                    f"{lay.layout.name}: {e}",
+                )
             ) from None
         return lay.cls(*args)  # type: ignore[arg-type]

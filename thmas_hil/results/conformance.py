@@ -158,13 +158,7 @@ def check(
     for i, step in enumerate(steps):
         k = i  # the run's step (the wire carries k mod 4096)
         final = i == len(steps) - 1 and not any(s.active_mask for s in step.segments)
-        if step.k != k % K_MODULO:
-            report.violation("active_set", f"SYNC #{i} carries k = {step.k}, expected {k}")
-        if k % M == 0 and not final:
-            if step.ref is None:
-                report.violation("ref_missing", f"k = {k}")
-            if step.gain is None:
-                report.violation("gain_missing", f"k = {k}")
+        _check_sync(report, step, k, n, M, final)
         if step.ref is not None:
             x_l = step.ref.x_l
         if step.gain is not None:
@@ -172,53 +166,75 @@ def check(
             topo = topology(topology_name(step.gain.topology))
             quantised = step.gain.quantised
         got = active_ids(sorted(step.segments, key=lambda s: s.segment))
-        if len(step.segments) != -(-n // MASK_BITS):
-            report.violation("active_set", f"k = {k}: {len(step.segments)} SYNC segments")
         decision = system.decisions.get(k // M) if k % M == 0 else None
         planned = leader.step(k, decision, heard)
         want = sorted(int(j) + 1 for j in planned.active)
         if not final and got != want:
             report.violation("active_set", f"k = {k}: SYNC {got}, the scheduler's {want}")
-        answered: set[int] = set()
-        for module in range(1, n + 1):
-            states = step.states.get(module, [])
-            ours = [(t, s) for t, s in states if s.k == step.k]
-            for _, s in states:
-                if s.k != step.k:
-                    report.violation("state_wrong_step", f"k = {k}: module {module} k = {s.k}")
-            if len(ours) > 1:
-                report.violation("state_duplicate", f"k = {k}: module {module} x {len(ours)}")
-            if ours:
-                heard[module - 1] = ours[0][1].x  # as the gateway's _on_state takes it
-                n_prev[module - 1] = ours[0][1].n_applied
-            if ours and ours[0][1].operational:
-                answered.add(module)
-                report.answer_times[module].append(ours[0][0] - step.t)
-            elif module in liveness.alive and not final:
-                report.violation("state_missing", f"k = {k}: module {module}")
+        expected = set(liveness.alive) if not final else set()
+        answered = _check_states(report, step, k, expected, heard, n_prev)
         if i + 1 < len(steps) and x_l is not None and k_fb is not None:
             _check_law(report, k, got, step, steps[i + 1], x_l, k_fb, topo, quantised, plant)
         if on_step is not None:
             x = np.full(n, np.nan)
             idx = [j - 1 for j in answered]
             x[idx] = heard[idx]
+            x_leader = math.nan if x_l is None else x_l
+            alive = tuple(sorted(liveness.alive))
             on_step(
                 StepTelemetry(
-                    k=k,
-                    m=k // M,
-                    sigma=len(got),
-                    x_leader=math.nan if x_l is None else x_l,
-                    x=x,
-                    n_prev=n_prev.copy(),
-                    active=tuple(got),
-                    alive=tuple(sorted(liveness.alive)),
-                    wall=step.t,
+                    k, k // M, len(got), x_leader, x, n_prev.copy(), tuple(got), alive, step.t
                 )
             )
         lost, back = liveness.update(answered)
         if lost or back:
             leader.set_available([j - 1 for j in liveness.alive])
     return report
+
+
+def _check_sync(
+    report: ConformanceReport, step: _Step, k: int, n: int, M: int, final: bool
+) -> None:
+    """Step k's SYNC: its step counter, its segments, REF and GAIN before it at k = mM."""
+    if step.k != k % K_MODULO:
+        report.violation("active_set", f"SYNC #{k} carries k = {step.k}, expected {k}")
+    if k % M == 0 and not final:
+        if step.ref is None:
+            report.violation("ref_missing", f"k = {k}")
+        if step.gain is None:
+            report.violation("gain_missing", f"k = {k}")
+    if len(step.segments) != -(-n // MASK_BITS):
+        report.violation("active_set", f"k = {k}: {len(step.segments)} SYNC segments")
+
+
+def _check_states(
+    report: ConformanceReport,
+    step: _Step,
+    k: int,
+    expected: set[int],
+    heard: np.ndarray,
+    n_prev: np.ndarray,
+) -> set[int]:
+    """Step k's STATEs: one of the step from each ``expected`` module; what the gateway
+    hears of them goes into ``heard`` and ``n_prev``; the modules that answered operational."""
+    answered: set[int] = set()
+    for module in range(1, heard.size + 1):
+        states = step.states.get(module, [])
+        ours = [(t, s) for t, s in states if s.k == step.k]
+        for _, s in states:
+            if s.k != step.k:
+                report.violation("state_wrong_step", f"k = {k}: module {module} k = {s.k}")
+        if len(ours) > 1:
+            report.violation("state_duplicate", f"k = {k}: module {module} x {len(ours)}")
+        if ours:
+            heard[module - 1] = ours[0][1].x  # as the gateway's _on_state takes it
+            n_prev[module - 1] = ours[0][1].n_applied
+        if ours and ours[0][1].operational:
+            answered.add(module)
+            report.answer_times[module].append(ours[0][0] - step.t)
+        elif module in expected:
+            report.violation("state_missing", f"k = {k}: module {module}")
+    return answered
 
 
 def _ulps(x: float) -> float:

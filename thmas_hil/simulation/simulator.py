@@ -68,12 +68,17 @@ def simulate(
         run = _Kernel(system, scheduler_name or system.config.control.scheduler, heard, True)
         run.run(None)
         return run.trajectory()
-    cfg = system.config
+    return _numpy_loop(system, scheduler_name, heard == "float32", progress)
+
+
+def _numpy_loop(
+    system: ResolvedSystem, scheduler_name: str | None, rounding: bool, progress: Progress | None
+) -> Trajectory:
+    """The reference loop in numpy: the leader's step (eqs. 3-6), eq. (23)/(30), eq. (2)."""
     N, M, K = system.N, system.M, system.steps
-    quantised = cfg.control.quantised
+    quantised = system.config.control.quantised
     topo = system.topology
     plant = system.plant
-    rounding = heard == "float32"
     leader = system.leader(scheduler_name, float32=rounding)
 
     X = np.empty((K + 1, N + 1))

@@ -310,44 +310,12 @@ def forged_states(cfg: Config, count: int, seed: int, steps: int = 600) -> Figur
     with emulated_rig(cfg, steps) as r:
         codec = r.codec
         tap = open_bus(r.bus)
-        forged = 0
         stop = threading.Event()
-
-        def attack() -> None:
-            nonlocal forged
-            last: State | None = None
-            while not stop.is_set() and forged < count:
-                m = tap.recv(0.05)
-                if m is None:
-                    continue
-                if m.arbitration_id == codec.frame_id(State, 2):
-                    frame = codec.decode(m)
-                    assert isinstance(frame, State)
-                    last = frame
-                elif (
-                    m.arbitration_id == codec.frame_id(Sync)
-                    and last is not None
-                    and r.gateway.k > 100
-                    and rng.random() < 0.2
-                ):
-                    k = int.from_bytes(m.data[:2], "little") >> 4
-                    tap.send(
-                        codec.encode(
-                            State(
-                                2,
-                                last.x + 5.0,
-                                k,
-                                last.n_applied,
-                                True,
-                                False,
-                                False,
-                                (last.alive + 1) % 16,
-                            )
-                        )
-                    )
-                    forged += 1
-
-        thread = threading.Thread(target=attack, daemon=True)
+        forged: list[int] = []
+        thread = threading.Thread(
+            target=lambda: forged.append(_forge(tap, codec, r.gateway, rng, count, stop)),
+            daemon=True,
+        )
         thread.start()
         faulty = r.gateway.run(steps)
         stop.set()
@@ -357,12 +325,47 @@ def forged_states(cfg: Config, count: int, seed: int, steps: int = 600) -> Figur
     n = min(clean.steps, faulty.steps)
     diff = np.abs(clean.x[: n + 1] - faulty.x[: n + 1])
     return {
-        "forged": forged,
+        "forged": forged[0] if forged else 0,
         "gateway_dropped": reasons,
         "max_state_deviation": float(np.nanmax(diff)),
         "steps_with_a_difference": int(np.sum(np.nanmax(diff, axis=1) > 1e-6)),
         "final_error": float(faulty.consensus_error()[-1]),
     }
+
+
+def _forge(
+    tap: can.BusABC,
+    codec: Codec,
+    gateway: Gateway,
+    rng: random.Random,
+    count: int,
+    stop: threading.Event,
+) -> int:
+    """The attacker of :func:`forged_states`: after step 100, at one SYNC in five, module 2's
+    last STATE with the next alive counter and x + 5; how many it sent."""
+    forged = 0
+    last: State | None = None
+    while not stop.is_set() and forged < count:
+        m = tap.recv(0.05)
+        if m is None:
+            continue
+        if m.arbitration_id == codec.frame_id(State, 2):
+            frame = codec.decode(m)
+            assert isinstance(frame, State)
+            last = frame
+        elif (
+            m.arbitration_id == codec.frame_id(Sync)
+            and last is not None
+            and gateway.k > 100
+            and rng.random() < 0.2
+        ):
+            k = int.from_bytes(m.data[:2], "little") >> 4
+            alive = (last.alive + 1) % 16
+            tap.send(
+                codec.encode(State(2, last.x + 5.0, k, last.n_applied, True, False, False, alive))
+            )
+            forged += 1
+    return forged
 
 
 # -- 3. bus errors ---------------------------------------------------------------------------------
@@ -492,6 +495,25 @@ def bad_commands(cfg: Config, folder: Path, flood: int, seed: int, steps: int = 
     }
 
 
+class _Flood:
+    """Sends ``count`` payloads in turn (a short pause every 100), then notes the step the
+    gateway had reached once they are on their way."""
+
+    def __init__(self, pub: Any, payloads: list[bytes], count: int, gateway: Gateway) -> None:
+        self.pub, self.payloads, self.count, self.gateway = pub, payloads, count, gateway
+        self.sent = 0
+        self.finished_at: int | None = None
+
+    def run(self) -> None:
+        while self.sent < self.count:
+            self.pub.put(self.payloads[self.sent % len(self.payloads)])
+            self.sent += 1
+            if self.sent % 100 == 0:
+                time.sleep(0.001)
+        time.sleep(0.05)  # in flight on loopback
+        self.finished_at = self.gateway.k
+
+
 def _command_run(
     cfg: Config, steps: int, good: list[Command], payloads: list[bytes], flood: int
 ) -> dict[str, Any]:
@@ -520,30 +542,19 @@ def _command_run(
         deadline = time.monotonic() + 10
         while bridge.poll() < len(good) and time.monotonic() < deadline:
             time.sleep(0.01)
-        sent = 0
-        finished_at: list[int] = []
-
-        def flood_it() -> None:
-            nonlocal sent
-            while sent < flood:
-                pub.put(payloads[sent % len(payloads)])
-                sent += 1
-                if sent % 100 == 0:
-                    time.sleep(0.001)
-            time.sleep(0.05)  # in flight on loopback
-            finished_at.append(r.gateway.k)
+        flooder = _Flood(pub, payloads, flood, r.gateway)
 
         def done() -> bool:
             # past `steps`, two boundaries after the last bad command went out, and every bad
             # command answered (refused on receipt, or at its boundary)
             return (
                 r.gateway.k >= steps
-                and bool(finished_at)
-                and r.gateway.k >= finished_at[0] + 2 * r.gateway.M
-                and bridge.refusals.malformed + len(refusals) >= sent
+                and flooder.finished_at is not None
+                and r.gateway.k >= flooder.finished_at + 2 * r.gateway.M
+                and bridge.refusals.malformed + len(refusals) >= flooder.sent
             )
 
-        thread = threading.Thread(target=flood_it, daemon=True)
+        thread = threading.Thread(target=flooder.run, daemon=True)
         thread.start()
         t0 = time.perf_counter()
         traj = r.gateway.run(10 * steps, stop=done)
@@ -552,7 +563,7 @@ def _command_run(
         return {
             "traj": traj,
             "pace": pace,
-            "sent": sent,
+            "sent": flooder.sent,
             "refused": len(refusals) + bridge.refusals.malformed,
             "malformed": bridge.refusals.malformed,
             "events": refusals + applied,
@@ -623,6 +634,36 @@ def gateway_killed(cfg: Config, watchdog: float, steps: int = 200) -> Figures:
     }
 
 
+class _Relink:
+    """The recorder's session and :class:`LinkRecorder`, closed and opened again; each new one
+    goes on counting in the recorders of the first."""
+
+    def __init__(self, cfg: Config, stream: rr.RecordingStream) -> None:
+        self.cfg, self.stream = cfg, stream
+        self._links: list[tuple[Any, LinkRecorder]] = []
+
+    @property
+    def current(self) -> LinkRecorder:
+        return self._links[-1][1]
+
+    def open(self) -> None:
+        cfg = self.cfg
+        ctx = open_session(client_spec(cfg, RECORDER_USER))
+        session = ctx.__enter__()
+        first = self._links[0][1].recorders if self._links else None
+        link = LinkRecorder(
+            session, cfg.system.name, [GATEWAY], self.stream, cfg.system.N, cfg.system.Ts,
+            recorders=first,
+        )  # fmt: skip
+        link.start()
+        self._links.append((ctx, link))
+
+    def close(self) -> None:
+        ctx, link = self._links[-1]
+        link.close()
+        ctx.__exit__(None, None, None)
+
+
 # -- 7. recorder / Zenoh link stopped and restarted -----------------------------------------------
 def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
     """The recorder's Zenoh session goes away at a third of the run and comes back at two
@@ -641,29 +682,8 @@ def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
         bridge = GatewayBridge.from_config(gw, cfg, GATEWAY)
         stack.callback(bridge.close)
         bridge.attach(r.gateway)
-        links: list[Any] = []
-
-        def open_link() -> None:
-            ctx = open_session(client_spec(cfg, RECORDER_USER))
-            session = ctx.__enter__()
-            link = LinkRecorder(
-                session,
-                cfg.system.name,
-                [GATEWAY],
-                stream,
-                cfg.system.N,
-                cfg.system.Ts,
-                recorders=links[0][1].recorders if links else None,
-            )
-            link.start()
-            links.append((ctx, link))
-
-        def close_link() -> None:
-            ctx, link = links[-1]
-            link.close()
-            ctx.__exit__(None, None, None)
-
-        open_link()
+        links = _Relink(cfg, stream)
+        links.open()
         while not bridge.subscribed():
             time.sleep(0.01)
         phase = {"down": False, "up": False}
@@ -671,17 +691,17 @@ def recorder_restart(cfg: Config, folder: Path, steps: int = 1500) -> Figures:
         def hook(t: Any) -> None:
             if t.k == steps // 3 and not phase["down"]:
                 phase["down"] = True
-                close_link()
+                links.close()
             if t.k == 2 * steps // 3 and not phase["up"]:
                 phase["up"] = True
-                open_link()  # it subscribes while the loop goes on (never blocked by it)
+                links.open()  # it subscribes while the loop goes on (never blocked by it)
 
         r.gateway.hooks.append(hook)
         traj = r.gateway.run(steps)
         final = r.gateway.k
-        links[-1][1].wait_for(lambda: links[-1][1].last_k.get(GATEWAY, -1) >= final, 10)
-        close_link()
-        rec = links[-1][1].recorders[GATEWAY]
+        links.current.wait_for(lambda: links.current.last_k.get(GATEWAY, -1) >= final, 10)
+        links.close()
+        rec = links.current.recorders[GATEWAY]
     stream.disconnect()
     return {
         "steps": traj.steps,
