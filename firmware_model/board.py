@@ -3,9 +3,12 @@ implementation: raw frames in (checked as the C core checks them: :class:`RxGuar
 out, no bus I/O and no clock of its own (``now`` is given). A :class:`~firmware_model.interface.
 Board`, as the C core in this process is.
 
-State machine, as CANopen NMT: boot-up -> pre-operational -> (START) operational; STOP,
-ENTER_SAFE_STATE and the SYNC watchdog lead to stopped / safe state (bypassed, n = 0); START
-from any of them returns to operational; RESET reboots (the capacitor keeps its voltage).
+A CiA 301 slave: NMT (0x000) boot-up -> pre-operational -> (START) operational; STOP and
+ENTER_PREOPERATIONAL as CANopen; the gateway's SAFE frame and the SYNC watchdog lead to safe
+state (bypassed, n = 0: still operational for CANopen, it sends STATE); START from any of them
+returns to operational; RESET NODE / COMMUNICATION reboot (the capacitor keeps its voltage).
+Boot-up and heartbeat on 0x700 + node (every 1017h ms and on every change), EMCY on 0x080 +
+node when a fault begins and ends, and an SDO server over :mod:`thmas_hil.protocol.objects`.
 
 Per step, on the SYNC of step k (all its segments) the board broadcasts x_i(k). When active it
 then waits for its in-neighbours' STATE frames of step k (ring order from the active set, x_L
@@ -29,18 +32,31 @@ from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
     K_MODULO,
     MASK_BITS,
+    Emcy,
     FaultCode,
     Frame,
     Gain,
+    Heartbeat,
     Nmt,
     NmtCommand,
     NmtState,
     Reference,
+    Safe,
+    SdoRequest,
+    SdoResponse,
     State,
-    Status,
     Sync,
     active_ids,
     topology_name,
+)
+from thmas_hil.protocol.objects import (
+    ABORT_VALUE_LOW,
+    HEARTBEAT_TIME,
+    WATCHDOG_TIME,
+    Entry,
+    error_register,
+    raw_f32,
+    sdo_answer,
 )
 from thmas_hil.protocol.rx import RxGuard
 
@@ -75,7 +91,13 @@ class ModuleBoard(Board):
         self._x = spec.x0
         self.codec = _codec(spec.n_modules, spec.id_offset)
         self.guard = RxGuard(self.codec)
-        self._own_ids = frozenset(self.codec.frame_id(f, self.module) for f in (State, Status))
+        self._own_ids = frozenset(
+            self.codec.frame_id(f, self.module) for f in (State, Emcy, Heartbeat, SdoResponse)
+        )
+        self._node = self.codec.node(self.module)
+        #: 1017h and 2003h, in ms as the objects hold them (SDO may change them)
+        self._heartbeat_ms = ms(spec.heartbeat)
+        self._watchdog_ms = ms(spec.watchdog)
         self._nmt = NmtState.BOOT_UP
         self._fault = FaultCode.NONE
         self._counters = BoardCounters()
@@ -93,9 +115,9 @@ class ModuleBoard(Board):
         self._expect_k: int | None = None  # K of the next SYNC
         self._sync_candidate: int | None = None
         self._last_sync: float | None = None
-        self._last_status = 0.0
+        self._last_heartbeat = 0.0
         self._alive_state = 0
-        self._alive_status = 0
+        self._alive_emcy = 0
 
     # -- the Board interface: raw frames ------------------------------------------------------
     @property
@@ -185,25 +207,23 @@ class ModuleBoard(Board):
         self._pending = None
         self._expect_k = None
         self._last_sync = now
-        out: list[Frame] = [self._status(NmtState.BOOT_UP, now)]
+        out: list[Frame] = [self._heartbeat(NmtState.BOOT_UP, now)]
         self._nmt = NmtState.OPERATIONAL if self.spec.autostart else NmtState.PRE_OPERATIONAL
-        out.append(self._status(self.nmt, now))
+        out.append(self._heartbeat(self.nmt, now))
         return out
 
     def _tick(self, now: float) -> list[Frame]:
-        """Timers: the SYNC watchdog and the heartbeat."""
-        out: list[Frame] = []
+        """Timers: the SYNC watchdog (2003h) and the heartbeat (1017h; 0: none)."""
         if (
             self.nmt == NmtState.OPERATIONAL
             and self._last_sync is not None
-            and now - self._last_sync > self.spec.watchdog
+            and now - self._last_sync > self._watchdog_ms / 1000
         ):
             self._counters.watchdog_trips += 1
-            self._enter(NmtState.SAFE, FaultCode.SYNC_WATCHDOG)
-            out.append(self._status(self.nmt, now))
-        elif now - self._last_status >= self.spec.heartbeat:
-            out.append(self._status(self.nmt, now))
-        return out
+            return self._enter(NmtState.SAFE, FaultCode.SYNC_WATCHDOG, now)
+        if self._heartbeat_ms and now - self._last_heartbeat >= self._heartbeat_ms / 1000:
+            return [self._heartbeat(self.nmt, now)]
+        return []
 
     def on_frame(self, frame: Frame, now: float) -> list[Frame]:
         """Handle one received (already validated) frame; returns the frames to send."""
@@ -221,38 +241,75 @@ class ModuleBoard(Board):
             self.topology = topology(topology_name(frame.topology))
             self.quantised = frame.quantised
             return []
-        if isinstance(frame, Nmt) and frame.node in (0, self.module):
+        if isinstance(frame, Nmt) and frame.node in (0, self._node):
             return self._on_nmt(frame.command, now)
+        if isinstance(frame, Safe) and frame.target in (0, self.module):
+            self._last_sync = now
+            if self.nmt == NmtState.SAFE:
+                return []  # already there: a repeated command changes nothing mid-step
+            return self._enter(NmtState.SAFE, FaultCode.NONE, now)
+        if isinstance(frame, SdoRequest) and frame.module == self.module:
+            return [sdo_answer(self.module, frame, self._read, self._write)]
         return []
 
     # -- NMT -----------------------------------------------------------------------------------
     def _on_nmt(self, command: NmtCommand, now: float) -> list[Frame]:
-        if command == NmtCommand.RESET:
+        if command in (NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION):
             return self._boot(now)
         out_of_range = self._fault == FaultCode.STATE_RANGE and not self.carried()
         if command == NmtCommand.START and out_of_range:
             self._last_sync = now  # still out of range: stays in safe state, says so again
-            return [self._status(self.nmt, now)]
+            return [self._emcy()]
         if command == NmtCommand.START:
             self._expect_k = None  # a (re)started gateway may count from anywhere
         target = {
             NmtCommand.START: NmtState.OPERATIONAL,
             NmtCommand.STOP: NmtState.STOPPED,
             NmtCommand.ENTER_PREOPERATIONAL: NmtState.PRE_OPERATIONAL,
-            NmtCommand.ENTER_SAFE_STATE: NmtState.SAFE,
         }[command]
         self._last_sync = now
         if target == self.nmt:
             return []  # already there: a repeated command changes nothing mid-step
-        self._enter(target, FaultCode.NONE)
-        return [self._status(self.nmt, now)]
+        return self._enter(target, FaultCode.NONE, now)
 
-    def _enter(self, state: NmtState, fault: FaultCode) -> None:
+    def _enter(self, state: NmtState, fault: FaultCode, now: float) -> list[Frame]:
+        """Into ``state`` with ``fault``: a heartbeat when CANopen sees another state, an
+        EMCY when the fault changed (begins, or ends: error reset)."""
+        seen, had = _on_the_wire(self._nmt), self._fault
         self._nmt = state
         self._fault = fault
         self._pending = None
         if state != NmtState.OPERATIONAL:
             self.n_applied = 0
+        out: list[Frame] = []
+        if _on_the_wire(state) != seen:
+            out.append(self._heartbeat(state, now))
+        if fault != had:
+            out.append(self._emcy())
+        return out
+
+    # -- the object dictionary (SDO) -----------------------------------------------------------
+    def _read(self, entry: Entry) -> int:
+        key = (entry.index, entry.subindex)
+        values = {
+            (0x1001, 0): error_register(self._fault),
+            HEARTBEAT_TIME: self._heartbeat_ms,
+            (0x1018, 4): self._node,
+            (0x2000, 0): raw_f32(self.measured(self._x)),
+            (0x2001, 0): int(self._fault),
+            (0x2002, 0): int(self._nmt),
+            WATCHDOG_TIME: self._watchdog_ms,
+        }
+        return values.get(key, entry.default)
+
+    def _write(self, entry: Entry, value: int) -> int:
+        if (entry.index, entry.subindex) == HEARTBEAT_TIME:
+            self._heartbeat_ms = value
+            return 0
+        if value == 0:  # the watchdog, 2003h
+            return ABORT_VALUE_LOW
+        self._watchdog_ms = value
+        return 0
 
     # -- the step --------------------------------------------------------------------------------
     def _on_sync(self, seg: Sync, now: float) -> list[Frame]:
@@ -292,10 +349,9 @@ class ModuleBoard(Board):
         out: list[Frame] = []
         if self.carried():
             out.append(self._state(k))
-        elif self._fault != FaultCode.STATE_RANGE:  # a fault: said by STATUS, no STATE
+        elif self._fault != FaultCode.STATE_RANGE:  # a fault: said by EMCY, no STATE
             self._counters.out_of_range += 1
-            self._enter(NmtState.SAFE, FaultCode.STATE_RANGE)
-            out.append(self._status(self.nmt, now))
+            out += self._enter(NmtState.SAFE, FaultCode.STATE_RANGE, now)
         if (
             self.nmt == NmtState.OPERATIONAL
             and self.module in active
@@ -355,13 +411,27 @@ class ModuleBoard(Board):
             alive=self._alive_state,
         )
 
-    def _status(self, state: NmtState, now: float) -> Status:
-        self._last_status = now
-        self._alive_status = (self._alive_status + 1) % ALIVE_MODULO
-        return Status(
+    def _heartbeat(self, state: NmtState, now: float) -> Heartbeat:
+        self._last_heartbeat = now
+        return Heartbeat(module=self.module, state=_on_the_wire(state))
+
+    def _emcy(self) -> Emcy:
+        self._alive_emcy = (self._alive_emcy + 1) % ALIVE_MODULO
+        return Emcy(
             module=self.module,
-            nmt_state=state,
-            fault_code=self._fault,
+            error_code=self._fault,
+            error_register=error_register(self._fault),
+            nmt_state=self._nmt,
             k=self._k_wire,
-            alive=self._alive_status,
+            alive=self._alive_emcy,
         )
+
+
+def ms(seconds: float) -> int:
+    """A time of the config (s) as objects 1017h and 2003h hold it (ms, rounded half up)."""
+    return int(seconds * 1000 + 0.5)
+
+
+def _on_the_wire(state: NmtState) -> NmtState:
+    """The state a heartbeat says: safe state is operational for CANopen (STATE goes on)."""
+    return NmtState.OPERATIONAL if state == NmtState.SAFE else state

@@ -28,7 +28,7 @@ class BoardSpec:
     plant: Plant
     #: seconds without a valid SYNC (or REF, NMT) before entering safe state
     watchdog: float
-    #: seconds between STATUS heartbeats
+    #: seconds between CANopen heartbeats (object 1017h holds it in ms)
     heartbeat: float
     autostart: bool = False
     id_offset: int = 0
@@ -83,7 +83,7 @@ class Board(ABC):
     @property
     @abstractmethod
     def fault(self) -> FaultCode:
-        """The fault it reports (STATUS.FAULT_CODE)."""
+        """The fault it reports (EMCY.ERROR_CODE)."""
 
     @property
     @abstractmethod

@@ -44,7 +44,17 @@ from firmware_model.interface import Board, BoardSpec
 from thmas_hil.config import Config
 from thmas_hil.errors import FrameError, StoppedError, ThmasError
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import K_MODULO, MASK_BITS, Gain, Nmt, Reference, State, Sync
+from thmas_hil.protocol.frames import (
+    K_MODULO,
+    MASK_BITS,
+    Gain,
+    Nmt,
+    Reference,
+    Safe,
+    SdoRequest,
+    State,
+    Sync,
+)
 from thmas_hil.system import plant_for
 from thmas_hil.transport import canbus
 from thmas_hil.transport.canbus import kernel_filters, open_bus
@@ -84,8 +94,9 @@ def parse_ids(text: str, n_modules: int) -> list[int]:
 
 
 def receive_ids(codec: Codec) -> list[int]:
-    """The frame IDs boards listen to (kernel filters): the gateway's frames and all STATEs."""
-    return codec.ids(Sync, Nmt, Reference, Gain, State)
+    """The frame IDs boards listen to (kernel filters): NMT, the gateway's frames, all STATEs
+    and their SDO requests."""
+    return codec.ids(Nmt, Sync, Reference, Gain, Safe, State, SdoRequest)
 
 
 class ModuleRack:
@@ -135,7 +146,7 @@ class ModuleRack:
         self.superseded = 0
         self._skipped = 0
         self._max_age = watchdog
-        self._gateway_ids = frozenset(codec.ids(Sync, Nmt, Reference, Gain))
+        self._gateway_ids = frozenset(codec.ids(Sync, Nmt, Reference, Gain, Safe))
         self._sync_id = codec.frame_id(Sync)
         self._segments = -(-codec.n_modules // MASK_BITS)
         #: frames taken from the queue in one poll at most

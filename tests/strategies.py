@@ -3,15 +3,19 @@
 from hypothesis import strategies as st
 
 from thmas_hil.protocol.frames import (
+    Emcy,
     FaultCode,
     Frame,
     Gain,
+    Heartbeat,
     Nmt,
     NmtCommand,
     NmtState,
     Reference,
+    Safe,
+    SdoRequest,
+    SdoResponse,
     State,
-    Status,
     Sync,
     TopologyCode,
 )
@@ -26,9 +30,10 @@ def frames(n_modules: int) -> st.SearchStrategy[Frame]:
     module = st.integers(1, n_modules)
     return st.one_of(
         st.builds(
-            Sync, segment=st.integers(0, 12), k=counter12, active_mask=st.integers(0, 2**40 - 1)
+            Sync, segment=st.integers(0, 3), k=counter12, active_mask=st.integers(0, 2**40 - 1)
         ),
-        st.builds(Nmt, command=st.sampled_from(NmtCommand), node=st.integers(0, 512)),
+        st.builds(Nmt, command=st.sampled_from(NmtCommand), node=st.integers(0, 127)),
+        st.builds(Safe, target=st.integers(0, n_modules)),
         st.builds(
             Reference, x_l=f32, m=st.integers(0, 255), sigma=st.integers(1, 512), alive=alive
         ),
@@ -41,12 +46,29 @@ def frames(n_modules: int) -> st.SearchStrategy[Frame]:
             alive=alive,
         ),
         st.builds(
-            Status,
+            Emcy,
             module=module,
+            error_code=st.sampled_from(FaultCode),
+            error_register=st.integers(0, 255),
             nmt_state=st.sampled_from(NmtState),
-            fault_code=st.sampled_from(FaultCode),
             k=counter12,
             alive=alive,
+        ),
+        st.builds(
+            Heartbeat,
+            module=module,
+            state=st.sampled_from([s for s in NmtState if s != NmtState.SAFE]),
+        ),
+        *(
+            st.builds(
+                sdo,
+                module=module,
+                command=st.integers(0, 255),
+                index=st.integers(0, 0xFFFF),
+                subindex=st.integers(0, 255),
+                data=st.integers(0, 2**32 - 1),
+            )
+            for sdo in (SdoRequest, SdoResponse)
         ),
         st.builds(
             State,

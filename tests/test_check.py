@@ -72,7 +72,7 @@ def _line(line: str, frame_id: int, data: bytes) -> str:
 
 
 def _states(lines: list[str], module: int) -> list[int]:
-    return [i for i, line in enumerate(lines) if _frame(line)[0] == 0x400 + module]
+    return [i for i, line in enumerate(lines) if _frame(line)[0] == 0x180 + module]
 
 
 @pytest.mark.parametrize("example", ["mmc", "pumps"])
@@ -97,7 +97,7 @@ def test_a_board_that_answers_late(clean: dict[str, list[str]], tmp_path: Path) 
     lines = list(clean["pumps"])
     i = _states(lines, 2)[60]
     late = lines.pop(i)
-    sync = next(j for j in range(i, len(lines)) if _frame(lines[j])[0] == 0x010)
+    sync = next(j for j in range(i, len(lines)) if _frame(lines[j])[0] == 0x200)
     lines.insert(sync + 1, late)
     report = _check("pumps", lines, tmp_path)
     assert report.violations["state_missing"] >= 1
@@ -128,7 +128,7 @@ def test_a_board_that_applies_the_wrong_input(clean: dict[str, list[str]], tmp_p
 def test_a_sync_with_a_wrong_active_set(clean: dict[str, list[str]], tmp_path: Path) -> None:
     lines = list(clean["pumps"])
     codec = Codec(4)
-    syncs = [i for i, line in enumerate(lines) if _frame(line)[0] == 0x010]
+    syncs = [i for i, line in enumerate(lines) if _frame(line)[0] == 0x200]
     i = syncs[30]
     frame_id, data = _frame(lines[i])
     seg = codec.decode(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
@@ -145,17 +145,47 @@ def test_check_cli_exit_codes(
 ) -> None:
     good = tmp_path / "good.log"
     good.write_text("\n".join(clean["pumps"]) + "\n")
-    assert main(["check", str(good), "--config", "config/pumps.yaml"]) == 0
+    run = ["--config", "config/pumps.yaml", "--steps", str(STEPS)]
+    assert main(["check", str(good), *run]) == 0
     assert "conforms" in capsys.readouterr().out
     lines = list(clean["pumps"])
     del lines[_states(lines, 4)[10]]  # a step's STATE of module 4 lost
     bad = tmp_path / "bad.log"
     bad.write_text("\n".join(lines) + "\n")
-    assert main(["check", str(bad), "--config", "config/pumps.yaml"]) == 1
+    assert main(["check", str(bad), *run]) == 1
     out = capsys.readouterr()
     assert "state_missing: 1" in out.out and "does not conform" in out.err
-    assert main(["check", str(tmp_path / "none.log"), "--config", "config/pumps.yaml"]) == 2
+    assert main(["check", str(tmp_path / "none.log"), *run]) == 2
     assert "no such trace file" in capsys.readouterr().err
+
+
+def test_check_is_not_fooled_by_a_damaged_trace(
+    clean: dict[str, list[str]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Empty and unreadable files are an error (exit 2, one line), not a verdict; a trace cut
+    short fails unless --partial; a flipped bit is a CRC error of its ID at its step."""
+    run = ["--config", "config/pumps.yaml", "--steps", str(STEPS)]
+    for name, content in (("empty.blf", b""), ("junk.blf", b"LOGG" + bytes(50)), ("e.log", b"")):
+        (tmp_path / name).write_bytes(content)
+        assert main(["check", str(tmp_path / name), *run]) == 2, name
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    cut = tmp_path / "cut.log"
+    cut.write_text("\n".join(clean["pumps"][: len(clean["pumps"]) // 3]) + "\n")
+    assert main(["check", str(cut), *run]) == 1
+    assert "ends_early: 1" in capsys.readouterr().out
+    assert main(["check", str(cut), *run, "--partial"]) == 0
+    lines = list(clean["pumps"])
+    i = _states(lines, 3)[42]
+    frame_id, data = _frame(lines[i])
+    ts, channel, _ = lines[i].split()[:3]  # one bit flipped, the CRC left as it was
+    lines[i] = f"{ts} {channel} {frame_id:03X}#{(bytes([data[0] ^ 0x04]) + data[1:]).hex()}"
+    flipped = tmp_path / "flipped.log"
+    flipped.write_text("\n".join(lines) + "\n")
+    assert main(["check", str(flipped), *run]) == 1
+    said = capsys.readouterr().out
+    assert "rejected_frame: 1" in said and "1 rejected" in said
+    assert f"k = 42: bad_crc: id 0x{frame_id:03X}" in said, said
 
 
 def test_check_rrd_records_the_trace_as_run_does(
@@ -166,8 +196,9 @@ def test_check_rrd_records_the_trace_as_run_does(
     trace = tmp_path / "good.log"
     trace.write_text("\n".join(clean["mmc"]) + "\n")
     rrd = tmp_path / "trace.rrd"
-    assert main(["check", str(trace), "--config", "config/mmc.yaml", "--rrd", str(rrd)]) == 0
-    assert main(["check", str(trace), "--config", "config/mmc.yaml", "--rrd", str(rrd)]) == 2
+    run = ["--config", "config/mmc.yaml", "--steps", str(STEPS), "--rrd", str(rrd)]
+    assert main(["check", str(trace), *run]) == 0
+    assert main(["check", str(trace), *run]) == 2  # the recording exists: not overwritten
     got = read_recording(rrd)
     ran = tmp_path / "run"
     assert main(["run", "config/mmc.yaml", "--steps", "20", "--out", str(ran)]) == 0

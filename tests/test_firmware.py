@@ -15,14 +15,16 @@ from thmas_hil.algorithm.plant import Plant
 from thmas_hil.cli.main import main
 from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import (
+    Emcy,
     FaultCode,
     Gain,
+    Heartbeat,
     Nmt,
     NmtCommand,
     NmtState,
     Reference,
+    Safe,
     State,
-    Status,
     TopologyCode,
     sync_frames,
     topology_code,
@@ -126,12 +128,15 @@ def test_boards_match_the_simulator_step_by_step(
 
 
 def test_boot_up_heartbeat_and_nmt_state_machine(mmc_data: dict[str, Any]) -> None:
+    """CiA 301: boot-up, then pre-operational, a heartbeat every 1017h ms and on every change
+    of state; NMT to its node-ID or to all; SAFE (the gateway's) is operational for CANopen
+    (STATE goes on), the STATE frame says safe."""
     cfg = config.parse(mmc_data)
     stub = Stub(cfg, [2])
     try:
         stub.rack.start()
         boot = [stub.guard.accept(m) for m in stub.pump()]
-        assert [(s.module, s.nmt_state) for s in boot if isinstance(s, Status)] == [
+        assert [(s.module, s.state) for s in boot if isinstance(s, Heartbeat)] == [
             (2, NmtState.BOOT_UP),
             (2, NmtState.PRE_OPERATIONAL),
         ]
@@ -140,18 +145,26 @@ def test_boot_up_heartbeat_and_nmt_state_machine(mmc_data: dict[str, Any]) -> No
         stub.clock.t = 1.5
         stub.rack.poll(0)
         hb = [stub.guard.accept(m) for m in stub.pump()]
-        assert [s.nmt_state for s in hb if isinstance(s, Status)] == [NmtState.PRE_OPERATIONAL]
+        assert [s.state for s in hb if isinstance(s, Heartbeat)] == [NmtState.PRE_OPERATIONAL]
         for cmd, state in [
-            (NmtCommand.START, NmtState.OPERATIONAL),
-            (NmtCommand.ENTER_SAFE_STATE, NmtState.SAFE),
-            (NmtCommand.STOP, NmtState.STOPPED),
-            (NmtCommand.START, NmtState.OPERATIONAL),
+            (Nmt(NmtCommand.START, 2), NmtState.OPERATIONAL),
+            (Nmt(NmtCommand.STOP, 0), NmtState.STOPPED),
+            (Nmt(NmtCommand.ENTER_PREOPERATIONAL, 2), NmtState.PRE_OPERATIONAL),
+            (Nmt(NmtCommand.START, 0), NmtState.OPERATIONAL),
         ]:
-            stub.send(Nmt(cmd, 2))
+            stub.send(cmd)
             got = [stub.guard.accept(m) for m in stub.pump()]
-            assert [s.nmt_state for s in got if isinstance(s, Status)] == [state]
+            assert [s.state for s in got if isinstance(s, Heartbeat)] == [state]
+        stub.send(Safe(2))
+        assert stub.pump() == [] and stub.rack.board(2).nmt == NmtState.SAFE
         stub.send(Nmt(NmtCommand.STOP, 3))  # another node: ignored
         assert stub.pump() == []
+        stub.send(Nmt(NmtCommand.RESET_NODE, 2))
+        got = [stub.guard.accept(m) for m in stub.pump()]
+        assert [s.state for s in got if isinstance(s, Heartbeat)] == [
+            NmtState.BOOT_UP,
+            NmtState.PRE_OPERATIONAL,
+        ]
     finally:
         stub.close()
 
@@ -178,9 +191,10 @@ def test_watchdog_puts_every_module_in_safe_state_in_time(mmc_data: dict[str, An
         safe = {
             s.module
             for s in reports
-            if isinstance(s, Status)
+            if isinstance(s, Emcy)
             and s.nmt_state == NmtState.SAFE
-            and s.fault_code == FaultCode.SYNC_WATCHDOG
+            and s.error_code == FaultCode.SYNC_WATCHDOG
+            and s.error_register == 0x11  # generic and communication error (1001h)
         }
         assert safe == {1, 2, 3, 4}
         stub.send(*sync_frames(1, [1, 2], 4))

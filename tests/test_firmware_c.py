@@ -29,11 +29,16 @@ from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
     FRAME_TYPES,
     K_MODULO,
-    MAX_MODULES,
+    MAX_NODES,
+    Emcy,
+    FaultCode,
     Gain,
     Nmt,
     NmtCommand,
+    NmtState,
     Reference,
+    Safe,
+    SdoRequest,
     State,
     TopologyCode,
     sync_frames,
@@ -177,8 +182,8 @@ class Script:
         r = self.rng
         ids = self.codec.ids(*FRAME_TYPES)
         frame_id = r.choice(ids) if r.random() < 0.9 else r.randrange(0x800)
-        data = bytes(r.randrange(256) for _ in range(r.choice([8, 8, 8, 4, 0, 7])))
-        if r.random() < 0.5 and frame_id in ids and len(data) in (4, 8):
+        data = bytes(r.randrange(256) for _ in range(r.choice([8, 8, 8, 2, 1, 0, 7])))
+        if r.random() < 0.5 and frame_id in ids:
             with contextlib.suppress(KeyError, IndexError):  # a length its frame has not
                 data = self.codec.seal(frame_id, data)
         kind = r.random()
@@ -191,10 +196,33 @@ class Script:
         )
 
     def nmt(self) -> can.Message:
+        """CiA 301 NMT to all, to this board or another, or the gateway's SAFE."""
         r = self.rng
+        if r.random() < 0.15:
+            return self.codec.encode(Safe(r.choice([0, self.module, (self.module % self.n) + 1])))
         command = r.choice([NmtCommand.START] * 4 + list(NmtCommand))
         node = r.choice([0, 0, self.module, (self.module % self.n) + 1])
-        return self.codec.encode(Nmt(command, node))
+        return self.codec.encode(Nmt(command, self.codec.node(node) if node else 0))
+
+    def sdo(self) -> can.Message:
+        """An SDO request to this board (or another): reads and writes of its objects (the
+        heartbeat and watchdog times too), of objects it has not, and bad commands."""
+        r = self.rng
+        index, sub = r.choice([(0x1000, 0), (0x1001, 0), (0x1017, 0), (0x1018, 0), (0x1018, 1),
+                               (0x1018, 2), (0x1018, 3), (0x1018, 4), (0x1018, 9), (0x2000, 0),
+                               (0x2001, 0), (0x2002, 0), (0x2003, 0), (0x6000, 0)])  # fmt: skip
+        command = r.choice([0x40, 0x40, 0x2B, 0x2F, 0x23, 0x22, 0x21, 0x60, r.randrange(256)])
+        data = r.choice([0, 1, 50, 300, 1000, r.randrange(2**32)])
+        module = self.module if r.random() < 0.9 else (self.module % self.n) + 1
+        return self.codec.encode(SdoRequest(module, command, index, sub, data))
+
+    def emcy(self) -> can.Message:
+        """Another board's emergency (its alive counter as the board tracks it, or repeated)."""
+        r = self.rng
+        j = (self.module % self.n) + 1
+        code = r.choice(list(FaultCode))
+        em = Emcy(j, code, r.randrange(256), r.choice(list(NmtState)), self.k, self._next(j))
+        return self.codec.encode(em)
 
 
 def scenario(pair: Pair, script: Script, ops: int) -> Iterator[str]:
@@ -215,8 +243,12 @@ def scenario(pair: Pair, script: Script, ops: int) -> Iterator[str]:
                 pair.frame(msg)
         elif what < 0.8:
             pair.frame(script.junk())
-        elif what < 0.87:
+        elif what < 0.85:
             pair.frame(script.nmt())
+        elif what < 0.89:
+            pair.frame(script.sdo())
+        elif what < 0.9:
+            pair.frame(script.emcy())
         else:  # a watchdog gap or a heartbeat's worth of silence
             pair.wait(r.choice([0.2, 0.6, 1.1]))
         yield "ok"
@@ -277,7 +309,7 @@ def test_c_board_steps_a_valid_run_and_rejects_what_python_rejects() -> None:
     assert pair.c.counters.rejected == pair.py.counters.rejected
 
 
-@pytest.mark.parametrize("n", [1, 40, 41, 512])
+@pytest.mark.parametrize("n", [1, 40, 41, 127])
 def test_c_board_accepts_every_size(n: int) -> None:
     cfg = system(n, True, "ring", False, [100.0] * n)
     for module in {1, n}:
@@ -306,7 +338,7 @@ def test_the_socketcan_program_builds_and_says_what_it_needs() -> None:
 
 def test_the_core_fits_a_cortex_m4() -> None:
     """``make size``: the core cross-compiled for a Cortex-M4F and linked (soft double from
-    libgcc, memset from newlib): .text <= 16 KB, .data + .bss <= 4 KB for N <= 512. The
+    libgcc, memset from newlib): .text <= 16 KB, .data + .bss <= 4 KB for N <= 127. The
     toolchain is installed by tools/test; without it this fails, it does not skip."""
     done = subprocess.run(
         ["make", "-s", "-C", str(SOURCE), "size"],
@@ -320,7 +352,7 @@ def test_the_core_fits_a_cortex_m4() -> None:
     text, data, bss = map(int, rows["build/arm/core.elf"])
     print(f"Cortex-M4F core.elf: text {text} B, data {data} B, bss {bss} B")
     assert text <= 16 * 1024 and data + bss <= 4 * 1024
-    assert bss >= 2 * (MAX_MODULES + 1)  # one board's state really is in it
+    assert bss >= 4 * (MAX_NODES + 1)  # one board's state really is in it
 
 
 @pytest.mark.parametrize("example", ["mmc", "pumps"])

@@ -13,7 +13,16 @@ from hypothesis import strategies as st
 from tests.conftest import ROOT
 from tests.strategies import frames
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import Frame, Gain, Reference, State
+from thmas_hil.protocol.frames import (
+    Frame,
+    Gain,
+    Heartbeat,
+    Nmt,
+    Reference,
+    SdoRequest,
+    SdoResponse,
+    State,
+)
 
 C_DIR = ROOT / "firmware_model" / "c"
 
@@ -55,11 +64,11 @@ def roundtrip(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @settings(max_examples=30, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(batch=st.lists(frames(512), min_size=1, max_size=60))
+@given(batch=st.lists(frames(127), min_size=1, max_size=60))
 def test_c_decodes_and_reencodes_python_frames_byte_for_byte(
     roundtrip: Path, batch: list[Frame]
 ) -> None:
-    codec = Codec(512)
+    codec = Codec(127)
     msgs = [codec.encode(f) for f in batch]
     stdin = "".join(f"{m.arbitration_id:X} {bytes(m.data).hex()}\n" for m in msgs)
     out = subprocess.run(
@@ -70,7 +79,9 @@ def test_c_decodes_and_reencodes_python_frames_byte_for_byte(
         wire, decoded = line.split(" | ")
         assert wire == f"{msg.arbitration_id:03X} {bytes(msg.data).hex()}"
         fields = dict(kv.split("=") for kv in decoded.split())
-        assert fields["crc_ok"] == "1"  # the C side computes the same E2E CRC
+        # the C side computes the same E2E CRC (CiA 301's frames have none)
+        plain = isinstance(frame, (Nmt, Heartbeat, SdoRequest, SdoResponse))
+        assert fields["crc_ok"] == ("-" if plain else "1")
         if isinstance(frame, State):
             assert np.float32(fields["x"]) == np.float32(frame.x)
             assert int(fields["k"]) == frame.k and int(fields["n"]) == frame.n_applied

@@ -45,6 +45,7 @@ from thmas_hil.protocol.frames import (
     NmtCommand,
     NmtState,
     Reference,
+    Safe,
     TopologyCode,
     sync_frames,
 )
@@ -148,7 +149,7 @@ def _diverging(impl: str) -> config.Config:
 @pytest.mark.parametrize("impl", ["python", "c"])
 def test_a_state_the_frame_cannot_carry_is_a_board_fault(impl: str) -> None:
     """Python boards used to let a ProtocolError escape (every board stopped); C boards sent
-    states the gateway rejected. Now each board reports STATE_RANGE (STATUS), goes to safe
+    states the gateway rejected. Now each board reports STATE_RANGE (EMCY), goes to safe
     state and sends no STATE; the gateway counts no rejected frame and loses them."""
     cfg = _diverging(impl)
     with emulated_rig(cfg, 400) as r:
@@ -163,7 +164,7 @@ def test_a_state_the_frame_cannot_carry_is_a_board_fault(impl: str) -> None:
 
 def test_python_and_c_boards_fault_alike_frame_for_frame() -> None:
     """The same diverging steps fed to the Python board and the C core: byte-identical frames
-    (STATE while carried, then one STATUS with the fault and no STATE; START refused while the
+    (STATE while carried, then one EMCY with the fault and no STATE; START refused while the
     state is still out of range), bit-identical states."""
     data = {
         "system": {"name": "div", "N": 2, "Ts": 1.0e-4, "M": 10, "steps": 100},
@@ -171,7 +172,7 @@ def test_python_and_c_boards_fault_alike_frame_for_frame() -> None:
         "control": {"k_fb": 0.9, "quantised": False, "allow_unstable_gain": True},
         "initial": {"x": [100.0, 0.0]},
         "supervisor": {"profile": [{"m": 0, "sigma": 1, "x_L": 0.0}]},
-        "modules": {"watchdog": 5.0, "heartbeat": 100.0},
+        "modules": {"watchdog": 5.0, "heartbeat": 60.0},
     }
     cfg = config.parse(data)
     pair = Pair(cfg, 1)
@@ -193,7 +194,8 @@ def test_python_and_c_boards_fault_alike_frame_for_frame() -> None:
 # -- forged well-formed frames on the gateway's own IDs -------------------------------------
 def _forge_during(cfg: config.Config, steps: int) -> tuple[Any, list[str]]:
     """A run in which another node sends, at k = 50, a REF with x_L + 40, a GAIN with 400 x
-    k_fb, an NMT STOP and a SYNC for the next step, each well formed (a valid CRC)."""
+    k_fb, a SAFE and a SYNC for the next step, each well formed (a valid CRC). (NMT on 0x000 is
+    not the gateway's own: CiA 301 lets any NMT master send it.)"""
     with emulated_rig(cfg, steps) as r:
         codec = r.codec
         tap = open_bus(r.bus)
@@ -206,7 +208,7 @@ def _forge_during(cfg: config.Config, steps: int) -> tuple[Any, list[str]]:
             frames: list[Frame] = [
                 Reference(cfg.supervisor.profile[0].x_L + 40.0, 0, 4, 9),  # type: ignore[operator]
                 Gain(cfg.control.k_fb * 400, cfg.system.N, TopologyCode.RING, False, 9),
-                Nmt(NmtCommand.STOP, 0),
+                Safe(0),
                 *sync_frames(k + 1, [1, 2], cfg.system.N),
             ]
             for frame in frames:
@@ -224,7 +226,7 @@ def _forge_during(cfg: config.Config, steps: int) -> tuple[Any, list[str]]:
 def test_frames_on_the_gateways_own_ids_that_it_did_not_send_are_counted() -> None:
     data = example("pumps")
     gw, sent = _forge_during(config.parse(data), 200)
-    assert sent == ["Reference", "Gain", "Nmt", "Sync"]
+    assert sent == ["Reference", "Gain", "Safe", "Sync"]
     assert gw.counters.foreign_frames == 4
     events = [e for e in gw.events if e.kind == "foreign_frame"]
     assert events and events[0].level == Level.ERROR and "another node sends" in events[0].text

@@ -23,15 +23,19 @@ from thmas_hil.protocol.frames import (
     FRAME_TYPES,
     MASK_BITS,
     PER_MODULE,
+    Emcy,
     FaultCode,
     Frame,
     Gain,
+    Heartbeat,
     Nmt,
     NmtCommand,
     NmtState,
     Reference,
+    Safe,
+    SdoRequest,
+    SdoResponse,
     State,
-    Status,
     Sync,
     TopologyCode,
     active_ids,
@@ -40,18 +44,18 @@ from thmas_hil.protocol.frames import (
 from thmas_hil.protocol.rx import RxGuard
 
 
-@pytest.mark.parametrize("n_modules", [1, MASK_BITS, MASK_BITS + 1, 512])
+@pytest.mark.parametrize("n_modules", [1, MASK_BITS, MASK_BITS + 1, 127])
 @given(data=st.data())
 def test_every_frame_round_trips(n_modules: int, data: st.DataObject) -> None:
     codec = Codec(n_modules)
     frame = data.draw(frames(n_modules))
     msg = codec.encode(frame)
     assert not msg.is_extended_id
-    assert len(msg.data) == (4 if isinstance(frame, Nmt) else 8)
+    assert len(msg.data) == database().get_message_by_name(frame.MESSAGE).length
     assert codec.decode(msg) == frame
 
 
-@pytest.mark.parametrize("n_modules", [1, MASK_BITS, MASK_BITS + 1, 512])
+@pytest.mark.parametrize("n_modules", [1, MASK_BITS, MASK_BITS + 1, 127])
 @given(data=st.data())
 def test_active_set_round_trips_through_sync_segments(n_modules: int, data: st.DataObject) -> None:
     ids = sorted(data.draw(st.sets(st.integers(1, n_modules), min_size=1)))
@@ -65,7 +69,7 @@ def test_active_set_round_trips_through_sync_segments(n_modules: int, data: st.D
 
 
 def test_edge_values_round_trip_exactly() -> None:
-    codec = Codec(512)
+    codec = Codec(127)
     for x in (
         -1e6,
         1e6,
@@ -74,10 +78,9 @@ def test_edge_values_round_trip_exactly() -> None:
         float(np.float32(1e-38)),
         float(np.nextafter(np.float32(100), np.float32(200))),
     ):
-        s = State(512, x, 4095, -1, True, True, True, 15)
+        s = State(127, x, 4095, -1, True, True, True, 15)
         assert codec.decode(codec.encode(s)) == s
-    assert codec.frame_id(State, 512) == 0x600
-    assert codec.frame_id(Status, 1) == 0x101
+    assert codec.frame_id(State, 127) == 0x1FF
 
 
 def test_dbc_is_the_source_of_the_typed_frames() -> None:
@@ -85,27 +88,52 @@ def test_dbc_is_the_source_of_the_typed_frames() -> None:
     for cls in FRAME_TYPES:
         msg = db.get_message_by_name(cls.MESSAGE)
         names = {f.name.upper() for f in fields(cls) if f.name != "module"}
-        assert names | {"CRC"} == {s.name for s in msg.signals}, cls  # the codec fills CRC
+        # the codec fills CRC (the project's frames and EMCY: not CiA 301's own)
+        assert names <= {s.name for s in msg.signals} <= names | {"CRC"}, cls
     choices = {
         ("NMT", "COMMAND"): NmtCommand,
-        ("STATUS", "NMT_STATE"): NmtState,
-        ("STATUS", "FAULT_CODE"): FaultCode,
+        ("EMCY", "NMT_STATE"): NmtState,
+        ("EMCY", "ERROR_CODE"): FaultCode,
         ("GAIN", "TOPOLOGY"): TopologyCode,
     }
     for (message, signal), enum in choices.items():
         sig = db.get_message_by_name(message).get_signal_by_name(signal)
         assert {int(v): str(n) for v, n in sig.choices.items()} == {e.value: e.name for e in enum}
-    ids = [db.get_message_by_name(c.MESSAGE).frame_id for c in (Sync, Nmt, Reference, Gain)]
-    assert ids == sorted(ids) and ids[0] == min(m.frame_id for m in db.messages)
-    assert db.get_message_by_name("STATUS").frame_id < db.get_message_by_name("STATE").frame_id
+    # a heartbeat says CANopen's states: the board's but safe state
+    beat = db.get_message_by_name("HEARTBEAT").get_signal_by_name("STATE").choices
+    assert {int(v): str(n) for v, n in beat.items()} == {
+        e.value: e.name for e in NmtState if e != NmtState.SAFE
+    }
+    ids = [db.get_message_by_name(c.MESSAGE).frame_id for c in FRAME_TYPES]
+    assert ids == sorted(ids)
+
+
+def test_ids_are_where_cia_301_puts_a_devices_and_its_masters() -> None:
+    """The predefined connection set: NMT 0x000, EMCY 0x080 + node, TPDO1 0x180 + node,
+    RPDO1-4 of node id_offset (the gateway's), SDO 0x580/0x600 + node, heartbeat 0x700 +
+    node; nothing in CiA 301's restricted ranges."""
+    codec = Codec(12, id_offset=20)
+    assert codec.frame_id(Nmt) == 0x000
+    assert [codec.frame_id(c, 3) for c in (Emcy, State, SdoResponse, SdoRequest, Heartbeat)] == [
+        0x080 + 23, 0x180 + 23, 0x580 + 23, 0x600 + 23, 0x700 + 23,
+    ]  # fmt: skip
+    assert [codec.frame_id(c) for c in (Sync, Reference, Gain, Safe)] == [
+        0x200 + 20, 0x300 + 20, 0x400 + 20, 0x500 + 20,
+    ]  # fmt: skip
+    restricted = [(0x001, 0x07F), (0x101, 0x180), (0x6E0, 0x6FF), (0x780, 0x7FF)]
+    for i in codec.ids(*FRAME_TYPES):
+        assert not any(lo <= i <= hi for lo, hi in restricted), hex(i)
 
 
 def test_id_offset_moves_every_frame_and_is_checked() -> None:
     a, b = Codec(12), Codec(12, id_offset=0x20)
-    assert set(a.ids(*FRAME_TYPES)).isdisjoint(b.ids(*FRAME_TYPES))
-    assert b.frame_id(Sync) == 0x30 and b.frame_id(State, 3) == 0x423
-    with pytest.raises(ProtocolError, match="does not fit 11 bits"):
-        Codec(512, id_offset=0x200)
+    others = [c for c in FRAME_TYPES if c is not Nmt]  # NMT's 0x000: every network's
+    assert set(a.ids(*others)).isdisjoint(b.ids(*others))
+    assert b.frame_id(Sync) == 0x220 and b.frame_id(State, 3) == 0x1A3
+    with pytest.raises(ProtocolError, match=r"node-IDs 1..127 \(N \+ id_offset <= 127\)"):
+        Codec(100, id_offset=28)
+    with pytest.raises(ProtocolError, match="one bus per arm"):
+        Codec(128)
 
 
 def test_encoding_refuses_values_outside_the_dbc() -> None:
@@ -114,7 +142,7 @@ def test_encoding_refuses_values_outside_the_dbc() -> None:
         codec.encode(State(1, float("nan"), 0, 0, True, False, False, 0))
     with pytest.raises(ProtocolError, match=r"REF.SIGMA = 0 outside the DBC range \[1, 512\]"):
         codec.encode(Reference(1.0, 0, 0, 0))
-    assert (Status, State) == PER_MODULE
+    assert (Emcy, State, SdoResponse, SdoRequest, Heartbeat) == PER_MODULE
 
 
 def raw(arbitration_id: int, data: bytes, **kw: bool) -> can.Message:
@@ -131,19 +159,19 @@ def state_bytes(x: float, k: int = 1, alive: int = 1) -> bytes:
 
 BAD = {
     RejectReason.UNKNOWN_ID: (raw(0x7F0, bytes(8)), "id 0x7F0", "no frame of this system"),
-    RejectReason.WRONG_LENGTH: (raw(0x402, bytes(5)), "id 0x402", "STATE has 5 bytes"),
+    RejectReason.WRONG_LENGTH: (raw(0x182, bytes(5)), "id 0x182", "STATE has 5 bytes"),
     RejectReason.WRONG_FORMAT: (
-        can.Message(arbitration_id=0x402, data=bytes(8), is_fd=True, is_extended_id=False),
-        "id 0x402",
+        can.Message(arbitration_id=0x182, data=bytes(8), is_fd=True, is_extended_id=False),
+        "id 0x182",
         "CAN FD",
     ),
     RejectReason.BAD_CRC: (
-        raw(0x402, state_bytes(5.0)[:7] + b"\x00"),
+        raw(0x182, state_bytes(5.0)[:7] + b"\x00"),
         "STATE CRC 0x00",
         "expected 0x",
     ),
-    RejectReason.NON_FINITE: (raw(0x402, state_bytes(float("nan"))), "STATE.X = nan", "id 0x402"),
-    RejectReason.OUT_OF_RANGE: (raw(0x402, state_bytes(3e7)), "STATE.X = 3e+07", "outside"),
+    RejectReason.NON_FINITE: (raw(0x182, state_bytes(float("nan"))), "STATE.X = nan", "id 0x182"),
+    RejectReason.OUT_OF_RANGE: (raw(0x182, state_bytes(3e7)), "STATE.X = 3e+07", "outside"),
 }
 
 
@@ -157,16 +185,16 @@ def test_each_bad_frame_is_counted_reported_and_dropped(reason: RejectReason) ->
     assert len(reports) == 1 and reports[0].data == bytes(msg.data)
     for part in expected:
         assert part in str(reports[0])
-    good = raw(0x402, state_bytes(5.0))
+    good = raw(0x182, state_bytes(5.0))
     assert isinstance(guard.accept(good), State)
     assert guard.accepted == 1 and guard.rejected == 1
 
 
 def test_out_of_range_integer_choice_is_rejected() -> None:
     guard = RxGuard(Codec(4))
-    data = bytearray(Codec(4).encode(Status(1, NmtState.BOOT_UP, FaultCode.NONE, 0, 0)).data)
-    data[0] = 3  # NMT_STATE 3 is in 0..144 but not a defined state
-    assert guard.accept(raw(0x101, Codec(4).seal(0x101, bytes(data)))) is None
+    data = bytearray(Codec(4).encode(Emcy(1, FaultCode.NONE, 0, NmtState.BOOT_UP, 0, 0)).data)
+    data[3] = 3  # NMT_STATE 3 is in 0..144 but not a defined state
+    assert guard.accept(raw(0x081, Codec(4).seal(0x081, bytes(data)))) is None
     assert guard.counts == {RejectReason.OUT_OF_RANGE: 1}
     assert "NmtState" in str(guard.recent[-1])
 
@@ -174,18 +202,18 @@ def test_out_of_range_integer_choice_is_rejected() -> None:
 def test_repeated_and_stale_alive_counters_are_dropped_gaps_counted() -> None:
     guard = RxGuard(Codec(4))
     seq = [3, 4, 4, 1, 7, 8]
-    results = [guard.accept(raw(0x402, state_bytes(1.0, alive=a))) for a in seq]
+    results = [guard.accept(raw(0x182, state_bytes(1.0, alive=a))) for a in seq]
     assert [r is not None for r in results] == [True, True, False, False, True, True]
     assert guard.counts == {RejectReason.REPEATED_ALIVE: 1, RejectReason.STALE_ALIVE: 1}
     assert guard.alive_gaps == 2  # 4 -> 7 lost two frames
     guard.forget(State, 2)
-    assert guard.accept(raw(0x402, state_bytes(1.0, alive=0))) is not None
+    assert guard.accept(raw(0x182, state_bytes(1.0, alive=0))) is not None
 
 
 def test_alive_counter_resyncs_after_a_long_silence() -> None:
     guard = RxGuard(Codec(4))
     ok = [
-        guard.accept(raw(0x402, state_bytes(1.0, alive=a))) is not None for a in (0, 1, 12, 13, 14)
+        guard.accept(raw(0x182, state_bytes(1.0, alive=a))) is not None for a in (0, 1, 12, 13, 14)
     ]
     assert ok == [True, True, False, True, True]
     assert guard.counts == {RejectReason.STALE_ALIVE: 1}
@@ -206,10 +234,10 @@ def test_exported_dbc_decodes_every_module_frame_with_plain_cantools(
     assert decoded["X"] == 101.5 and decoded["K"] == 7 and decoded["N_APPLIED"] == 1
     assert main(["dbc", "--config", "config/mmc.yaml"]) == 0
     table = capsys.readouterr().out
-    assert "0x401-0x404  STATE" in table and "0x010        SYNC" in table
+    assert "0x181-0x184  STATE" in table and "0x200        SYNC" in table
 
 
-@pytest.mark.parametrize("n_modules", [1, 512])
+@pytest.mark.parametrize("n_modules", [1, 127])
 @given(data=st.data())
 def test_compiled_layouts_agree_with_cantools(n_modules: int, data: st.DataObject) -> None:
     """The hot path packs with layouts compiled from the DBC; cantools itself must agree."""
@@ -226,12 +254,13 @@ def test_compiled_layouts_agree_with_cantools(n_modules: int, data: st.DataObjec
 
 def test_e2e_crc_is_crc8_sae_j1850_over_the_id_and_the_other_bytes() -> None:
     """The table-driven CRC equals crccheck's CRC-8 SAE J1850 on every frame type."""
-    codec = Codec(512, id_offset=0x20)
+    codec = Codec(95, id_offset=0x20)
     for frame in (
         Sync(3, 77, 2**40 - 1),
         Reference(-12.5, 255, 512, 15),
-        Status(512, NmtState.SAFE, FaultCode.BAD_FRAME, 4095, 7),
-        State(512, 1e6, 4095, -1, True, True, True, 15),
+        Emcy(95, FaultCode.BAD_FRAME, 0x11, NmtState.SAFE, 4095, 7),
+        State(95, 1e6, 4095, -1, True, True, True, 15),
+        Safe(95),
     ):
         msg = codec.encode(frame)
         data = bytes(msg.data)
@@ -243,6 +272,9 @@ def test_e2e_crc_is_crc8_sae_j1850_over_the_id_and_the_other_bytes() -> None:
 
 @given(frame=frames(64), bit=st.integers(0, 63))
 def test_every_single_bit_error_is_caught(frame: Frame, bit: int) -> None:
+    """In every E2E-protected frame (CiA 301's NMT, heartbeat and SDO have CAN's CRC only)."""
+    if isinstance(frame, (Nmt, Heartbeat, SdoRequest, SdoResponse)):
+        return
     codec = Codec(64)
     msg = codec.encode(frame)
     data = bytearray(msg.data)
@@ -262,7 +294,7 @@ def test_random_frames_in_the_protocols_ids_pass_the_crc_once_in_256() -> None:
     passed_crc = accepted = 0
     n = 100_000
     for i in range(n):
-        ident = (0x402, 0x012)[i % 2]
+        ident = (0x182, 0x300)[i % 2]
         msg = raw(ident, rng.randbytes(8))
         try:
             codec.decode(msg)
@@ -279,8 +311,8 @@ def test_a_rejected_frame_never_moves_the_senders_alive_tracking() -> None:
     alive counter is dropped without taking that counter, so the genuine frame that follows,
     carrying it, is accepted."""
     guard = RxGuard(Codec(4))
-    assert guard.accept(raw(0x402, state_bytes(1.0, k=7, alive=3)), step=7) is not None
-    assert guard.accept(raw(0x402, state_bytes(1.0, k=9, alive=4)), step=8) is None
-    assert guard.accept(raw(0x402, state_bytes(1.0, k=8, alive=4)[:7] + b"\x00"), step=8) is None
-    assert guard.accept(raw(0x402, state_bytes(1.0, k=8, alive=4)), step=8) is not None
+    assert guard.accept(raw(0x182, state_bytes(1.0, k=7, alive=3)), step=7) is not None
+    assert guard.accept(raw(0x182, state_bytes(1.0, k=9, alive=4)), step=8) is None
+    assert guard.accept(raw(0x182, state_bytes(1.0, k=8, alive=4)[:7] + b"\x00"), step=8) is None
+    assert guard.accept(raw(0x182, state_bytes(1.0, k=8, alive=4)), step=8) is not None
     assert guard.counts == {RejectReason.STALE_STEP: 1, RejectReason.BAD_CRC: 1}

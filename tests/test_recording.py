@@ -2,6 +2,8 @@
 both examples against the simulator; ``simulate --rrd``; stopping mid-run."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +21,6 @@ from thmas_hil.testing.campaign import emulated_rig
 
 SIGNALS = [
     "/x",
-    "/x_active",
     "/q",
     "/sigma",
     "/m",
@@ -64,6 +65,11 @@ def test_every_step_of_every_signal_is_in_the_recording(
         assert data["/bus/tx_frames"][k] == t.counters["tx_frames"]
         if k:
             assert data["/n"][k - 1] == list(t.n_prev.astype(float))
+        for i in range(4):  # markers at exactly the steps each follower is active
+            active = data[f"/x_active/x_{i + 1}"]
+            assert (k in active) == (i + 1 in t.active), (k, i)
+            if k in active:
+                assert active[k] == t.x[i]
     assert any(
         "command_applied" in str(v) or "safe_state" in str(v) for v in data["/events"].values()
     )
@@ -120,7 +126,7 @@ def test_simulate_writes_the_same_signals(tmp_path: Path) -> None:
     assert main(["simulate", "config/pumps.yaml", "--steps", "300", "--rrd", str(path)]) == 0
     data = read_recording(path)
     traj = simulate(resolve(config.load("config/pumps.yaml"), 300))
-    for signal in SIGNALS[:10]:
+    for signal in SIGNALS[:9]:  # (not the bus counters: a simulation has no bus)
         assert len(data[signal]) in (300, 301), signal
     np.testing.assert_allclose(data["/x"][150], traj.x[150])
     assert data["/n"][10] == list(traj.u[10])
@@ -148,3 +154,17 @@ def test_run_with_the_demand_policy_ends_at_the_total_over_n(
     (again,) = run_system(cfg, tmp_path / "again", bus="virtual:demand", steps=1200).values()
     np.testing.assert_array_equal(again.trajectory.x, result.trajectory.x)
     np.testing.assert_array_equal(again.trajectory.sigma, result.trajectory.sigma)
+
+
+def test_rerun_compares_a_recording_with_itself(tmp_path: Path) -> None:
+    """``rerun rrd compare``, rerun's own regression tool, passes a run's recording against
+    itself (it fails on NaN placeholders, which the recording therefore has none of)."""
+    out = tmp_path / "run"
+    assert main(["run", "config/pumps.yaml", "--steps", "150", "--out", str(out)]) == 0
+    rrd = str(out / "recording.rrd")
+    rerun = Path(sys.executable).with_name("rerun")
+    done = subprocess.run(
+        [str(rerun), "rrd", "compare", rrd, rrd],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]

@@ -19,7 +19,7 @@ from thmas_hil.assembly import arm_buses
 from thmas_hil.config import MmcPlant
 from thmas_hil.errors import ConfigError
 from thmas_hil.link.messages import Event
-from thmas_hil.protocol.frames import Frame, Nmt, NmtCommand
+from thmas_hil.protocol.frames import Frame, Nmt, NmtCommand, Safe
 from thmas_hil.results.rerun_recorder import blueprint, read_recording
 from thmas_hil.runner import RunResult, run_system
 from thmas_hil.simulation.simulator import simulate
@@ -114,13 +114,15 @@ def test_without_its_supervisor_an_arm_holds_in_safe_state_and_resumes(
         gw.event_hooks.append(back_soon)
         gw.hooks.append(lambda t: gone.__setitem__("since", time.monotonic() - 1.0)
                         if t.k == 150 else None)  # fmt: skip
-        nmt: list[tuple[int, NmtCommand]] = []
+        nmt: list[tuple[int, NmtCommand | str]] = []
         sender = gw.out.sender
         sent = sender.send
 
         def spy(frame: Frame) -> bool:
             if isinstance(frame, Nmt):
                 nmt.append((gw.k, frame.command))
+            elif isinstance(frame, Safe):
+                nmt.append((gw.k, "SAFE"))
             return sent(frame)
 
         sender.send = spy  # type: ignore[method-assign]
@@ -128,8 +130,8 @@ def test_without_its_supervisor_an_arm_holds_in_safe_state_and_resumes(
     said = [(e.kind, e.k) for e in gw.events if e.kind.startswith("supervisor")]
     assert said == [("supervisor_lost", 151), ("supervisor_back", 151)]
     assert "step k = 151 held" in next(e.text for e in gw.events if e.kind == "supervisor_lost")
-    assert (151, NmtCommand.ENTER_SAFE_STATE) in nmt and (151, NmtCommand.START) in nmt
-    assert nmt.index((151, NmtCommand.ENTER_SAFE_STATE)) < nmt.index((151, NmtCommand.START))
+    assert (151, "SAFE") in nmt and (151, NmtCommand.START) in nmt
+    assert nmt.index((151, "SAFE")) < nmt.index((151, NmtCommand.START))
     assert not [e for e in gw.events if e.kind == "module_lost"]
     sim = simulate(resolve(cfg, steps), heard="float32")
     np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))

@@ -12,10 +12,12 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import can
+import canopen
 import numpy as np
 import pytest
 import yaml
@@ -25,7 +27,15 @@ from thmas_hil import config
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.assembly import codec_for, open_gateway_bus
 from thmas_hil.protocol.codec import Codec, RejectReason
-from thmas_hil.protocol.frames import FaultCode, NmtState, State, Status, Sync, active_ids
+from thmas_hil.protocol.frames import (
+    Emcy,
+    FaultCode,
+    Heartbeat,
+    NmtState,
+    State,
+    Sync,
+    active_ids,
+)
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import arm_config, resolve
 from thmas_hil.transport.canbus import open_bus
@@ -110,7 +120,7 @@ def wait_for_boot(bus: can.BusABC, codec: Codec, n: int, timeout: float = 600.0)
             frame = codec.decode(msg)
         except Exception:
             continue
-        if isinstance(frame, Status) and frame.nmt_state == NmtState.PRE_OPERATIONAL:
+        if isinstance(frame, Heartbeat) and frame.state == NmtState.PRE_OPERATIONAL:
             seen.add(frame.module)
     assert len(seen) == n, f"only modules {sorted(seen)} booted within {timeout} s"
 
@@ -194,7 +204,7 @@ def test_gateway_and_module_process_reach_consensus_on_socketcan(
     codec = Codec(cfg.system.N)
     syncs = [
         f
-        for f in map(codec.decode, [m for m in frames if m.arbitration_id == 0x010])
+        for f in map(codec.decode, [m for m in frames if m.arbitration_id == 0x200])
         if isinstance(f, Sync)
     ]
     assert len(syncs) == STEPS + 1  # every step, plus the final read of x(K)
@@ -204,18 +214,18 @@ def test_gateway_and_module_process_reach_consensus_on_socketcan(
     states = [
         f
         for m in frames
-        if 0x401 <= m.arbitration_id <= 0x404 and isinstance(f := codec.decode(m), State)
+        if 0x181 <= m.arbitration_id <= 0x184 and isinstance(f := codec.decode(m), State)
     ]
     assert len(states) >= 4 * STEPS
 
 
 def test_injected_frames_are_counted_and_dropped(vcan0: str, gateway_of: Any) -> None:
     gateway, modules, _ = gateway_of("inject", vcan0)
-    nan_state = Codec(4).seal(0x402, bytes.fromhex("0000C07F01000200")).hex().upper()
+    nan_state = Codec(4).seal(0x182, bytes.fromhex("0000C07F01000200")).hex().upper()
     injected = [
-        f"402#{nan_state}",  # STATE of module 2, x = NaN, with a valid CRC
-        "402#0000A04001400200",  # a STATE whose CRC is wrong
-        "403#0000",  # STATE of module 3, two bytes
+        f"182#{nan_state}",  # STATE of module 2, x = NaN, with a valid CRC
+        "182#0000A04001400200",  # a STATE whose CRC is wrong
+        "183#0000",  # STATE of module 3, two bytes
         "7F0#DEADBEEF",
     ]  # an ID of no frame (not even received: kernel filter)
     done = threading.Event()
@@ -246,7 +256,7 @@ def test_a_random_frame_flood_leaves_the_trajectory_as_the_simulators(
 ) -> None:
     """cangen floods the bus alongside the schedule, from processes of their own: random IDs,
     lengths and data over the whole ID space at 100 Hz, and random 8-byte payloads on the
-    modules' STATE and STATUS IDs at 10 Hz each (180 frames/s in all, 5,400 frames; at
+    modules' STATE and EMCY IDs at 10 Hz each (180 frames/s in all, 5,400 frames; at
     600 frames/s the Python boards in the emulated guest fell behind for good; a real bus
     carries far more). Every frame
     must fail the E2E CRC (1 in 256 passes it) or the step, alive or range checks behind it;
@@ -266,7 +276,7 @@ def test_a_random_frame_flood_leaves_the_trajectory_as_the_simulators(
         ["cangen", vcan0, "-g", "10", "-n", "3000", "-I", "r", "-L", "r", "-D", "r"],
         *(
             ["cangen", vcan0, "-g", "100", "-n", "300", "-I", ident, "-L", "8", "-D", "r"]
-            for ident in ("401", "402", "403", "404", "101", "102", "103", "104")
+            for ident in ("181", "182", "183", "184", "081", "082", "083", "084")
         ),
     ]
     gens = [subprocess.Popen(cmd) for cmd in floods]
@@ -335,16 +345,16 @@ def test_stopped_boards_trip_their_watchdog_and_replay_nothing(vcan0: str, tmp_p
 
 def test_kernel_filters_keep_each_socket_to_its_frames(vcan0: str) -> None:
     codec = Codec(4)
-    gw = open_bus(f"socketcan:{vcan0}", filters=codec.ids(State, Status))
+    gw = open_bus(f"socketcan:{vcan0}", filters=codec.ids(State, Emcy))
     other = open_bus(f"socketcan:{vcan0}")
     try:
-        other.send(can.Message(arbitration_id=0x010, data=bytes(8), is_extended_id=False))
+        other.send(can.Message(arbitration_id=0x200, data=bytes(8), is_extended_id=False))
         other.send(can.Message(arbitration_id=0x7F0, data=bytes(2), is_extended_id=False))
         other.send(codec.encode(State(3, 1.0, 0, 0, True, False, False, 1)))
         got = []
         while (msg := gw.recv(1.0)) is not None:
             got.append(msg.arbitration_id)
-        assert got == [0x403]
+        assert got == [0x183]
     finally:
         gw.shutdown()
         other.shutdown()
@@ -383,7 +393,7 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
     vcan0: str, tmp_path: Path, impl: str
 ) -> None:
     """The gateway process is killed with SIGKILL (no safe-state command): the module process
-    sees no SYNC and every board reports safe state (STATUS, fault SYNC_WATCHDOG) within its
+    sees no SYNC and every board reports safe state (EMCY, fault SYNC_WATCHDOG) within its
     watchdog time; the wide margin is for the emulated guest."""
     watchdog = 1.0
     path = system_file(
@@ -391,7 +401,7 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
     )
     cfg = config.load(path)
     codec = Codec(cfg.system.N)
-    bus = open_bus(f"socketcan:{vcan0}", filters=codec.ids(Status, State))
+    bus = open_bus(f"socketcan:{vcan0}", filters=codec.ids(Heartbeat, Emcy, State))
     modules = Modules(path, vcan0, tmp_path / "kill-modules.log", impl)
     try:
         wait_for_boot(bus, codec, cfg.system.N)
@@ -428,9 +438,9 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
             if msg is None:
                 continue
             f = codec.decode(msg)
-            if isinstance(f, Status) and f.nmt_state == NmtState.SAFE:
+            if isinstance(f, Emcy) and f.nmt_state == NmtState.SAFE:
                 safe.setdefault(f.module, time.monotonic() - killed)
-                if f.fault_code == FaultCode.SYNC_WATCHDOG:
+                if f.error_code == FaultCode.SYNC_WATCHDOG:
                     tripped.add(f.module)
         assert sorted(safe) == list(range(1, cfg.system.N + 1)), safe
         assert set(tripped) == set(safe), tripped  # each by its SYNC watchdog
@@ -466,7 +476,7 @@ def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
     assert summary["final_error"] == pytest.approx(sim.summary()["final_error"], abs=1e-6), why
     checked = subprocess.run(
         [sys.executable, "-m", "thmas_hil.cli.main", "check", str(trace), "--config",
-         "config/pumps.yaml"],
+         "config/pumps.yaml", "--steps", "300"],
         cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
     )  # fmt: skip
     print(checked.stdout)
@@ -537,3 +547,86 @@ def test_three_phase_on_one_socketcan_bus(vcan0: str, tmp_path: Path) -> None:
         assert summary["steps"] == steps and summary["counters"]["rejected"] == 0, why
         assert summary["switches_total"] == sim["switches_total"], why
         assert summary["final_error"] == pytest.approx(sim["final_error"], abs=1e-5), why
+
+
+@contextmanager
+def tshark_capture(channel: str, capture: Path) -> Iterator[None]:
+    """Wireshark's ``tshark`` capturing ``channel`` live into ``capture`` for the block (from
+    the moment it says it captures: evidence, not a sleep)."""
+    tshark = subprocess.Popen(
+        ["tshark", "-i", channel, "-w", str(capture), "-q"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert tshark.stderr is not None
+    said = ""
+    while "Capturing on" not in said:
+        line = tshark.stderr.readline()
+        assert line, f"tshark did not start capturing: {said}"
+        said += line
+    try:
+        yield
+    finally:
+        time.sleep(1)  # the last frames reach the capture file
+        tshark.terminate()
+        tshark.wait(60)
+
+
+def canopen_summary(capture: Path) -> dict[int, list[str]]:
+    """Wireshark's CANopen dissector's one-line summary of each frame, by CAN ID."""
+    done = subprocess.run(
+        ["tshark", "-r", str(capture), "-d", "can.subdissector,canopen", "-T", "fields",
+         "-e", "can.id", "-e", "_ws.col.Info"],
+        capture_output=True, text=True, timeout=300, check=True,
+    )  # fmt: skip
+    info: dict[int, list[str]] = {}
+    for line in done.stdout.splitlines():
+        if "\t" in line:
+            ident, text = line.split("\t", 1)
+            info.setdefault(int(ident), []).append(text)
+    return info
+
+
+def until_state(node: canopen.RemoteNode, state: str, deadline: float) -> None:
+    """Until the master hears ``node``'s heartbeat say ``state`` (or the deadline passes)."""
+    while node.nmt.state != state and time.monotonic() < deadline:
+        node.nmt.wait_for_heartbeat(600)
+    assert node.nmt.state == state
+
+
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_a_stock_canopen_master_over_socketcan(vcan0: str, tmp_path: Path, impl: str) -> None:
+    """python ``canopen`` on kernel SocketCAN drives the boards' process (the C boards: the
+    standalone SocketCAN program): boot-up and heartbeat, NMT, SDO, the scanner; Wireshark
+    (``tshark``) captures the bus live and its CANopen dissector names NMT, heartbeat and
+    SDO frames. Evidence decides (heartbeats seen), not the wall clock."""
+    path = system_file(tmp_path, f"canopen-{impl}", modules={"watchdog": 30.0, "heartbeat": 0.5})
+    capture = tmp_path / "bus.pcapng"
+    network = canopen.Network()
+    network.connect(interface="socketcan", channel=vcan0)
+    with tshark_capture(vcan0, capture):
+        modules = Modules(path, vcan0, tmp_path / "canopen-modules.log", impl)
+        try:
+            nodes = {i: network.add_node(i) for i in (1, 2, 3, 4)}
+            for node in nodes.values():
+                node.nmt.wait_for_heartbeat(600)
+            node = nodes[3]
+            assert int.from_bytes(node.sdo.upload(0x1018, 4), "little") == 3
+            assert int.from_bytes(node.sdo.upload(0x1000, 0), "little") == 0
+            deadline = time.monotonic() + 600
+            for state in ("OPERATIONAL", "STOPPED"):
+                node.nmt.state = state
+                until_state(node, state, deadline)
+            network.scanner.search()
+            while set(network.scanner.nodes) < {1, 2, 3, 4} and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert set(network.scanner.nodes) == {1, 2, 3, 4}
+        finally:
+            network.disconnect()
+            modules.stop()
+    info = canopen_summary(capture)
+    assert any(t.startswith("NMT: Start remote node") for t in info[0x000]), info.get(0x000)
+    assert any("Boot-up" in t for t in info[0x701]), info[0x701]
+    assert any("NMT Error Control" in t for t in info[0x703]), info[0x703]
+    assert any("SDO" in t for t in info[0x603]) and any("SDO" in t for t in info[0x583])

@@ -4,6 +4,8 @@ scouting off, and closed explicitly."""
 
 import json
 import math
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from tests.conftest import example
+from tests.conftest import ROOT, example
 from tests.zenoh_rig import USERS, gateway_process, wait, write_system
 from thmas_hil import config
 from thmas_hil.apps.bridge import GatewayBridge
@@ -319,3 +321,33 @@ def test_status_queryable_answers_with_the_gateways_state(tmp_path: Path) -> Non
     assert status["gateway"] == "gw0" and status["k"] == 50
     assert status["alive"] == [1, 2, 3, 4] and status["config"]["system"]["N"] == 4
     assert status["counters"]["tx_frames"] > 50
+
+
+def test_a_recorder_started_before_the_gateway_records_its_whole_run(tmp_path: Path) -> None:
+    """``record --until-gone`` first, then a 3000-step gateway with ``--wait-recorder``: the
+    recorder connects as soon as the gateway listens (Zenoh's retry was 4 s: a short run was
+    over before it connected), the gateway holds step 0 until the recorder takes its
+    telemetry, and the recorder ends with the run: 3001 steps, none lost, exit 0."""
+    path = write_system(tmp_path, ["gw0"], steps=3000)
+    rec_log = tmp_path / "record.log"
+    cli = [sys.executable, "-m", "thmas_hil.cli.main"]
+    with rec_log.open("w") as out:
+        recorder = subprocess.Popen(
+            [*cli, "record", "--config", str(path), "--until-gone", "--out",
+             str(tmp_path / "r.rrd")],
+            cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        try:
+            wait(lambda: "waiting for telemetry" in rec_log.read_text(), 300, "the recorder")
+            gateway = subprocess.run(
+                [*cli, "gateway", "--config", str(path), "--zenoh", "--with-modules",
+                 "--wait-recorder", "300"],
+                cwd=ROOT, capture_output=True, text=True, timeout=900, check=False,
+            )  # fmt: skip
+            assert gateway.returncode == 0, gateway.stderr[-3000:]
+            assert recorder.wait(300) == 0, rec_log.read_text()
+        finally:
+            if recorder.poll() is None:
+                recorder.kill()
+    said = rec_log.read_text()
+    assert "gateway gw0: 3001 steps recorded, 0 lost on the way" in said, said

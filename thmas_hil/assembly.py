@@ -31,7 +31,7 @@ from thmas_hil.apps.gateway import Gateway
 from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import BusError, ConfigError
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import FRAME_TYPES, State, Status
+from thmas_hil.protocol.frames import FRAME_TYPES, Nmt
 from thmas_hil.system import ResolvedSystem
 from thmas_hil.transport.canbus import Trace, kernel_filters, open_bus
 from thmas_hil.transport.evidence import BoardsEvidence
@@ -68,9 +68,9 @@ def codec_for(cfg: Config) -> Codec:
 
 
 def gateway_ids(codec: Codec) -> list[int]:
-    """The frame IDs a gateway listens to: the boards' STATE and STATUS, and its own frames'
-    IDs (a frame there that it did not send is someone else's: counted, reported)."""
-    return codec.ids(State, Status, *Gateway.SENDS)
+    """The frame IDs a gateway listens to: the boards' STATE, EMCY and heartbeat, and its own
+    frames' IDs (a frame there that it did not send is someone else's: counted, reported)."""
+    return codec.ids(*Gateway.HEARS, *Gateway.SENDS)
 
 
 def open_gateway_bus(
@@ -246,7 +246,8 @@ def arm_buses(cfg: Config, bus: str, systems: dict[str, ResolvedSystem]) -> dict
             out[name] = bus
     used: dict[str, dict[int, str]] = {}
     for i, (name, system) in enumerate(systems.items()):
-        ids = set(codec_for(system.config).ids(*FRAME_TYPES))
+        # NMT's 0x000 is every network's (its NODE byte tells the systems apart)
+        ids = set(codec_for(system.config).ids(*(f for f in FRAME_TYPES if f is not Nmt)))
         taken = used.setdefault(out[name], {})
         clash = sorted(ids & taken.keys())
         if clash:

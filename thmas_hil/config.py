@@ -194,7 +194,7 @@ class ArmConfig(_Strict):
     #: its virtual default: a channel of its own per arm; on a real bus: that bus, shared)
     bus: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_]+:\S+$")
     #: added to this arm's frame IDs (arms on one bus need ID ranges apart); none: can.id_offset
-    id_offset: int | None = Field(default=None, ge=0, le=0x1FF)
+    id_offset: int | None = Field(default=None, ge=0, le=126)
 
 
 class MetricsConfig(_Strict):
@@ -236,10 +236,10 @@ class FaultConfig(_Strict):
 class ModulesConfig(_Strict):
     """The emulated module boards (firmware_model)."""
 
-    #: no valid SYNC for this long (s) -> safe state (bypass, n = 0)
-    watchdog: PositiveFloat = 0.5
-    #: period (s) of STATUS heartbeats
-    heartbeat: PositiveFloat = 1.0
+    #: no valid SYNC for this long (s) -> safe state (bypass, n = 0); object 2003h (ms)
+    watchdog: float = Field(default=0.5, ge=0.001, le=65.535)
+    #: period (s) of the boards' CANopen heartbeats; object 1017h (ms)
+    heartbeat: float = Field(default=1.0, ge=0.001, le=65.535)
     #: start operational without waiting for NMT START (a board with no gateway NMT)
     autostart: bool = False
     #: the emulated boards' firmware: the Python reference or the C core (firmware_model/c)
@@ -346,8 +346,9 @@ class CanConfig(_Strict):
     #: python-can's own configuration, else an in-process virtual bus)
     interface: str | None = None
     channel: str | None = None
-    #: added to every frame ID, so systems sharing one bus never collide (0..0x1FF)
-    id_offset: int = Field(default=0, ge=0, le=0x1FF)
+    #: module i is CANopen node id_offset + i (N + id_offset <= 127), and the gateway's frames
+    #: move with it, so systems sharing one bus never collide
+    id_offset: int = Field(default=0, ge=0, le=126)
     #: the bus's (nominal) bit rate (bit/s): a real-time period must carry a step's frames
     bitrate: int = Field(default=1_000_000, ge=10_000, le=1_000_000)
 

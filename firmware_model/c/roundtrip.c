@@ -2,8 +2,9 @@
  * Round-trip check of the generated packing code (thmas.c, from thmas.dbc) against frames
  * encoded by the Python codec: reads lines "ID HEXDATA", unpacks each frame with the
  * generated code, packs it again and prints "ID HEXDATA | decoded signals crc_ok=0|1", the
- * last checking the frame's E2E CRC (CRC-8 SAE J1850 over the ID and the other bytes).
- * Module frames use ID = base + module id (1..512), as the DBC's comments say.
+ * last checking the frame's E2E CRC (CRC-8 SAE J1850 over the ID and the other bytes; "-" for
+ * CiA 301's unprotected NMT, heartbeat and SDO). Module frames use ID = base + node-ID
+ * (1..127), as the DBC's comments say.
  */
 #include <stdio.h>
 #include <string.h>
@@ -65,6 +66,7 @@ int main(void) {
         }
         int len = parse_hex(hex, in, sizeof in);
         int packed = -1;
+        int plain = 0; /* a CiA 301 frame: no E2E CRC */
         char text[160] = "";
         if (id == THMAS_SYNC_FRAME_ID) {
             struct thmas_sync_t m;
@@ -77,6 +79,7 @@ int main(void) {
             thmas_nmt_unpack(&m, in, (size_t)len);
             packed = thmas_nmt_pack(out, &m, sizeof out);
             snprintf(text, sizeof text, "command=%u node=%u", m.command, m.node);
+            plain = 1;
         } else if (id == THMAS_REF_FRAME_ID) {
             struct thmas_ref_t m;
             thmas_ref_unpack(&m, in, (size_t)len);
@@ -89,13 +92,32 @@ int main(void) {
             packed = thmas_gain_pack(out, &m, sizeof out);
             snprintf(text, sizeof text, "k_fb=%.9g n=%u topology=%u quantised=%u alive=%u",
                      (double)m.k_fb, m.n_followers, m.topology, m.quantised, m.alive);
-        } else if (id > THMAS_STATUS_FRAME_ID && id <= THMAS_STATUS_FRAME_ID + 512u) {
-            struct thmas_status_t m;
-            thmas_status_unpack(&m, in, (size_t)len);
-            packed = thmas_status_pack(out, &m, sizeof out);
-            snprintf(text, sizeof text, "state=%u fault=%u k=%u alive=%u", m.nmt_state,
-                     m.fault_code, m.k, m.alive);
-        } else if (id > THMAS_STATE_FRAME_ID && id <= THMAS_STATE_FRAME_ID + 512u) {
+        } else if (id == THMAS_SAFE_FRAME_ID) {
+            struct thmas_safe_t m;
+            thmas_safe_unpack(&m, in, (size_t)len);
+            packed = thmas_safe_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "target=%u", m.target);
+        } else if (id > THMAS_EMCY_FRAME_ID && id <= THMAS_EMCY_FRAME_ID + 127u) {
+            struct thmas_emcy_t m;
+            thmas_emcy_unpack(&m, in, (size_t)len);
+            packed = thmas_emcy_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "code=%u register=%u state=%u k=%u alive=%u",
+                     m.error_code, m.error_register, m.nmt_state, m.k, m.alive);
+        } else if (id > THMAS_HEARTBEAT_FRAME_ID && id <= THMAS_HEARTBEAT_FRAME_ID + 127u) {
+            struct thmas_heartbeat_t m;
+            thmas_heartbeat_unpack(&m, in, (size_t)len);
+            packed = thmas_heartbeat_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "state=%u", m.state);
+            plain = 1;
+        } else if ((id > THMAS_SDO_REQUEST_FRAME_ID && id <= THMAS_SDO_REQUEST_FRAME_ID + 127u) ||
+                   (id > THMAS_SDO_RESPONSE_FRAME_ID && id <= THMAS_SDO_RESPONSE_FRAME_ID + 127u)) {
+            struct thmas_sdo_request_t m; /* both SDO frames have this layout */
+            thmas_sdo_request_unpack(&m, in, (size_t)len);
+            packed = thmas_sdo_request_pack(out, &m, sizeof out);
+            snprintf(text, sizeof text, "command=%u index=%u sub=%u data=%lu", m.command, m.index,
+                     m.subindex, (unsigned long)m.data);
+            plain = 1;
+        } else if (id > THMAS_STATE_FRAME_ID && id <= THMAS_STATE_FRAME_ID + 127u) {
             struct thmas_state_t m;
             thmas_state_unpack(&m, in, (size_t)len);
             packed = thmas_state_pack(out, &m, sizeof out);
@@ -107,7 +129,11 @@ int main(void) {
             continue;
         }
         print_frame(id, out, packed);
-        printf(" | %s crc_ok=%d\n", text, e2e_crc(id, in, len) == in[len - 1]);
+        if (plain) {
+            printf(" | %s crc_ok=-\n", text);
+        } else {
+            printf(" | %s crc_ok=%d\n", text, e2e_crc(id, in, len) == in[len - 1]);
+        }
     }
     return 0;
 }

@@ -170,6 +170,504 @@ static uint64_t cantools_unsigned_from_double(double value)
     return (uint64_t)value;
 }
 
+int thmas_nmt_pack(
+    uint8_t *dst_p,
+    const struct thmas_nmt_t *src_p,
+    size_t size)
+{
+    if (size < 2u) {
+        return (-EINVAL);
+    }
+
+    memset(&dst_p[0], 0, 2);
+
+    dst_p[0] |= pack_left_shift_u8(src_p->command, 0u, 0xffu);
+    dst_p[1] |= pack_left_shift_u8(src_p->node, 0u, 0xffu);
+
+    return (2);
+}
+
+int thmas_nmt_unpack(
+    struct thmas_nmt_t *dst_p,
+    const uint8_t *src_p,
+    size_t size)
+{
+    if (size < 2u) {
+        return (-EINVAL);
+    }
+
+    dst_p->command = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
+    dst_p->node = unpack_right_shift_u8(src_p[1], 0u, 0xffu);
+
+    return (0);
+}
+
+int thmas_nmt_init(struct thmas_nmt_t *msg_p)
+{
+    if (msg_p == NULL) return -1;
+
+    memset(msg_p, 0, sizeof(struct thmas_nmt_t));
+
+    return 0;
+}
+
+uint8_t thmas_nmt_command_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_nmt_command_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_nmt_command_is_in_range(uint8_t value)
+{
+    return ((value >= 1u) && (value <= 130u));
+}
+
+bool thmas_nmt_command_is_in_phys_range(float value)
+{
+    return ((value >= 1.0f) && (value <= 130.0f));
+}
+
+uint8_t thmas_nmt_node_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_nmt_node_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_nmt_node_is_in_range(uint8_t value)
+{
+    return (value <= 127u);
+}
+
+bool thmas_nmt_node_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 127.0f));
+}
+
+int thmas_emcy_pack(
+    uint8_t *dst_p,
+    const struct thmas_emcy_t *src_p,
+    size_t size)
+{
+    if (size < 8u) {
+        return (-EINVAL);
+    }
+
+    memset(&dst_p[0], 0, 8);
+
+    dst_p[0] |= pack_left_shift_u16(src_p->error_code, 0u, 0xffu);
+    dst_p[1] |= pack_right_shift_u16(src_p->error_code, 8u, 0xffu);
+    dst_p[2] |= pack_left_shift_u8(src_p->error_register, 0u, 0xffu);
+    dst_p[3] |= pack_left_shift_u8(src_p->nmt_state, 0u, 0xffu);
+    dst_p[4] |= pack_left_shift_u16(src_p->k, 0u, 0xffu);
+    dst_p[5] |= pack_right_shift_u16(src_p->k, 8u, 0x0fu);
+    dst_p[5] |= pack_left_shift_u8(src_p->alive, 4u, 0xf0u);
+    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
+
+    return (8);
+}
+
+int thmas_emcy_unpack(
+    struct thmas_emcy_t *dst_p,
+    const uint8_t *src_p,
+    size_t size)
+{
+    if (size < 8u) {
+        return (-EINVAL);
+    }
+
+    dst_p->error_code = unpack_right_shift_u16(src_p[0], 0u, 0xffu);
+    dst_p->error_code |= unpack_left_shift_u16(src_p[1], 8u, 0xffu);
+    dst_p->error_register = unpack_right_shift_u8(src_p[2], 0u, 0xffu);
+    dst_p->nmt_state = unpack_right_shift_u8(src_p[3], 0u, 0xffu);
+    dst_p->k = unpack_right_shift_u16(src_p[4], 0u, 0xffu);
+    dst_p->k |= unpack_left_shift_u16(src_p[5], 8u, 0x0fu);
+    dst_p->alive = unpack_right_shift_u8(src_p[5], 4u, 0xf0u);
+    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
+
+    return (0);
+}
+
+int thmas_emcy_init(struct thmas_emcy_t *msg_p)
+{
+    if (msg_p == NULL) return -1;
+
+    memset(msg_p, 0, sizeof(struct thmas_emcy_t));
+
+    return 0;
+}
+
+uint16_t thmas_emcy_error_code_encode(float value)
+{
+    return (uint16_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_emcy_error_code_decode(uint16_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_emcy_error_code_is_in_range(uint16_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_emcy_error_code_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 65535.0f));
+}
+
+uint8_t thmas_emcy_error_register_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_emcy_error_register_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_emcy_error_register_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_emcy_error_register_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
+uint8_t thmas_emcy_nmt_state_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_emcy_nmt_state_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_emcy_nmt_state_is_in_range(uint8_t value)
+{
+    return (value <= 144u);
+}
+
+bool thmas_emcy_nmt_state_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 144.0f));
+}
+
+uint16_t thmas_emcy_k_encode(float value)
+{
+    return (uint16_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_emcy_k_decode(uint16_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_emcy_k_is_in_range(uint16_t value)
+{
+    return (value <= 4095u);
+}
+
+bool thmas_emcy_k_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 4095.0f));
+}
+
+uint8_t thmas_emcy_alive_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_emcy_alive_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_emcy_alive_is_in_range(uint8_t value)
+{
+    return (value <= 15u);
+}
+
+bool thmas_emcy_alive_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 15.0f));
+}
+
+uint8_t thmas_emcy_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_emcy_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_emcy_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_emcy_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
+int thmas_state_pack(
+    uint8_t *dst_p,
+    const struct thmas_state_t *src_p,
+    size_t size)
+{
+    uint32_t x;
+    uint8_t n_applied;
+
+    if (size < 8u) {
+        return (-EINVAL);
+    }
+
+    memset(&dst_p[0], 0, 8);
+
+    memcpy(&x, &src_p->x, sizeof(x));
+    dst_p[0] |= pack_left_shift_u32(x, 0u, 0xffu);
+    dst_p[1] |= pack_right_shift_u32(x, 8u, 0xffu);
+    dst_p[2] |= pack_right_shift_u32(x, 16u, 0xffu);
+    dst_p[3] |= pack_right_shift_u32(x, 24u, 0xffu);
+    dst_p[4] |= pack_left_shift_u16(src_p->k, 0u, 0xffu);
+    dst_p[5] |= pack_right_shift_u16(src_p->k, 8u, 0x0fu);
+    n_applied = (uint8_t)src_p->n_applied;
+    dst_p[5] |= pack_left_shift_u8(n_applied, 4u, 0x30u);
+    dst_p[5] |= pack_left_shift_u8(src_p->operational, 6u, 0x40u);
+    dst_p[5] |= pack_left_shift_u8(src_p->safe, 7u, 0x80u);
+    dst_p[6] |= pack_left_shift_u8(src_p->fault, 0u, 0x01u);
+    dst_p[6] |= pack_left_shift_u8(src_p->alive, 1u, 0x1eu);
+    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
+
+    return (8);
+}
+
+int thmas_state_unpack(
+    struct thmas_state_t *dst_p,
+    const uint8_t *src_p,
+    size_t size)
+{
+    uint32_t x;
+    uint8_t n_applied;
+
+    if (size < 8u) {
+        return (-EINVAL);
+    }
+
+    x = unpack_right_shift_u32(src_p[0], 0u, 0xffu);
+    x |= unpack_left_shift_u32(src_p[1], 8u, 0xffu);
+    x |= unpack_left_shift_u32(src_p[2], 16u, 0xffu);
+    x |= unpack_left_shift_u32(src_p[3], 24u, 0xffu);
+    memcpy(&dst_p->x, &x, sizeof(dst_p->x));
+    dst_p->k = unpack_right_shift_u16(src_p[4], 0u, 0xffu);
+    dst_p->k |= unpack_left_shift_u16(src_p[5], 8u, 0x0fu);
+    n_applied = unpack_right_shift_u8(src_p[5], 4u, 0x30u);
+
+    if ((n_applied & (1u << 1)) != 0u) {
+        n_applied |= 0xfcu;
+    }
+
+    dst_p->n_applied = (int8_t)n_applied;
+    dst_p->operational = unpack_right_shift_u8(src_p[5], 6u, 0x40u);
+    dst_p->safe = unpack_right_shift_u8(src_p[5], 7u, 0x80u);
+    dst_p->fault = unpack_right_shift_u8(src_p[6], 0u, 0x01u);
+    dst_p->alive = unpack_right_shift_u8(src_p[6], 1u, 0x1eu);
+    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
+
+    return (0);
+}
+
+int thmas_state_init(struct thmas_state_t *msg_p)
+{
+    if (msg_p == NULL) return -1;
+
+    memset(msg_p, 0, sizeof(struct thmas_state_t));
+
+    return 0;
+}
+
+float thmas_state_x_encode(float value)
+{
+    return (float)(value);
+}
+
+float thmas_state_x_decode(float value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_x_is_in_range(float value)
+{
+    return ((value >= -1000000.0f) && (value <= 1000000.0f));
+}
+
+bool thmas_state_x_is_in_phys_range(float value)
+{
+    return ((value >= -1000000.0f) && (value <= 1000000.0f));
+}
+
+uint16_t thmas_state_k_encode(float value)
+{
+    return (uint16_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_state_k_decode(uint16_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_k_is_in_range(uint16_t value)
+{
+    return (value <= 4095u);
+}
+
+bool thmas_state_k_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 4095.0f));
+}
+
+int8_t thmas_state_n_applied_encode(float value)
+{
+    return (int8_t)(value);
+}
+
+float thmas_state_n_applied_decode(int8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_n_applied_is_in_range(int8_t value)
+{
+    return ((value >= -1) && (value <= 1));
+}
+
+bool thmas_state_n_applied_is_in_phys_range(float value)
+{
+    return ((value >= -1.0f) && (value <= 1.0f));
+}
+
+uint8_t thmas_state_operational_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_state_operational_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_operational_is_in_range(uint8_t value)
+{
+    return (value <= 1u);
+}
+
+bool thmas_state_operational_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 1.0f));
+}
+
+uint8_t thmas_state_safe_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_state_safe_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_safe_is_in_range(uint8_t value)
+{
+    return (value <= 1u);
+}
+
+bool thmas_state_safe_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 1.0f));
+}
+
+uint8_t thmas_state_fault_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_state_fault_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_fault_is_in_range(uint8_t value)
+{
+    return (value <= 1u);
+}
+
+bool thmas_state_fault_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 1.0f));
+}
+
+uint8_t thmas_state_alive_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_state_alive_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_alive_is_in_range(uint8_t value)
+{
+    return (value <= 15u);
+}
+
+bool thmas_state_alive_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 15.0f));
+}
+
+uint8_t thmas_state_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_state_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_state_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_state_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
 int thmas_sync_pack(
     uint8_t *dst_p,
     const struct thmas_sync_t *src_p,
@@ -237,12 +735,12 @@ float thmas_sync_segment_decode(uint8_t value)
 
 bool thmas_sync_segment_is_in_range(uint8_t value)
 {
-    return (value <= 12u);
+    return (value <= 3u);
 }
 
 bool thmas_sync_segment_is_in_phys_range(float value)
 {
-    return ((value >= 0.0f) && (value <= 12.0f));
+    return ((value >= 0.0f) && (value <= 3.0f));
 }
 
 uint16_t thmas_sync_k_encode(float value)
@@ -303,113 +801,6 @@ bool thmas_sync_crc_is_in_range(uint8_t value)
 }
 
 bool thmas_sync_crc_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 255.0f));
-}
-
-int thmas_nmt_pack(
-    uint8_t *dst_p,
-    const struct thmas_nmt_t *src_p,
-    size_t size)
-{
-    if (size < 4u) {
-        return (-EINVAL);
-    }
-
-    memset(&dst_p[0], 0, 4);
-
-    dst_p[0] |= pack_left_shift_u8(src_p->command, 0u, 0xffu);
-    dst_p[1] |= pack_left_shift_u16(src_p->node, 0u, 0xffu);
-    dst_p[2] |= pack_right_shift_u16(src_p->node, 8u, 0x03u);
-    dst_p[3] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
-
-    return (4);
-}
-
-int thmas_nmt_unpack(
-    struct thmas_nmt_t *dst_p,
-    const uint8_t *src_p,
-    size_t size)
-{
-    if (size < 4u) {
-        return (-EINVAL);
-    }
-
-    dst_p->command = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
-    dst_p->node = unpack_right_shift_u16(src_p[1], 0u, 0xffu);
-    dst_p->node |= unpack_left_shift_u16(src_p[2], 8u, 0x03u);
-    dst_p->crc = unpack_right_shift_u8(src_p[3], 0u, 0xffu);
-
-    return (0);
-}
-
-int thmas_nmt_init(struct thmas_nmt_t *msg_p)
-{
-    if (msg_p == NULL) return -1;
-
-    memset(msg_p, 0, sizeof(struct thmas_nmt_t));
-
-    return 0;
-}
-
-uint8_t thmas_nmt_command_encode(float value)
-{
-    return (uint8_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_nmt_command_decode(uint8_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_nmt_command_is_in_range(uint8_t value)
-{
-    return ((value >= 1u) && (value <= 144u));
-}
-
-bool thmas_nmt_command_is_in_phys_range(float value)
-{
-    return ((value >= 1.0f) && (value <= 144.0f));
-}
-
-uint16_t thmas_nmt_node_encode(float value)
-{
-    return (uint16_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_nmt_node_decode(uint16_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_nmt_node_is_in_range(uint16_t value)
-{
-    return (value <= 512u);
-}
-
-bool thmas_nmt_node_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 512.0f));
-}
-
-uint8_t thmas_nmt_crc_encode(float value)
-{
-    return (uint8_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_nmt_crc_decode(uint8_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_nmt_crc_is_in_range(uint8_t value)
-{
-    (void)value;
-
-    return (true);
-}
-
-bool thmas_nmt_crc_is_in_phys_range(float value)
 {
     return ((value >= 0.0f) && (value <= 255.0f));
 }
@@ -766,9 +1157,92 @@ bool thmas_gain_crc_is_in_phys_range(float value)
     return ((value >= 0.0f) && (value <= 255.0f));
 }
 
-int thmas_status_pack(
+int thmas_safe_pack(
     uint8_t *dst_p,
-    const struct thmas_status_t *src_p,
+    const struct thmas_safe_t *src_p,
+    size_t size)
+{
+    if (size < 2u) {
+        return (-EINVAL);
+    }
+
+    memset(&dst_p[0], 0, 2);
+
+    dst_p[0] |= pack_left_shift_u8(src_p->target, 0u, 0xffu);
+    dst_p[1] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
+
+    return (2);
+}
+
+int thmas_safe_unpack(
+    struct thmas_safe_t *dst_p,
+    const uint8_t *src_p,
+    size_t size)
+{
+    if (size < 2u) {
+        return (-EINVAL);
+    }
+
+    dst_p->target = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
+    dst_p->crc = unpack_right_shift_u8(src_p[1], 0u, 0xffu);
+
+    return (0);
+}
+
+int thmas_safe_init(struct thmas_safe_t *msg_p)
+{
+    if (msg_p == NULL) return -1;
+
+    memset(msg_p, 0, sizeof(struct thmas_safe_t));
+
+    return 0;
+}
+
+uint8_t thmas_safe_target_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_safe_target_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_safe_target_is_in_range(uint8_t value)
+{
+    return (value <= 127u);
+}
+
+bool thmas_safe_target_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 127.0f));
+}
+
+uint8_t thmas_safe_crc_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_safe_crc_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_safe_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_safe_crc_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
+int thmas_sdo_response_pack(
+    uint8_t *dst_p,
+    const struct thmas_sdo_response_t *src_p,
     size_t size)
 {
     if (size < 8u) {
@@ -777,19 +1251,20 @@ int thmas_status_pack(
 
     memset(&dst_p[0], 0, 8);
 
-    dst_p[0] |= pack_left_shift_u8(src_p->nmt_state, 0u, 0xffu);
-    dst_p[1] |= pack_left_shift_u16(src_p->fault_code, 0u, 0xffu);
-    dst_p[2] |= pack_right_shift_u16(src_p->fault_code, 8u, 0xffu);
-    dst_p[3] |= pack_left_shift_u16(src_p->k, 0u, 0xffu);
-    dst_p[4] |= pack_right_shift_u16(src_p->k, 8u, 0x0fu);
-    dst_p[4] |= pack_left_shift_u8(src_p->alive, 4u, 0xf0u);
-    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
+    dst_p[0] |= pack_left_shift_u8(src_p->command, 0u, 0xffu);
+    dst_p[1] |= pack_left_shift_u16(src_p->index, 0u, 0xffu);
+    dst_p[2] |= pack_right_shift_u16(src_p->index, 8u, 0xffu);
+    dst_p[3] |= pack_left_shift_u8(src_p->subindex, 0u, 0xffu);
+    dst_p[4] |= pack_left_shift_u32(src_p->data, 0u, 0xffu);
+    dst_p[5] |= pack_right_shift_u32(src_p->data, 8u, 0xffu);
+    dst_p[6] |= pack_right_shift_u32(src_p->data, 16u, 0xffu);
+    dst_p[7] |= pack_right_shift_u32(src_p->data, 24u, 0xffu);
 
     return (8);
 }
 
-int thmas_status_unpack(
-    struct thmas_status_t *dst_p,
+int thmas_sdo_response_unpack(
+    struct thmas_sdo_response_t *dst_p,
     const uint8_t *src_p,
     size_t size)
 {
@@ -797,364 +1272,311 @@ int thmas_status_unpack(
         return (-EINVAL);
     }
 
-    dst_p->nmt_state = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
-    dst_p->fault_code = unpack_right_shift_u16(src_p[1], 0u, 0xffu);
-    dst_p->fault_code |= unpack_left_shift_u16(src_p[2], 8u, 0xffu);
-    dst_p->k = unpack_right_shift_u16(src_p[3], 0u, 0xffu);
-    dst_p->k |= unpack_left_shift_u16(src_p[4], 8u, 0x0fu);
-    dst_p->alive = unpack_right_shift_u8(src_p[4], 4u, 0xf0u);
-    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
+    dst_p->command = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
+    dst_p->index = unpack_right_shift_u16(src_p[1], 0u, 0xffu);
+    dst_p->index |= unpack_left_shift_u16(src_p[2], 8u, 0xffu);
+    dst_p->subindex = unpack_right_shift_u8(src_p[3], 0u, 0xffu);
+    dst_p->data = unpack_right_shift_u32(src_p[4], 0u, 0xffu);
+    dst_p->data |= unpack_left_shift_u32(src_p[5], 8u, 0xffu);
+    dst_p->data |= unpack_left_shift_u32(src_p[6], 16u, 0xffu);
+    dst_p->data |= unpack_left_shift_u32(src_p[7], 24u, 0xffu);
 
     return (0);
 }
 
-int thmas_status_init(struct thmas_status_t *msg_p)
+int thmas_sdo_response_init(struct thmas_sdo_response_t *msg_p)
 {
     if (msg_p == NULL) return -1;
 
-    memset(msg_p, 0, sizeof(struct thmas_status_t));
+    memset(msg_p, 0, sizeof(struct thmas_sdo_response_t));
 
     return 0;
 }
 
-uint8_t thmas_status_nmt_state_encode(float value)
+uint8_t thmas_sdo_response_command_encode(float value)
 {
     return (uint8_t)(cantools_unsigned_from_double(value));
 }
 
-float thmas_status_nmt_state_decode(uint8_t value)
+float thmas_sdo_response_command_decode(uint8_t value)
 {
     return ((float)value);
 }
 
-bool thmas_status_nmt_state_is_in_range(uint8_t value)
-{
-    return (value <= 144u);
-}
-
-bool thmas_status_nmt_state_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 144.0f));
-}
-
-uint16_t thmas_status_fault_code_encode(float value)
-{
-    return (uint16_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_status_fault_code_decode(uint16_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_status_fault_code_is_in_range(uint16_t value)
+bool thmas_sdo_response_command_is_in_range(uint8_t value)
 {
     (void)value;
 
     return (true);
 }
 
-bool thmas_status_fault_code_is_in_phys_range(float value)
+bool thmas_sdo_response_command_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
+uint16_t thmas_sdo_response_index_encode(float value)
+{
+    return (uint16_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_sdo_response_index_decode(uint16_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_sdo_response_index_is_in_range(uint16_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_sdo_response_index_is_in_phys_range(float value)
 {
     return ((value >= 0.0f) && (value <= 65535.0f));
 }
 
-uint16_t thmas_status_k_encode(float value)
-{
-    return (uint16_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_status_k_decode(uint16_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_status_k_is_in_range(uint16_t value)
-{
-    return (value <= 4095u);
-}
-
-bool thmas_status_k_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 4095.0f));
-}
-
-uint8_t thmas_status_alive_encode(float value)
+uint8_t thmas_sdo_response_subindex_encode(float value)
 {
     return (uint8_t)(cantools_unsigned_from_double(value));
 }
 
-float thmas_status_alive_decode(uint8_t value)
+float thmas_sdo_response_subindex_decode(uint8_t value)
 {
     return ((float)value);
 }
 
-bool thmas_status_alive_is_in_range(uint8_t value)
-{
-    return (value <= 15u);
-}
-
-bool thmas_status_alive_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 15.0f));
-}
-
-uint8_t thmas_status_crc_encode(float value)
-{
-    return (uint8_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_status_crc_decode(uint8_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_status_crc_is_in_range(uint8_t value)
+bool thmas_sdo_response_subindex_is_in_range(uint8_t value)
 {
     (void)value;
 
     return (true);
 }
 
-bool thmas_status_crc_is_in_phys_range(float value)
+bool thmas_sdo_response_subindex_is_in_phys_range(float value)
 {
     return ((value >= 0.0f) && (value <= 255.0f));
 }
 
-int thmas_state_pack(
+uint32_t thmas_sdo_response_data_encode(float value)
+{
+    return (uint32_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_sdo_response_data_decode(uint32_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_sdo_response_data_is_in_range(uint32_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_sdo_response_data_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 4294967295.0f));
+}
+
+int thmas_sdo_request_pack(
     uint8_t *dst_p,
-    const struct thmas_state_t *src_p,
+    const struct thmas_sdo_request_t *src_p,
     size_t size)
 {
-    uint32_t x;
-    uint8_t n_applied;
-
     if (size < 8u) {
         return (-EINVAL);
     }
 
     memset(&dst_p[0], 0, 8);
 
-    memcpy(&x, &src_p->x, sizeof(x));
-    dst_p[0] |= pack_left_shift_u32(x, 0u, 0xffu);
-    dst_p[1] |= pack_right_shift_u32(x, 8u, 0xffu);
-    dst_p[2] |= pack_right_shift_u32(x, 16u, 0xffu);
-    dst_p[3] |= pack_right_shift_u32(x, 24u, 0xffu);
-    dst_p[4] |= pack_left_shift_u16(src_p->k, 0u, 0xffu);
-    dst_p[5] |= pack_right_shift_u16(src_p->k, 8u, 0x0fu);
-    n_applied = (uint8_t)src_p->n_applied;
-    dst_p[5] |= pack_left_shift_u8(n_applied, 4u, 0x30u);
-    dst_p[5] |= pack_left_shift_u8(src_p->operational, 6u, 0x40u);
-    dst_p[5] |= pack_left_shift_u8(src_p->safe, 7u, 0x80u);
-    dst_p[6] |= pack_left_shift_u8(src_p->fault, 0u, 0x01u);
-    dst_p[6] |= pack_left_shift_u8(src_p->alive, 1u, 0x1eu);
-    dst_p[7] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
+    dst_p[0] |= pack_left_shift_u8(src_p->command, 0u, 0xffu);
+    dst_p[1] |= pack_left_shift_u16(src_p->index, 0u, 0xffu);
+    dst_p[2] |= pack_right_shift_u16(src_p->index, 8u, 0xffu);
+    dst_p[3] |= pack_left_shift_u8(src_p->subindex, 0u, 0xffu);
+    dst_p[4] |= pack_left_shift_u32(src_p->data, 0u, 0xffu);
+    dst_p[5] |= pack_right_shift_u32(src_p->data, 8u, 0xffu);
+    dst_p[6] |= pack_right_shift_u32(src_p->data, 16u, 0xffu);
+    dst_p[7] |= pack_right_shift_u32(src_p->data, 24u, 0xffu);
 
     return (8);
 }
 
-int thmas_state_unpack(
-    struct thmas_state_t *dst_p,
+int thmas_sdo_request_unpack(
+    struct thmas_sdo_request_t *dst_p,
     const uint8_t *src_p,
     size_t size)
 {
-    uint32_t x;
-    uint8_t n_applied;
-
     if (size < 8u) {
         return (-EINVAL);
     }
 
-    x = unpack_right_shift_u32(src_p[0], 0u, 0xffu);
-    x |= unpack_left_shift_u32(src_p[1], 8u, 0xffu);
-    x |= unpack_left_shift_u32(src_p[2], 16u, 0xffu);
-    x |= unpack_left_shift_u32(src_p[3], 24u, 0xffu);
-    memcpy(&dst_p->x, &x, sizeof(dst_p->x));
-    dst_p->k = unpack_right_shift_u16(src_p[4], 0u, 0xffu);
-    dst_p->k |= unpack_left_shift_u16(src_p[5], 8u, 0x0fu);
-    n_applied = unpack_right_shift_u8(src_p[5], 4u, 0x30u);
-
-    if ((n_applied & (1u << 1)) != 0u) {
-        n_applied |= 0xfcu;
-    }
-
-    dst_p->n_applied = (int8_t)n_applied;
-    dst_p->operational = unpack_right_shift_u8(src_p[5], 6u, 0x40u);
-    dst_p->safe = unpack_right_shift_u8(src_p[5], 7u, 0x80u);
-    dst_p->fault = unpack_right_shift_u8(src_p[6], 0u, 0x01u);
-    dst_p->alive = unpack_right_shift_u8(src_p[6], 1u, 0x1eu);
-    dst_p->crc = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
+    dst_p->command = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
+    dst_p->index = unpack_right_shift_u16(src_p[1], 0u, 0xffu);
+    dst_p->index |= unpack_left_shift_u16(src_p[2], 8u, 0xffu);
+    dst_p->subindex = unpack_right_shift_u8(src_p[3], 0u, 0xffu);
+    dst_p->data = unpack_right_shift_u32(src_p[4], 0u, 0xffu);
+    dst_p->data |= unpack_left_shift_u32(src_p[5], 8u, 0xffu);
+    dst_p->data |= unpack_left_shift_u32(src_p[6], 16u, 0xffu);
+    dst_p->data |= unpack_left_shift_u32(src_p[7], 24u, 0xffu);
 
     return (0);
 }
 
-int thmas_state_init(struct thmas_state_t *msg_p)
+int thmas_sdo_request_init(struct thmas_sdo_request_t *msg_p)
 {
     if (msg_p == NULL) return -1;
 
-    memset(msg_p, 0, sizeof(struct thmas_state_t));
+    memset(msg_p, 0, sizeof(struct thmas_sdo_request_t));
 
     return 0;
 }
 
-float thmas_state_x_encode(float value)
-{
-    return (float)(value);
-}
-
-float thmas_state_x_decode(float value)
-{
-    return ((float)value);
-}
-
-bool thmas_state_x_is_in_range(float value)
-{
-    return ((value >= -1000000.0f) && (value <= 1000000.0f));
-}
-
-bool thmas_state_x_is_in_phys_range(float value)
-{
-    return ((value >= -1000000.0f) && (value <= 1000000.0f));
-}
-
-uint16_t thmas_state_k_encode(float value)
-{
-    return (uint16_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_state_k_decode(uint16_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_state_k_is_in_range(uint16_t value)
-{
-    return (value <= 4095u);
-}
-
-bool thmas_state_k_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 4095.0f));
-}
-
-int8_t thmas_state_n_applied_encode(float value)
-{
-    return (int8_t)(value);
-}
-
-float thmas_state_n_applied_decode(int8_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_state_n_applied_is_in_range(int8_t value)
-{
-    return ((value >= -1) && (value <= 1));
-}
-
-bool thmas_state_n_applied_is_in_phys_range(float value)
-{
-    return ((value >= -1.0f) && (value <= 1.0f));
-}
-
-uint8_t thmas_state_operational_encode(float value)
+uint8_t thmas_sdo_request_command_encode(float value)
 {
     return (uint8_t)(cantools_unsigned_from_double(value));
 }
 
-float thmas_state_operational_decode(uint8_t value)
+float thmas_sdo_request_command_decode(uint8_t value)
 {
     return ((float)value);
 }
 
-bool thmas_state_operational_is_in_range(uint8_t value)
-{
-    return (value <= 1u);
-}
-
-bool thmas_state_operational_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 1.0f));
-}
-
-uint8_t thmas_state_safe_encode(float value)
-{
-    return (uint8_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_state_safe_decode(uint8_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_state_safe_is_in_range(uint8_t value)
-{
-    return (value <= 1u);
-}
-
-bool thmas_state_safe_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 1.0f));
-}
-
-uint8_t thmas_state_fault_encode(float value)
-{
-    return (uint8_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_state_fault_decode(uint8_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_state_fault_is_in_range(uint8_t value)
-{
-    return (value <= 1u);
-}
-
-bool thmas_state_fault_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 1.0f));
-}
-
-uint8_t thmas_state_alive_encode(float value)
-{
-    return (uint8_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_state_alive_decode(uint8_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_state_alive_is_in_range(uint8_t value)
-{
-    return (value <= 15u);
-}
-
-bool thmas_state_alive_is_in_phys_range(float value)
-{
-    return ((value >= 0.0f) && (value <= 15.0f));
-}
-
-uint8_t thmas_state_crc_encode(float value)
-{
-    return (uint8_t)(cantools_unsigned_from_double(value));
-}
-
-float thmas_state_crc_decode(uint8_t value)
-{
-    return ((float)value);
-}
-
-bool thmas_state_crc_is_in_range(uint8_t value)
+bool thmas_sdo_request_command_is_in_range(uint8_t value)
 {
     (void)value;
 
     return (true);
 }
 
-bool thmas_state_crc_is_in_phys_range(float value)
+bool thmas_sdo_request_command_is_in_phys_range(float value)
 {
     return ((value >= 0.0f) && (value <= 255.0f));
+}
+
+uint16_t thmas_sdo_request_index_encode(float value)
+{
+    return (uint16_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_sdo_request_index_decode(uint16_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_sdo_request_index_is_in_range(uint16_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_sdo_request_index_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 65535.0f));
+}
+
+uint8_t thmas_sdo_request_subindex_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_sdo_request_subindex_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_sdo_request_subindex_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_sdo_request_subindex_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 255.0f));
+}
+
+uint32_t thmas_sdo_request_data_encode(float value)
+{
+    return (uint32_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_sdo_request_data_decode(uint32_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_sdo_request_data_is_in_range(uint32_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool thmas_sdo_request_data_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 4294967295.0f));
+}
+
+int thmas_heartbeat_pack(
+    uint8_t *dst_p,
+    const struct thmas_heartbeat_t *src_p,
+    size_t size)
+{
+    if (size < 1u) {
+        return (-EINVAL);
+    }
+
+    memset(&dst_p[0], 0, 1);
+
+    dst_p[0] |= pack_left_shift_u8(src_p->state, 0u, 0xffu);
+
+    return (1);
+}
+
+int thmas_heartbeat_unpack(
+    struct thmas_heartbeat_t *dst_p,
+    const uint8_t *src_p,
+    size_t size)
+{
+    if (size < 1u) {
+        return (-EINVAL);
+    }
+
+    dst_p->state = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
+
+    return (0);
+}
+
+int thmas_heartbeat_init(struct thmas_heartbeat_t *msg_p)
+{
+    if (msg_p == NULL) return -1;
+
+    memset(msg_p, 0, sizeof(struct thmas_heartbeat_t));
+
+    return 0;
+}
+
+uint8_t thmas_heartbeat_state_encode(float value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(value));
+}
+
+float thmas_heartbeat_state_decode(uint8_t value)
+{
+    return ((float)value);
+}
+
+bool thmas_heartbeat_state_is_in_range(uint8_t value)
+{
+    return (value <= 127u);
+}
+
+bool thmas_heartbeat_state_is_in_phys_range(float value)
+{
+    return ((value >= 0.0f) && (value <= 127.0f));
 }

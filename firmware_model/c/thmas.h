@@ -45,28 +45,40 @@ extern "C" {
 #endif
 
 /* Frame ids. */
-#define THMAS_SYNC_FRAME_ID (0x10u)
-#define THMAS_NMT_FRAME_ID (0x11u)
-#define THMAS_REF_FRAME_ID (0x12u)
-#define THMAS_GAIN_FRAME_ID (0x13u)
-#define THMAS_STATUS_FRAME_ID (0x100u)
-#define THMAS_STATE_FRAME_ID (0x400u)
+#define THMAS_NMT_FRAME_ID (0x00u)
+#define THMAS_EMCY_FRAME_ID (0x80u)
+#define THMAS_STATE_FRAME_ID (0x180u)
+#define THMAS_SYNC_FRAME_ID (0x200u)
+#define THMAS_REF_FRAME_ID (0x300u)
+#define THMAS_GAIN_FRAME_ID (0x400u)
+#define THMAS_SAFE_FRAME_ID (0x500u)
+#define THMAS_SDO_RESPONSE_FRAME_ID (0x580u)
+#define THMAS_SDO_REQUEST_FRAME_ID (0x600u)
+#define THMAS_HEARTBEAT_FRAME_ID (0x700u)
 
 /* Frame lengths in bytes. */
+#define THMAS_NMT_LENGTH (2u)
+#define THMAS_EMCY_LENGTH (8u)
+#define THMAS_STATE_LENGTH (8u)
 #define THMAS_SYNC_LENGTH (8u)
-#define THMAS_NMT_LENGTH (4u)
 #define THMAS_REF_LENGTH (8u)
 #define THMAS_GAIN_LENGTH (8u)
-#define THMAS_STATUS_LENGTH (8u)
-#define THMAS_STATE_LENGTH (8u)
+#define THMAS_SAFE_LENGTH (2u)
+#define THMAS_SDO_RESPONSE_LENGTH (8u)
+#define THMAS_SDO_REQUEST_LENGTH (8u)
+#define THMAS_HEARTBEAT_LENGTH (1u)
 
 /* Extended or standard frame types. */
-#define THMAS_SYNC_IS_EXTENDED (0)
 #define THMAS_NMT_IS_EXTENDED (0)
+#define THMAS_EMCY_IS_EXTENDED (0)
+#define THMAS_STATE_IS_EXTENDED (0)
+#define THMAS_SYNC_IS_EXTENDED (0)
 #define THMAS_REF_IS_EXTENDED (0)
 #define THMAS_GAIN_IS_EXTENDED (0)
-#define THMAS_STATUS_IS_EXTENDED (0)
-#define THMAS_STATE_IS_EXTENDED (0)
+#define THMAS_SAFE_IS_EXTENDED (0)
+#define THMAS_SDO_RESPONSE_IS_EXTENDED (0)
+#define THMAS_SDO_REQUEST_IS_EXTENDED (0)
+#define THMAS_HEARTBEAT_IS_EXTENDED (0)
 
 /* Frame cycle times in milliseconds. */
 
@@ -75,42 +87,64 @@ extern "C" {
 #define THMAS_NMT_COMMAND_START_CHOICE (1u)
 #define THMAS_NMT_COMMAND_STOP_CHOICE (2u)
 #define THMAS_NMT_COMMAND_ENTER_PREOPERATIONAL_CHOICE (128u)
-#define THMAS_NMT_COMMAND_RESET_CHOICE (129u)
-#define THMAS_NMT_COMMAND_ENTER_SAFE_STATE_CHOICE (144u)
+#define THMAS_NMT_COMMAND_RESET_NODE_CHOICE (129u)
+#define THMAS_NMT_COMMAND_RESET_COMMUNICATION_CHOICE (130u)
+
+#define THMAS_EMCY_ERROR_CODE_NONE_CHOICE (0u)
+#define THMAS_EMCY_ERROR_CODE_PLANT_FAULT_CHOICE (20480u)
+#define THMAS_EMCY_ERROR_CODE_SYNC_WATCHDOG_CHOICE (33024u)
+#define THMAS_EMCY_ERROR_CODE_BAD_FRAME_CHOICE (33280u)
+#define THMAS_EMCY_ERROR_CODE_NEIGHBOUR_MISSING_CHOICE (33360u)
+#define THMAS_EMCY_ERROR_CODE_STATE_RANGE_CHOICE (65280u)
+
+#define THMAS_EMCY_NMT_STATE_BOOT_UP_CHOICE (0u)
+#define THMAS_EMCY_NMT_STATE_STOPPED_CHOICE (4u)
+#define THMAS_EMCY_NMT_STATE_OPERATIONAL_CHOICE (5u)
+#define THMAS_EMCY_NMT_STATE_PRE_OPERATIONAL_CHOICE (127u)
+#define THMAS_EMCY_NMT_STATE_SAFE_CHOICE (144u)
 
 #define THMAS_GAIN_TOPOLOGY_RING_CHOICE (0u)
 #define THMAS_GAIN_TOPOLOGY_BIDIRECTIONAL_RING_CHOICE (1u)
 #define THMAS_GAIN_TOPOLOGY_STAR_CHOICE (2u)
 
-#define THMAS_STATUS_NMT_STATE_BOOT_UP_CHOICE (0u)
-#define THMAS_STATUS_NMT_STATE_STOPPED_CHOICE (4u)
-#define THMAS_STATUS_NMT_STATE_OPERATIONAL_CHOICE (5u)
-#define THMAS_STATUS_NMT_STATE_PRE_OPERATIONAL_CHOICE (127u)
-#define THMAS_STATUS_NMT_STATE_SAFE_CHOICE (144u)
-
-#define THMAS_STATUS_FAULT_CODE_NONE_CHOICE (0u)
-#define THMAS_STATUS_FAULT_CODE_SYNC_WATCHDOG_CHOICE (1u)
-#define THMAS_STATUS_FAULT_CODE_NEIGHBOUR_MISSING_CHOICE (2u)
-#define THMAS_STATUS_FAULT_CODE_BAD_FRAME_CHOICE (3u)
-#define THMAS_STATUS_FAULT_CODE_PLANT_FAULT_CHOICE (4u)
-#define THMAS_STATUS_FAULT_CODE_STATE_RANGE_CHOICE (5u)
+#define THMAS_HEARTBEAT_STATE_BOOT_UP_CHOICE (0u)
+#define THMAS_HEARTBEAT_STATE_STOPPED_CHOICE (4u)
+#define THMAS_HEARTBEAT_STATE_OPERATIONAL_CHOICE (5u)
+#define THMAS_HEARTBEAT_STATE_PRE_OPERATIONAL_CHOICE (127u)
 
 /* Frame Names. */
-#define THMAS_SYNC_NAME "SYNC"
 #define THMAS_NMT_NAME "NMT"
+#define THMAS_EMCY_NAME "EMCY"
+#define THMAS_STATE_NAME "STATE"
+#define THMAS_SYNC_NAME "SYNC"
 #define THMAS_REF_NAME "REF"
 #define THMAS_GAIN_NAME "GAIN"
-#define THMAS_STATUS_NAME "STATUS"
-#define THMAS_STATE_NAME "STATE"
+#define THMAS_SAFE_NAME "SAFE"
+#define THMAS_SDO_RESPONSE_NAME "SDO_RESPONSE"
+#define THMAS_SDO_REQUEST_NAME "SDO_REQUEST"
+#define THMAS_HEARTBEAT_NAME "HEARTBEAT"
 
 /* Signal Names. */
+#define THMAS_NMT_COMMAND_NAME "COMMAND"
+#define THMAS_NMT_NODE_NAME "NODE"
+#define THMAS_EMCY_ERROR_CODE_NAME "ERROR_CODE"
+#define THMAS_EMCY_ERROR_REGISTER_NAME "ERROR_REGISTER"
+#define THMAS_EMCY_NMT_STATE_NAME "NMT_STATE"
+#define THMAS_EMCY_K_NAME "K"
+#define THMAS_EMCY_ALIVE_NAME "ALIVE"
+#define THMAS_EMCY_CRC_NAME "CRC"
+#define THMAS_STATE_X_NAME "X"
+#define THMAS_STATE_K_NAME "K"
+#define THMAS_STATE_N_APPLIED_NAME "N_APPLIED"
+#define THMAS_STATE_OPERATIONAL_NAME "OPERATIONAL"
+#define THMAS_STATE_SAFE_NAME "SAFE"
+#define THMAS_STATE_FAULT_NAME "FAULT"
+#define THMAS_STATE_ALIVE_NAME "ALIVE"
+#define THMAS_STATE_CRC_NAME "CRC"
 #define THMAS_SYNC_SEGMENT_NAME "SEGMENT"
 #define THMAS_SYNC_K_NAME "K"
 #define THMAS_SYNC_ACTIVE_MASK_NAME "ACTIVE_MASK"
 #define THMAS_SYNC_CRC_NAME "CRC"
-#define THMAS_NMT_COMMAND_NAME "COMMAND"
-#define THMAS_NMT_NODE_NAME "NODE"
-#define THMAS_NMT_CRC_NAME "CRC"
 #define THMAS_REF_X_L_NAME "X_L"
 #define THMAS_REF_M_NAME "M"
 #define THMAS_REF_SIGMA_NAME "SIGMA"
@@ -122,24 +156,193 @@ extern "C" {
 #define THMAS_GAIN_QUANTISED_NAME "QUANTISED"
 #define THMAS_GAIN_ALIVE_NAME "ALIVE"
 #define THMAS_GAIN_CRC_NAME "CRC"
-#define THMAS_STATUS_NMT_STATE_NAME "NMT_STATE"
-#define THMAS_STATUS_FAULT_CODE_NAME "FAULT_CODE"
-#define THMAS_STATUS_K_NAME "K"
-#define THMAS_STATUS_ALIVE_NAME "ALIVE"
-#define THMAS_STATUS_CRC_NAME "CRC"
-#define THMAS_STATE_X_NAME "X"
-#define THMAS_STATE_K_NAME "K"
-#define THMAS_STATE_N_APPLIED_NAME "N_APPLIED"
-#define THMAS_STATE_OPERATIONAL_NAME "OPERATIONAL"
-#define THMAS_STATE_SAFE_NAME "SAFE"
-#define THMAS_STATE_FAULT_NAME "FAULT"
-#define THMAS_STATE_ALIVE_NAME "ALIVE"
-#define THMAS_STATE_CRC_NAME "CRC"
+#define THMAS_SAFE_TARGET_NAME "TARGET"
+#define THMAS_SAFE_CRC_NAME "CRC"
+#define THMAS_SDO_RESPONSE_COMMAND_NAME "COMMAND"
+#define THMAS_SDO_RESPONSE_INDEX_NAME "INDEX"
+#define THMAS_SDO_RESPONSE_SUBINDEX_NAME "SUBINDEX"
+#define THMAS_SDO_RESPONSE_DATA_NAME "DATA"
+#define THMAS_SDO_REQUEST_COMMAND_NAME "COMMAND"
+#define THMAS_SDO_REQUEST_INDEX_NAME "INDEX"
+#define THMAS_SDO_REQUEST_SUBINDEX_NAME "SUBINDEX"
+#define THMAS_SDO_REQUEST_DATA_NAME "DATA"
+#define THMAS_HEARTBEAT_STATE_NAME "STATE"
+
+/**
+ * Signals in message NMT.
+ *
+ * Any NMT master -> modules: CiA 301 network management, COB-ID 0x000 in every network (not shifted by id_offset). The gateway addresses its own modules node by node; a stock master's node 0 (all) reaches every board on the bus.
+ *
+ * All signal values are as on the CAN bus.
+ */
+struct thmas_nmt_t {
+    /**
+     * 1 start (operational), 2 stop, 128 enter pre-operational, 129 reset node, 130 reset communication.
+     *
+     * Range: 1..130 (1..130 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t command;
+
+    /**
+     * CANopen node-ID (id_offset + module id), 0 = every node.
+     *
+     * Range: 0..127 (0..127 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t node;
+};
+
+/**
+ * Signals in message EMCY.
+ *
+ * Module -> all, COB-ID 0x080 + node: CiA 301 emergency, once when a fault begins (ERROR_CODE its code) and once when it ends (ERROR_CODE 0, error reset). Bytes 3..7 are the manufacturer-specific field: the board's state, step and alive counter, and the E2E CRC.
+ *
+ * All signal values are as on the CAN bus.
+ */
+struct thmas_emcy_t {
+    /**
+     * The fault, as a CiA 301 emergency error code: 0 none (error reset), 0x8100 SYNC watchdog expired (communication), 0x8250 neighbour state missing (RPDO timeout), 0x8200 bad frame received (protocol error), 0x5000 plant fault (device hardware), 0xFF00 state outside the range STATE carries (no STATE is sent while it lasts; device specific).
+     *
+     * Range: 0..65535 (0..65535 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint16_t error_code;
+
+    /**
+     * Object 1001h: bit 0 generic error, bit 4 communication error (codes 0x8xxx).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t error_register;
+
+    /**
+     * The board's state: 0 boot-up, 4 stopped, 5 operational, 127 pre-operational, 144 safe state (bypassed, n_i = 0; its heartbeat says operational, as it still sends STATE).
+     *
+     * Range: 0..144 (0..144 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t nmt_state;
+
+    /**
+     * Last step k the module saw.
+     *
+     * Range: 0..4095 (0..4095 step)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint16_t k;
+
+    /**
+     * Incremented on every EMCY sent, mod 16.
+     *
+     * Range: 0..15 (0..15 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t alive;
+
+    /**
+     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
+};
+
+/**
+ * Signals in message STATE.
+ *
+ * Module -> all, COB-ID 0x180 + node (the board's TPDO1), once per SYNC: the module's state for step k, heard by its ring neighbours and the gateway.
+ *
+ * All signal values are as on the CAN bus.
+ */
+struct thmas_state_t {
+    /**
+     * x_i(k) in state units, float32.
+     *
+     * Range: -1000000.0..1000000.0 (-1000000..1000000 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    float x;
+
+    /**
+     * The step k this state belongs to (the SYNC's K).
+     *
+     * Range: 0..4095 (0..4095 step)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint16_t k;
+
+    /**
+     * Input applied in step k-1: n_i in {-1, 0, 1} when quantised, sign(u_i) otherwise.
+     *
+     * Range: -1..1 (-1..1 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    int8_t n_applied;
+
+    /**
+     * 1 in NMT operational state.
+     *
+     * Range: 0..1 (0..1 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t operational;
+
+    /**
+     * 1 in safe state (bypassed, n_i = 0).
+     *
+     * Range: 0..1 (0..1 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t safe;
+
+    /**
+     * 1 when a fault is active (see EMCY.ERROR_CODE).
+     *
+     * Range: 0..1 (0..1 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t fault;
+
+    /**
+     * Incremented on every STATE sent, mod 16.
+     *
+     * Range: 0..15 (0..15 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t alive;
+
+    /**
+     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
+};
 
 /**
  * Signals in message SYNC.
  *
- * Gateway -> all, once per step k before the states: the active set of step k as a bitmask of module ids (bit j of segment s = module 40 s + j + 1). N <= 40 needs one frame; up to 512 uses segments 0..ceil(N/40)-1, sent in order.
+ * Gateway -> all, COB-ID 0x200 + id_offset (the boards' RPDO1), once per step k before the states: the active set of step k as a bitmask of module ids (bit j of segment s = module 40 s + j + 1). N <= 40 needs one frame; up to 127 uses segments 0..ceil(N/40)-1, sent in order.
  *
  * All signal values are as on the CAN bus.
  */
@@ -147,7 +350,7 @@ struct thmas_sync_t {
     /**
      * Which 40 modules ACTIVE_MASK covers.
      *
-     * Range: 0..12 (0..12 -)
+     * Range: 0..3 (0..3 -)
      * Scale: 1
      * Offset: 0
      */
@@ -182,45 +385,9 @@ struct thmas_sync_t {
 };
 
 /**
- * Signals in message NMT.
- *
- * Gateway -> modules: network management, as CANopen NMT.
- *
- * All signal values are as on the CAN bus.
- */
-struct thmas_nmt_t {
-    /**
-     * 1 start (operational), 2 stop, 128 enter pre-operational, 129 reset, 144 enter safe state.
-     *
-     * Range: 1..144 (1..144 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint8_t command;
-
-    /**
-     * Module id, 0 = every module.
-     *
-     * Range: 0..512 (0..512 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint16_t node;
-
-    /**
-     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
-     *
-     * Range: 0..255 (0..255 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint8_t crc;
-};
-
-/**
  * Signals in message REF.
  *
- * Gateway -> all, before SYNC when x_L or sigma change and every M steps: the higher layer's decisions in force (eqs. 3-6).
+ * Gateway -> all, COB-ID 0x300 + id_offset (the boards' RPDO2), before SYNC when x_L or sigma change and every M steps: the higher layer's decisions in force (eqs. 3-6).
  *
  * All signal values are as on the CAN bus.
  */
@@ -274,7 +441,7 @@ struct thmas_ref_t {
 /**
  * Signals in message GAIN.
  *
- * Gateway -> all, before SYNC when k_fb changes and every M steps: the consensus protocol's parameters (eq. 23).
+ * Gateway -> all, COB-ID 0x400 + id_offset (the boards' RPDO3), before SYNC when k_fb changes and every M steps: the consensus protocol's parameters (eq. 23).
  *
  * All signal values are as on the CAN bus.
  */
@@ -335,48 +502,21 @@ struct thmas_gain_t {
 };
 
 /**
- * Signals in message STATUS.
+ * Signals in message SAFE.
  *
- * Module -> all, ID = 0x100 + module id: boot-up (NMT_STATE 0), heartbeat and fault report (as CANopen heartbeat and EMCY).
+ * Gateway -> modules, COB-ID 0x500 + id_offset (the boards' RPDO4): enter safe state (bypassed, n_i = 0), E2E-protected: what the gateway sends when its supervisor is gone, at the end of a run and on an operator's safe. CANopen has no such NMT command; NMT START leaves it.
  *
  * All signal values are as on the CAN bus.
  */
-struct thmas_status_t {
+struct thmas_safe_t {
     /**
-     * 0 boot-up, 4 stopped, 5 operational, 127 pre-operational, 144 safe state.
+     * Module id (1..N), 0 = every module of this system.
      *
-     * Range: 0..144 (0..144 -)
+     * Range: 0..127 (0..127 -)
      * Scale: 1
      * Offset: 0
      */
-    uint8_t nmt_state;
-
-    /**
-     * 0 none, 1 SYNC watchdog expired, 2 neighbour state missing, 3 bad frame received, 4 plant fault, 5 state outside the range STATE carries (no STATE is sent while it lasts).
-     *
-     * Range: 0..65535 (0..65535 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint16_t fault_code;
-
-    /**
-     * Last step k the module saw.
-     *
-     * Range: 0..4095 (0..4095 step)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint16_t k;
-
-    /**
-     * Incremented on every STATUS sent, mod 16.
-     *
-     * Range: 0..15 (0..15 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint8_t alive;
+    uint8_t target;
 
     /**
      * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
@@ -389,85 +529,863 @@ struct thmas_status_t {
 };
 
 /**
- * Signals in message STATE.
+ * Signals in message SDO_RESPONSE.
  *
- * Module -> all, ID = 0x400 + module id, once per SYNC: the module's state for step k, heard by its ring neighbours and the gateway.
+ * Module -> client, COB-ID 0x580 + node: CiA 301 SDO server response (expedited upload and download; an abort carries its code in DATA).
  *
  * All signal values are as on the CAN bus.
  */
-struct thmas_state_t {
+struct thmas_sdo_response_t {
     /**
-     * x_i(k) in state units, float32.
-     *
-     * Range: -1000000.0..1000000.0 (-1000000..1000000 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    float x;
-
-    /**
-     * The step k this state belongs to (the SYNC's K).
-     *
-     * Range: 0..4095 (0..4095 step)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint16_t k;
-
-    /**
-     * Input applied in step k-1: n_i in {-1, 0, 1} when quantised, sign(u_i) otherwise.
-     *
-     * Range: -1..1 (-1..1 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    int8_t n_applied;
-
-    /**
-     * 1 in NMT operational state.
-     *
-     * Range: 0..1 (0..1 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint8_t operational;
-
-    /**
-     * 1 in safe state (bypassed, n_i = 0).
-     *
-     * Range: 0..1 (0..1 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint8_t safe;
-
-    /**
-     * 1 when a fault is active (see STATUS.FAULT_CODE).
-     *
-     * Range: 0..1 (0..1 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint8_t fault;
-
-    /**
-     * Incremented on every STATE sent, mod 16.
-     *
-     * Range: 0..15 (0..15 -)
-     * Scale: 1
-     * Offset: 0
-     */
-    uint8_t alive;
-
-    /**
-     * E2E check: CRC-8 SAE J1850 over the data ID and the other data bytes (see the database comment).
+     * SDO command specifier byte (0x43/0x47/0x4B/0x4F upload, 0x60 download, 0x80 abort).
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
      * Offset: 0
      */
-    uint8_t crc;
+    uint8_t command;
+
+    /**
+     * Object index.
+     *
+     * Range: 0..65535 (0..65535 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint16_t index;
+
+    /**
+     * Object sub-index.
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t subindex;
+
+    /**
+     * Up to 4 data bytes, little-endian (the abort code of an abort).
+     *
+     * Range: 0..4294967295 (0..4294967295 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint32_t data;
 };
+
+/**
+ * Signals in message SDO_REQUEST.
+ *
+ * Client -> module, COB-ID 0x600 + node: CiA 301 SDO request to the board's server (see thmas_hil/protocol/objects.py for its objects).
+ *
+ * All signal values are as on the CAN bus.
+ */
+struct thmas_sdo_request_t {
+    /**
+     * SDO command specifier byte (0x40 upload, 0x23/0x27/0x2B/0x2F expedited download).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t command;
+
+    /**
+     * Object index.
+     *
+     * Range: 0..65535 (0..65535 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint16_t index;
+
+    /**
+     * Object sub-index.
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t subindex;
+
+    /**
+     * Up to 4 data bytes, little-endian.
+     *
+     * Range: 0..4294967295 (0..4294967295 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint32_t data;
+};
+
+/**
+ * Signals in message HEARTBEAT.
+ *
+ * Module -> all, COB-ID 0x700 + node: CiA 301 boot-up (STATE 0) after power-on and reset, then the heartbeat every producer heartbeat time (object 1017h, modules.heartbeat) and on every change of state.
+ *
+ * All signal values are as on the CAN bus.
+ */
+struct thmas_heartbeat_t {
+    /**
+     * 0 boot-up, 4 stopped, 5 operational, 127 pre-operational (a board in safe state is operational: it still sends STATE).
+     *
+     * Range: 0..127 (0..127 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t state;
+};
+
+/**
+ * Pack message NMT.
+ *
+ * @param[out] dst_p Buffer to pack the message into.
+ * @param[in] src_p Data to pack.
+ * @param[in] size Size of dst_p.
+ *
+ * @return Size of packed data, or negative error code.
+ */
+int thmas_nmt_pack(
+    uint8_t *dst_p,
+    const struct thmas_nmt_t *src_p,
+    size_t size);
+
+/**
+ * Unpack message NMT.
+ *
+ * @param[out] dst_p Object to unpack the message into.
+ * @param[in] src_p Message to unpack.
+ * @param[in] size Size of src_p.
+ *
+ * @return zero(0) or negative error code.
+ */
+int thmas_nmt_unpack(
+    struct thmas_nmt_t *dst_p,
+    const uint8_t *src_p,
+    size_t size);
+
+/**
+ * Init message fields to default values from NMT.
+ *
+ * @param[in] msg_p Message to init.
+ *
+ * @return zero(0) on success or (-1) in case of nullptr argument.
+ */
+int thmas_nmt_init(struct thmas_nmt_t *msg_p);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_nmt_command_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_nmt_command_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_nmt_command_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_nmt_command_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_nmt_node_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_nmt_node_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_nmt_node_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_nmt_node_is_in_phys_range(float value);
+
+/**
+ * Pack message EMCY.
+ *
+ * @param[out] dst_p Buffer to pack the message into.
+ * @param[in] src_p Data to pack.
+ * @param[in] size Size of dst_p.
+ *
+ * @return Size of packed data, or negative error code.
+ */
+int thmas_emcy_pack(
+    uint8_t *dst_p,
+    const struct thmas_emcy_t *src_p,
+    size_t size);
+
+/**
+ * Unpack message EMCY.
+ *
+ * @param[out] dst_p Object to unpack the message into.
+ * @param[in] src_p Message to unpack.
+ * @param[in] size Size of src_p.
+ *
+ * @return zero(0) or negative error code.
+ */
+int thmas_emcy_unpack(
+    struct thmas_emcy_t *dst_p,
+    const uint8_t *src_p,
+    size_t size);
+
+/**
+ * Init message fields to default values from EMCY.
+ *
+ * @param[in] msg_p Message to init.
+ *
+ * @return zero(0) on success or (-1) in case of nullptr argument.
+ */
+int thmas_emcy_init(struct thmas_emcy_t *msg_p);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint16_t thmas_emcy_error_code_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_emcy_error_code_decode(uint16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_error_code_is_in_range(uint16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_error_code_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_emcy_error_register_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_emcy_error_register_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_error_register_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_error_register_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_emcy_nmt_state_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_emcy_nmt_state_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_nmt_state_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_nmt_state_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint16_t thmas_emcy_k_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_emcy_k_decode(uint16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_k_is_in_range(uint16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_k_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_emcy_alive_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_emcy_alive_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_alive_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_alive_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_emcy_crc_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_emcy_crc_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_emcy_crc_is_in_phys_range(float value);
+
+/**
+ * Pack message STATE.
+ *
+ * @param[out] dst_p Buffer to pack the message into.
+ * @param[in] src_p Data to pack.
+ * @param[in] size Size of dst_p.
+ *
+ * @return Size of packed data, or negative error code.
+ */
+int thmas_state_pack(
+    uint8_t *dst_p,
+    const struct thmas_state_t *src_p,
+    size_t size);
+
+/**
+ * Unpack message STATE.
+ *
+ * @param[out] dst_p Object to unpack the message into.
+ * @param[in] src_p Message to unpack.
+ * @param[in] size Size of src_p.
+ *
+ * @return zero(0) or negative error code.
+ */
+int thmas_state_unpack(
+    struct thmas_state_t *dst_p,
+    const uint8_t *src_p,
+    size_t size);
+
+/**
+ * Init message fields to default values from STATE.
+ *
+ * @param[in] msg_p Message to init.
+ *
+ * @return zero(0) on success or (-1) in case of nullptr argument.
+ */
+int thmas_state_init(struct thmas_state_t *msg_p);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+float thmas_state_x_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_x_decode(float value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_x_is_in_range(float value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_x_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint16_t thmas_state_k_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_k_decode(uint16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_k_is_in_range(uint16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_k_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+int8_t thmas_state_n_applied_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_n_applied_decode(int8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_n_applied_is_in_range(int8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_n_applied_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_state_operational_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_operational_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_operational_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_operational_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_state_safe_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_safe_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_safe_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_safe_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_state_fault_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_fault_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_fault_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_fault_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_state_alive_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_alive_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_alive_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_alive_is_in_phys_range(float value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_state_crc_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_state_crc_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_state_crc_is_in_phys_range(float value);
 
 /**
  * Pack message SYNC.
@@ -665,163 +1583,6 @@ bool thmas_sync_crc_is_in_range(uint8_t value);
  * @return true if in range, false otherwise.
  */
 bool thmas_sync_crc_is_in_phys_range(float value);
-
-/**
- * Pack message NMT.
- *
- * @param[out] dst_p Buffer to pack the message into.
- * @param[in] src_p Data to pack.
- * @param[in] size Size of dst_p.
- *
- * @return Size of packed data, or negative error code.
- */
-int thmas_nmt_pack(
-    uint8_t *dst_p,
-    const struct thmas_nmt_t *src_p,
-    size_t size);
-
-/**
- * Unpack message NMT.
- *
- * @param[out] dst_p Object to unpack the message into.
- * @param[in] src_p Message to unpack.
- * @param[in] size Size of src_p.
- *
- * @return zero(0) or negative error code.
- */
-int thmas_nmt_unpack(
-    struct thmas_nmt_t *dst_p,
-    const uint8_t *src_p,
-    size_t size);
-
-/**
- * Init message fields to default values from NMT.
- *
- * @param[in] msg_p Message to init.
- *
- * @return zero(0) on success or (-1) in case of nullptr argument.
- */
-int thmas_nmt_init(struct thmas_nmt_t *msg_p);
-
-/**
- * Encode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to encode.
- *
- * @return Encoded signal.
- */
-uint8_t thmas_nmt_command_encode(float value);
-
-/**
- * Decode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to decode.
- *
- * @return Decoded signal.
- */
-float thmas_nmt_command_decode(uint8_t value);
-
-/**
- * Check that given signal is in allowed range.
- *
- * @param[in] value Signal to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_nmt_command_is_in_range(uint8_t value);
-
-/**
- * Check that given physical value is in allowed range before encoding.
- *
- * Use this BEFORE calling _encode() to avoid silent integer overflow:
- *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
- *   is_in_phys_range(-1.0) correctly returns false.
- *
- * @param[in] value Physical signal value to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_nmt_command_is_in_phys_range(float value);
-
-/**
- * Encode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to encode.
- *
- * @return Encoded signal.
- */
-uint16_t thmas_nmt_node_encode(float value);
-
-/**
- * Decode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to decode.
- *
- * @return Decoded signal.
- */
-float thmas_nmt_node_decode(uint16_t value);
-
-/**
- * Check that given signal is in allowed range.
- *
- * @param[in] value Signal to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_nmt_node_is_in_range(uint16_t value);
-
-/**
- * Check that given physical value is in allowed range before encoding.
- *
- * Use this BEFORE calling _encode() to avoid silent integer overflow:
- *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
- *   is_in_phys_range(-1.0) correctly returns false.
- *
- * @param[in] value Physical signal value to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_nmt_node_is_in_phys_range(float value);
-
-/**
- * Encode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to encode.
- *
- * @return Encoded signal.
- */
-uint8_t thmas_nmt_crc_encode(float value);
-
-/**
- * Decode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to decode.
- *
- * @return Decoded signal.
- */
-float thmas_nmt_crc_decode(uint8_t value);
-
-/**
- * Check that given signal is in allowed range.
- *
- * @param[in] value Signal to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_nmt_crc_is_in_range(uint8_t value);
-
-/**
- * Check that given physical value is in allowed range before encoding.
- *
- * Use this BEFORE calling _encode() to avoid silent integer overflow:
- *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
- *   is_in_phys_range(-1.0) correctly returns false.
- *
- * @param[in] value Physical signal value to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_nmt_crc_is_in_phys_range(float value);
 
 /**
  * Pack message REF.
@@ -1338,7 +2099,7 @@ bool thmas_gain_crc_is_in_range(uint8_t value);
 bool thmas_gain_crc_is_in_phys_range(float value);
 
 /**
- * Pack message STATUS.
+ * Pack message SAFE.
  *
  * @param[out] dst_p Buffer to pack the message into.
  * @param[in] src_p Data to pack.
@@ -1346,13 +2107,13 @@ bool thmas_gain_crc_is_in_phys_range(float value);
  *
  * @return Size of packed data, or negative error code.
  */
-int thmas_status_pack(
+int thmas_safe_pack(
     uint8_t *dst_p,
-    const struct thmas_status_t *src_p,
+    const struct thmas_safe_t *src_p,
     size_t size);
 
 /**
- * Unpack message STATUS.
+ * Unpack message SAFE.
  *
  * @param[out] dst_p Object to unpack the message into.
  * @param[in] src_p Message to unpack.
@@ -1360,19 +2121,19 @@ int thmas_status_pack(
  *
  * @return zero(0) or negative error code.
  */
-int thmas_status_unpack(
-    struct thmas_status_t *dst_p,
+int thmas_safe_unpack(
+    struct thmas_safe_t *dst_p,
     const uint8_t *src_p,
     size_t size);
 
 /**
- * Init message fields to default values from STATUS.
+ * Init message fields to default values from SAFE.
  *
  * @param[in] msg_p Message to init.
  *
  * @return zero(0) on success or (-1) in case of nullptr argument.
  */
-int thmas_status_init(struct thmas_status_t *msg_p);
+int thmas_safe_init(struct thmas_safe_t *msg_p);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1381,7 +2142,7 @@ int thmas_status_init(struct thmas_status_t *msg_p);
  *
  * @return Encoded signal.
  */
-uint8_t thmas_status_nmt_state_encode(float value);
+uint8_t thmas_safe_target_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1390,7 +2151,7 @@ uint8_t thmas_status_nmt_state_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_status_nmt_state_decode(uint8_t value);
+float thmas_safe_target_decode(uint8_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1399,7 +2160,7 @@ float thmas_status_nmt_state_decode(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_status_nmt_state_is_in_range(uint8_t value);
+bool thmas_safe_target_is_in_range(uint8_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1412,7 +2173,7 @@ bool thmas_status_nmt_state_is_in_range(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_status_nmt_state_is_in_phys_range(float value);
+bool thmas_safe_target_is_in_phys_range(float value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1421,7 +2182,7 @@ bool thmas_status_nmt_state_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-uint16_t thmas_status_fault_code_encode(float value);
+uint8_t thmas_safe_crc_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1430,7 +2191,7 @@ uint16_t thmas_status_fault_code_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_status_fault_code_decode(uint16_t value);
+float thmas_safe_crc_decode(uint8_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1439,7 +2200,7 @@ float thmas_status_fault_code_decode(uint16_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_status_fault_code_is_in_range(uint16_t value);
+bool thmas_safe_crc_is_in_range(uint8_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1452,130 +2213,10 @@ bool thmas_status_fault_code_is_in_range(uint16_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_status_fault_code_is_in_phys_range(float value);
+bool thmas_safe_crc_is_in_phys_range(float value);
 
 /**
- * Encode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to encode.
- *
- * @return Encoded signal.
- */
-uint16_t thmas_status_k_encode(float value);
-
-/**
- * Decode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to decode.
- *
- * @return Decoded signal.
- */
-float thmas_status_k_decode(uint16_t value);
-
-/**
- * Check that given signal is in allowed range.
- *
- * @param[in] value Signal to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_status_k_is_in_range(uint16_t value);
-
-/**
- * Check that given physical value is in allowed range before encoding.
- *
- * Use this BEFORE calling _encode() to avoid silent integer overflow:
- *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
- *   is_in_phys_range(-1.0) correctly returns false.
- *
- * @param[in] value Physical signal value to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_status_k_is_in_phys_range(float value);
-
-/**
- * Encode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to encode.
- *
- * @return Encoded signal.
- */
-uint8_t thmas_status_alive_encode(float value);
-
-/**
- * Decode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to decode.
- *
- * @return Decoded signal.
- */
-float thmas_status_alive_decode(uint8_t value);
-
-/**
- * Check that given signal is in allowed range.
- *
- * @param[in] value Signal to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_status_alive_is_in_range(uint8_t value);
-
-/**
- * Check that given physical value is in allowed range before encoding.
- *
- * Use this BEFORE calling _encode() to avoid silent integer overflow:
- *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
- *   is_in_phys_range(-1.0) correctly returns false.
- *
- * @param[in] value Physical signal value to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_status_alive_is_in_phys_range(float value);
-
-/**
- * Encode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to encode.
- *
- * @return Encoded signal.
- */
-uint8_t thmas_status_crc_encode(float value);
-
-/**
- * Decode given signal by applying scaling and offset.
- *
- * @param[in] value Signal to decode.
- *
- * @return Decoded signal.
- */
-float thmas_status_crc_decode(uint8_t value);
-
-/**
- * Check that given signal is in allowed range.
- *
- * @param[in] value Signal to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_status_crc_is_in_range(uint8_t value);
-
-/**
- * Check that given physical value is in allowed range before encoding.
- *
- * Use this BEFORE calling _encode() to avoid silent integer overflow:
- *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
- *   is_in_phys_range(-1.0) correctly returns false.
- *
- * @param[in] value Physical signal value to check.
- *
- * @return true if in range, false otherwise.
- */
-bool thmas_status_crc_is_in_phys_range(float value);
-
-/**
- * Pack message STATE.
+ * Pack message SDO_RESPONSE.
  *
  * @param[out] dst_p Buffer to pack the message into.
  * @param[in] src_p Data to pack.
@@ -1583,13 +2224,13 @@ bool thmas_status_crc_is_in_phys_range(float value);
  *
  * @return Size of packed data, or negative error code.
  */
-int thmas_state_pack(
+int thmas_sdo_response_pack(
     uint8_t *dst_p,
-    const struct thmas_state_t *src_p,
+    const struct thmas_sdo_response_t *src_p,
     size_t size);
 
 /**
- * Unpack message STATE.
+ * Unpack message SDO_RESPONSE.
  *
  * @param[out] dst_p Object to unpack the message into.
  * @param[in] src_p Message to unpack.
@@ -1597,19 +2238,19 @@ int thmas_state_pack(
  *
  * @return zero(0) or negative error code.
  */
-int thmas_state_unpack(
-    struct thmas_state_t *dst_p,
+int thmas_sdo_response_unpack(
+    struct thmas_sdo_response_t *dst_p,
     const uint8_t *src_p,
     size_t size);
 
 /**
- * Init message fields to default values from STATE.
+ * Init message fields to default values from SDO_RESPONSE.
  *
  * @param[in] msg_p Message to init.
  *
  * @return zero(0) on success or (-1) in case of nullptr argument.
  */
-int thmas_state_init(struct thmas_state_t *msg_p);
+int thmas_sdo_response_init(struct thmas_sdo_response_t *msg_p);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1618,7 +2259,7 @@ int thmas_state_init(struct thmas_state_t *msg_p);
  *
  * @return Encoded signal.
  */
-float thmas_state_x_encode(float value);
+uint8_t thmas_sdo_response_command_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1627,7 +2268,7 @@ float thmas_state_x_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_state_x_decode(float value);
+float thmas_sdo_response_command_decode(uint8_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1636,7 +2277,7 @@ float thmas_state_x_decode(float value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_x_is_in_range(float value);
+bool thmas_sdo_response_command_is_in_range(uint8_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1649,7 +2290,7 @@ bool thmas_state_x_is_in_range(float value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_x_is_in_phys_range(float value);
+bool thmas_sdo_response_command_is_in_phys_range(float value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1658,7 +2299,7 @@ bool thmas_state_x_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-uint16_t thmas_state_k_encode(float value);
+uint16_t thmas_sdo_response_index_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1667,7 +2308,7 @@ uint16_t thmas_state_k_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_state_k_decode(uint16_t value);
+float thmas_sdo_response_index_decode(uint16_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1676,7 +2317,7 @@ float thmas_state_k_decode(uint16_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_k_is_in_range(uint16_t value);
+bool thmas_sdo_response_index_is_in_range(uint16_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1689,7 +2330,7 @@ bool thmas_state_k_is_in_range(uint16_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_k_is_in_phys_range(float value);
+bool thmas_sdo_response_index_is_in_phys_range(float value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1698,7 +2339,7 @@ bool thmas_state_k_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-int8_t thmas_state_n_applied_encode(float value);
+uint8_t thmas_sdo_response_subindex_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1707,7 +2348,7 @@ int8_t thmas_state_n_applied_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_state_n_applied_decode(int8_t value);
+float thmas_sdo_response_subindex_decode(uint8_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1716,7 +2357,7 @@ float thmas_state_n_applied_decode(int8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_n_applied_is_in_range(int8_t value);
+bool thmas_sdo_response_subindex_is_in_range(uint8_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1729,7 +2370,7 @@ bool thmas_state_n_applied_is_in_range(int8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_n_applied_is_in_phys_range(float value);
+bool thmas_sdo_response_subindex_is_in_phys_range(float value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1738,7 +2379,7 @@ bool thmas_state_n_applied_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-uint8_t thmas_state_operational_encode(float value);
+uint32_t thmas_sdo_response_data_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1747,7 +2388,7 @@ uint8_t thmas_state_operational_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_state_operational_decode(uint8_t value);
+float thmas_sdo_response_data_decode(uint32_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1756,7 +2397,7 @@ float thmas_state_operational_decode(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_operational_is_in_range(uint8_t value);
+bool thmas_sdo_response_data_is_in_range(uint32_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1769,7 +2410,44 @@ bool thmas_state_operational_is_in_range(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_operational_is_in_phys_range(float value);
+bool thmas_sdo_response_data_is_in_phys_range(float value);
+
+/**
+ * Pack message SDO_REQUEST.
+ *
+ * @param[out] dst_p Buffer to pack the message into.
+ * @param[in] src_p Data to pack.
+ * @param[in] size Size of dst_p.
+ *
+ * @return Size of packed data, or negative error code.
+ */
+int thmas_sdo_request_pack(
+    uint8_t *dst_p,
+    const struct thmas_sdo_request_t *src_p,
+    size_t size);
+
+/**
+ * Unpack message SDO_REQUEST.
+ *
+ * @param[out] dst_p Object to unpack the message into.
+ * @param[in] src_p Message to unpack.
+ * @param[in] size Size of src_p.
+ *
+ * @return zero(0) or negative error code.
+ */
+int thmas_sdo_request_unpack(
+    struct thmas_sdo_request_t *dst_p,
+    const uint8_t *src_p,
+    size_t size);
+
+/**
+ * Init message fields to default values from SDO_REQUEST.
+ *
+ * @param[in] msg_p Message to init.
+ *
+ * @return zero(0) on success or (-1) in case of nullptr argument.
+ */
+int thmas_sdo_request_init(struct thmas_sdo_request_t *msg_p);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1778,7 +2456,7 @@ bool thmas_state_operational_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-uint8_t thmas_state_safe_encode(float value);
+uint8_t thmas_sdo_request_command_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1787,7 +2465,7 @@ uint8_t thmas_state_safe_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_state_safe_decode(uint8_t value);
+float thmas_sdo_request_command_decode(uint8_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1796,7 +2474,7 @@ float thmas_state_safe_decode(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_safe_is_in_range(uint8_t value);
+bool thmas_sdo_request_command_is_in_range(uint8_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1809,7 +2487,7 @@ bool thmas_state_safe_is_in_range(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_safe_is_in_phys_range(float value);
+bool thmas_sdo_request_command_is_in_phys_range(float value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1818,7 +2496,7 @@ bool thmas_state_safe_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-uint8_t thmas_state_fault_encode(float value);
+uint16_t thmas_sdo_request_index_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1827,7 +2505,7 @@ uint8_t thmas_state_fault_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_state_fault_decode(uint8_t value);
+float thmas_sdo_request_index_decode(uint16_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1836,7 +2514,7 @@ float thmas_state_fault_decode(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_fault_is_in_range(uint8_t value);
+bool thmas_sdo_request_index_is_in_range(uint16_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1849,7 +2527,7 @@ bool thmas_state_fault_is_in_range(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_fault_is_in_phys_range(float value);
+bool thmas_sdo_request_index_is_in_phys_range(float value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1858,7 +2536,7 @@ bool thmas_state_fault_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-uint8_t thmas_state_alive_encode(float value);
+uint8_t thmas_sdo_request_subindex_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1867,7 +2545,7 @@ uint8_t thmas_state_alive_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_state_alive_decode(uint8_t value);
+float thmas_sdo_request_subindex_decode(uint8_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1876,7 +2554,7 @@ float thmas_state_alive_decode(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_alive_is_in_range(uint8_t value);
+bool thmas_sdo_request_subindex_is_in_range(uint8_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1889,7 +2567,7 @@ bool thmas_state_alive_is_in_range(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_alive_is_in_phys_range(float value);
+bool thmas_sdo_request_subindex_is_in_phys_range(float value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -1898,7 +2576,7 @@ bool thmas_state_alive_is_in_phys_range(float value);
  *
  * @return Encoded signal.
  */
-uint8_t thmas_state_crc_encode(float value);
+uint32_t thmas_sdo_request_data_encode(float value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1907,7 +2585,7 @@ uint8_t thmas_state_crc_encode(float value);
  *
  * @return Decoded signal.
  */
-float thmas_state_crc_decode(uint8_t value);
+float thmas_sdo_request_data_decode(uint32_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1916,7 +2594,7 @@ float thmas_state_crc_decode(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_crc_is_in_range(uint8_t value);
+bool thmas_sdo_request_data_is_in_range(uint32_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.
@@ -1929,7 +2607,84 @@ bool thmas_state_crc_is_in_range(uint8_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool thmas_state_crc_is_in_phys_range(float value);
+bool thmas_sdo_request_data_is_in_phys_range(float value);
+
+/**
+ * Pack message HEARTBEAT.
+ *
+ * @param[out] dst_p Buffer to pack the message into.
+ * @param[in] src_p Data to pack.
+ * @param[in] size Size of dst_p.
+ *
+ * @return Size of packed data, or negative error code.
+ */
+int thmas_heartbeat_pack(
+    uint8_t *dst_p,
+    const struct thmas_heartbeat_t *src_p,
+    size_t size);
+
+/**
+ * Unpack message HEARTBEAT.
+ *
+ * @param[out] dst_p Object to unpack the message into.
+ * @param[in] src_p Message to unpack.
+ * @param[in] size Size of src_p.
+ *
+ * @return zero(0) or negative error code.
+ */
+int thmas_heartbeat_unpack(
+    struct thmas_heartbeat_t *dst_p,
+    const uint8_t *src_p,
+    size_t size);
+
+/**
+ * Init message fields to default values from HEARTBEAT.
+ *
+ * @param[in] msg_p Message to init.
+ *
+ * @return zero(0) on success or (-1) in case of nullptr argument.
+ */
+int thmas_heartbeat_init(struct thmas_heartbeat_t *msg_p);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint8_t thmas_heartbeat_state_encode(float value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+float thmas_heartbeat_state_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_heartbeat_state_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool thmas_heartbeat_state_is_in_phys_range(float value);
 
 
 #ifdef __cplusplus

@@ -36,25 +36,53 @@ uint8_t thmas_frame_crc(uint32_t id, const uint8_t *data, uint8_t len, uint8_t c
 }
 
 /* -- frames out (codec.encode) ------------------------------------------------------------- */
+static uint16_t node_of(const thmas_board_t *b)
+{
+    return (uint16_t)(b->id_offset + b->module);
+}
+
 static void seal_and_send(thmas_board_t *b, uint32_t id, uint8_t *data, uint8_t len)
 {
     data[len - 1u] = thmas_frame_crc(id, data, len, (uint8_t)(len - 1u));
     b->hw.send(b->hw.ctx, id, data, len);
 }
 
-/* board._status */
-static void send_status(thmas_board_t *b, uint8_t state, double now)
+/* board._on_the_wire: the state a heartbeat says (safe state is operational: STATE goes on) */
+static uint8_t on_the_wire(uint8_t state)
 {
-    struct thmas_status_t s = {0};
-    uint8_t data[THMAS_STATUS_LENGTH];
-    b->last_status = now;
-    b->alive_status = (uint8_t)((b->alive_status + 1u) % THMAS_ALIVE_MODULO);
-    s.nmt_state = state;
-    s.fault_code = b->fault;
+    return state == THMAS_SAFE ? (uint8_t)THMAS_OPERATIONAL : state;
+}
+
+/* objects.error_register: 1001h while a fault lasts (bit 0 generic, bit 4 communication) */
+static uint8_t error_register(uint16_t fault)
+{
+    if (fault == THMAS_FAULT_NONE) {
+        return 0u;
+    }
+    return (uint8_t)(0x01u | ((fault >> 12) == 0x8u ? 0x10u : 0u));
+}
+
+/* board._heartbeat: CiA 301 boot-up / heartbeat (no CRC: CANopen's own frame) */
+static void send_heartbeat(thmas_board_t *b, uint8_t state, double now)
+{
+    uint8_t data[THMAS_HEARTBEAT_LENGTH] = {on_the_wire(state)};
+    b->last_heartbeat = now;
+    b->hw.send(b->hw.ctx, THMAS_HEARTBEAT_FRAME_ID + node_of(b), data, sizeof data);
+}
+
+/* board._emcy */
+static void send_emcy(thmas_board_t *b)
+{
+    struct thmas_emcy_t s = {0};
+    uint8_t data[THMAS_EMCY_LENGTH];
+    b->alive_emcy = (uint8_t)((b->alive_emcy + 1u) % THMAS_ALIVE_MODULO);
+    s.error_code = b->fault;
+    s.error_register = error_register(b->fault);
+    s.nmt_state = b->nmt;
     s.k = b->k_wire;
-    s.alive = b->alive_status;
-    (void)thmas_status_pack(data, &s, sizeof data);
-    seal_and_send(b, THMAS_STATUS_FRAME_ID + b->module + b->id_offset, data, sizeof data);
+    s.alive = b->alive_emcy;
+    (void)thmas_emcy_pack(data, &s, sizeof data);
+    seal_and_send(b, THMAS_EMCY_FRAME_ID + node_of(b), data, sizeof data);
 }
 
 /* board._state */
@@ -71,23 +99,24 @@ static void send_state(thmas_board_t *b, uint16_t k)
     s.fault = b->fault != THMAS_FAULT_NONE;
     s.alive = b->alive_state;
     (void)thmas_state_pack(data, &s, sizeof data);
-    seal_and_send(b, THMAS_STATE_FRAME_ID + b->module + b->id_offset, data, sizeof data);
+    seal_and_send(b, THMAS_STATE_FRAME_ID + node_of(b), data, sizeof data);
 }
 
 /* -- life cycle ------------------------------------------------------------------------------ */
 bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uint16_t id_offset,
                       double watchdog, double heartbeat, bool autostart, thmas_hw_t hw)
 {
-    if (n_modules < 1u || n_modules > THMAS_MAX_MODULES || module < 1u || module > n_modules ||
-        id_offset > 0x1FFu) {
+    if (n_modules < 1u || module < 1u || module > n_modules ||
+        (uint32_t)id_offset + n_modules > THMAS_MAX_MODULES || !(watchdog >= 0.0005) ||
+        !(watchdog < 65.5355) || !(heartbeat >= 0.0) || !(heartbeat < 65.5355)) {
         return false;
     }
     *b = (thmas_board_t){0};
     b->module = module;
     b->n_modules = n_modules;
     b->id_offset = id_offset;
-    b->watchdog = watchdog;
-    b->heartbeat = heartbeat;
+    b->watchdog_ms = (uint16_t)(watchdog * 1000.0 + 0.5); /* board.ms */
+    b->heartbeat_ms = (uint16_t)(heartbeat * 1000.0 + 0.5);
     b->autostart = autostart;
     b->hw = hw;
     b->nmt = THMAS_BOOT_UP;
@@ -98,8 +127,8 @@ bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uin
     b->last_sync_k = -1;
     b->alive_ref = b->alive_gain = b->cand_ref = b->cand_gain = NONE8;
     for (uint32_t i = 0; i <= THMAS_MAX_MODULES; i++) {
-        b->alive_st[i] = NONE8;
-        b->cand_st[i] = NONE8;
+        b->alive_st[i] = b->cand_st[i] = NONE8;
+        b->alive_em[i] = b->cand_em[i] = NONE8;
     }
     return true;
 }
@@ -129,9 +158,11 @@ const thmas_counters_t *thmas_board_counters(const thmas_board_t *b)
     return &b->counters;
 }
 
-/* board._enter */
-static void enter(thmas_board_t *b, uint8_t state, uint16_t fault)
+/* board._enter: a heartbeat when CANopen sees another state, an EMCY when the fault changed */
+static void enter(thmas_board_t *b, uint8_t state, uint16_t fault, double now)
 {
+    uint8_t seen = on_the_wire(b->nmt);
+    uint16_t had = b->fault;
     b->nmt = state;
     b->fault = fault;
     b->pending = false;
@@ -140,6 +171,12 @@ static void enter(thmas_board_t *b, uint8_t state, uint16_t fault)
         if (state == THMAS_SAFE || state == THMAS_STOPPED) {
             b->hw.enter_safe(b->hw.ctx);
         }
+    }
+    if (on_the_wire(state) != seen) {
+        send_heartbeat(b, state, now);
+    }
+    if (fault != had) {
+        send_emcy(b);
     }
 }
 
@@ -157,20 +194,21 @@ void thmas_board_boot(thmas_board_t *b, double now)
     b->expect_k = -1;
     b->last_sync = now;
     b->have_last_sync = true;
-    send_status(b, THMAS_BOOT_UP, now);
+    send_heartbeat(b, THMAS_BOOT_UP, now);
     b->nmt = b->autostart ? THMAS_OPERATIONAL : THMAS_PRE_OPERATIONAL;
-    send_status(b, b->nmt, now);
+    send_heartbeat(b, b->nmt, now);
 }
 
 /* board.tick */
 void thmas_board_tick(thmas_board_t *b, double now)
 {
-    if (b->nmt == THMAS_OPERATIONAL && b->have_last_sync && now - b->last_sync > b->watchdog) {
+    if (b->nmt == THMAS_OPERATIONAL && b->have_last_sync &&
+        now - b->last_sync > (double)b->watchdog_ms / 1000.0) {
         b->counters.watchdog_trips++;
-        enter(b, THMAS_SAFE, THMAS_FAULT_SYNC_WATCHDOG);
-        send_status(b, b->nmt, now);
-    } else if (now - b->last_status >= b->heartbeat) {
-        send_status(b, b->nmt, now);
+        enter(b, THMAS_SAFE, THMAS_FAULT_SYNC_WATCHDOG, now);
+    } else if (b->heartbeat_ms != 0u &&
+               now - b->last_heartbeat >= (double)b->heartbeat_ms / 1000.0) {
+        send_heartbeat(b, b->nmt, now);
     }
 }
 
@@ -178,14 +216,14 @@ void thmas_board_tick(thmas_board_t *b, double now)
 static void on_nmt(thmas_board_t *b, uint8_t command, double now)
 {
     uint8_t target;
-    if (command == THMAS_CMD_RESET) {
+    if (command == THMAS_CMD_RESET_NODE || command == THMAS_CMD_RESET_COMM) {
         thmas_board_boot(b, now);
         return;
     }
     if (command == THMAS_CMD_START && b->fault == THMAS_FAULT_STATE_RANGE && !carried(b)) {
         b->last_sync = now; /* still out of range: stays in safe state, says so again */
         b->have_last_sync = true;
-        send_status(b, b->nmt, now);
+        send_emcy(b);
         return;
     }
     if (command == THMAS_CMD_START) {
@@ -194,16 +232,125 @@ static void on_nmt(thmas_board_t *b, uint8_t command, double now)
     switch (command) {
     case THMAS_CMD_START: target = THMAS_OPERATIONAL; break;
     case THMAS_CMD_STOP: target = THMAS_STOPPED; break;
-    case THMAS_CMD_PREOP: target = THMAS_PRE_OPERATIONAL; break;
-    default: target = THMAS_SAFE; break;
+    default: target = THMAS_PRE_OPERATIONAL; break;
     }
     b->last_sync = now;
     b->have_last_sync = true;
     if (target == b->nmt) {
         return; /* already there: a repeated command changes nothing mid-step */
     }
-    enter(b, target, THMAS_FAULT_NONE);
-    send_status(b, b->nmt, now);
+    enter(b, target, THMAS_FAULT_NONE, now);
+}
+
+/* board.on_frame, SAFE */
+static void on_safe(thmas_board_t *b, double now)
+{
+    b->last_sync = now;
+    b->have_last_sync = true;
+    if (b->nmt != THMAS_SAFE) {
+        enter(b, THMAS_SAFE, THMAS_FAULT_NONE, now);
+    }
+}
+
+/* -- the object dictionary (objects.OBJECTS, objects.sdo_answer) ---------------------------- */
+#define PRODUCT_CODE 0x534D4854u
+#define REVISION 0x00020000u
+#define ABORT_COMMAND 0x05040001u
+#define ABORT_READ_ONLY 0x06010002u
+#define ABORT_NO_OBJECT 0x06020000u
+#define ABORT_LENGTH 0x06070010u
+#define ABORT_NO_SUBINDEX 0x06090011u
+#define ABORT_VALUE_LOW 0x06090032u
+
+typedef struct {
+    uint16_t index;
+    uint8_t subindex, size;
+    bool writable;
+} object_t;
+
+static const object_t OBJECTS[] = {
+    {0x1000u, 0u, 4u, false}, {0x1001u, 0u, 1u, false}, {0x1017u, 0u, 2u, true},
+    {0x1018u, 0u, 1u, false}, {0x1018u, 1u, 4u, false}, {0x1018u, 2u, 4u, false},
+    {0x1018u, 3u, 4u, false}, {0x1018u, 4u, 4u, false}, {0x2000u, 0u, 4u, false},
+    {0x2001u, 0u, 2u, false}, {0x2002u, 0u, 1u, false}, {0x2003u, 0u, 2u, true},
+};
+#define N_OBJECTS (sizeof OBJECTS / sizeof OBJECTS[0])
+
+/* board._read */
+static uint32_t read_object(thmas_board_t *b, uint16_t index, uint8_t subindex)
+{
+    union {
+        float f;
+        uint32_t u;
+    } x;
+    switch (((uint32_t)index << 8) | subindex) {
+    case 0x100100u: return error_register(b->fault);
+    case 0x101700u: return b->heartbeat_ms;
+    case 0x101800u: return 4u;
+    case 0x101802u: return PRODUCT_CODE;
+    case 0x101803u: return REVISION;
+    case 0x101804u: return node_of(b);
+    case 0x200000u: x.f = (float)b->hw.read_state(b->hw.ctx); return x.u;
+    case 0x200100u: return b->fault;
+    case 0x200200u: return b->nmt;
+    case 0x200300u: return b->watchdog_ms;
+    default: return 0u; /* 1000h device type, 1018h.1 vendor-ID */
+    }
+}
+
+static void sdo_send(thmas_board_t *b, uint8_t command, const struct thmas_sdo_request_t *r,
+                     uint32_t data)
+{
+    struct thmas_sdo_response_t s = {command, r->index, r->subindex, data};
+    uint8_t out[THMAS_SDO_RESPONSE_LENGTH];
+    (void)thmas_sdo_response_pack(out, &s, sizeof out);
+    b->hw.send(b->hw.ctx, THMAS_SDO_RESPONSE_FRAME_ID + node_of(b), out, sizeof out);
+}
+
+/* objects.sdo_answer: expedited upload and download */
+static void on_sdo(thmas_board_t *b, const struct thmas_sdo_request_t *r)
+{
+    uint8_t cs = (uint8_t)(r->command & 0xE0u);
+    const object_t *o = NULL;
+    bool known = false;
+    if ((cs != 0x40u && cs != 0x20u) || (cs == 0x20u && !(r->command & 0x02u))) {
+        sdo_send(b, 0x80u, r, ABORT_COMMAND);
+        return;
+    }
+    for (size_t i = 0; i < N_OBJECTS; i++) {
+        known = known || OBJECTS[i].index == r->index;
+        if (OBJECTS[i].index == r->index && OBJECTS[i].subindex == r->subindex) {
+            o = &OBJECTS[i];
+        }
+    }
+    if (o == NULL) {
+        sdo_send(b, 0x80u, r, known ? ABORT_NO_SUBINDEX : ABORT_NO_OBJECT);
+        return;
+    }
+    uint32_t mask = o->size == 4u ? 0xFFFFFFFFu : ((1u << (8u * o->size)) - 1u);
+    if (cs == 0x40u) {
+        sdo_send(b, (uint8_t)(0x43u | ((4u - o->size) << 2)), r,
+                 read_object(b, r->index, r->subindex) & mask);
+        return;
+    }
+    if (!o->writable) {
+        sdo_send(b, 0x80u, r, ABORT_READ_ONLY);
+        return;
+    }
+    if ((r->command & 0x01u) && 4u - ((r->command >> 2) & 0x03u) != o->size) {
+        sdo_send(b, 0x80u, r, ABORT_LENGTH);
+        return;
+    }
+    uint16_t value = (uint16_t)(r->data & mask);
+    if (r->index == 0x1017u) {
+        b->heartbeat_ms = value;
+    } else if (value == 0u) { /* the watchdog, 2003h */
+        sdo_send(b, 0x80u, r, ABORT_VALUE_LOW);
+        return;
+    } else {
+        b->watchdog_ms = value;
+    }
+    sdo_send(b, 0x60u, r, 0u);
 }
 
 /* -- the step -------------------------------------------------------------------------------- */
@@ -314,10 +461,9 @@ static void begin_step(thmas_board_t *b, uint16_t k, uint16_t n_segments, double
     b->counters.steps++;
     if (carried(b)) {
         send_state(b, k);
-    } else if (b->fault != THMAS_FAULT_STATE_RANGE) { /* a fault: said by STATUS, no STATE */
+    } else if (b->fault != THMAS_FAULT_STATE_RANGE) { /* a fault: said by EMCY, no STATE */
         b->counters.out_of_range++;
-        enter(b, THMAS_SAFE, THMAS_FAULT_STATE_RANGE);
-        send_status(b, b->nmt, now);
+        enter(b, THMAS_SAFE, THMAS_FAULT_STATE_RANGE, now);
     }
     active_t a = active_of(b, n_segments);
     if (b->nmt == THMAS_OPERATIONAL && a.member && b->have_k_fb && b->have_x_leader) {
@@ -431,66 +577,146 @@ static thmas_rx_t reject(thmas_board_t *b, thmas_rx_t why)
     return why;
 }
 
-thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
+/* the frames of one system, by the ID layout of the DBC (ThmasIdLayout): which one `id` is
+   (its base ID) and, for per-module frames, whose (codec._by_id) */
+typedef struct {
+    uint32_t base;
+    uint16_t module;
+} frame_of_t;
+
+static const uint32_t PER_NODE[] = {THMAS_EMCY_FRAME_ID, THMAS_STATE_FRAME_ID,
+                                    THMAS_SDO_RESPONSE_FRAME_ID, THMAS_SDO_REQUEST_FRAME_ID,
+                                    THMAS_HEARTBEAT_FRAME_ID};
+
+static bool frame_of(const thmas_board_t *b, uint32_t id, frame_of_t *out)
 {
-    uint32_t id;
-    uint8_t expect_len;
-    thmas_rx_t why = THMAS_RX_OK;
-    if (f->extended || f->remote || f->error || f->fd) {
-        return reject(b, THMAS_RX_WRONG_FORMAT);
+    out->module = 0;
+    out->base = id;
+    if (id == THMAS_NMT_FRAME_ID) { /* fixed: every network's */
+        return true;
     }
-    if (f->id < b->id_offset || f->len > 8u) {
-        return reject(b, f->len > 8u ? THMAS_RX_WRONG_LENGTH : THMAS_RX_UNKNOWN_ID);
+    if (id < b->id_offset) {
+        return false;
     }
-    id = f->id - b->id_offset;
-    uint16_t module = 0;
-    if (id >= THMAS_STATE_FRAME_ID + 1u && id <= THMAS_STATE_FRAME_ID + b->n_modules) {
-        module = (uint16_t)(id - THMAS_STATE_FRAME_ID);
-        id = THMAS_STATE_FRAME_ID;
-    } else if (id >= THMAS_STATUS_FRAME_ID + 1u && id <= THMAS_STATUS_FRAME_ID + b->n_modules) {
-        module = (uint16_t)(id - THMAS_STATUS_FRAME_ID);
-        id = THMAS_STATUS_FRAME_ID;
+    uint32_t rel = id - b->id_offset;
+    for (size_t i = 0; i < sizeof PER_NODE / sizeof PER_NODE[0]; i++) {
+        if (rel >= PER_NODE[i] + 1u && rel <= PER_NODE[i] + b->n_modules) {
+            out->module = (uint16_t)(rel - PER_NODE[i]);
+            out->base = PER_NODE[i];
+            return true;
+        }
     }
-    if (module == b->module) {
-        return reject(b, THMAS_RX_OWN_ID);
+    out->base = rel;
+    return rel == THMAS_SYNC_FRAME_ID || rel == THMAS_REF_FRAME_ID ||
+           rel == THMAS_GAIN_FRAME_ID || rel == THMAS_SAFE_FRAME_ID;
+}
+
+static uint8_t length_of(uint32_t base)
+{
+    switch (base) {
+    case THMAS_NMT_FRAME_ID: return THMAS_NMT_LENGTH;
+    case THMAS_EMCY_FRAME_ID: return THMAS_EMCY_LENGTH;
+    case THMAS_STATE_FRAME_ID: return THMAS_STATE_LENGTH;
+    case THMAS_SYNC_FRAME_ID: return THMAS_SYNC_LENGTH;
+    case THMAS_REF_FRAME_ID: return THMAS_REF_LENGTH;
+    case THMAS_GAIN_FRAME_ID: return THMAS_GAIN_LENGTH;
+    case THMAS_SAFE_FRAME_ID: return THMAS_SAFE_LENGTH;
+    case THMAS_HEARTBEAT_FRAME_ID: return THMAS_HEARTBEAT_LENGTH;
+    default: return THMAS_SDO_REQUEST_LENGTH; /* both SDO frames */
     }
-    switch (id) {
-    case THMAS_SYNC_FRAME_ID: expect_len = THMAS_SYNC_LENGTH; break;
-    case THMAS_NMT_FRAME_ID: expect_len = THMAS_NMT_LENGTH; break;
-    case THMAS_REF_FRAME_ID: expect_len = THMAS_REF_LENGTH; break;
-    case THMAS_GAIN_FRAME_ID: expect_len = THMAS_GAIN_LENGTH; break;
-    case THMAS_STATUS_FRAME_ID: expect_len = THMAS_STATUS_LENGTH; break;
-    case THMAS_STATE_FRAME_ID: expect_len = THMAS_STATE_LENGTH; break;
-    default: return reject(b, THMAS_RX_UNKNOWN_ID);
+}
+
+/* the frames with an E2E CRC (a CRC signal in the DBC): the project's own and EMCY */
+static bool protected_frame(uint32_t base)
+{
+    return base != THMAS_NMT_FRAME_ID && base != THMAS_HEARTBEAT_FRAME_ID &&
+           base != THMAS_SDO_REQUEST_FRAME_ID && base != THMAS_SDO_RESPONSE_FRAME_ID;
+}
+
+static bool nmt_state_choice(uint32_t v, bool safe_too)
+{
+    return v == THMAS_BOOT_UP || v == THMAS_STOPPED || v == THMAS_OPERATIONAL ||
+           v == THMAS_PRE_OPERATIONAL || (safe_too && v == THMAS_SAFE);
+}
+
+static bool fault_choice(uint32_t v)
+{
+    return v == THMAS_EMCY_ERROR_CODE_NONE_CHOICE || v == THMAS_EMCY_ERROR_CODE_PLANT_FAULT_CHOICE ||
+           v == THMAS_EMCY_ERROR_CODE_SYNC_WATCHDOG_CHOICE ||
+           v == THMAS_EMCY_ERROR_CODE_BAD_FRAME_CHOICE ||
+           v == THMAS_EMCY_ERROR_CODE_NEIGHBOUR_MISSING_CHOICE ||
+           v == THMAS_EMCY_ERROR_CODE_STATE_RANGE_CHOICE;
+}
+
+/* the frames a board takes but only counts: another node's EMCY, heartbeat, SDO traffic */
+static thmas_rx_t rx_other(thmas_board_t *b, const frame_of_t *fr, const thmas_frame_t *f)
+{
+    if (fr->base == THMAS_EMCY_FRAME_ID) {
+        struct thmas_emcy_t s;
+        (void)thmas_emcy_unpack(&s, f->data, f->len);
+        if (!nmt_state_choice(s.nmt_state, true) || !fault_choice(s.error_code)) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        thmas_rx_t why = check_alive(b, &b->alive_em[fr->module], &b->cand_em[fr->module],
+                                     s.alive);
+        if (why != THMAS_RX_OK) {
+            return reject(b, why);
+        }
+    } else if (fr->base == THMAS_HEARTBEAT_FRAME_ID) {
+        if (!nmt_state_choice(f->data[0], false)) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
     }
-    if (f->len != expect_len) {
-        return reject(b, THMAS_RX_WRONG_LENGTH);
-    }
-    if (f->data[f->len - 1u] != thmas_frame_crc(f->id, f->data, f->len, (uint8_t)(f->len - 1u))) {
-        return reject(b, THMAS_RX_BAD_CRC);
-    }
-    if (id == THMAS_SYNC_FRAME_ID) {
+    b->counters.accepted++;
+    return THMAS_RX_OK;
+}
+
+/* NMT and SAFE (the commands) and SYNC */
+static thmas_rx_t rx_command(thmas_board_t *b, const frame_of_t *fr, const thmas_frame_t *f,
+                             double now)
+{
+    if (fr->base == THMAS_NMT_FRAME_ID) {
+        struct thmas_nmt_t s;
+        (void)thmas_nmt_unpack(&s, f->data, f->len);
+        if (s.node > THMAS_MAX_MODULES ||
+            !(s.command == THMAS_CMD_START || s.command == THMAS_CMD_STOP ||
+              s.command == THMAS_CMD_PREOP || s.command == THMAS_CMD_RESET_NODE ||
+              s.command == THMAS_CMD_RESET_COMM)) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        b->counters.accepted++;
+        if (s.node == 0u || s.node == node_of(b)) {
+            on_nmt(b, s.command, now);
+        }
+    } else if (fr->base == THMAS_SAFE_FRAME_ID) {
+        struct thmas_safe_t s;
+        (void)thmas_safe_unpack(&s, f->data, f->len);
+        if (s.target > THMAS_MAX_MODULES) {
+            return reject(b, THMAS_RX_OUT_OF_RANGE);
+        }
+        b->counters.accepted++;
+        if (s.target == 0u || s.target == b->module) {
+            on_safe(b, now);
+        }
+    } else {
         struct thmas_sync_t s;
         (void)thmas_sync_unpack(&s, f->data, f->len);
-        if (s.segment > 12u || s.active_mask > 0xFFFFFFFFFFull) {
+        if (s.segment >= THMAS_SEGMENTS_MAX || s.active_mask > 0xFFFFFFFFFFull) {
             return reject(b, THMAS_RX_OUT_OF_RANGE);
         }
         b->counters.accepted++;
         b->last_sync_k = s.k;
         on_sync(b, &s, now);
-    } else if (id == THMAS_NMT_FRAME_ID) {
-        struct thmas_nmt_t s;
-        (void)thmas_nmt_unpack(&s, f->data, f->len);
-        if (s.node > 512u || !(s.command == THMAS_CMD_START || s.command == THMAS_CMD_STOP ||
-                               s.command == THMAS_CMD_PREOP || s.command == THMAS_CMD_RESET ||
-                               s.command == THMAS_CMD_SAFE)) {
-            return reject(b, THMAS_RX_OUT_OF_RANGE);
-        }
-        b->counters.accepted++;
-        if (s.node == 0u || s.node == b->module) {
-            on_nmt(b, s.command, now);
-        }
-    } else if (id == THMAS_REF_FRAME_ID) {
+    }
+    return THMAS_RX_OK;
+}
+
+/* REF and GAIN */
+static thmas_rx_t rx_parameters(thmas_board_t *b, const frame_of_t *fr, const thmas_frame_t *f,
+                                double now)
+{
+    thmas_rx_t why;
+    if (fr->base == THMAS_REF_FRAME_ID) {
         struct thmas_ref_t s;
         (void)thmas_ref_unpack(&s, f->data, f->len);
         if (!finite(s.x_l)) {
@@ -508,54 +734,91 @@ thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
         b->have_x_leader = true;
         b->last_sync = now; /* the gateway is alive (it repeats REF while it waits) */
         b->have_last_sync = true;
-    } else if (id == THMAS_GAIN_FRAME_ID) {
-        struct thmas_gain_t s;
-        (void)thmas_gain_unpack(&s, f->data, f->len);
-        if (!finite(s.k_fb)) {
-            return reject(b, THMAS_RX_NON_FINITE);
-        }
-        uint32_t probe[THMAS_MAX_HEARD];
-        if (!thmas_gain_k_fb_is_in_range(s.k_fb) || s.n_followers < 1u || s.n_followers > 512u ||
-            thmas_heard(s.topology, 1u, 0u, probe) == 0u) { /* (0: a topology it does not know) */
-            return reject(b, THMAS_RX_OUT_OF_RANGE);
-        }
-        why = check_alive(b, &b->alive_gain, &b->cand_gain, s.alive);
-        if (why != THMAS_RX_OK) {
-            return reject(b, why);
-        }
-        b->counters.accepted++;
-        b->k_fb = s.k_fb;
-        b->have_k_fb = true;
-        b->topology = s.topology;
-        b->quantised = s.quantised != 0u;
-    } else if (id == THMAS_STATUS_FRAME_ID) {
-        struct thmas_status_t s;
-        (void)thmas_status_unpack(&s, f->data, f->len);
-        if (!(s.nmt_state == THMAS_BOOT_UP || s.nmt_state == THMAS_STOPPED ||
-              s.nmt_state == THMAS_OPERATIONAL || s.nmt_state == THMAS_PRE_OPERATIONAL ||
-              s.nmt_state == THMAS_SAFE) ||
-            s.fault_code > 4u) {
-            return reject(b, THMAS_RX_OUT_OF_RANGE);
-        }
-        b->counters.accepted++; /* another board's heartbeat: nothing for this board */
-    } else {
-        struct thmas_state_t s;
-        (void)thmas_state_unpack(&s, f->data, f->len);
-        if (!finite(s.x)) {
-            return reject(b, THMAS_RX_NON_FINITE);
-        }
-        if (!thmas_state_x_is_in_range(s.x) || s.n_applied < -1 || s.n_applied > 1) {
-            return reject(b, THMAS_RX_OUT_OF_RANGE);
-        }
-        if (b->last_sync_k >= 0 && s.k != (uint16_t)b->last_sync_k) {
-            return reject(b, THMAS_RX_STALE_STEP);
-        }
-        why = check_alive(b, &b->alive_st[module], &b->cand_st[module], s.alive);
-        if (why != THMAS_RX_OK) {
-            return reject(b, why);
-        }
-        b->counters.accepted++;
-        on_state(b, module, &s);
+        return THMAS_RX_OK;
     }
+    struct thmas_gain_t s;
+    (void)thmas_gain_unpack(&s, f->data, f->len);
+    if (!finite(s.k_fb)) {
+        return reject(b, THMAS_RX_NON_FINITE);
+    }
+    uint32_t probe[THMAS_MAX_HEARD];
+    if (!thmas_gain_k_fb_is_in_range(s.k_fb) || s.n_followers < 1u || s.n_followers > 512u ||
+        thmas_heard(s.topology, 1u, 0u, probe) == 0u) { /* (0: a topology it does not know) */
+        return reject(b, THMAS_RX_OUT_OF_RANGE);
+    }
+    why = check_alive(b, &b->alive_gain, &b->cand_gain, s.alive);
+    if (why != THMAS_RX_OK) {
+        return reject(b, why);
+    }
+    b->counters.accepted++;
+    b->k_fb = s.k_fb;
+    b->have_k_fb = true;
+    b->topology = s.topology;
+    b->quantised = s.quantised != 0u;
     return THMAS_RX_OK;
+}
+
+/* another module's STATE */
+static thmas_rx_t rx_state(thmas_board_t *b, const frame_of_t *fr, const thmas_frame_t *f)
+{
+    struct thmas_state_t s;
+    (void)thmas_state_unpack(&s, f->data, f->len);
+    if (!finite(s.x)) {
+        return reject(b, THMAS_RX_NON_FINITE);
+    }
+    if (!thmas_state_x_is_in_range(s.x) || s.n_applied < -1 || s.n_applied > 1) {
+        return reject(b, THMAS_RX_OUT_OF_RANGE);
+    }
+    if (b->last_sync_k >= 0 && s.k != (uint16_t)b->last_sync_k) {
+        return reject(b, THMAS_RX_STALE_STEP);
+    }
+    thmas_rx_t why = check_alive(b, &b->alive_st[fr->module], &b->cand_st[fr->module], s.alive);
+    if (why != THMAS_RX_OK) {
+        return reject(b, why);
+    }
+    b->counters.accepted++;
+    on_state(b, fr->module, &s);
+    return THMAS_RX_OK;
+}
+
+thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
+{
+    frame_of_t fr;
+    if (f->extended || f->remote || f->error || f->fd) {
+        return reject(b, THMAS_RX_WRONG_FORMAT);
+    }
+    if (f->len > 8u) {
+        return reject(b, THMAS_RX_WRONG_LENGTH);
+    }
+    bool known = frame_of(b, f->id, &fr);
+    if (fr.module == b->module && fr.base != THMAS_SDO_REQUEST_FRAME_ID) {
+        return reject(b, THMAS_RX_OWN_ID); /* its STATE, EMCY, heartbeat or SDO answer */
+    }
+    if (!known) {
+        return reject(b, THMAS_RX_UNKNOWN_ID);
+    }
+    if (f->len != length_of(fr.base)) {
+        return reject(b, THMAS_RX_WRONG_LENGTH);
+    }
+    if (protected_frame(fr.base) &&
+        f->data[f->len - 1u] != thmas_frame_crc(f->id, f->data, f->len, (uint8_t)(f->len - 1u))) {
+        return reject(b, THMAS_RX_BAD_CRC);
+    }
+    switch (fr.base) {
+    case THMAS_NMT_FRAME_ID:
+    case THMAS_SAFE_FRAME_ID:
+    case THMAS_SYNC_FRAME_ID: return rx_command(b, &fr, f, now);
+    case THMAS_REF_FRAME_ID:
+    case THMAS_GAIN_FRAME_ID: return rx_parameters(b, &fr, f, now);
+    case THMAS_STATE_FRAME_ID: return rx_state(b, &fr, f);
+    case THMAS_SDO_REQUEST_FRAME_ID:
+        b->counters.accepted++;
+        if (fr.module == b->module) {
+            struct thmas_sdo_request_t s;
+            (void)thmas_sdo_request_unpack(&s, f->data, f->len);
+            on_sdo(b, &s);
+        }
+        return THMAS_RX_OK;
+    default: return rx_other(b, &fr, f);
+    }
 }

@@ -2,13 +2,16 @@
  * thmas_board: the firmware core of one TH-MAS module board (a follower agent), in C99.
  *
  * The whole board of firmware_model/board.py with the receive checks of its rack
- * (thmas_hil/protocol/rx.py): NMT states (boot-up, pre-operational, operational, stopped,
- * safe), heartbeat STATUS, the SYNC watchdog and the SYNC continuity check, and the step:
- * broadcast x_i(k) on SYNC, gather the in-neighbours' STATE of step k in ring order, the
- * consensus input (eq. 23), the quantiser (eq. 30), the input applied to the plant.
+ * (thmas_hil/protocol/rx.py): a CiA 301 slave (NMT on 0x000, boot-up and heartbeat on 0x700 +
+ * node, EMCY on 0x080 + node, an expedited SDO server over the objects of
+ * thmas_hil/protocol/objects.py), safe state (the gateway's SAFE, the SYNC watchdog), the SYNC
+ * continuity check, and the step: broadcast x_i(k) on SYNC (TPDO1, 0x180 + node), gather the
+ * in-neighbours' STATE of step k in ring order, the consensus input (eq. 23), the quantiser
+ * (eq. 30), the input applied to the plant.
  *
  * Portable: no heap, nothing from libc beyond <stdint.h>, <stdbool.h>, <stddef.h> and the
- * generated packing code (thmas.c, from the DBC); fixed-size state for N <= 512; time given
+ * generated packing code (thmas.c, from the DBC); fixed-size state for N <= 127 (one CANopen
+ * network: node-IDs id_offset + 1 .. id_offset + N <= 127); time given
  * in by the caller (seconds, as a double); frames in and out as (id, bytes). The arithmetic
  * is the Python model's: IEEE double for the law, float32 on the frames, so the C board and
  * the Python board agree bit for bit (the differential tests prove it).
@@ -28,28 +31,29 @@
 extern "C" {
 #endif
 
-#define THMAS_MAX_MODULES 512u
+#define THMAS_MAX_MODULES 127u /* CANopen node-IDs 1..127 */
 #define THMAS_MASK_BITS 40u
-#define THMAS_SEGMENTS_MAX 13u /* SYNC.SEGMENT 0..12 */
+#define THMAS_SEGMENTS_MAX 4u /* SYNC.SEGMENT 0..3 */
 #define THMAS_K_MODULO 4096u
 #define THMAS_ALIVE_MODULO 16u
 
 /* The DBC's value tables, by short names (the codes are thmas.h's, generated from the DBC):
-   NMT states (STATUS.NMT_STATE) and commands (NMT.COMMAND), as CANopen, and STATUS.FAULT_CODE.
-   GAIN.TOPOLOGY's codes are used as generated (thmas_topology.h). */
-enum { THMAS_BOOT_UP = THMAS_STATUS_NMT_STATE_BOOT_UP_CHOICE,
-       THMAS_STOPPED = THMAS_STATUS_NMT_STATE_STOPPED_CHOICE,
-       THMAS_OPERATIONAL = THMAS_STATUS_NMT_STATE_OPERATIONAL_CHOICE,
-       THMAS_PRE_OPERATIONAL = THMAS_STATUS_NMT_STATE_PRE_OPERATIONAL_CHOICE,
-       THMAS_SAFE = THMAS_STATUS_NMT_STATE_SAFE_CHOICE };
+   the board's states (EMCY.NMT_STATE: CANopen's and safe state), the CiA 301 NMT commands
+   (NMT.COMMAND) and the faults as EMCY error codes (EMCY.ERROR_CODE). GAIN.TOPOLOGY's codes
+   are used as generated (thmas_topology.h). */
+enum { THMAS_BOOT_UP = THMAS_EMCY_NMT_STATE_BOOT_UP_CHOICE,
+       THMAS_STOPPED = THMAS_EMCY_NMT_STATE_STOPPED_CHOICE,
+       THMAS_OPERATIONAL = THMAS_EMCY_NMT_STATE_OPERATIONAL_CHOICE,
+       THMAS_PRE_OPERATIONAL = THMAS_EMCY_NMT_STATE_PRE_OPERATIONAL_CHOICE,
+       THMAS_SAFE = THMAS_EMCY_NMT_STATE_SAFE_CHOICE };
 enum { THMAS_CMD_START = THMAS_NMT_COMMAND_START_CHOICE,
        THMAS_CMD_STOP = THMAS_NMT_COMMAND_STOP_CHOICE,
        THMAS_CMD_PREOP = THMAS_NMT_COMMAND_ENTER_PREOPERATIONAL_CHOICE,
-       THMAS_CMD_RESET = THMAS_NMT_COMMAND_RESET_CHOICE,
-       THMAS_CMD_SAFE = THMAS_NMT_COMMAND_ENTER_SAFE_STATE_CHOICE };
-enum { THMAS_FAULT_NONE = THMAS_STATUS_FAULT_CODE_NONE_CHOICE,
-       THMAS_FAULT_SYNC_WATCHDOG = THMAS_STATUS_FAULT_CODE_SYNC_WATCHDOG_CHOICE,
-       THMAS_FAULT_STATE_RANGE = THMAS_STATUS_FAULT_CODE_STATE_RANGE_CHOICE };
+       THMAS_CMD_RESET_NODE = THMAS_NMT_COMMAND_RESET_NODE_CHOICE,
+       THMAS_CMD_RESET_COMM = THMAS_NMT_COMMAND_RESET_COMMUNICATION_CHOICE };
+enum { THMAS_FAULT_NONE = THMAS_EMCY_ERROR_CODE_NONE_CHOICE,
+       THMAS_FAULT_SYNC_WATCHDOG = THMAS_EMCY_ERROR_CODE_SYNC_WATCHDOG_CHOICE,
+       THMAS_FAULT_STATE_RANGE = THMAS_EMCY_ERROR_CODE_STATE_RANGE_CHOICE };
 
 /* Why a received frame was dropped (as thmas_hil.protocol.codec.RejectReason). */
 typedef enum {
@@ -63,7 +67,7 @@ typedef enum {
     THMAS_RX_STALE_STEP,
     THMAS_RX_REPEATED_ALIVE,
     THMAS_RX_STALE_ALIVE,
-    THMAS_RX_OWN_ID, /* on the board's own STATE or STATUS ID: another node sends as it */
+    THMAS_RX_OWN_ID, /* on one of the board's own IDs (STATE, EMCY, heartbeat, SDO answer) */
     THMAS_RX_REASONS
 } thmas_rx_t;
 
@@ -97,9 +101,9 @@ typedef struct {
 } thmas_counters_t;
 
 typedef struct {
-    /* configuration */
+    /* configuration; the watchdog (2003h) and heartbeat (1017h) times in ms, SDO-writable */
     uint16_t module, n_modules, id_offset;
-    double watchdog, heartbeat;
+    uint16_t watchdog_ms, heartbeat_ms;
     bool autostart;
     thmas_hw_t hw;
     /* NMT and parameters */
@@ -123,19 +127,23 @@ typedef struct {
     uint32_t k_abs, steps_begun;
     uint16_t k_wire;
     int32_t expect_k, sync_candidate, last_sync_k;
-    double last_sync, last_status;
+    double last_sync, last_heartbeat;
     bool have_last_sync;
-    uint8_t alive_state, alive_status;
-    /* receive checks: alive counters of REF, GAIN and every module's STATE (0xFF: none) */
+    uint8_t alive_state, alive_emcy;
+    /* receive checks: alive counters of REF, GAIN and every module's STATE and EMCY (0xFF:
+       none) */
     uint8_t alive_ref, alive_gain, cand_ref, cand_gain;
     uint8_t alive_st[THMAS_MAX_MODULES + 1], cand_st[THMAS_MAX_MODULES + 1];
+    uint8_t alive_em[THMAS_MAX_MODULES + 1], cand_em[THMAS_MAX_MODULES + 1];
     thmas_counters_t counters;
 } thmas_board_t;
 
-/* Set up board `module` (1..n_modules) of a system; false for ids out of range. */
+/* Set up board `module` (1..n_modules) of a system (node-ID id_offset + module <= 127); the
+   watchdog and heartbeat in s (to ms, as objects 2003h and 1017h hold them); false for ids out
+   of range. */
 bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uint16_t id_offset,
                       double watchdog, double heartbeat, bool autostart, thmas_hw_t hw);
-/* Power on: boot-up STATUS, then pre-operational (operational with autostart). */
+/* Power on: boot-up, then pre-operational (operational with autostart), each a heartbeat. */
 void thmas_board_boot(thmas_board_t *b, double now);
 /* Timers: the SYNC watchdog and the heartbeat; call every few ms. */
 void thmas_board_tick(thmas_board_t *b, double now);
@@ -146,7 +154,7 @@ uint32_t thmas_board_size(void);
 uint8_t thmas_board_nmt(const thmas_board_t *b);
 /* index of the step in progress: SYNCs begun since power-on, from 0 (-1 before the first) */
 int32_t thmas_board_step(const thmas_board_t *b);
-/* the fault it reports (STATUS.FAULT_CODE; 0: none) */
+/* the fault it reports (EMCY.ERROR_CODE; 0: none) */
 uint16_t thmas_board_fault(const thmas_board_t *b);
 const thmas_counters_t *thmas_board_counters(const thmas_board_t *b);
 /* CRC-8 SAE J1850 of a frame's data ID and data bytes but `crc_byte` (the E2E check). */

@@ -1,7 +1,8 @@
 """What the leader puts on the bus: REF and GAIN (the higher layer's decisions in force, on
 change and every M steps), SYNC (the active set q(k) of each step) and NMT commands, each
 through the :class:`~thmas_hil.apps.sender.Sender` (retries with backoff, never raises), with
-their alive counters."""
+their alive counters. NMT goes to the system's modules node by node (CiA 301's node 0 would
+reach every node on the bus, another system's too); safe state is the E2E-protected SAFE."""
 
 import time
 
@@ -14,6 +15,7 @@ from thmas_hil.protocol.frames import (
     Nmt,
     NmtCommand,
     Reference,
+    Safe,
     sync_frames,
     topology_code,
 )
@@ -69,6 +71,13 @@ class Broadcaster:
             self.syncs += self.sender.send(seg)
         self.sync_sent_at = time.monotonic()
 
-    def command(self, command: NmtCommand, node: int = 0) -> bool:
-        """An NMT command to ``node`` (0: every module); whether the bus took it."""
-        return self.sender.send(Nmt(command, node))
+    def command(self, command: NmtCommand, module: int = 0) -> bool:
+        """An NMT command to ``module`` (0: each module of the system); whether the bus took
+        every frame."""
+        modules = [module] if module else range(1, self.N + 1)
+        node = self.sender.codec.node
+        return all([self.sender.send(Nmt(command, node(m))) for m in modules])
+
+    def safe(self, module: int = 0) -> bool:
+        """Safe state for ``module`` (0: every module of the system); whether the bus took it."""
+        return self.sender.send(Safe(module))

@@ -38,7 +38,16 @@ from thmas_hil.errors import HaltError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.link.presence import RUN_END
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
-from thmas_hil.protocol.frames import Gain, Nmt, NmtCommand, Reference, State, Sync
+from thmas_hil.protocol.frames import (
+    Emcy,
+    Gain,
+    Heartbeat,
+    NmtCommand,
+    Reference,
+    Safe,
+    State,
+    Sync,
+)
 from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.results.collect import Hook, TrajectoryCollector
 from thmas_hil.results.trajectory import Trajectory
@@ -48,12 +57,8 @@ from thmas_hil.transport.memory import room_for
 
 log = logging.getLogger(__name__)
 EventHook = Callable[[Event], None]
-#: what an operator's action sends every module
-ACTIONS = {
-    Action.START: NmtCommand.START,
-    Action.STOP: NmtCommand.STOP,
-    Action.SAFE: NmtCommand.ENTER_SAFE_STATE,
-}
+#: the NMT command an operator's action sends every module (safe: the SAFE frame)
+ACTIONS = {Action.START: NmtCommand.START, Action.STOP: NmtCommand.STOP}
 
 __all__ = ["BusCounters", "CommandSource", "Gateway", "ProfileSource"]
 
@@ -88,7 +93,9 @@ class Gateway:
     """
 
     #: the frames a gateway sends
-    SENDS = (Sync, Nmt, Reference, Gain)
+    SENDS = (Sync, Reference, Gain, Safe)
+    #: what it hears of the boards (besides STATE)
+    HEARS = (State, Emcy, Heartbeat)
 
     def __init__(
         self,
@@ -188,7 +195,7 @@ class Gateway:
 
     def safe_stop(self, reason: str) -> None:
         """Command every module into safe state (Ctrl-C, SIGTERM, fatal error, end of run)."""
-        self.out.command(NmtCommand.ENTER_SAFE_STATE)
+        self.out.safe()
         self.emit(Level.INFO, "safe_state", f"all modules commanded to safe state: {reason}")
 
     # -- the step -------------------------------------------------------------------------------
@@ -229,13 +236,17 @@ class Gateway:
 
     def _act(self, cmd: Command, k: int) -> None:
         assert cmd.action is not None
-        nmt = ACTIONS[cmd.action]
         self.held = None if cmd.action == Action.START else cmd.action
-        self.out.command(nmt)
+        if cmd.action == Action.SAFE:
+            self.out.safe()
+            what = "SAFE"
+        else:
+            self.out.command(ACTIONS[cmd.action])
+            what = f"NMT {ACTIONS[cmd.action].name}"
         self.emit(
             Level.INFO,
             "command_applied",
-            f"{nmt.name} sent to all modules at k = {k}",
+            f"{what} sent to all modules at k = {k}",
             id=cmd.id,
             k=k,
             source=cmd.source,

@@ -16,7 +16,7 @@ from thmas_hil.apps.roster import Emit, Roster
 from thmas_hil.apps.sender import BusCounters
 from thmas_hil.errors import HaltError
 from thmas_hil.link.messages import Level
-from thmas_hil.protocol.frames import K_MODULO, State, Status
+from thmas_hil.protocol.frames import K_MODULO, Emcy, Heartbeat, State
 from thmas_hil.protocol.rx import RxGuard
 
 
@@ -111,8 +111,11 @@ class Listener:
         frame = self.guard.accept(msg, step=k % K_MODULO)
         if isinstance(frame, State) and self.roster.on_state(frame, k):
             return frame.module
-        if isinstance(frame, Status) and self.roster.on_status(frame, k):
+        if isinstance(frame, Heartbeat) and self.roster.on_heartbeat(frame, k):
             self.guard.forget(State, frame.module)
+            self.guard.forget(Emcy, frame.module)
+        if isinstance(frame, Emcy):
+            self.roster.on_emcy(frame, k)
         return None
 
     def _foreign(self, msg: can.Message, k: int) -> None:

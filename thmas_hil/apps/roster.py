@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.link.messages import Level
-from thmas_hil.protocol.frames import FaultCode, NmtCommand, NmtState, State, Status
+from thmas_hil.protocol.frames import Emcy, FaultCode, Heartbeat, NmtCommand, NmtState, State
 
 Emit = Callable[..., None]
 
@@ -69,27 +69,33 @@ class Roster:
         self.answers += 1
         return True
 
-    def on_status(self, st: Status, k: int) -> bool:
-        """A STATUS (boot-up, heartbeat, fault); whether the module booted (its alive counter
-        tracking starts again)."""
-        self.nmt[st.module] = st.nmt_state
-        if st.fault_code != self.faults.get(st.module, FaultCode.NONE):
-            self.faults[st.module] = st.fault_code
-            if st.fault_code != FaultCode.NONE:  # a fault of the board's own (its watchdog...)
-                self.emit(
-                    Level.WARNING,
-                    "module_fault",
-                    f"module {st.module} reports {st.fault_code.name} "
-                    f"({st.nmt_state.name.lower()})",
-                    module=st.module,
-                    fault=st.fault_code.name,
-                )
-        booted = st.nmt_state == NmtState.BOOT_UP
+    def on_heartbeat(self, hb: Heartbeat, k: int) -> bool:
+        """A boot-up or heartbeat; whether the module booted (its alive counter tracking
+        starts again)."""
+        self.nmt[hb.module] = hb.state
+        booted = hb.state == NmtState.BOOT_UP
         if booted:
-            self.emit(Level.INFO, "module_boot", f"module {st.module} booted", module=st.module)
-        if st.nmt_state in (NmtState.PRE_OPERATIONAL, NmtState.SAFE, NmtState.STOPPED):
-            self._restart(st.module, k, st.nmt_state.name.lower())
+            self.emit(Level.INFO, "module_boot", f"module {hb.module} booted", module=hb.module)
+        if hb.state in (NmtState.PRE_OPERATIONAL, NmtState.STOPPED):
+            self._restart(hb.module, k, hb.state.name.lower())
         return booted
+
+    def on_emcy(self, em: Emcy, k: int) -> None:
+        """An emergency: a fault of the board's own begins (its watchdog, ...) or ends."""
+        if em.error_code == self.faults.get(em.module, FaultCode.NONE):
+            return
+        self.faults[em.module] = em.error_code
+        if em.error_code != FaultCode.NONE:
+            self.emit(
+                Level.WARNING,
+                "module_fault",
+                f"module {em.module} reports {em.error_code.name} "
+                f"(EMCY 0x{em.error_code:04X}, {em.nmt_state.name.lower()})",
+                module=em.module,
+                fault=em.error_code.name,
+            )
+        if em.nmt_state == NmtState.SAFE:
+            self._restart(em.module, k, "safe")
 
     def _restart(self, module: int, k: int, why: str) -> None:
         """Bring a module that is not operational back, at most once per M steps (a START the

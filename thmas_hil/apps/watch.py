@@ -11,7 +11,6 @@ from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.roster import Emit
 from thmas_hil.apps.sender import BusCounters
 from thmas_hil.link.messages import Level
-from thmas_hil.protocol.frames import NmtCommand
 
 #: how long a held step sleeps between looks for the supervisor (s)
 HOLD_POLL = 0.05
@@ -50,7 +49,7 @@ class SupervisorWatch:
             self.lost = True
             self.counters.supervisor_gaps += 1
             self._lost_at = time.monotonic() - silence
-            self.out.command(NmtCommand.ENTER_SAFE_STATE)
+            self.out.safe()
             self.emit(
                 Level.ERROR,
                 "supervisor_lost",

@@ -8,12 +8,13 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from thmas_hil.cli.common import add_force, output
+from thmas_hil.cli.common import add_force, output, positive_int
 
 if TYPE_CHECKING:
     from thmas_hil.config import Config
     from thmas_hil.protocol.frames import Frame
     from thmas_hil.results.conformance import ConformanceReport
+    from thmas_hil.system import ResolvedSystem
     from thmas_hil.transport.files import Output
 
 
@@ -25,6 +26,12 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.add_argument("--config", required=True, help="the system YAML the run used")
     p.add_argument(
         "--rrd", help="also write the decoded trace as a Rerun recording (the entities of run)"
+    )
+    p.add_argument("--steps", type=positive_int, help="the run's K, if it overrode system.steps")
+    p.add_argument(
+        "--partial",
+        action="store_true",
+        help="check a trace that ends before the run's K steps (else that is a violation)",
     )
     add_force(p)
     p.set_defaults(run=run)
@@ -45,20 +52,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace, cfg: "Config", rrd: "Output | None") -> int:
-    from thmas_hil.errors import ThmasError
     from thmas_hil.protocol.codec import Codec
     from thmas_hil.results.conformance import ConformanceReport, check, read_trace
     from thmas_hil.system import resolve
 
     report = ConformanceReport()
-    try:
-        frames = read_trace(args.trace, Codec(cfg.system.N, cfg.can.id_offset), report)
-    except (OSError, ValueError, EOFError) as e:
-        raise ThmasError(f"{args.trace}: cannot read the trace: {e}") from None
+    frames = read_trace(args.trace, Codec(cfg.system.N, cfg.can.id_offset), report)
+    system = resolve(cfg, args.steps)
     if rrd is None:
-        result = check(resolve(cfg), frames, report)
+        result = check(system, frames, report, partial=args.partial)
     else:
-        result = _check_recorded(cfg, frames, report, rrd)
+        result = _check_recorded(system, frames, report, rrd, args.partial)
     print(f"{args.trace}: {result}")
     if not result.ok:
         print(f"thmas-hil check: {args.trace} does not conform", file=sys.stderr)
@@ -67,20 +71,20 @@ def _check(args: argparse.Namespace, cfg: "Config", rrd: "Output | None") -> int
 
 
 def _check_recorded(
-    cfg: "Config",
+    system: "ResolvedSystem",
     frames: list[tuple[float, "Frame"]],
     report: "ConformanceReport",
     rrd: "Output",
+    partial: bool,
 ) -> "ConformanceReport":
     """``check`` with each step also logged to ``rrd`` under the entities of ``run``."""
     from thmas_hil.results.conformance import check
     from thmas_hil.results.rerun_recorder import RerunRecorder, open_stream
-    from thmas_hil.system import resolve
 
-    stream = open_stream(rrd, n_modules=cfg.system.N)
-    recorder = RerunRecorder(stream, cfg.system.N, cfg.system.Ts)
+    stream = open_stream(rrd, n_modules=system.N)
+    recorder = RerunRecorder(stream, system.N, system.config.system.Ts)
     try:
-        result = check(resolve(cfg), frames, report, on_step=recorder.on_telemetry)
+        result = check(system, frames, report, on_step=recorder.on_telemetry, partial=partial)
         recorder.flush()
     finally:
         stream.disconnect()

@@ -1,4 +1,5 @@
-"""``thmas-hil dbc``: the frame table of the protocol, or a bus-specific DBC for CAN tools."""
+"""``thmas-hil dbc``: the frame table of the protocol, a bus-specific DBC for CAN tools, or the
+boards' CANopen EDS."""
 
 import argparse
 from typing import Any
@@ -16,13 +17,19 @@ def add_parser(sub: Any, full: bool = True) -> None:
         "--offset",
         type=lambda s: int(s, 0),
         default=None,
-        help="ID offset (default 0, or the config's can.id_offset)",
+        help="ID offset: module i is CANopen node OFFSET + i (default 0, or the config's "
+        "can.id_offset)",
     )
     p.add_argument(
         "--export",
         metavar="FILE",
         help="write a DBC with one message per module, for candump | cantools "
         "decode, SavvyCAN, CANalyzer",
+    )
+    p.add_argument(
+        "--eds",
+        metavar="FILE",
+        help="write the boards' CANopen EDS (CiA 306), for a CANopen master or configuration tool",
     )
     add_force(p)
     p.set_defaults(run=run)
@@ -32,21 +39,26 @@ def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.protocol import dbc_path
     from thmas_hil.protocol.export import expanded_dbc, frame_rows
-    from thmas_hil.protocol.frames import MAX_MODULES
+    from thmas_hil.protocol.frames import MAX_NODES
+    from thmas_hil.protocol.objects import eds
 
+    if args.eds:
+        with output(args.eds, args.force, "EDS") as out:
+            out.file.write(eds().encode())
+        print(f"wrote {args.eds}: the module board's object dictionary")
+        return 0
     n, offset = 12, 0
     if args.config:
         cfg = config.load(args.config)
         n, offset = cfg.system.N, cfg.can.id_offset
     n = args.modules if args.modules is not None else n
     offset = args.offset if args.offset is not None else offset
-    if not 1 <= n <= MAX_MODULES:
-        raise config.ConfigError(f"--modules {n}: expected 1..{MAX_MODULES}")
-    highest = 0x400 + n + offset  # the last module's STATE
-    if not 0 <= offset <= 0x1FF or highest > 0x7FF:
+    if not 1 <= n <= MAX_NODES:
+        raise config.ConfigError(f"--modules {n}: expected 1..{MAX_NODES} (CANopen node-IDs)")
+    if offset < 0 or n + offset > MAX_NODES:
         raise config.ConfigError(
-            f"--offset {offset} with {n} modules: the last STATE ID would be 0x{highest:X}; "
-            "11-bit IDs end at 0x7FF (offset 0..0x1FF, and 0x400 + N + offset <= 0x7FF)"
+            f"--offset {offset} with {n} modules: the last module would be node {n + offset}; "
+            f"a CANopen network has node-IDs 1..{MAX_NODES} (N + offset <= {MAX_NODES})"
         )
     if args.export:
         with output(args.export, args.force, "DBC") as out:

@@ -56,6 +56,14 @@ def add_parser(sub: Any, full: bool = True) -> None:
         help="with --zenoh: wait up to S seconds for the supervisor before starting",
     )
     p.add_argument(
+        "--wait-recorder",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --zenoh: wait up to S seconds for a recorder to take the telemetry before "
+        "step 0 (where losing the first steps matters)",
+    )
+    p.add_argument(
         "--with-modules",
         action="store_true",
         help="also emulate every module (on the same bus; see --boards)",
@@ -206,6 +214,8 @@ def _link(
     stack.callback(bridge.close)
     policy = policy_for(cfg)
     bridge.attach(gateway, policy.every_period)
+    if args.wait_recorder:
+        _wait_recorder(bridge, name, args.wait_recorder, stop)
     if not args.wait_supervisor:
         return
     print(
@@ -220,6 +230,16 @@ def _link(
             f"{args.wait_supervisor} s; running on the config's first decisions",
             file=sys.stderr,
         )
+
+
+def _wait_recorder(bridge: "GatewayBridge", name: str, timeout: float, stop: StopFlag) -> None:
+    """Up to ``timeout`` s until a recorder takes this gateway's telemetry (its token and its
+    subscriber are here); Ctrl-C or SIGTERM meanwhile: :class:`StoppedError`."""
+    from thmas_hil.apps.bridge import wait_for
+
+    print(f"gateway {name}: waiting up to {timeout:g} s for a recorder ...", file=sys.stderr)
+    if not wait_for(bridge.subscribed, timeout, lambda: bool(stop), "a recorder"):
+        print(f"gateway {name}: no recorder after {timeout:g} s; running", file=sys.stderr)
 
 
 def _report(

@@ -1,8 +1,10 @@
 """Encode typed frames to ``can.Message`` and decode them back, with cantools and the DBC.
 
-The frame layouts live only in ``thmas.dbc``; this module adds the ID layout (per-module IDs =
-base + module id, everything shifted by ``id_offset``) and the checks a receiver needs:
-unknown ID, wrong length or format, non-finite or out-of-range values.
+The frame layouts live only in ``thmas.dbc``, and so do the IDs: its ``ThmasIdLayout`` says
+how each is formed (``fixed``: NMT's 0x000; ``system``: the base + ``id_offset``; ``node``:
+the base + the module's CANopen node-ID, ``id_offset`` + module id). This module adds the
+checks a receiver needs: unknown ID, wrong length or format, E2E CRC (the frames whose DBC
+message has a ``CRC`` signal), non-finite or out-of-range values.
 """
 
 import math
@@ -18,7 +20,7 @@ import cantools
 from thmas_hil.errors import FrameError, ProtocolError
 from thmas_hil.protocol import dbc_path
 from thmas_hil.protocol.e2e import frame_crc
-from thmas_hil.protocol.frames import FRAME_TYPES, MAX_MODULES, PER_MODULE, Frame
+from thmas_hil.protocol.frames import FRAME_TYPES, MAX_NODES, PER_MODULE, Frame
 from thmas_hil.protocol.layout import MessageLayout
 
 MAX_STANDARD_ID = 0x7FF
@@ -37,7 +39,7 @@ class RejectReason(Enum):
     STALE_ALIVE = "stale_alive"
     STALE_STEP = "stale_step"
     #: a frame on one of the receiver's own IDs: another node sends as it (a board's STATE or
-    #: STATUS ID, heard from the bus)
+    #: EMCY, heartbeat or SDO answer ID, heard from the bus)
     OWN_ID = "own_id"
 
 
@@ -63,6 +65,14 @@ def database(path: Path | None = None) -> Any:
     return cantools.database.load_file(str(path or dbc_path()), strict=True)
 
 
+def id_layout(message: Any) -> str:
+    """How the DBC message's IDs are formed: ``fixed``, ``system`` or ``node``."""
+    attributes = message.dbc.attributes if message.dbc else {}
+    if "ThmasIdLayout" in attributes:
+        return str(attributes["ThmasIdLayout"].value)
+    return "system"
+
+
 @cache
 def signal_range(message: str, signal: str) -> tuple[float, float]:
     """The [minimum, maximum] the DBC gives a signal (the board checks its state against
@@ -78,8 +88,8 @@ class _Layout:
     frame_id: int
     #: per dataclass field (in order): index of its signal (-1: the module id) and converter
     fields: tuple[tuple[str, int, Any], ...]
-    #: the byte that holds the E2E CRC (the DBC's ``CRC`` signal)
-    crc_byte: int
+    #: the byte that holds the E2E CRC (the DBC's ``CRC`` signal); None: CiA 301's frames
+    crc_byte: int | None
 
 
 class Codec:
@@ -90,12 +100,17 @@ class Codec:
     n_modules : int
         N; per-module frames of ids outside 1..N are unknown IDs.
     id_offset : int
-        Added to every ID so systems sharing a bus never collide.
+        Module i is CANopen node ``id_offset + i``; the gateway's frames move by it too, so
+        systems sharing a bus never collide.
     """
 
     def __init__(self, n_modules: int, id_offset: int = 0, dbc: Path | None = None) -> None:
-        if not 1 <= n_modules <= MAX_MODULES:
-            raise ProtocolError(f"n_modules = {n_modules} outside 1..{MAX_MODULES}")
+        if n_modules < 1 or id_offset < 0 or n_modules + id_offset > MAX_NODES:
+            raise ProtocolError(
+                f"N = {n_modules} with can.id_offset {id_offset}: a CANopen network has "
+                f"node-IDs 1..{MAX_NODES} (N + id_offset <= {MAX_NODES}); a bigger converter "
+                "has one bus per arm"
+            )
         self.n_modules = n_modules
         self.id_offset = id_offset
         db = database(dbc)
@@ -114,14 +129,18 @@ class Codec:
                 )
                 for f in fields(cls)
             )
-            crc = next(s for s in compiled.signals if s.name == "CRC")
-            if crc.start % 8 or crc.length != 8:
+            crc = next((s for s in compiled.signals if s.name == "CRC"), None)
+            if crc is not None and (crc.start % 8 or crc.length != 8):
                 raise ProtocolError(f"{cls.MESSAGE}.CRC must be one whole byte")
-            layout = _Layout(cls, compiled, int(msg.frame_id), flds, crc.start // 8)
+            shift = {"fixed": 0, "system": id_offset, "node": id_offset}[id_layout(msg)]
+            if (id_layout(msg) == "node") != (cls in PER_MODULE):
+                raise ProtocolError(f"{cls.MESSAGE}: ThmasIdLayout 'node' is for per-module frames")
+            base = int(msg.frame_id) + shift
+            layout = _Layout(cls, compiled, base, flds, None if crc is None else crc.start // 8)
             self._layouts[cls] = layout
             modules = range(1, n_modules + 1) if cls in PER_MODULE else range(1)
             for module in modules:
-                self._by_id[self._check_id(msg.frame_id + module + id_offset)] = (layout, module)
+                self._by_id[self._check_id(base + module)] = (layout, module)
 
     @staticmethod
     def _check_id(frame_id: int) -> int:
@@ -134,7 +153,11 @@ class Codec:
 
     def frame_id(self, cls: type[Frame], module: int = 0) -> int:
         """The arbitration ID of ``cls`` (for ``module`` if per-module)."""
-        return self._layouts[cls].frame_id + module + self.id_offset
+        return self._layouts[cls].frame_id + module
+
+    def node(self, module: int) -> int:
+        """Module ``module``'s CANopen node-ID."""
+        return self.id_offset + module
 
     def length(self, cls: type[Frame]) -> int:
         """The data length (bytes) of ``cls``'s frames."""
@@ -162,9 +185,10 @@ class Codec:
                     f"{lay.layout.name}.{s.name} = {v!r} outside the DBC range "
                     f"[{s.minimum:g}, {s.maximum:g}]"
                 )
-        frame_id = lay.frame_id + module + self.id_offset
+        frame_id = lay.frame_id + module
         data = bytearray(lay.layout.pack(values))
-        data[lay.crc_byte] = frame_crc(frame_id, data, lay.crc_byte)
+        if lay.crc_byte is not None:
+            data[lay.crc_byte] = frame_crc(frame_id, data, lay.crc_byte)
         return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
 
     def seal(self, frame_id: int, data: bytes) -> bytes:
@@ -172,7 +196,8 @@ class Codec:
         craft frames byte by byte: the receive checks behind the CRC can be exercised)."""
         lay, _ = self._by_id[frame_id]
         out = bytearray(data)
-        out[lay.crc_byte] = frame_crc(frame_id, out, lay.crc_byte)
+        if lay.crc_byte is not None:
+            out[lay.crc_byte] = frame_crc(frame_id, out, lay.crc_byte)
         return bytes(out)
 
     @staticmethod
@@ -214,11 +239,11 @@ class Codec:
                 RejectReason.WRONG_LENGTH,
                 f"{layout.name} has {len(data)} bytes; expected {layout.length}",
             )
-        expected = frame_crc(msg.arbitration_id, data, lay.crc_byte)
-        if data[lay.crc_byte] != expected:
+        crc = lay.crc_byte
+        if crc is not None and data[crc] != (expected := frame_crc(msg.arbitration_id, data, crc)):
             raise reject(
                 RejectReason.BAD_CRC,
-                f"{layout.name} CRC 0x{data[lay.crc_byte]:02X}, expected 0x{expected:02X}",
+                f"{layout.name} CRC 0x{data[crc]:02X}, expected 0x{expected:02X}",
             )
         values = layout.unpack(data)
         for (lo, hi), v in zip(layout.limits, values, strict=True):

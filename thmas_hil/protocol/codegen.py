@@ -16,8 +16,8 @@ from thmas_hil.protocol.codec import database
 #: (message, signal) of each value table -> the enum's name
 ENUMS = {
     ("NMT", "COMMAND"): "NmtCommand",
-    ("STATUS", "NMT_STATE"): "NmtState",
-    ("STATUS", "FAULT_CODE"): "FaultCode",
+    ("EMCY", "NMT_STATE"): "NmtState",
+    ("EMCY", "ERROR_CODE"): "FaultCode",
     ("GAIN", "TOPOLOGY"): "TopologyCode",
 }
 

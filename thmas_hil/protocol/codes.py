@@ -5,19 +5,20 @@ from enum import IntEnum
 
 
 class NmtCommand(IntEnum):
-    """NMT.COMMAND: 1 start (operational), 2 stop, 128 enter pre-operational, 129 reset, 144
-    enter safe state."""
+    """NMT.COMMAND: 1 start (operational), 2 stop, 128 enter pre-operational, 129 reset node,
+    130 reset communication."""
 
     START = 1
     STOP = 2
     ENTER_PREOPERATIONAL = 128
-    RESET = 129
-    ENTER_SAFE_STATE = 144
+    RESET_NODE = 129
+    RESET_COMMUNICATION = 130
 
 
 class NmtState(IntEnum):
-    """STATUS.NMT_STATE: 0 boot-up, 4 stopped, 5 operational, 127 pre-operational, 144 safe
-    state."""
+    """EMCY.NMT_STATE: The board's state: 0 boot-up, 4 stopped, 5 operational, 127 pre-
+    operational, 144 safe state (bypassed, n_i = 0; its heartbeat says operational, as it
+    still sends STATE)."""
 
     BOOT_UP = 0
     STOPPED = 4
@@ -27,16 +28,18 @@ class NmtState(IntEnum):
 
 
 class FaultCode(IntEnum):
-    """STATUS.FAULT_CODE: 0 none, 1 SYNC watchdog expired, 2 neighbour state missing, 3 bad
-    frame received, 4 plant fault, 5 state outside the range STATE carries (no STATE is
-    sent while it lasts)."""
+    """EMCY.ERROR_CODE: The fault, as a CiA 301 emergency error code: 0 none (error reset),
+    0x8100 SYNC watchdog expired (communication), 0x8250 neighbour state missing (RPDO
+    timeout), 0x8200 bad frame received (protocol error), 0x5000 plant fault (device
+    hardware), 0xFF00 state outside the range STATE carries (no STATE is sent while it
+    lasts; device specific)."""
 
     NONE = 0
-    SYNC_WATCHDOG = 1
-    NEIGHBOUR_MISSING = 2
-    BAD_FRAME = 3
-    PLANT_FAULT = 4
-    STATE_RANGE = 5
+    PLANT_FAULT = 20480
+    SYNC_WATCHDOG = 33024
+    BAD_FRAME = 33280
+    NEIGHBOUR_MISSING = 33360
+    STATE_RANGE = 65280
 
 
 class TopologyCode(IntEnum):

@@ -1,5 +1,5 @@
 """The DBC as engineers' tools want it: a frame table, and a bus-specific DBC with one message
-per module (``STATE_3`` at 0x403, ...) so ``candump | cantools decode`` reads every frame."""
+per module (``STATE_3`` at 0x183, ...) so ``candump | cantools decode`` reads every frame."""
 
 import copy
 from dataclasses import dataclass
@@ -7,7 +7,7 @@ from typing import Any
 
 import cantools
 
-from thmas_hil.protocol.codec import database
+from thmas_hil.protocol.codec import Codec, database
 from thmas_hil.protocol.frames import FRAME_TYPES, PER_MODULE
 
 
@@ -35,11 +35,12 @@ def _layout(message: Any) -> str:
 def frame_rows(n_modules: int, id_offset: int = 0) -> list[FrameRow]:
     """ID (range), name, sender, period and bit layout of every frame, by priority."""
     db = database()
+    codec = Codec(n_modules, id_offset)
     rows = []
     for cls in FRAME_TYPES:
         msg = db.get_message_by_name(cls.MESSAGE)
-        base = msg.frame_id + id_offset
-        ids = f"0x{base + 1:03X}-0x{base + n_modules:03X}" if cls in PER_MODULE else f"0x{base:03X}"
+        first, last = codec.frame_id(cls, 1), codec.frame_id(cls, n_modules)
+        ids = f"0x{first:03X}-0x{last:03X}" if cls in PER_MODULE else f"0x{codec.frame_id(cls):03X}"
         period = msg.dbc.attributes["GenMsgSendType"].value if msg.dbc else ""
         rows.append(
             FrameRow(ids, msg.name, ",".join(msg.senders), period, msg.length, _layout(msg))
@@ -50,6 +51,7 @@ def frame_rows(n_modules: int, id_offset: int = 0) -> list[FrameRow]:
 def expanded_dbc(n_modules: int, id_offset: int = 0) -> str:
     """The DBC with per-module messages spelt out and ``id_offset`` applied, as text."""
     db = copy.deepcopy(database())
+    codec = Codec(n_modules, id_offset)
     out = cantools.database.can.Database(
         messages=[], nodes=db.nodes, buses=db.buses, version=db.version, dbc_specifics=db.dbc
     )
@@ -58,7 +60,7 @@ def expanded_dbc(n_modules: int, id_offset: int = 0) -> str:
         modules = range(1, n_modules + 1) if cls in PER_MODULE else [0]
         for module in modules:
             m = copy.deepcopy(msg)
-            m.frame_id = msg.frame_id + module + id_offset
+            m.frame_id = codec.frame_id(cls, module)
             if cls in PER_MODULE:
                 m.name = f"{msg.name}_{module}"
             out.messages.append(m)

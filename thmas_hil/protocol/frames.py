@@ -18,17 +18,22 @@ __all__ = [
     "K_MODULO",
     "MASK_BITS",
     "MAX_MODULES",
+    "MAX_NODES",
     "M_MODULO",
     "PER_MODULE",
+    "Emcy",
     "FaultCode",
     "Frame",
     "Gain",
+    "Heartbeat",
     "Nmt",
     "NmtCommand",
     "NmtState",
     "Reference",
+    "Safe",
+    "SdoRequest",
+    "SdoResponse",
     "State",
-    "Status",
     "Sync",
     "TopologyCode",
     "active_ids",
@@ -38,8 +43,10 @@ __all__ = [
     "topology_name",
 ]
 
-#: the most modules one system has (STATE IDs 0x401..0x600, ceil(512 / 40) SYNC segments)
+#: the most modules a simulated system has (REF.SIGMA and GAIN.N_FOLLOWERS carry up to this)
 MAX_MODULES = 512
+#: CANopen node-IDs of one network (one bus): a system on a bus has N + can.id_offset <= this
+MAX_NODES = 127
 K_MODULO = 4096
 ALIVE_MODULO = 16
 #: REF carries m mod this
@@ -71,9 +78,19 @@ class Sync:
 
 @dataclass(slots=True)
 class Nmt:
+    """CiA 301 NMT: a command to a node (its node-ID, 0 = every node on the bus)."""
+
     MESSAGE: ClassVar[str] = "NMT"
     command: NmtCommand
     node: int
+
+
+@dataclass(slots=True)
+class Safe:
+    """Enter safe state: module ``target`` of this system, 0 = all of them."""
+
+    MESSAGE: ClassVar[str] = "SAFE"
+    target: int
 
 
 @dataclass(slots=True)
@@ -100,15 +117,51 @@ class Gain:
 
 
 @dataclass(slots=True)
-class Status:
-    """Boot-up, heartbeat and fault report of one module."""
+class Emcy:
+    """CiA 301 emergency of one module: a fault begins (or ends: ``error_code`` NONE)."""
 
-    MESSAGE: ClassVar[str] = "STATUS"
+    MESSAGE: ClassVar[str] = "EMCY"
     module: int
+    error_code: FaultCode
+    error_register: int
     nmt_state: NmtState
-    fault_code: FaultCode
     k: int
     alive: int
+
+
+@dataclass(slots=True)
+class Heartbeat:
+    """CiA 301 boot-up (BOOT_UP) and heartbeat of one module."""
+
+    MESSAGE: ClassVar[str] = "HEARTBEAT"
+    module: int
+    state: NmtState
+
+
+@dataclass(slots=True)
+class _Sdo:
+    """One CiA 301 SDO frame of module ``module``'s server (expedited: the command specifier,
+    the object, up to 4 data bytes)."""
+
+    module: int
+    command: int
+    index: int
+    subindex: int
+    data: int
+
+
+@dataclass(slots=True)
+class SdoRequest(_Sdo):
+    """A client's request to the server."""
+
+    MESSAGE: ClassVar[str] = "SDO_REQUEST"
+
+
+@dataclass(slots=True)
+class SdoResponse(_Sdo):
+    """The server's answer."""
+
+    MESSAGE: ClassVar[str] = "SDO_RESPONSE"
 
 
 @dataclass(slots=True)
@@ -126,9 +179,12 @@ class State:
     alive: int
 
 
-Frame = Sync | Nmt | Reference | Gain | Status | State
-FRAME_TYPES: tuple[type[Frame], ...] = (Sync, Nmt, Reference, Gain, Status, State)
-PER_MODULE: tuple[type[Frame], ...] = (Status, State)
+Frame = Nmt | Emcy | State | Sync | Reference | Gain | Safe | SdoResponse | SdoRequest | Heartbeat
+#: by ID, as the DBC lists them
+FRAME_TYPES: tuple[type[Frame], ...] = (
+    Nmt, Emcy, State, Sync, Reference, Gain, Safe, SdoResponse, SdoRequest, Heartbeat,
+)  # fmt: skip
+PER_MODULE: tuple[type[Frame], ...] = (Emcy, State, SdoResponse, SdoRequest, Heartbeat)
 
 
 #: GAIN.K_FB is a float32: a gain it carries is a normal float32 within the DBC's range

@@ -12,7 +12,13 @@ occurrences:
   step from every live module before the next SYNC, or one carrying another step;
 - ``wrong_input`` / ``wrong_state``: an active board's reported input n_i(k) or state
   x_i(k+1) is not eq. (23)/(30) applied to what it heard and eq. (2) (within float32); an
-  inactive board that moved or applied an input.
+  inactive board that moved or applied an input;
+- ``rejected_frame``: a frame on one of the system's IDs that its checks drop (E2E CRC, length,
+  format, range), named with its reason, ID and the step it came in;
+- ``ends_early``: fewer steps than the run's K (a cut or killed logger), unless ``partial``.
+
+A trace that cannot be read, or holds no frame, is an error (:class:`TraceError`), not a
+verdict.
 """
 
 import math
@@ -27,9 +33,9 @@ from thmas_hil.algorithm.follower import disagreement, follower_input
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.algorithm.topology import Topology, topology
-from thmas_hil.errors import FrameError
+from thmas_hil.errors import FrameError, ThmasError
 from thmas_hil.link.messages import StepTelemetry
-from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import (
     K_MODULO,
     MASK_BITS,
@@ -65,7 +71,10 @@ class ConformanceReport:
 
     steps: int = 0
     frames: int = 0
+    #: frames on IDs of no frame of this system (another system's, other devices')
     undecodable: int = 0
+    #: frames on this system's IDs that its checks dropped
+    rejected: int = 0
     violations: Counter[str] = field(default_factory=Counter)
     examples: dict[str, list[str]] = field(default_factory=dict)
     answer_times: dict[int, list[float]] = field(default_factory=lambda: defaultdict(list))
@@ -82,7 +91,8 @@ class ConformanceReport:
 
     def __str__(self) -> str:
         lines = [
-            f"{self.steps} steps, {self.frames} frames ({self.undecodable} not of this system); "
+            f"{self.steps} steps, {self.frames} frames ({self.undecodable} not of this system, "
+            f"{self.rejected} rejected); "
             + ("conforms" if self.ok else f"{sum(self.violations.values())} violations")
         ]
         for kind, n in sorted(self.violations.items()):
@@ -119,17 +129,36 @@ def _steps(frames: Iterable[tuple[float, Frame]], report: ConformanceReport) -> 
     return steps
 
 
+class TraceError(ThmasError):
+    """The trace cannot be read, or holds nothing to check."""
+
+
 def read_trace(path: str, codec: Codec, report: ConformanceReport) -> list[tuple[float, Frame]]:
-    """The trace's frames of this system, decoded (the others counted as undecodable)."""
-    out = []
-    for msg in can.LogReader(path):
-        if msg.is_error_frame:
-            continue
-        report.frames += 1
-        try:
-            out.append((msg.timestamp, codec.decode(msg)))
-        except FrameError:
-            report.undecodable += 1
+    """The trace's frames of this system, decoded: the others counted as not of this system,
+    those on its IDs that its checks drop counted and named (``rejected_frame``, with the step
+    they came in). Raises :class:`TraceError` for a file python-can cannot read, or no frame."""
+    out: list[tuple[float, Frame]] = []
+    k = -1  # the step in progress: SYNC segments 0 so far
+    try:
+        for msg in can.LogReader(path):
+            if msg.is_error_frame:
+                continue
+            report.frames += 1
+            try:
+                frame = codec.decode(msg)
+            except FrameError as e:
+                if e.rejected.reason == RejectReason.UNKNOWN_ID:
+                    report.undecodable += 1
+                else:
+                    report.rejected += 1
+                    report.violation("rejected_frame", f"k = {k}: {e.rejected}")
+                continue
+            k += isinstance(frame, Sync) and frame.segment == 0
+            out.append((msg.timestamp, frame))
+    except Exception as e:  # a damaged file: its reader may fail in any way (struct.error, ...)
+        raise TraceError(f"{path}: not a readable trace ({type(e).__name__}: {e})") from None
+    if report.frames == 0:
+        raise TraceError(f"{path}: no CAN frame in it (an empty or cut-off log?)")
     return out
 
 
@@ -138,10 +167,12 @@ def check(
     frames: Iterable[tuple[float, Frame]],
     report: ConformanceReport | None = None,
     on_step: Callable[[StepTelemetry], None] | None = None,
+    partial: bool = False,
 ) -> ConformanceReport:
     """Replay ``frames`` (time, decoded frame) against ``system``; into ``report`` (the one
     :func:`read_trace` counted the frames in) when given. ``on_step`` receives each step as the
-    gateway's telemetry would have carried it (what the trace shows), e.g. a recorder's."""
+    gateway's telemetry would have carried it (what the trace shows), e.g. a recorder's. A
+    trace of fewer than ``system.steps`` steps fails (``ends_early``) unless ``partial``."""
     report = report if report is not None else ConformanceReport()
     cfg = system.config
     n, M = system.N, system.M
@@ -157,7 +188,8 @@ def check(
     topo, quantised = system.topology, cfg.control.quantised
     for i, step in enumerate(steps):
         k = i  # the run's step (the wire carries k mod 4096)
-        final = i == len(steps) - 1 and not any(s.active_mask for s in step.segments)
+        # the last step: x(K)'s read (no one active), or where a partial trace was cut
+        final = i == len(steps) - 1 and (partial or not any(s.active_mask for s in step.segments))
         _check_sync(report, step, k, n, M, final)
         if step.ref is not None:
             x_l = step.ref.x_l
@@ -189,6 +221,12 @@ def check(
         lost, back = liveness.update(answered)
         if lost or back:
             leader.set_available([j - 1 for j in liveness.alive])
+    if len(steps) < system.steps and not partial:  # (a whole run: K steps and x(K)'s SYNC)
+        report.violation(
+            "ends_early",
+            f"the trace ends after {len(steps)} of the run's {system.steps} steps (a cut or "
+            "killed logger?); check --partial checks what there is",
+        )
     return report
 
 

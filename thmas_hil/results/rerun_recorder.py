@@ -5,11 +5,12 @@ Entities (timelines ``k`` step, ``t`` simulated time k T_s and ``wall`` clock):
 
 ==================  ============================================================
 ``/x``              x_1..x_N and x_L (one plot; series named)
-``/x_active``       x_i at the steps follower i is active (markers over ``/x``)
+``/x_active/x_i``   x_i at the steps follower i is active (markers over ``/x``; no
+                    placeholders at the others, so ``rerun rrd compare`` compares them)
 ``/q``              q_i(k), the active set (0 / 1 per follower)
 ``/sigma``, ``/m``  sigma(m) and the supervisor period
 ``/n``              applied input (n_i(k) quantised, u_i(k) continuous), per follower
-``/error/max``      max_i |x_i - x_L|; ``/error/rms`` its RMS
+``/error/max``      max_i |x_i - x_L| over the followers heard; ``/error/rms`` its RMS
 ``/duty``           time active / steps so far, per follower
 ``/switches``       switching events so far, per follower
 ``/bus/<counter>``  frames sent / received, retries, failures, rejected, dropped telemetry
@@ -80,7 +81,7 @@ def blueprint(n: int, groups: list[str] | None = None) -> rrb.Blueprint:
         )
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.TimeSeriesView(origin="/", contents=["/x", "/x_active"], name="states x_i, x_L"),
+            rrb.TimeSeriesView(origin="/", contents=["/x", "/x_active/**"], name="states x_i, x_L"),
             rrb.Horizontal(
                 rrb.TimeSeriesView(origin="/", contents=["/sigma"], name="sigma(m)"),
                 rrb.TimeSeriesView(origin="/error", name="consensus error"),
@@ -167,11 +168,12 @@ class RerunRecorder:
         self._last_sign: NDArray[np.float64] | None = None
         names = [f"x_{i}" for i in range(1, n_modules + 1)]
         stream.log(prefix + "/x", rr.SeriesLines(names=[*names, "x_L"]), static=True)
-        stream.log(
-            prefix + "/x_active",
-            rr.SeriesPoints(names=names, marker_sizes=[3.0] * n_modules),
-            static=True,
-        )
+        for name in names:
+            stream.log(
+                f"{prefix}/x_active/{name}",
+                rr.SeriesPoints(names=[name], marker_sizes=[3.0]),
+                static=True,
+            )
         for path, symbol in (
             ("/q", "q"),
             ("/n", "n"),
@@ -291,7 +293,11 @@ class RerunRecorder:
     ) -> None:
         idx = self._index(k, wall)
         self._series(self.prefix + "/x", idx, np.column_stack([x, x_leader]))
-        self._series(self.prefix + "/x_active", idx, np.where(active, x, np.nan))
+        for i in range(self.n):
+            on = active[:, i] & np.isfinite(x[:, i])  # (an active module not heard: no point)
+            if on.any():
+                at = self._index(k[on], wall[on])
+                self._series(f"{self.prefix}/x_active/x_{i + 1}", at, x[on, i])
         self._series(self.prefix + "/q", idx, active.astype(np.float64))
         self._series(self.prefix + "/sigma", idx, sigma.astype(np.float64))
         self._series(self.prefix + "/m", idx, m.astype(np.float64))
@@ -299,9 +305,12 @@ class RerunRecorder:
         ok = np.isfinite(dev)
         count = ok.sum(axis=1)
         worst = np.where(ok, dev, -np.inf).max(axis=1)
-        self._series(self.prefix + "/error/max", idx, np.where(count > 0, worst, np.nan))
         rms = np.sqrt((np.where(ok, dev, 0.0) ** 2).sum(axis=1) / np.maximum(count, 1))
-        self._series(self.prefix + "/error/rms", idx, np.where(count > 0, rms, np.nan))
+        heard = count > 0  # (a step nobody answered has no error: no point, not a NaN)
+        if heard.any():
+            at = self._index(k[heard], wall[heard])
+            self._series(self.prefix + "/error/max", at, worst[heard])
+            self._series(self.prefix + "/error/rms", at, rms[heard])
         done = self._active_count + np.cumsum(active, axis=0)
         self._series(self.prefix + "/duty", idx, done / (k + 1)[:, None])
         self._active_count = done[-1]

@@ -153,6 +153,13 @@ def build_config(spec: SessionSpec) -> zenoh.Config:
             "scouting/multicast/enabled": False,
             "scouting/gossip/enabled": False,
             "connect/endpoints": list(spec.connect),
+            # a connect target that is not up yet is tried again soon (Zenoh's default backs
+            # off to 4 s: a recorder started before a short run connected after its end)
+            "connect/retry": {
+                "period_init_ms": 100,
+                "period_max_ms": 500,
+                "period_increase_factor": 2,
+            },
             "transport/link/rx/max_message_size": MAX_MESSAGE_SIZE,
             # off: with it on (Zenoh's default), a local peer's payloads over 3 KB travel in a
             # shared-memory pool that the size limit above never sees (a 10 MB command was

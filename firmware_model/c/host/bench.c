@@ -51,11 +51,12 @@ int main(void)
     static thmas_board_t b;
     thmas_hw_t hw = {0, hw_send, hw_read, hw_apply, hw_safe};
     uint8_t d[8];
-    (void)thmas_board_init(&b, 2, N, 0, 1e9, 1e9, false, hw);
+    (void)thmas_board_init(&b, 2, N, 0, 60.0, 0.0, false, hw); /* no watchdog trip, heartbeat */
     thmas_board_boot(&b, 0.0);
-    struct thmas_nmt_t nmt = {THMAS_CMD_START, 0, 0};
-    (void)thmas_nmt_pack(d, &nmt, 4);
-    thmas_frame_t f = frame(THMAS_NMT_FRAME_ID, d, 4);
+    thmas_frame_t f = {0};
+    f.id = THMAS_NMT_FRAME_ID; /* CiA 301 NMT START to every node: no E2E CRC */
+    f.len = THMAS_NMT_LENGTH;
+    f.data[0] = THMAS_CMD_START;
     (void)thmas_board_rx(&b, &f, 0.0);
     struct thmas_ref_t ref = {100.0f, 0, N, 1, 0};
     (void)thmas_ref_pack(d, &ref, 8);

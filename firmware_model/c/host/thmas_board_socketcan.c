@@ -196,9 +196,10 @@ int main(int argc, char **argv)
         }
     }
     if (iface == NULL || n < 1 || n > THMAS_MAX_MODULES || lo < 1 || hi < lo || hi > n ||
-        nx != (int)n || offset > 0x1FF) {
-        fprintf(stderr, "thmas_board_socketcan: need --iface, --n 1..512, --ids within 1..N, "
-                        "--x0 with N values, --offset 0..0x1FF\n");
+        nx != (int)n || offset + n > THMAS_MAX_MODULES) {
+        fprintf(stderr, "thmas_board_socketcan: need --iface, --n 1..127, --ids within 1..N, "
+                        "--x0 with N values, --offset with N + offset <= 127 (CANopen "
+                        "node-IDs)\n");
         return 2;
     }
     sock = socket(PF_CAN, SOCK_RAW, CAN_RAW);
@@ -228,8 +229,11 @@ int main(int argc, char **argv)
         uint16_t module = (uint16_t)(lo + i);
         plants[i] = (plant_t){x0[module - 1u], module};
         thmas_hw_t hw = {&plants[i], hw_send, hw_read, hw_apply, hw_safe};
-        (void)thmas_board_init(&boards[i], module, (uint16_t)n, (uint16_t)offset, watchdog,
-                               heartbeat, autostart, hw);
+        if (!thmas_board_init(&boards[i], module, (uint16_t)n, (uint16_t)offset, watchdog,
+                              heartbeat, autostart, hw)) {
+            fprintf(stderr, "thmas_board_socketcan: --watchdog and --heartbeat: 0.001 .. 65.535 s\n");
+            return 2;
+        }
     }
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
