@@ -255,6 +255,11 @@ class ModuleBoard(Board):
     # -- NMT -----------------------------------------------------------------------------------
     def _on_nmt(self, command: NmtCommand, now: float) -> list[Frame]:
         if command in (NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION):
+            # the objects back to their power-on values: the communication ones (1017h) on
+            # either reset, the manufacturer's (2003h) on a reset of the node (CiA 301)
+            self._heartbeat_ms = ms(self.spec.heartbeat)
+            if command == NmtCommand.RESET_NODE:
+                self._watchdog_ms = ms(self.spec.watchdog)
             return self._boot(now)
         out_of_range = self._fault == FaultCode.STATE_RANGE and not self.carried()
         if command == NmtCommand.START and out_of_range:

@@ -41,6 +41,11 @@ def in_state(node: canopen.RemoteNode, state: str) -> Callable[[], bool]:
     return lambda: bool(node.nmt.state == state)
 
 
+def beat_heard(beats: list[int], code: int) -> Callable[[], bool]:
+    """Whether a heartbeat with state ``code`` has been heard (the evidence of a state)."""
+    return lambda: code in beats
+
+
 @pytest.fixture(scope="module")
 def eds(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("eds") / "thmas_board.eds"
@@ -77,6 +82,10 @@ def master_and_boards(
 def test_a_stock_canopen_master_drives_the_boards(impl: str, eds: Path) -> None:
     with master_and_boards(impl, id_offset=10) as (network, rack):
         nodes = {i: network.add_node(10 + i, str(eds)) for i in (1, 2, 3, 4)}
+        beats: dict[int, list[int]] = {i: [] for i in nodes}  # each node's heartbeats heard
+        for i, n in nodes.items():
+            n.nmt.add_heartbeat_callback(beats[i].append)
+            n.sdo.RESPONSE_TIMEOUT = 60.0  # a hang's limit: a busy host answers late, not wrong
         # boot-up and heartbeats: every board pre-operational
         for node in nodes.values():
             node.nmt.wait_for_heartbeat(30)
@@ -95,10 +104,12 @@ def test_a_stock_canopen_master_drives_the_boards(impl: str, eds: Path) -> None:
             node.sdo[0x1018][2].raw = 1  # read only
         with pytest.raises(canopen.SdoAbortedError, match="0x06020000"):
             node.sdo.upload(0x6000, 0)  # no such object
-        # NMT: start one, stop it, back to pre-operational, start all, reset one
-        for state in ("OPERATIONAL", "STOPPED", "PRE-OPERATIONAL"):
+        # NMT: start one, stop it, back to pre-operational (each seen in its heartbeat: the
+        # master takes a commanded state as its own at once), start all, reset one
+        for state, code in (("OPERATIONAL", 5), ("STOPPED", 4), ("PRE-OPERATIONAL", 0x7F)):
+            beats[2].clear()
             node.nmt.state = state
-            until(in_state(node, state), f"{state} heartbeat")
+            until(beat_heard(beats[2], code), f"{state} heartbeat")
         assert rack.board(2).nmt.name == "PRE_OPERATIONAL"
         network.nmt.state = "OPERATIONAL"  # node 0: every node on the bus
         for n in nodes.values():

@@ -115,8 +115,8 @@ bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uin
     b->module = module;
     b->n_modules = n_modules;
     b->id_offset = id_offset;
-    b->watchdog_ms = (uint16_t)(watchdog * 1000.0 + 0.5); /* board.ms */
-    b->heartbeat_ms = (uint16_t)(heartbeat * 1000.0 + 0.5);
+    b->watchdog_ms = b->watchdog_ms0 = (uint16_t)(watchdog * 1000.0 + 0.5); /* board.ms */
+    b->heartbeat_ms = b->heartbeat_ms0 = (uint16_t)(heartbeat * 1000.0 + 0.5);
     b->autostart = autostart;
     b->hw = hw;
     b->nmt = THMAS_BOOT_UP;
@@ -217,6 +217,11 @@ static void on_nmt(thmas_board_t *b, uint8_t command, double now)
 {
     uint8_t target;
     if (command == THMAS_CMD_RESET_NODE || command == THMAS_CMD_RESET_COMM) {
+        /* the objects back to their power-on values: 1017h on either, 2003h on a node reset */
+        b->heartbeat_ms = b->heartbeat_ms0;
+        if (command == THMAS_CMD_RESET_NODE) {
+            b->watchdog_ms = b->watchdog_ms0;
+        }
         thmas_board_boot(b, now);
         return;
     }

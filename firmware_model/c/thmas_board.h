@@ -103,7 +103,7 @@ typedef struct {
 typedef struct {
     /* configuration; the watchdog (2003h) and heartbeat (1017h) times in ms, SDO-writable */
     uint16_t module, n_modules, id_offset;
-    uint16_t watchdog_ms, heartbeat_ms;
+    uint16_t watchdog_ms, heartbeat_ms, watchdog_ms0, heartbeat_ms0; /* now, at power-on */
     bool autostart;
     thmas_hw_t hw;
     /* NMT and parameters */
