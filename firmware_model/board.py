@@ -94,10 +94,9 @@ class ModuleBoard(Board):
         self._own_ids = frozenset(
             self.codec.frame_id(f, self.module) for f in (State, Emcy, Heartbeat, SdoResponse)
         )
-        self._node = self.codec.node(self.module)
-        #: 1017h and 2003h, in ms as the objects hold them (SDO may change them)
-        self._heartbeat_ms = ms(spec.heartbeat)
-        self._watchdog_ms = ms(spec.watchdog)
+        self.node = self.codec.node(self.module)
+        self._objects = _Objects(spec)
+        self._out = _Reports(self.module)
         self._nmt = NmtState.BOOT_UP
         self._fault = FaultCode.NONE
         self._counters = BoardCounters()
@@ -109,15 +108,12 @@ class ModuleBoard(Board):
         self._segments: dict[int, Sync] = {}
         self._pending: _Step | None = None
         self._k_abs = 0  # steps applied to the plant (the plant's own time base)
-        self._k_wire = 0  # K of the last SYNC
+        self.k_wire = 0  # K of the last SYNC
         self._rx_k: int | None = None  # K of the last SYNC its checks took (STATEs must match)
         self._steps_begun = 0
         self._expect_k: int | None = None  # K of the next SYNC
         self._sync_candidate: int | None = None
         self._last_sync: float | None = None
-        self._last_heartbeat = 0.0
-        self._alive_state = 0
-        self._alive_emcy = 0
 
     # -- the Board interface: raw frames ------------------------------------------------------
     @property
@@ -156,6 +152,13 @@ class ModuleBoard(Board):
             decoded = Rejected(
                 RejectReason.OWN_ID, msg.arbitration_id, bytes(msg.data),
                 f"a frame on module {self.module}'s own ID from another node",
+            )  # fmt: skip
+        elif isinstance(decoded, State) and self._rx_k is None:
+            # no step in progress before the first SYNC: every STATE is stale (one taken here
+            # would set its sender's alive counter, and a forged one would cost the genuine)
+            decoded = Rejected(
+                RejectReason.STALE_STEP, msg.arbitration_id, bytes(msg.data),
+                f"STATE of module {decoded.module} before the first SYNC",
             )  # fmt: skip
         frame = self.guard.check(msg, decoded, step=self._rx_k)
         if frame is None:
@@ -207,9 +210,9 @@ class ModuleBoard(Board):
         self._pending = None
         self._expect_k = None
         self._last_sync = now
-        out: list[Frame] = [self._heartbeat(NmtState.BOOT_UP, now)]
+        out: list[Frame] = [self._out.heartbeat(NmtState.BOOT_UP, now)]
         self._nmt = NmtState.OPERATIONAL if self.spec.autostart else NmtState.PRE_OPERATIONAL
-        out.append(self._heartbeat(self.nmt, now))
+        out.append(self._out.heartbeat(self.nmt, now))
         return out
 
     def _tick(self, now: float) -> list[Frame]:
@@ -217,12 +220,13 @@ class ModuleBoard(Board):
         if (
             self.nmt == NmtState.OPERATIONAL
             and self._last_sync is not None
-            and now - self._last_sync > self._watchdog_ms / 1000
+            and now - self._last_sync > self._objects.watchdog_ms / 1000
         ):
             self._counters.watchdog_trips += 1
             return self._enter(NmtState.SAFE, FaultCode.SYNC_WATCHDOG, now)
-        if self._heartbeat_ms and now - self._last_heartbeat >= self._heartbeat_ms / 1000:
-            return [self._heartbeat(self.nmt, now)]
+        beat = self._objects.heartbeat_ms
+        if beat and now - self._out.last_heartbeat >= beat / 1000:
+            return [self._out.heartbeat(self.nmt, now)]
         return []
 
     def on_frame(self, frame: Frame, now: float) -> list[Frame]:
@@ -241,7 +245,7 @@ class ModuleBoard(Board):
             self.topology = topology(topology_name(frame.topology))
             self.quantised = frame.quantised
             return []
-        if isinstance(frame, Nmt) and frame.node in (0, self._node):
+        if isinstance(frame, Nmt) and frame.node in (0, self.node):
             return self._on_nmt(frame.command, now)
         if isinstance(frame, Safe) and frame.target in (0, self.module):
             self._last_sync = now
@@ -249,22 +253,19 @@ class ModuleBoard(Board):
                 return []  # already there: a repeated command changes nothing mid-step
             return self._enter(NmtState.SAFE, FaultCode.NONE, now)
         if isinstance(frame, SdoRequest) and frame.module == self.module:
-            return [sdo_answer(self.module, frame, self._read, self._write)]
+            od = self._objects
+            return [sdo_answer(self.module, frame, lambda e: od.read(e, self), od.write)]
         return []
 
     # -- NMT -----------------------------------------------------------------------------------
     def _on_nmt(self, command: NmtCommand, now: float) -> list[Frame]:
         if command in (NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION):
-            # the objects back to their power-on values: the communication ones (1017h) on
-            # either reset, the manufacturer's (2003h) on a reset of the node (CiA 301)
-            self._heartbeat_ms = ms(self.spec.heartbeat)
-            if command == NmtCommand.RESET_NODE:
-                self._watchdog_ms = ms(self.spec.watchdog)
+            self._objects.reset(command)
             return self._boot(now)
         out_of_range = self._fault == FaultCode.STATE_RANGE and not self.carried()
         if command == NmtCommand.START and out_of_range:
             self._last_sync = now  # still out of range: stays in safe state, says so again
-            return [self._emcy()]
+            return [self._out.emcy(self)]
         if command == NmtCommand.START:
             self._expect_k = None  # a (re)started gateway may count from anywhere
         target = {
@@ -288,33 +289,10 @@ class ModuleBoard(Board):
             self.n_applied = 0
         out: list[Frame] = []
         if _on_the_wire(state) != seen:
-            out.append(self._heartbeat(state, now))
+            out.append(self._out.heartbeat(state, now))
         if fault != had:
-            out.append(self._emcy())
+            out.append(self._out.emcy(self))
         return out
-
-    # -- the object dictionary (SDO) -----------------------------------------------------------
-    def _read(self, entry: Entry) -> int:
-        key = (entry.index, entry.subindex)
-        values = {
-            (0x1001, 0): error_register(self._fault),
-            HEARTBEAT_TIME: self._heartbeat_ms,
-            (0x1018, 4): self._node,
-            (0x2000, 0): raw_f32(self.measured(self._x)),
-            (0x2001, 0): int(self._fault),
-            (0x2002, 0): int(self._nmt),
-            WATCHDOG_TIME: self._watchdog_ms,
-        }
-        return values.get(key, entry.default)
-
-    def _write(self, entry: Entry, value: int) -> int:
-        if (entry.index, entry.subindex) == HEARTBEAT_TIME:
-            self._heartbeat_ms = value
-            return 0
-        if value == 0:  # the watchdog, 2003h
-            return ABORT_VALUE_LOW
-        self._watchdog_ms = value
-        return 0
 
     # -- the step --------------------------------------------------------------------------------
     def _on_sync(self, seg: Sync, now: float) -> list[Frame]:
@@ -346,14 +324,14 @@ class ModuleBoard(Board):
             self._counters.neighbour_missing += 1
             self._pending = None
             self._apply(0.0)
-        self._k_wire = k
+        self.k_wire = k
         self._steps_begun += 1
         if self.nmt not in (NmtState.OPERATIONAL, NmtState.SAFE):
             return []  # pre-operational and stopped boards send no process data
         self._counters.steps += 1
         out: list[Frame] = []
         if self.carried():
-            out.append(self._state(k))
+            out.append(self._out.state(self, k))
         elif self._fault != FaultCode.STATE_RANGE:  # a fault: said by EMCY, no STATE
             self._counters.out_of_range += 1
             out += self._enter(NmtState.SAFE, FaultCode.STATE_RANGE, now)
@@ -402,32 +380,80 @@ class ModuleBoard(Board):
         self.n_applied = int(quantise(applied))
         self._k_abs += 1
 
-    # -- frames out ------------------------------------------------------------------------------
-    def _state(self, k: int) -> State:
+
+class _Objects:
+    """What an SDO client may change of a board (1017h and 2003h, in ms as the objects hold
+    them), its objects as read, and how NMT resets bring them back."""
+
+    def __init__(self, spec: BoardSpec) -> None:
+        self.spec = spec
+        self.heartbeat_ms = ms(spec.heartbeat)
+        self.watchdog_ms = ms(spec.watchdog)
+
+    def reset(self, command: NmtCommand) -> None:
+        """Back to their power-on values: the communication objects (1017h) on either reset,
+        the manufacturer's (2003h) on a reset of the node (CiA 301)."""
+        self.heartbeat_ms = ms(self.spec.heartbeat)
+        if command == NmtCommand.RESET_NODE:
+            self.watchdog_ms = ms(self.spec.watchdog)
+
+    def read(self, entry: Entry, board: ModuleBoard) -> int:
+        values = {
+            (0x1001, 0): error_register(board.fault),
+            HEARTBEAT_TIME: self.heartbeat_ms,
+            (0x1018, 4): board.node,
+            (0x2000, 0): raw_f32(board.measured(board.x)),
+            (0x2001, 0): int(board.fault),
+            (0x2002, 0): int(board.nmt),
+            WATCHDOG_TIME: self.watchdog_ms,
+        }
+        return values.get((entry.index, entry.subindex), entry.default)
+
+    def write(self, entry: Entry, value: int) -> int:
+        if (entry.index, entry.subindex) == HEARTBEAT_TIME:
+            self.heartbeat_ms = value
+            return 0
+        if value == 0:  # the watchdog, 2003h
+            return ABORT_VALUE_LOW
+        self.watchdog_ms = value
+        return 0
+
+
+class _Reports:
+    """What a board says of itself: STATE (x_i(k)), boot-up and heartbeat, EMCY, each with
+    its alive counter."""
+
+    def __init__(self, module: int) -> None:
+        self.module = module
+        self.last_heartbeat = 0.0
+        self._alive_state = 0
+        self._alive_emcy = 0
+
+    def state(self, board: ModuleBoard, k: int) -> State:
         self._alive_state = (self._alive_state + 1) % ALIVE_MODULO
         return State(
             module=self.module,
-            x=self.measured(self._x),
+            x=board.measured(board.x),
             k=k,
-            n_applied=self.n_applied,
-            operational=self.nmt == NmtState.OPERATIONAL,
-            safe=self.nmt == NmtState.SAFE,
-            fault=self._fault != FaultCode.NONE,
+            n_applied=board.n_applied,
+            operational=board.nmt == NmtState.OPERATIONAL,
+            safe=board.nmt == NmtState.SAFE,
+            fault=board.fault != FaultCode.NONE,
             alive=self._alive_state,
         )
 
-    def _heartbeat(self, state: NmtState, now: float) -> Heartbeat:
-        self._last_heartbeat = now
+    def heartbeat(self, state: NmtState, now: float) -> Heartbeat:
+        self.last_heartbeat = now
         return Heartbeat(module=self.module, state=_on_the_wire(state))
 
-    def _emcy(self) -> Emcy:
+    def emcy(self, board: ModuleBoard) -> Emcy:
         self._alive_emcy = (self._alive_emcy + 1) % ALIVE_MODULO
         return Emcy(
             module=self.module,
-            error_code=self._fault,
-            error_register=error_register(self._fault),
-            nmt_state=self._nmt,
-            k=self._k_wire,
+            error_code=board.fault,
+            error_register=error_register(board.fault),
+            nmt_state=board.nmt,
+            k=board.k_wire,
             alive=self._alive_emcy,
         )
 

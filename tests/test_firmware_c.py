@@ -370,3 +370,26 @@ def test_a_rack_of_c_boards_runs_the_hil_loop_as_the_simulator(example: str) -> 
     sim = simulate(system, heard="float32")
     np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
     np.testing.assert_array_equal(traj.active, sim.active)
+
+
+def test_a_state_before_the_first_sync_is_stale_and_costs_the_genuine_nothing() -> None:
+    """A well-formed STATE of a neighbour before any SYNC (forged, or a flood's frame that
+    passed the CRC) is stale for both boards: it must not set that neighbour's alive counter,
+    or the genuine first STATE after it would be dropped and the step's input lost (seen in the
+    lane's flood under load)."""
+    cfg = system(4, True, "ring", False, [100.0, 104.0, 96.0, 101.0])
+    pair = Pair(cfg, 2)
+    codec = Script(cfg, 2, random.Random(3)).codec
+    pair.boot()
+    pair.frame(codec.encode(Nmt(NmtCommand.START, 0)))
+    pair.frame(codec.encode(Reference(100.0, 0, 4, 1)))
+    pair.frame(codec.encode(Gain(0.01, 4, TopologyCode.RING, True, 1)))
+    pair.frame(codec.encode(State(1, 500.0, 0, 0, True, False, False, 1)))  # forged, alive 1
+    assert pair.py.counters.rejected == pair.c.counters.rejected == {"stale_step": 1}
+    for seg in sync_frames(0, [1, 2, 3, 4], 4):
+        pair.frame(codec.encode(seg))
+    pair.frame(codec.encode(State(1, 100.0, 0, 0, True, False, False, 1)))  # the genuine one
+    for seg in sync_frames(1, [1, 2, 3, 4], 4):
+        pair.frame(codec.encode(seg))
+    assert pair.py.counters.neighbour_missing == pair.c.counters.neighbour_missing == 0
+    assert pair.py.x == pair.c.x == 103.5  # n_2 = sign(x_1 - x_2) = -1 applied: 104 -> 103.5

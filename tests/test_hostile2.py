@@ -2,6 +2,7 @@
 
 Each test here failed on the main branch before this round (c8c1789)."""
 
+import itertools
 import json
 import os
 import re
@@ -476,10 +477,13 @@ def test_a_flood_of_malformed_commands_leaves_every_process_flat(tmp_path: Path)
     print("RSS (MB) after each 50,000:", rss)
     assert sorted(a for a in acks if a >= 10**6) == list(range(10**6, 10**6 + BATCHES * 50_000))
     for name in procs:
-        # after four batches of warm-up (Zenoh's buffers grow in steps, so do glibc's arenas),
-        # the last 200,000 commands add under 10 MB: 50 bytes a command (the bug this guards
-        # against kept 7 KB a command)
-        assert rss[-1][name] - rss[3][name] < 10, (name, rss)
+        # after four batches of warm-up, half the batches of 50,000 grow under 2.5 MB each:
+        # 50 bytes a command (the bug this guards against kept 7 KB a command, 350 MB a
+        # batch). Zenoh's buffers and glibc's arenas grow in steps, to the highest backlog a
+        # busy host made them hold (measured beside a second lane: one step of 18 MB, then
+        # flat); a leak grows with every batch, so the lower median tells them apart.
+        growth = sorted(b[name] - a[name] for a, b in itertools.pairwise(rss[3:]))
+        assert growth[(len(growth) - 1) // 2] < 2.5, (name, rss)
     said = (tmp_path / "sup.log").read_text().splitlines()
     assert len(said) < 1000, f"{len(said)} lines from the supervisor"
     assert any("more like it" in line for line in said), said[-5:]

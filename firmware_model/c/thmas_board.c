@@ -774,8 +774,8 @@ static thmas_rx_t rx_state(thmas_board_t *b, const frame_of_t *fr, const thmas_f
     if (!thmas_state_x_is_in_range(s.x) || s.n_applied < -1 || s.n_applied > 1) {
         return reject(b, THMAS_RX_OUT_OF_RANGE);
     }
-    if (b->last_sync_k >= 0 && s.k != (uint16_t)b->last_sync_k) {
-        return reject(b, THMAS_RX_STALE_STEP);
+    if (b->last_sync_k < 0 || s.k != (uint16_t)b->last_sync_k) {
+        return reject(b, THMAS_RX_STALE_STEP); /* (before the first SYNC: no step, all stale) */
     }
     thmas_rx_t why = check_alive(b, &b->alive_st[fr->module], &b->cand_st[fr->module], s.alive);
     if (why != THMAS_RX_OK) {

@@ -8,6 +8,7 @@ import time
 
 from thmas_hil.algorithm.topology import Topology
 from thmas_hil.apps.sender import Sender
+from thmas_hil.link.messages import Action
 from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
     M_MODULO,
@@ -77,6 +78,15 @@ class Broadcaster:
         modules = [module] if module else range(1, self.N + 1)
         node = self.sender.codec.node
         return all([self.sender.send(Nmt(command, node(m))) for m in modules])
+
+    def act(self, action: Action) -> str:
+        """An operator's action to every module: NMT START or STOP, or SAFE; what was sent."""
+        if action == Action.SAFE:
+            self.safe()
+            return "SAFE"
+        command = NmtCommand.START if action == Action.START else NmtCommand.STOP
+        self.command(command)
+        return f"NMT {command.name}"
 
     def safe(self, module: int = 0) -> bool:
         """Safe state for ``module`` (0: every module of the system); whether the bus took it."""

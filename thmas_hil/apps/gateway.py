@@ -57,9 +57,6 @@ from thmas_hil.transport.memory import room_for
 
 log = logging.getLogger(__name__)
 EventHook = Callable[[Event], None]
-#: the NMT command an operator's action sends every module (safe: the SAFE frame)
-ACTIONS = {Action.START: NmtCommand.START, Action.STOP: NmtCommand.STOP}
-
 __all__ = ["BusCounters", "CommandSource", "Gateway", "ProfileSource"]
 
 
@@ -237,20 +234,9 @@ class Gateway:
     def _act(self, cmd: Command, k: int) -> None:
         assert cmd.action is not None
         self.held = None if cmd.action == Action.START else cmd.action
-        if cmd.action == Action.SAFE:
-            self.out.safe()
-            what = "SAFE"
-        else:
-            self.out.command(ACTIONS[cmd.action])
-            what = f"NMT {ACTIONS[cmd.action].name}"
-        self.emit(
-            Level.INFO,
-            "command_applied",
-            f"{what} sent to all modules at k = {k}",
-            id=cmd.id,
-            k=k,
-            source=cmd.source,
-        )
+        what = self.out.act(cmd.action)
+        self.emit(Level.INFO, "command_applied", f"{what} sent to all modules at k = {k}",
+                  id=cmd.id, k=k, source=cmd.source)  # fmt: skip
 
     def _resume(self) -> None:
         """The supervisor is back: every module started again, unless an operator holds."""

@@ -208,16 +208,7 @@ def check(
         if i + 1 < len(steps) and x_l is not None and k_fb is not None:
             _check_law(report, k, got, step, steps[i + 1], x_l, k_fb, topo, quantised, plant)
         if on_step is not None:
-            x = np.full(n, np.nan)
-            idx = [j - 1 for j in answered]
-            x[idx] = heard[idx]
-            x_leader = math.nan if x_l is None else x_l
-            alive = tuple(sorted(liveness.alive))
-            on_step(
-                StepTelemetry(
-                    k, k // M, len(got), x_leader, x, n_prev.copy(), tuple(got), alive, step.t
-                )
-            )
+            on_step(_telemetry(k, M, got, x_l, heard, n_prev, answered, liveness.alive, step.t))
         lost, back = liveness.update(answered)
         if lost or back:
             leader.set_available([j - 1 for j in liveness.alive])
@@ -228,6 +219,28 @@ def check(
             "killed logger?); check --partial checks what there is",
         )
     return report
+
+
+def _telemetry(
+    k: int,
+    M: int,
+    active: list[int],
+    x_l: float | None,
+    heard: np.ndarray,
+    n_prev: np.ndarray,
+    answered: set[int],
+    alive: list[int],
+    wall: float,
+) -> StepTelemetry:
+    """Step k as the gateway's telemetry would have carried it (NaN: no answer)."""
+    x = np.full(heard.size, np.nan)
+    idx = [j - 1 for j in answered]
+    x[idx] = heard[idx]
+    x_leader = math.nan if x_l is None else x_l
+    return StepTelemetry(
+        k, k // M, len(active), x_leader, x, n_prev.copy(), tuple(active), tuple(sorted(alive)),
+        wall,
+    )  # fmt: skip
 
 
 def _check_sync(
