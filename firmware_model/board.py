@@ -58,7 +58,7 @@ from thmas_hil.protocol.objects import (
     raw_f32,
     sdo_answer,
 )
-from thmas_hil.protocol.rx import RxGuard
+from thmas_hil.protocol.rx import NO_STEP, RxGuard
 
 LEADER = 0  # in-neighbour id of the leader (module ids are 1..N)
 WRONG_FORMAT = RejectReason.WRONG_FORMAT
@@ -109,7 +109,7 @@ class ModuleBoard(Board):
         self._pending: _Step | None = None
         self._k_abs = 0  # steps applied to the plant (the plant's own time base)
         self.k_wire = 0  # K of the last SYNC
-        self._rx_k: int | None = None  # K of the last SYNC its checks took (STATEs must match)
+        self._rx_k = NO_STEP  # K of the last SYNC its checks took (STATEs must match)
         self._steps_begun = 0
         self._expect_k: int | None = None  # K of the next SYNC
         self._sync_candidate: int | None = None
@@ -152,13 +152,6 @@ class ModuleBoard(Board):
             decoded = Rejected(
                 RejectReason.OWN_ID, msg.arbitration_id, bytes(msg.data),
                 f"a frame on module {self.module}'s own ID from another node",
-            )  # fmt: skip
-        elif isinstance(decoded, State) and self._rx_k is None:
-            # no step in progress before the first SYNC: every STATE is stale (one taken here
-            # would set its sender's alive counter, and a forged one would cost the genuine)
-            decoded = Rejected(
-                RejectReason.STALE_STEP, msg.arbitration_id, bytes(msg.data),
-                f"STATE of module {decoded.module} before the first SYNC",
             )  # fmt: skip
         frame = self.guard.check(msg, decoded, step=self._rx_k)
         if frame is None:
@@ -248,10 +241,7 @@ class ModuleBoard(Board):
         if isinstance(frame, Nmt) and frame.node in (0, self.node):
             return self._on_nmt(frame.command, now)
         if isinstance(frame, Safe) and frame.target in (0, self.module):
-            self._last_sync = now
-            if self.nmt == NmtState.SAFE:
-                return []  # already there: a repeated command changes nothing mid-step
-            return self._enter(NmtState.SAFE, FaultCode.NONE, now)
+            return self._command(NmtState.SAFE, now)
         if isinstance(frame, SdoRequest) and frame.module == self.module:
             od = self._objects
             return [sdo_answer(self.module, frame, lambda e: od.read(e, self), od.write)]
@@ -273,9 +263,14 @@ class ModuleBoard(Board):
             NmtCommand.STOP: NmtState.STOPPED,
             NmtCommand.ENTER_PREOPERATIONAL: NmtState.PRE_OPERATIONAL,
         }[command]
+        return self._command(target, now)
+
+    def _command(self, target: NmtState, now: float) -> list[Frame]:
+        """A state commanded (NMT, SAFE): the gateway is alive; already there, a repeated
+        command changes nothing mid-step."""
         self._last_sync = now
         if target == self.nmt:
-            return []  # already there: a repeated command changes nothing mid-step
+            return []
         return self._enter(target, FaultCode.NONE, now)
 
     def _enter(self, state: NmtState, fault: FaultCode, now: float) -> list[Frame]:

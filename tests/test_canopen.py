@@ -8,7 +8,6 @@ import itertools
 import shutil
 import struct
 import subprocess
-import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +17,7 @@ import can
 import canopen
 import pytest
 
+from tests.zenoh_rig import wait
 from thmas_hil import config
 from thmas_hil.assembly import codec_for, module_rack, rack_thread
 from thmas_hil.cli.main import main
@@ -26,14 +26,6 @@ from thmas_hil.protocol.frames import FaultCode, Sync, sync_frames
 from thmas_hil.protocol.objects import OBJECTS, PRODUCT_CODE, REVISION
 
 _channels = itertools.count()
-
-
-def until(condition: Callable[[], object], what: str, timeout: float = 60.0) -> None:
-    """Wait for evidence (the boards run in a thread; a busy host is slow, not wrong)."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, f"no {what} within {timeout:g} s"
-        time.sleep(0.01)
 
 
 def in_state(node: canopen.RemoteNode, state: str) -> Callable[[], bool]:
@@ -89,7 +81,7 @@ def test_a_stock_canopen_master_drives_the_boards(impl: str, eds: Path) -> None:
         # boot-up and heartbeats: every board pre-operational
         for node in nodes.values():
             node.nmt.wait_for_heartbeat(30)
-            until(in_state(node, "PRE-OPERATIONAL"), "heartbeat")
+            wait(in_state(node, "PRE-OPERATIONAL"), 60, "heartbeat")
         # SDO: the identity object and the device type, by index and by the EDS's names
         node = nodes[2]
         assert node.sdo[0x1000].raw == 0
@@ -109,25 +101,25 @@ def test_a_stock_canopen_master_drives_the_boards(impl: str, eds: Path) -> None:
         for state, code in (("OPERATIONAL", 5), ("STOPPED", 4), ("PRE-OPERATIONAL", 0x7F)):
             beats[2].clear()
             node.nmt.state = state
-            until(beat_heard(beats[2], code), f"{state} heartbeat")
+            wait(beat_heard(beats[2], code), 60, f"{state} heartbeat")
         assert rack.board(2).nmt.name == "PRE_OPERATIONAL"
         network.nmt.state = "OPERATIONAL"  # node 0: every node on the bus
         for n in nodes.values():
-            until(in_state(n, "OPERATIONAL"), "operational heartbeat")
+            wait(in_state(n, "OPERATIONAL"), 60, "operational heartbeat")
         # no SYNC comes (no gateway): each board's watchdog trips, said by EMCY 0x8100
         for n in nodes.values():
-            until(lambda: [e.code for e in n.emcy.active] == [FaultCode.SYNC_WATCHDOG], "EMCY")  # noqa: B023
+            wait(lambda: [e.code for e in n.emcy.active] == [FaultCode.SYNC_WATCHDOG], 60, "EMCY")  # noqa: B023
             assert n.emcy.active[0].register == 0x11  # generic and communication error
             assert n.sdo[0x1001].raw == 0x11 and n.sdo[0x2001].raw == FaultCode.SYNC_WATCHDOG
         # the scanner finds them (by their SDO answers), and nothing else (last: its answers
         # would wait in the SDO clients' queues)
         network.scanner.search()
-        until(lambda: set(network.scanner.nodes) >= {11, 12, 13, 14}, "scanner answers")
+        wait(lambda: set(network.scanner.nodes) >= {11, 12, 13, 14}, 60, "scanner answers")
         assert set(network.scanner.nodes) == {11, 12, 13, 14}
         heard: list[int] = []  # the master's heartbeat callback: 0 is a boot-up
         nodes[3].nmt.add_heartbeat_callback(heard.append)
         nodes[3].nmt.state = "RESET"
-        until(lambda: heard[:2] == [0, 0x7F], "boot-up, then pre-operational, after a reset")
+        wait(lambda: heard[:2] == [0, 0x7F], 60, "boot-up, then pre-operational, after a reset")
 
 
 def test_the_eds_is_read_by_canopen(eds: Path) -> None:
@@ -167,14 +159,17 @@ def test_wireshark_decodes_nmt_heartbeat_emcy_and_sdo_as_canopen(tmp_path: Path)
     seen: list[can.Message] = []
     with master_and_boards("c", sniffer=seen) as (network, _):
         node = network.add_node(1)
+        node.sdo.RESPONSE_TIMEOUT = 60.0  # a hang's limit: a busy host answers late, not wrong
+        beats: list[int] = []
+        node.nmt.add_heartbeat_callback(beats.append)
         node.nmt.wait_for_heartbeat(30)
-        node.nmt.state = "OPERATIONAL"
-        until(lambda: node.nmt.state == "OPERATIONAL", "operational")
+        node.nmt.state = "OPERATIONAL"  # (the master takes it as done at once: not evidence)
+        wait(beat_heard(beats, 5), 60, "the operational heartbeat")
         codec = Codec(4)
         for seg in sync_frames(0, [1], 4):  # one SYNC: every board's STATE (TPDO1) answers
             network.send_message(codec.frame_id(Sync), bytes(codec.encode(seg).data))
         # then no SYNC: the watchdog trips (EMCY)
-        until(lambda: any(m.arbitration_id == 0x081 for m in seen), "EMCY")
+        wait(lambda: any(m.arbitration_id == 0x081 for m in seen), 60, "EMCY")
         assert node.sdo.upload(0x1018, 4) == (1).to_bytes(4, "little")
     write_pcap(tmp_path / "bus.pcap", seen)
     done = subprocess.run(

@@ -127,8 +127,9 @@ def test_ids_are_where_cia_301_puts_a_devices_and_its_masters() -> None:
 
 def test_id_offset_moves_every_frame_and_is_checked() -> None:
     a, b = Codec(12), Codec(12, id_offset=0x20)
-    others = [c for c in FRAME_TYPES if c is not Nmt]  # NMT's 0x000: every network's
-    assert set(a.ids(*others)).isdisjoint(b.ids(*others))
+    assert a.shared == [Nmt]  # NMT's 0x000: every network's
+    assert set(a.own_ids()).isdisjoint(b.own_ids())
+    assert set(a.own_ids()) | {0x000} == set(a.ids(*FRAME_TYPES))
     assert b.frame_id(Sync) == 0x220 and b.frame_id(State, 3) == 0x1A3
     with pytest.raises(ProtocolError, match=r"node-IDs 1..127 \(N \+ id_offset <= 127\)"):
         Codec(100, id_offset=28)

@@ -31,7 +31,6 @@ from thmas_hil.apps.gateway import Gateway
 from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import BusError, ConfigError
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import FRAME_TYPES, Nmt
 from thmas_hil.system import ResolvedSystem
 from thmas_hil.transport.canbus import Trace, kernel_filters, open_bus
 from thmas_hil.transport.evidence import BoardsEvidence
@@ -246,8 +245,7 @@ def arm_buses(cfg: Config, bus: str, systems: dict[str, ResolvedSystem]) -> dict
             out[name] = bus
     used: dict[str, dict[int, str]] = {}
     for i, (name, system) in enumerate(systems.items()):
-        # NMT's 0x000 is every network's (its NODE byte tells the systems apart)
-        ids = set(codec_for(system.config).ids(*(f for f in FRAME_TYPES if f is not Nmt)))
+        ids = set(codec_for(system.config).own_ids())
         taken = used.setdefault(out[name], {})
         clash = sorted(ids & taken.keys())
         if clash:

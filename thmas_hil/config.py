@@ -28,6 +28,7 @@ from thmas_hil.algorithm.schedulers import SCHEDULERS
 from thmas_hil.algorithm.topology import TOPOLOGIES
 from thmas_hil.errors import ConfigError
 from thmas_hil.protocol.frames import MAX_MODULES, gain_refusal
+from thmas_hil.protocol.objects import HEARTBEAT_TIME, WATCHDOG_TIME, default_s
 
 __all__ = ["Config", "ConfigError", "load", "parse"]
 
@@ -237,9 +238,9 @@ class ModulesConfig(_Strict):
     """The emulated module boards (firmware_model)."""
 
     #: no valid SYNC for this long (s) -> safe state (bypass, n = 0); object 2003h (ms)
-    watchdog: float = Field(default=0.5, ge=0.001, le=65.535)
+    watchdog: float = Field(default=default_s(WATCHDOG_TIME), ge=0.001, le=65.535)
     #: period (s) of the boards' CANopen heartbeats; object 1017h (ms)
-    heartbeat: float = Field(default=1.0, ge=0.001, le=65.535)
+    heartbeat: float = Field(default=default_s(HEARTBEAT_TIME), ge=0.001, le=65.535)
     #: start operational without waiting for NMT START (a board with no gateway NMT)
     autostart: bool = False
     #: the emulated boards' firmware: the Python reference or the C core (firmware_model/c)

@@ -212,6 +212,17 @@ void thmas_board_tick(thmas_board_t *b, double now)
     }
 }
 
+/* board._command: a state commanded (NMT, SAFE): the gateway is alive; already there, a
+   repeated command changes nothing mid-step */
+static void command_state(thmas_board_t *b, uint8_t target, double now)
+{
+    b->last_sync = now;
+    b->have_last_sync = true;
+    if (target != b->nmt) {
+        enter(b, target, THMAS_FAULT_NONE, now);
+    }
+}
+
 /* board._on_nmt */
 static void on_nmt(thmas_board_t *b, uint8_t command, double now)
 {
@@ -239,22 +250,7 @@ static void on_nmt(thmas_board_t *b, uint8_t command, double now)
     case THMAS_CMD_STOP: target = THMAS_STOPPED; break;
     default: target = THMAS_PRE_OPERATIONAL; break;
     }
-    b->last_sync = now;
-    b->have_last_sync = true;
-    if (target == b->nmt) {
-        return; /* already there: a repeated command changes nothing mid-step */
-    }
-    enter(b, target, THMAS_FAULT_NONE, now);
-}
-
-/* board.on_frame, SAFE */
-static void on_safe(thmas_board_t *b, double now)
-{
-    b->last_sync = now;
-    b->have_last_sync = true;
-    if (b->nmt != THMAS_SAFE) {
-        enter(b, THMAS_SAFE, THMAS_FAULT_NONE, now);
-    }
+    command_state(b, target, now);
 }
 
 /* -- the object dictionary (objects.OBJECTS, objects.sdo_answer) ---------------------------- */
@@ -701,7 +697,7 @@ static thmas_rx_t rx_command(thmas_board_t *b, const frame_of_t *fr, const thmas
         }
         b->counters.accepted++;
         if (s.target == 0u || s.target == b->module) {
-            on_safe(b, now);
+            command_state(b, THMAS_SAFE, now);
         }
     } else {
         struct thmas_sync_t s;

@@ -91,7 +91,7 @@ class Gateway:
 
     #: the frames a gateway sends
     SENDS = (Sync, Reference, Gain, Safe)
-    #: what it hears of the boards (besides STATE)
+    #: what it hears of the boards
     HEARS = (State, Emcy, Heartbeat)
 
     def __init__(

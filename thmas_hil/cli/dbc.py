@@ -38,6 +38,7 @@ def add_parser(sub: Any, full: bool = True) -> None:
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
     from thmas_hil.protocol import dbc_path
+    from thmas_hil.protocol.codec import Codec
     from thmas_hil.protocol.export import expanded_dbc, frame_rows
     from thmas_hil.protocol.frames import MAX_NODES
     from thmas_hil.protocol.objects import eds
@@ -55,11 +56,7 @@ def run(args: argparse.Namespace) -> int:
     offset = args.offset if args.offset is not None else offset
     if not 1 <= n <= MAX_NODES:
         raise config.ConfigError(f"--modules {n}: expected 1..{MAX_NODES} (CANopen node-IDs)")
-    if offset < 0 or n + offset > MAX_NODES:
-        raise config.ConfigError(
-            f"--offset {offset} with {n} modules: the last module would be node {n + offset}; "
-            f"a CANopen network has node-IDs 1..{MAX_NODES} (N + offset <= {MAX_NODES})"
-        )
+    Codec(n, offset)  # the node-IDs must fit one CANopen network: refused in one line
     if args.export:
         with output(args.export, args.force, "DBC") as out:
             out.file.write(expanded_dbc(n, offset).encode())

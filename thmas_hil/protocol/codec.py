@@ -65,12 +65,12 @@ def database(path: Path | None = None) -> Any:
     return cantools.database.load_file(str(path or dbc_path()), strict=True)
 
 
-def id_layout(message: Any) -> str:
-    """How the DBC message's IDs are formed: ``fixed``, ``system`` or ``node``."""
-    attributes = message.dbc.attributes if message.dbc else {}
-    if "ThmasIdLayout" in attributes:
-        return str(attributes["ThmasIdLayout"].value)
-    return "system"
+def id_layout(db: Any, message: Any) -> str:
+    """How the DBC message's IDs are formed: ``fixed``, ``system`` or ``node`` (its
+    ``ThmasIdLayout``, else the attribute's default in the DBC)."""
+    if "ThmasIdLayout" in message.dbc.attributes:
+        return str(message.dbc.attributes["ThmasIdLayout"].value)
+    return str(db.dbc.attribute_definitions["ThmasIdLayout"].default_value)
 
 
 @cache
@@ -105,15 +105,20 @@ class Codec:
     """
 
     def __init__(self, n_modules: int, id_offset: int = 0, dbc: Path | None = None) -> None:
-        if n_modules < 1 or id_offset < 0 or n_modules + id_offset > MAX_NODES:
+        if id_offset < 0:
+            raise ProtocolError(f"can.id_offset {id_offset}: node-IDs are id_offset + 1.. (>= 0)")
+        if n_modules < 1 or n_modules + id_offset > MAX_NODES:
             raise ProtocolError(
-                f"N = {n_modules} with can.id_offset {id_offset}: a CANopen network has "
-                f"node-IDs 1..{MAX_NODES} (N + id_offset <= {MAX_NODES}); a bigger converter "
-                "has one bus per arm"
+                f"N = {n_modules} with can.id_offset {id_offset}: the last module would be node "
+                f"{n_modules + id_offset}; a CANopen network has node-IDs 1..{MAX_NODES} (N + "
+                f"id_offset <= {MAX_NODES}); a bigger converter has one bus per arm"
             )
         self.n_modules = n_modules
         self.id_offset = id_offset
         db = database(dbc)
+        #: the frames whose ID every network has (``fixed``: NMT's 0x000), which systems that
+        #: share a bus share too (their content tells them apart)
+        self.shared: list[type[Frame]] = []
         self._layouts: dict[type[Frame], _Layout] = {}
         self._by_id: dict[int, tuple[_Layout, int]] = {}
         for cls in FRAME_TYPES:
@@ -132,10 +137,12 @@ class Codec:
             crc = next((s for s in compiled.signals if s.name == "CRC"), None)
             if crc is not None and (crc.start % 8 or crc.length != 8):
                 raise ProtocolError(f"{cls.MESSAGE}.CRC must be one whole byte")
-            shift = {"fixed": 0, "system": id_offset, "node": id_offset}[id_layout(msg)]
-            if (id_layout(msg) == "node") != (cls in PER_MODULE):
+            how = id_layout(db, msg)
+            if (how == "node") != (cls in PER_MODULE):
                 raise ProtocolError(f"{cls.MESSAGE}: ThmasIdLayout 'node' is for per-module frames")
-            base = int(msg.frame_id) + shift
+            if how == "fixed":
+                self.shared.append(cls)
+            base = int(msg.frame_id) + (0 if how == "fixed" else id_offset)
             layout = _Layout(cls, compiled, base, flds, None if crc is None else crc.start // 8)
             self._layouts[cls] = layout
             modules = range(1, n_modules + 1) if cls in PER_MODULE else range(1)
@@ -162,6 +169,11 @@ class Codec:
     def length(self, cls: type[Frame]) -> int:
         """The data length (bytes) of ``cls``'s frames."""
         return self._layouts[cls].layout.length
+
+    def own_ids(self) -> list[int]:
+        """The IDs of this system alone: every frame's but the shared ones (two systems on
+        one bus must not both use any of these)."""
+        return self.ids(*(c for c in FRAME_TYPES if c not in self.shared))
 
     def ids(self, *classes: type[Frame]) -> list[int]:
         """Every arbitration ID the given frame types use in this system."""
@@ -215,40 +227,40 @@ class Codec:
 
     def _checked(self, msg: can.Message, data: bytes) -> tuple[_Layout, int, list[float]]:
         """The layout, module and values of ``msg``, every check passed; raises
-        :class:`FrameError` with the first that fails (format, ID, length, CRC, range)."""
-
-        def reject(reason: RejectReason, detail: str) -> FrameError:
-            return FrameError(Rejected(reason, msg.arbitration_id, data, detail))
-
-        for wrong, kind in (
-            (msg.is_extended_id, "extended ID"),
-            (msg.is_remote_frame, "remote frame"),
-            (msg.is_error_frame, "error frame"),
-            (msg.is_fd, "CAN FD frame"),
-        ):
-            if wrong:
-                raise reject(
-                    RejectReason.WRONG_FORMAT, f"{kind}; the protocol uses classic data frames"
-                )
-        if msg.arbitration_id not in self._by_id:
-            raise reject(RejectReason.UNKNOWN_ID, "no frame of this system has this ID")
-        lay, module = self._by_id[msg.arbitration_id]
+        :class:`FrameError` with the first that fails (format, ID, length, CRC, range). (On
+        the receive path of every frame: one test per check, the messages built only for a
+        frame that is refused.)"""
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            raise _reject(
+                msg,
+                data,
+                RejectReason.WRONG_FORMAT,
+                f"{_format(msg)}; the protocol uses classic data frames",
+            )
+        entry = self._by_id.get(msg.arbitration_id)
+        if entry is None:
+            raise _reject(msg, data, RejectReason.UNKNOWN_ID, "no frame of this system has this ID")
+        lay, module = entry
         layout = lay.layout
         if len(data) != layout.length:
-            raise reject(
+            raise _reject(
+                msg,
+                data,
                 RejectReason.WRONG_LENGTH,
                 f"{layout.name} has {len(data)} bytes; expected {layout.length}",
             )
         crc = lay.crc_byte
         if crc is not None and data[crc] != (expected := frame_crc(msg.arbitration_id, data, crc)):
-            raise reject(
+            raise _reject(
+                msg,
+                data,
                 RejectReason.BAD_CRC,
                 f"{layout.name} CRC 0x{data[crc]:02X}, expected 0x{expected:02X}",
             )
         values = layout.unpack(data)
         for (lo, hi), v in zip(layout.limits, values, strict=True):
             if not lo <= v <= hi:  # false for NaN too
-                raise reject(*self._bad_value(layout, values))
+                raise _reject(msg, data, *self._bad_value(layout, values))
         return lay, module, values
 
     def decode(self, msg: can.Message) -> Frame:
@@ -261,12 +273,19 @@ class Codec:
                 for _, i, conv in lay.fields
             ]
         except ValueError as e:  # an integer that is in range but not a defined choice
-            raise FrameError(
-                Rejected(
-                    RejectReason.OUT_OF_RANGE,
-                    msg.arbitration_id,
-                    data,
-                    f"{lay.layout.name}: {e}",
-                )
-            ) from None
+            raise _reject(msg, data, RejectReason.OUT_OF_RANGE, f"{lay.layout.name}: {e}") from None
         return lay.cls(*args)  # type: ignore[arg-type]
+
+
+def _reject(msg: can.Message, data: bytes, reason: RejectReason, detail: str) -> FrameError:
+    """The error that drops ``msg``."""
+    return FrameError(Rejected(reason, msg.arbitration_id, data, detail))
+
+
+def _format(msg: can.Message) -> str:
+    """What kind of frame of another format ``msg`` is."""
+    if msg.is_extended_id:
+        return "extended ID"
+    if msg.is_remote_frame:
+        return "remote frame"
+    return "error frame" if msg.is_error_frame else "CAN FD frame"

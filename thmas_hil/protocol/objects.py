@@ -39,7 +39,8 @@ class Entry:
     kind: Kind
     access: Access
     #: the value of a constant (the serial number, 1018h.4, is the board's node-ID), or the
-    #: default of a parameter (modules.heartbeat and .watchdog's, in ms)
+    #: default of a parameter (in ms: the config's modules.heartbeat and .watchdog default to
+    #: these, :func:`default_s`)
     default: int = 0
 
 
@@ -75,6 +76,11 @@ ABORT_NO_OBJECT = 0x06020000
 ABORT_LENGTH = 0x06070010
 ABORT_NO_SUBINDEX = 0x06090011
 ABORT_VALUE_LOW = 0x06090032
+
+
+def default_s(key: tuple[int, int]) -> float:
+    """The default of a time parameter (1017h, 2003h) in seconds, as the config takes it."""
+    return BY_KEY[key].default / 1000
 
 
 def raw_f32(value: float) -> int:
@@ -126,12 +132,12 @@ def sdo_answer(
     return SdoResponse(module, DOWNLOADED, req.index, req.subindex, 0)
 
 
-def _eds_object(e: Entry, name: str | None = None) -> list[str]:
+def _eds_object(e: Entry) -> list[str]:
     default = f"0x{e.default:08X}" if e.kind == "u32" else str(e.default)
     if e.index == 0x1018 and e.subindex == 4:
         default = "$NODEID+0"
     return [
-        f"ParameterName={name or e.name}",
+        f"ParameterName={e.name}",
         "ObjectType=0x7",
         f"DataType=0x{DATA_TYPE[e.kind]:04X}",
         f"AccessType={e.access}",

@@ -13,6 +13,10 @@ from thmas_hil.errors import FrameError
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import ALIVE_MODULO, Frame, State
 
+#: The step a receiver passes before any SYNC: none is in progress, so every STATE is stale
+#: (one taken then would set its sender's alive counter, and a forged one would cost the
+#: genuine first STATE after it)
+NO_STEP = -1
 #: A jump of the alive counter by more than this is taken as an old (stale) frame, unless the
 #: next frame follows on from it (the sender was silent for a while, e.g. a dropout).
 MAX_ALIVE_GAP = ALIVE_MODULO // 2
@@ -35,7 +39,8 @@ class RxGuard:
 
     def accept(self, msg: can.Message, step: int | None = None) -> Frame | None:
         """The frame, or ``None`` when it was rejected (and counted). With ``step`` (the
-        step on the wire, k mod 4096) a STATE of another step is rejected as stale.
+        step on the wire, k mod 4096, or :data:`NO_STEP`) a STATE of another step is rejected
+        as stale.
 
         Every check comes first; only a frame that passes them all updates the sender's
         alive-counter tracking, so a rejected frame never costs the genuine one after it."""
@@ -61,12 +66,13 @@ class RxGuard:
             return None
         frame = decoded
         if step is not None and isinstance(frame, State) and frame.k != step:
+            expected = f"expected {step}" if step != NO_STEP else "before the first SYNC"
             self.reject(
                 Rejected(
                     RejectReason.STALE_STEP,
                     msg.arbitration_id,
                     bytes(msg.data),
-                    f"STATE of module {frame.module} for step {frame.k}, expected {step}",
+                    f"STATE of module {frame.module} for step {frame.k}, {expected}",
                 )
             )
             return None

@@ -308,7 +308,7 @@ class RerunRecorder:
         rms = np.sqrt((np.where(ok, dev, 0.0) ** 2).sum(axis=1) / np.maximum(count, 1))
         heard = count > 0  # (a step nobody answered has no error: no point, not a NaN)
         if heard.any():
-            at = self._index(k[heard], wall[heard])
+            at = idx if heard.all() else self._index(k[heard], wall[heard])
             self._series(self.prefix + "/error/max", at, worst[heard])
             self._series(self.prefix + "/error/rms", at, rms[heard])
         done = self._active_count + np.cumsum(active, axis=0)
