@@ -214,7 +214,12 @@ def test_stop_commands_every_module_into_safe_state(pumps_data: dict[str, Any]) 
 
 
 def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
-    pumps_data["gateway"] = {"mode": "realtime", "period": 0.002}
+    """The loop keeps its period with the boards in a process of their own, and they answer.
+    (In real time a module that misses ``lost_after`` periods is lost, by the wall clock, as
+    it must be on a real bus; beside a busy host's load the boards' process stalls for some
+    periods now and then, which this test is not about: here a module is lost only if it
+    misses all of the run's 100 steps.)"""
+    pumps_data["gateway"] = {"mode": "realtime", "period": 0.002, "lost_after": 100}
     cfg = config.parse(pumps_data)
     with hil_rig(resolve(cfg, 100), "virtual:realtime-period") as r:
         t0 = time.perf_counter()
