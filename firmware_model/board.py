@@ -76,9 +76,9 @@ class _Step:
 
 
 @cache
-def _codec(n_modules: int, id_offset: int) -> Codec:
+def _codec(n_modules: int, id_offset: int, fd: bool) -> Codec:
     """One codec per system for all its boards (its frame layouts compiled once)."""
-    return Codec(n_modules, id_offset)
+    return Codec(n_modules, id_offset, fd=fd)
 
 
 class ModuleBoard(Board):
@@ -89,7 +89,7 @@ class ModuleBoard(Board):
     def __init__(self, spec: BoardSpec, measure: Measure | None = None) -> None:
         super().__init__(spec, measure)
         self._x = spec.x0
-        self.codec = _codec(spec.n_modules, spec.id_offset)
+        self.codec = _codec(spec.n_modules, spec.id_offset, spec.fd)
         self.guard = RxGuard(self.codec)
         self._own_ids = frozenset(
             self.codec.frame_id(f, self.module) for f in (State, Emcy, Heartbeat, SdoResponse)

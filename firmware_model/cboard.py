@@ -26,10 +26,16 @@ from thmas_hil.system import plant_for
 
 SOURCE = Path(__file__).parent / "c"
 #: what the core's sources include (a change to any of them rebuilds it)
-HEADERS = [SOURCE / "thmas_board.h", SOURCE / "thmas.h", SOURCE / "thmas_topology.h"]
+HEADERS = [SOURCE / "thmas_board.h", SOURCE / "thmas.h", SOURCE / "thmas_topology.h",
+           SOURCE / "thmas_formats.h", SOURCE / "thmas_plant.h"]  # fmt: skip
 
 _SEND = ctypes.CFUNCTYPE(
-    None, ctypes.c_void_p, ctypes.c_uint32, ctypes.POINTER(ctypes.c_uint8), ctypes.c_uint8
+    None,
+    ctypes.c_void_p,
+    ctypes.c_uint32,
+    ctypes.POINTER(ctypes.c_uint8),
+    ctypes.c_uint8,
+    ctypes.c_bool,
 )
 _READ = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_void_p)
 _APPLY = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_double, ctypes.c_uint32)
@@ -90,7 +96,7 @@ def library() -> ctypes.CDLL:
     lib.thmas_board_init.restype = ctypes.c_bool
     lib.thmas_board_init.argtypes = [ctypes.c_void_p, ctypes.c_uint16, ctypes.c_uint16,
                                      ctypes.c_uint16, ctypes.c_double, ctypes.c_double,
-                                     ctypes.c_bool, _Hw]  # fmt: skip
+                                     ctypes.c_bool, ctypes.c_bool, _Hw]  # fmt: skip
     lib.thmas_board_boot.argtypes = [ctypes.c_void_p, ctypes.c_double]
     lib.thmas_board_tick.argtypes = [ctypes.c_void_p, ctypes.c_double]
     lib.thmas_board_rx.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Frame), ctypes.c_double]
@@ -126,7 +132,7 @@ class CBoard(Board):
                        _SAFE(lambda _ctx: None))  # fmt: skip
         if not self._lib.thmas_board_init(
             self._mem, spec.module, spec.n_modules, spec.id_offset, spec.watchdog,
-            spec.heartbeat, spec.autostart, self._hw,
+            spec.heartbeat, spec.autostart, spec.fd, self._hw,
         ):  # fmt: skip
             raise ThmasError(f"C board {spec.module} of N = {spec.n_modules}: ids out of range")
         self._frame = _Frame()
@@ -135,10 +141,23 @@ class CBoard(Board):
 
     # -- the hardware seam ----------------------------------------------------------------------
     def _send(
-        self, _ctx: int, frame_id: int, data: "ctypes._Pointer[ctypes.c_uint8]", length: int
+        self,
+        _ctx: int,
+        frame_id: int,
+        data: "ctypes._Pointer[ctypes.c_uint8]",
+        length: int,
+        fd: bool,
     ) -> None:
         raw = ctypes.string_at(data, length)
-        self.out.append(can.Message(arbitration_id=frame_id, data=raw, is_extended_id=False))
+        self.out.append(
+            can.Message(
+                arbitration_id=frame_id,
+                data=raw,
+                is_extended_id=False,
+                is_fd=fd,
+                bitrate_switch=fd,
+            )
+        )
 
     def _read(self, _ctx: int) -> float:
         return self.measured(self._x)
@@ -219,7 +238,7 @@ def socketcan_command(cfg: Config, iface: str, ids: list[int]) -> list[str]:
             "--omega", repr(p.omega), "--ts", repr(p.Ts), "--phase", repr(p.phase),
             "--offset", str(cfg.can.id_offset), "--watchdog", repr(mc.watchdog),
             "--heartbeat", repr(mc.heartbeat)]  # fmt: skip
-    return args + (["--autostart"] if mc.autostart else [])
+    return args + (["--autostart"] if mc.autostart else []) + (["--fd"] if cfg.can.fd else [])
 
 
 def to_frame(msg: can.Message, f: _Frame) -> _Frame:

@@ -32,6 +32,8 @@ class BoardSpec:
     heartbeat: float
     autostart: bool = False
     id_offset: int = 0
+    #: a CAN FD network (``can.fd``): the protocol's own frames are CAN FD frames
+    fd: bool = False
 
 
 @dataclass

@@ -41,6 +41,7 @@ from firmware_model.board import ModuleBoard
 from firmware_model.cboard import CBoard
 from firmware_model.faults import FaultInjector
 from firmware_model.interface import Board, BoardSpec
+from thmas_hil.algorithm.plant import Plant
 from thmas_hil.config import Config
 from thmas_hil.errors import FrameError, StoppedError, ThmasError
 from thmas_hil.protocol.codec import Codec
@@ -97,6 +98,13 @@ def receive_ids(codec: Codec) -> list[int]:
     """The frame IDs boards listen to (kernel filters): NMT, the gateway's frames, all STATEs
     and their SDO requests."""
     return codec.ids(Nmt, Sync, Reference, Gain, Safe, State, SdoRequest)
+
+
+def board_spec(cfg: Config, module: int, plant: Plant) -> BoardSpec:
+    """How board ``module`` of ``cfg`` is set up (``modules.*``, ``can.*``)."""
+    mc = cfg.modules
+    return BoardSpec(module, cfg.system.N, cfg.initial.x[module - 1], plant, mc.watchdog,
+                     mc.heartbeat, mc.autostart, cfg.can.id_offset, cfg.can.fd)  # fmt: skip
 
 
 class ModuleRack:
@@ -172,14 +180,14 @@ class ModuleRack:
         boards: list[Board] = []
         injectors = {}
         for i in ids:
-            spec = BoardSpec(i, cfg.system.N, cfg.initial.x[i - 1], plant, mc.watchdog,
-                             mc.heartbeat, mc.autostart, cfg.can.id_offset)  # fmt: skip
+            spec = board_spec(cfg, i, plant)
             faults = [f for f in mc.faults if f.module == i]
             inj = FaultInjector(faults) if faults else None
             if inj is not None:
                 injectors[i] = inj
             boards.append(kind(spec, inj.measure if inj is not None else None))
-        codec = codec if codec is not None else Codec(cfg.system.N, cfg.can.id_offset)
+        codec = codec if codec is not None else Codec(cfg.system.N, cfg.can.id_offset,
+                                                     fd=cfg.can.fd)  # fmt: skip
         return cls(boards, bus, watchdog=mc.watchdog, codec=codec, injectors=injectors,
                    clock=clock, rig=rig)  # fmt: skip
 
@@ -416,7 +424,7 @@ def _serve(
         # the gateway's own note says so)
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    codec = Codec(cfg.system.N, cfg.can.id_offset)
+    codec = Codec(cfg.system.N, cfg.can.id_offset, fd=cfg.can.fd)
     filters = receive_ids(codec)
     handle: can.BusABC
     if isinstance(bus, socket.socket):

@@ -21,21 +21,61 @@ from thmas_hil.assembly import hil_rig
 from thmas_hil.cli.main import main
 from thmas_hil.config import RealtimeConfig
 from thmas_hil.errors import ConfigError
-from thmas_hil.protocol.bustime import frame_bits, step_bus_time
+from thmas_hil.protocol.bustime import BitRates, fd_frame_bits, frame_bits, step_bus_time
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing.campaign import emulated_rig
 from thmas_hil.transport.pairbus import PairBus, pair
 
+#: a classic CAN bus of 1 Mbit/s (its data rate is not used: no frame is CAN FD)
+CLASSIC = BitRates(1_000_000, 5_000_000)
+
 
 def test_frame_bits_are_those_of_iso_11898() -> None:
     assert frame_bits(8, worst=False) == 111 and frame_bits(8, worst=True) == 135
     assert frame_bits(0, worst=False) == 47 and frame_bits(0, worst=True) == 55
-    t = step_bus_time(Codec(12), 12, 1_000_000)
+    t = step_bus_time(Codec(12), 12, CLASSIC)
     assert t.frames == 1 + 12 + 2  # SYNC, 12 STATEs, REF and GAIN
     assert t.best == pytest.approx(15 * 111e-6) and t.worst == pytest.approx(15 * 135e-6)
-    assert step_bus_time(Codec(100), 100, 500_000).frames == 3 + 100 + 2  # 3 SYNC segments
+    assert step_bus_time(Codec(100), 100, BitRates(500_000, 500_000)).frames == 3 + 100 + 2
+
+
+def test_fd_frame_bits_are_those_of_iso_11898_2015() -> None:
+    """Counted by hand from the standard's fields: 17 + 13 bits at the nominal rate; ESI and
+    DLC, the data, stuff count and CRC-17 (CRC-21 above 16 bytes) with their fixed stuff bits
+    (one before every 4 bits: 6 for 4 + 17, 7 for 4 + 21) at the data rate."""
+    assert fd_frame_bits(8, worst=False) == (30, 5 + 64 + 21 + 6)
+    assert fd_frame_bits(0, worst=False) == (30, 5 + 21 + 6)
+    assert fd_frame_bits(64, worst=False) == (30, 5 + 512 + 25 + 7)
+    # dynamic stuffing: one bit per 4 of the 17 + 5 + 8n from SOF to the data's end, at most
+    # 4 of them in the 17 nominal-rate bits
+    assert fd_frame_bits(8, worst=True) == (34, 96 + (86 - 1) // 4 - 4)
+    with pytest.raises(ValueError, match="no data length of 9"):
+        fd_frame_bits(9, worst=False)
+
+
+def test_n12_at_1_ms_fits_can_fd_and_not_classic_can(pumps_data: dict[str, Any]) -> None:
+    """Issue 26: N = 12 at Ts = 1 ms is accepted at 1/5 Mbit/s CAN FD and refused at classic
+    1 Mbit/s, with the numbers."""
+    classic = step_bus_time(Codec(12), 12, CLASSIC)
+    fd = step_bus_time(Codec(12, fd=True), 12, BitRates(1_000_000, 5_000_000))
+    assert fd.frames == classic.frames == 15
+    assert fd.best == pytest.approx(15 * (30e-6 + 96 / 5e6))  # 49.2 us a frame
+    assert classic.verdict(0.001)[0] is not None
+    assert fd.verdict(0.001) == (None, None)
+    pumps_data["can"] = {"fd": True}
+    gw_cfg = _realtime(pumps_data, 0.001, n=12)
+    bus = can.Bus(interface="virtual", channel="fd-fits")
+    try:
+        gw = Gateway(resolve(gw_cfg), bus, rates=BitRates(1_000_000, 5_000_000))
+        assert not gw.warnings
+        # FD at 1/1 Mbit/s: 126 bits a frame, more than classic CAN's 111
+        with pytest.raises(ConfigError) as e:
+            Gateway(resolve(gw_cfg), bus, rates=BitRates(1_000_000, 1_000_000))
+        assert "15 frames take 1890-2205 us at 1/1 Mbit/s CAN FD" in str(e.value)
+    finally:
+        bus.shutdown()
 
 
 def _realtime(data: dict[str, Any], period: float, n: int = 4) -> config.Config:
@@ -53,14 +93,14 @@ def test_a_period_the_bus_cannot_carry_is_refused_before_step_0(
     bus = can.Bus(interface="virtual", channel="refused")
     try:
         with pytest.raises(ConfigError) as e:
-            Gateway(resolve(cfg), bus, bitrate=1_000_000)
+            Gateway(resolve(cfg), bus, rates=CLASSIC)
         assert e.value.key == "gateway.period"
         assert "15 frames take 1665-2025 us at 1 Mbit/s" in str(e.value)
         assert "at least 2531 us" in str(e.value)
         # worst-case stuffing does not fit 2 ms: warned (said before step 0), not refused
-        gw = Gateway(resolve(_realtime(pumps_data, 0.002, n=12)), bus, bitrate=1_000_000)
+        gw = Gateway(resolve(_realtime(pumps_data, 0.002, n=12)), bus, rates=CLASSIC)
         assert len(gw.warnings) == 1 and "with bit stuffing" in gw.warnings[0]
-        assert not Gateway(resolve(_realtime(pumps_data, 0.003, n=12)), bus, bitrate=10**6).warnings
+        assert not Gateway(resolve(_realtime(pumps_data, 0.003, n=12)), bus, rates=CLASSIC).warnings
         # a virtual bus has no wire time: 1 ms is fine there
         assert not Gateway(resolve(_realtime(pumps_data, 0.001, n=12)), bus).warnings
     finally:

@@ -11,6 +11,7 @@ import pytest
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.cli.main import main
+from thmas_hil.errors import BusError
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import State, Sync
 from thmas_hil.results.conformance import ConformanceReport, check, read_trace
@@ -22,10 +23,10 @@ from thmas_hil.transport.canbus import trace_output
 STEPS = 120
 
 
-def _run(example: str, log: Path, steps: int = STEPS) -> tuple[int, int]:
-    """A gateway and its boards (a thread) for ``steps`` steps with ``--log``; returns the
-    frames sent by the gateway and by the boards."""
-    cfg = config.load(f"config/{example}.yaml")
+def _run(example: str, log: Path, steps: int = STEPS, fd: bool = False) -> tuple[int, int]:
+    """A gateway and its boards (a thread) for ``steps`` steps with ``--log`` (on a CAN FD
+    network with ``fd``); returns the frames sent by the gateway and by the boards."""
+    cfg = config.load(f"config/{example}.yaml").derive(can={"fd": fd})
     out = trace_output(str(log), force=True)
     with hil_rig(resolve(cfg, steps), f"virtual:trace-{log.name}", log=out) as rig:
         rig.gateway.run(steps)
@@ -40,6 +41,31 @@ def test_log_writes_every_frame_in_every_format(tmp_path: Path, suffix: str) -> 
     frames = list(can.LogReader(str(path)))
     assert len(frames) == tx + boards  # both directions, every frame
     assert all(not m.is_extended_id for m in frames)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_an_fd_networks_trace_keeps_the_format_and_conforms(tmp_path: Path, suffix: str) -> None:
+    """``can.fd``: the traces that hold CAN FD frames keep them so (SYNC, STATE ... FD with
+    bit rate switching, CiA 301's classic), and ``check`` finds the run conforming."""
+    path = tmp_path / f"run{suffix}"
+    tx, boards = _run("pumps", path, 40, fd=True)
+    frames = list(can.LogReader(str(path)))
+    assert len(frames) == tx + boards
+    codec = Codec(4, fd=True)
+    for m in frames:
+        frame = codec.decode(m)  # of the format the network gives it, or it raises
+        assert m.is_fd is m.bitrate_switch is codec.is_fd(type(frame))
+    assert sum(m.is_fd for m in frames) > 40 * 5 > 0
+    cfg = config.load("config/pumps.yaml").derive(can={"fd": True})
+    report = ConformanceReport()
+    assert check(resolve(cfg, 40), read_trace(str(path), codec, report)).ok
+
+
+@pytest.mark.parametrize("suffix", [".trc", ".csv"])
+def test_a_trace_writer_that_loses_fd_frames_is_refused(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"run{suffix}"
+    with pytest.raises(BusError, match=rf"{suffix} writer .*use .blf, .asc or .log"):
+        _run("pumps", path, 5, fd=True)
 
 
 @pytest.fixture(scope="module")
@@ -92,16 +118,20 @@ def test_a_board_that_skips_a_step(clean: dict[str, list[str]], tmp_path: Path) 
     )
 
 
-def test_a_board_that_answers_late(clean: dict[str, list[str]], tmp_path: Path) -> None:
-    """Module 2's STATE of step 60 comes after the SYNC of step 61."""
+@pytest.mark.parametrize("steps_late", [1, 3])
+def test_a_board_that_answers_late(
+    clean: dict[str, list[str]], tmp_path: Path, steps_late: int
+) -> None:
+    """Module 2's STATE of step 60 comes after the SYNC of step 60 + ``steps_late``: lateness,
+    its own verdict, and not a wrong value (the law is checked on the state of its step)."""
     lines = list(clean["pumps"])
     i = _states(lines, 2)[60]
     late = lines.pop(i)
-    sync = next(j for j in range(i, len(lines)) if _frame(lines[j])[0] == 0x200)
-    lines.insert(sync + 1, late)
+    syncs = [j for j in range(i, len(lines)) if _frame(lines[j])[0] == 0x200]
+    lines.insert(syncs[steps_late - 1] + 1, late)
     report = _check("pumps", lines, tmp_path)
-    assert report.violations["state_missing"] >= 1
-    assert report.violations["state_wrong_step"] == 1
+    assert dict(report.violations) == {"state_late": 1}, str(report)
+    assert f"k = 60: module 2's STATE came after the SYNC of step {60 + steps_late}" in str(report)
 
 
 def test_a_board_that_applies_the_wrong_input(clean: dict[str, list[str]], tmp_path: Path) -> None:

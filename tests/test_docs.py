@@ -136,7 +136,7 @@ def test_every_config_key_named_exists() -> None:
 
 def test_the_example_client_decodes_the_telemetry(tmp_path: Path) -> None:
     """``docs/examples/zenoh_client.py`` (zenoh and struct only) against a gateway process,
-    logged in as the recorder: consecutive steps, N states, the profile's x_L."""
+    logged in as the recorder: consecutive steps, N states, x_L as the profile gives it."""
     path = write_system(tmp_path, ["gw0"], steps=10**6)
     cfg = config.load(path)
     sup = subprocess.Popen(
@@ -161,5 +161,7 @@ def test_the_example_client_decodes_the_telemetry(tmp_path: Path) -> None:
     assert len(samples) == 20
     ks = [s["k"] for s in samples]
     assert ks == list(range(ks[0], ks[0] + 20))  # every step, in order
-    assert all(len(s["x"]) == cfg.system.N and s["x_L"] == 10.0 for s in samples)
+    # the profile's references (where in it the client came in depends on the host's load)
+    references = {e.x_L for e in cfg.supervisor.profile}
+    assert all(len(s["x"]) == cfg.system.N and s["x_L"] in references for s in samples)
     assert all(1 <= len(s["active"]) <= cfg.system.N for s in samples)

@@ -26,7 +26,7 @@ from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Sync
-from thmas_hil.results.rerun_recorder import RerunRecorder, read_recording
+from thmas_hil.results.rerun_recorder import RerunRecorder, read_recording, recorded_followers
 from thmas_hil.runner import run_system
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
@@ -245,7 +245,6 @@ def test_a_whole_rig_frozen_twice_loses_nothing(tmp_path: Path) -> None:
     assert proc.returncode == 0, err
     assert running, "the run ended before it was frozen: make it longer"
     assert "module_lost" not in (tmp_path / "run" / "events.log").read_text()
-    rows = read_recording(tmp_path / "run" / "recording.rrd")["/x"]
-    got = np.array([rows[k] for k in sorted(rows)], dtype=np.float64)[:, :4]
+    got = recorded_followers(tmp_path / "run" / "recording.rrd", 4)
     sim = simulate(resolve(config.load(ROOT / "config" / "pumps.yaml"), steps), heard="float32")
     np.testing.assert_array_equal(got, sim.followers.astype(np.float32).astype(np.float64))

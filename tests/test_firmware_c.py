@@ -3,14 +3,11 @@ reordered, lost, corrupted and forged frames, NMT commands, watchdog gaps) in, b
 frames and bit-identical states out. ``tools/c_check`` runs this file under AddressSanitizer
 and UndefinedBehaviorSanitizer, and the frame handler's fuzz run."""
 
-import contextlib
 import os
 import random
 import struct
 import subprocess
-from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
 
 import can
 import numpy as np
@@ -20,29 +17,20 @@ from hypothesis import strategies as st
 
 from firmware_model.board import ModuleBoard
 from firmware_model.cboard import SOURCE, CBoard, socketcan_command
-from firmware_model.interface import BoardSpec
+from firmware_model.rack import board_spec
+from tests.board_scripts import Script, scenario, system
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.errors import ThmasError
-from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
-    ALIVE_MODULO,
-    FRAME_TYPES,
-    K_MODULO,
     MAX_NODES,
-    Emcy,
-    FaultCode,
     Gain,
     Nmt,
     NmtCommand,
-    NmtState,
     Reference,
-    Safe,
-    SdoRequest,
     State,
     TopologyCode,
     sync_frames,
-    topology_code,
 )
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import plant_for, resolve
@@ -80,17 +68,14 @@ class Pair:
     clock: Clock = field(default_factory=Clock)
 
     def __post_init__(self) -> None:
-        mc = self.cfg.modules
-        spec = BoardSpec(self.module, self.cfg.system.N, self.cfg.initial.x[self.module - 1],
-                         plant_for(self.cfg), mc.watchdog, mc.heartbeat, mc.autostart,
-                         self.cfg.can.id_offset)  # fmt: skip
+        spec = board_spec(self.cfg, self.module, plant_for(self.cfg))
         self.py = ModuleBoard(spec)
         self.c = CBoard(spec)
         self.frames = 0
 
     def check(self, py_out: list[can.Message], c_out: list[can.Message], what: str) -> None:
-        got = [(m.arbitration_id, bytes(m.data)) for m in c_out]
-        want = [(m.arbitration_id, bytes(m.data)) for m in py_out]
+        got = [(m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch) for m in c_out]
+        want = [(m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch) for m in py_out]
         assert got == want, f"{what}: frames differ"
         assert struct.pack("<d", self.c.x) == struct.pack("<d", self.py.x), f"{what}: x differs"
         assert self.c.nmt == self.py.nmt, what
@@ -110,150 +95,6 @@ class Pair:
         self.check(self.py.tick(t), self.c.tick(t), f"tick at {t}")
 
 
-def system(n: int, quantised: bool, topology: str, mmc: bool, x0: list[float]) -> config.Config:
-    plant: dict[str, Any] = {"kind": "integrator", "w": 0.5}
-    if mmc:
-        plant = {"kind": "mmc", "C": 0.5, "i_arm": 10.0, "i_ac": 40.0, "f_ac": 50.0}
-    return config.parse({
-        "system": {"name": "diff", "N": n, "Ts": 1.0e-4, "M": 10, "steps": 100},
-        "plant": plant,
-        "control": {"k_fb": 0.01, "quantised": quantised, "topology": topology,
-                    "allow_unstable_gain": True},
-        "initial": {"x": x0},
-        "supervisor": {"profile": [{"m": 0, "sigma": 1, "x_L": 100.0}]},
-        "modules": {"watchdog": 0.5, "heartbeat": 1.0},
-    })  # fmt: skip
-
-
-class Script:
-    """A gateway and the other boards, as frames: valid steps, and the ways a bus spoils them."""
-
-    def __init__(self, cfg: config.Config, module: int, rng: random.Random) -> None:
-        self.cfg, self.module, self.rng = cfg, module, rng
-        self.n = cfg.system.N
-        self.codec = Codec(self.n, cfg.can.id_offset)
-        self.k = 0
-        self.alive = {"ref": 0, "gain": 0} | {j: 0 for j in range(1, self.n + 1)}
-
-    def _next(self, key: str | int) -> int:
-        """The next alive counter; now and then a jump (frames lost, or an old one replayed)."""
-        jump = 1 if self.rng.random() > 0.08 else self.rng.randint(2, ALIVE_MODULO - 1)
-        self.alive[key] = (self.alive[key] + jump) % ALIVE_MODULO
-        return self.alive[key]
-
-    def parameters(self) -> list[can.Message]:
-        r = self.rng
-        topo = r.choice(["ring", "bidirectional-ring", "star"])
-        return [
-            self.codec.encode(Reference(r.uniform(-500, 500), 0, 1, self._next("ref"))),
-            self.codec.encode(Gain(r.choice([0.001, 0.01, 0.1, 0.25]), self.n,
-                                   topology_code(topo), r.random() < 0.6,
-                                   self._next("gain"))),
-        ]  # fmt: skip
-
-    def step(self) -> list[can.Message]:
-        """SYNC of step k (a random active set, the board often in it) and the others'
-        STATEs, with losses, reorderings, duplicates and stale ones now and then."""
-        r = self.rng
-        others = [j for j in range(1, self.n + 1) if j != self.module]
-        active = r.sample(range(1, self.n + 1), r.randint(1, self.n))
-        if r.random() < 0.7 and self.module not in active:
-            active[r.randrange(len(active))] = self.module
-        out = [self.codec.encode(s) for s in sync_frames(self.k, sorted(set(active)), self.n)]
-        for j in r.sample(others, len(others)):
-            k = self.k if r.random() > 0.05 else (self.k - 1) % K_MODULO
-            st = State(j, r.uniform(-900, 900), k, r.choice([-1, 0, 1]), True, False, False,
-                       self._next(j) if r.random() > 0.05 else self.alive[j])  # fmt: skip
-            out.append(self.codec.encode(st))
-        if r.random() < 0.2:  # lost frames
-            out = [m for m in out if r.random() > 0.15]
-        if r.random() < 0.2 and len(out) > 1:  # two frames swapped
-            i = r.randrange(len(out) - 1)
-            out[i], out[i + 1] = out[i + 1], out[i]
-        if r.random() < 0.05:  # a SYNC that does not follow on (forged or a gateway restart)
-            self.k = r.randrange(K_MODULO)
-        else:
-            self.k = (self.k + 1) % K_MODULO
-        return out
-
-    def junk(self) -> can.Message:
-        """A frame on one of the system's IDs with random bytes, sealed with a good CRC half
-        of the time (so the checks behind the CRC are exercised), or malformed."""
-        r = self.rng
-        ids = self.codec.ids(*FRAME_TYPES)
-        frame_id = r.choice(ids) if r.random() < 0.9 else r.randrange(0x800)
-        data = bytes(r.randrange(256) for _ in range(r.choice([8, 8, 8, 2, 1, 0, 7])))
-        if r.random() < 0.5 and frame_id in ids:
-            with contextlib.suppress(KeyError, IndexError):  # a length its frame has not
-                data = self.codec.seal(frame_id, data)
-        kind = r.random()
-        return can.Message(
-            arbitration_id=frame_id if kind > 0.05 else frame_id | 0x10000,
-            data=data,
-            is_extended_id=kind <= 0.05,
-            is_remote_frame=0.05 < kind <= 0.08,
-            is_fd=0.08 < kind <= 0.1,
-        )
-
-    def nmt(self) -> can.Message:
-        """CiA 301 NMT to all, to this board or another, or the gateway's SAFE."""
-        r = self.rng
-        if r.random() < 0.15:
-            return self.codec.encode(Safe(r.choice([0, self.module, (self.module % self.n) + 1])))
-        command = r.choice([NmtCommand.START] * 4 + list(NmtCommand))
-        node = r.choice([0, 0, self.module, (self.module % self.n) + 1])
-        return self.codec.encode(Nmt(command, self.codec.node(node) if node else 0))
-
-    def sdo(self) -> can.Message:
-        """An SDO request to this board (or another): reads and writes of its objects (the
-        heartbeat and watchdog times too), of objects it has not, and bad commands."""
-        r = self.rng
-        index, sub = r.choice([(0x1000, 0), (0x1001, 0), (0x1017, 0), (0x1018, 0), (0x1018, 1),
-                               (0x1018, 2), (0x1018, 3), (0x1018, 4), (0x1018, 9), (0x2000, 0),
-                               (0x2001, 0), (0x2002, 0), (0x2003, 0), (0x6000, 0)])  # fmt: skip
-        command = r.choice([0x40, 0x40, 0x2B, 0x2F, 0x23, 0x22, 0x21, 0x60, r.randrange(256)])
-        data = r.choice([0, 1, 50, 300, 1000, r.randrange(2**32)])
-        module = self.module if r.random() < 0.9 else (self.module % self.n) + 1
-        return self.codec.encode(SdoRequest(module, command, index, sub, data))
-
-    def emcy(self) -> can.Message:
-        """Another board's emergency (its alive counter as the board tracks it, or repeated)."""
-        r = self.rng
-        j = (self.module % self.n) + 1
-        code = r.choice(list(FaultCode))
-        em = Emcy(j, code, r.randrange(256), r.choice(list(NmtState)), self.k, self._next(j))
-        return self.codec.encode(em)
-
-
-def scenario(pair: Pair, script: Script, ops: int) -> Iterator[str]:
-    """Drive both boards through ``ops`` random operations; yields what each was."""
-    r = script.rng
-    pair.boot()
-    pair.frame(script.codec.encode(Nmt(NmtCommand.START, 0)))
-    for msg in script.parameters():
-        pair.frame(msg)
-    for _ in range(ops):
-        what = r.random()
-        if what < 0.6:
-            for msg in script.step():
-                pair.frame(msg)
-            pair.wait(r.choice([1e-4, 1e-3, 5e-3]))
-        elif what < 0.7:
-            for msg in script.parameters():
-                pair.frame(msg)
-        elif what < 0.8:
-            pair.frame(script.junk())
-        elif what < 0.85:
-            pair.frame(script.nmt())
-        elif what < 0.89:
-            pair.frame(script.sdo())
-        elif what < 0.9:
-            pair.frame(script.emcy())
-        else:  # a watchdog gap or a heartbeat's worth of silence
-            pair.wait(r.choice([0.2, 0.6, 1.1]))
-        yield "ok"
-
-
 #: random scenarios per run (tools/c_check --fuzz N runs many more, under the sanitizers)
 EXAMPLES = int(os.environ.get("THMAS_C_EXAMPLES", "60"))
 
@@ -265,13 +106,16 @@ EXAMPLES = int(os.environ.get("THMAS_C_EXAMPLES", "60"))
     quantised=st.booleans(),
     topology=st.sampled_from(["ring", "bidirectional-ring", "star"]),
     mmc=st.booleans(),
+    fd=st.booleans(),
 )
 def test_c_board_equals_python_board(
-    n: int, seed: int, quantised: bool, topology: str, mmc: bool
+    n: int, seed: int, quantised: bool, topology: str, mmc: bool, fd: bool
 ) -> None:
+    """Frame for frame, bit for bit (and format: CAN FD, bit rate switching) on classic and
+    CAN FD networks."""
     rng = random.Random(seed)
     x0 = [rng.uniform(50, 150) for _ in range(n)]
-    cfg = system(n, quantised, topology, mmc, x0)
+    cfg = system(n, quantised, topology, mmc, x0, fd)
     module = rng.randint(1, n)
     pair = Pair(cfg, module)
     for _ in scenario(pair, Script(cfg, module, rng), 120):
@@ -355,18 +199,23 @@ def test_the_core_fits_a_cortex_m4() -> None:
     assert bss >= 4 * (MAX_NODES + 1)  # one board's state really is in it
 
 
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
 @pytest.mark.parametrize("example", ["mmc", "pumps"])
-def test_a_rack_of_c_boards_runs_the_hil_loop_as_the_simulator(example: str) -> None:
+def test_a_rack_of_c_boards_runs_the_hil_loop_as_the_simulator(example: str, fd: bool) -> None:
     """``modules.impl: c``: the gateway against a rack of C boards (each frame handed to all
-    of them in one call) gives the simulator's trajectory bit for bit."""
+    of them in one call) gives the simulator's trajectory bit for bit, on classic CAN and CAN
+    FD (where a frame of the other format would be dropped: none is)."""
     data = config.load(f"config/{example}.yaml").model_dump(mode="json")
     data["modules"]["impl"] = "c"
+    data["can"]["fd"] = fd
     cfg = config.parse(data)
     system = resolve(cfg, 400)
     with hil_rig(system, f"virtual:c-rack-{example}") as rig:
         assert rig.rack is not None and len(rig.rack.boards) == cfg.system.N
         assert all(isinstance(b, CBoard) for b in rig.rack.boards)
         traj = rig.gateway.run(400)
+        assert rig.codec.is_fd(State) is fd and rig.gateway.guard.rejected == 0
+        assert sum(sum(b.counters.rejected.values()) for b in rig.rack.boards) == 0
     sim = simulate(system, heard="float32")
     np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
     np.testing.assert_array_equal(traj.active, sim.active)

@@ -14,10 +14,11 @@ from thmas_hil import config
 from thmas_hil.algorithm.topology import topology
 from thmas_hil.apps.clock import RealTime
 from thmas_hil.apps.commands import HORIZON, MAX_PENDING, CommandDesk, Limits
+from thmas_hil.apps.pacing import PHASES
 from thmas_hil.assembly import hil_rig
 from thmas_hil.cli.main import main
 from thmas_hil.link.messages import Command
-from thmas_hil.protocol.frames import NmtState
+from thmas_hil.protocol.frames import NmtState, State
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing.campaign import FlakyBus, emulated_rig
@@ -36,13 +37,18 @@ class ListSource:
         return None
 
 
-@pytest.mark.parametrize(("example", "steps"), [("mmc", 3200), ("pumps", 1500)])
+@pytest.mark.parametrize(
+    ("example", "steps", "fd"),
+    [("mmc", 3200, False), ("pumps", 1500, False), ("mmc", 800, True), ("pumps", 800, True)],
+)
 def test_hil_equals_simulation_in_lockstep(
-    example: str, steps: int, request: pytest.FixtureRequest
+    example: str, steps: int, fd: bool, request: pytest.FixtureRequest
 ) -> None:
-    """Both configs include a sigma change and a reference change at m boundaries."""
+    """Both configs include a sigma change and a reference change at m boundaries; on classic
+    CAN and on CAN FD (``can.fd``: a frame of the other format would be dropped, none is)."""
     data = request.getfixturevalue(f"{example}_data")
     data["gateway"] = {"step_timeout": 5.0}  # lockstep never waits this long unless stalled
+    data["can"] = {"fd": fd}
     cfg = config.parse(data)
     system = resolve(cfg, steps)
     sim = simulate(system, heard="float32")
@@ -57,6 +63,7 @@ def test_hil_equals_simulation_in_lockstep(
         np.testing.assert_allclose(got.u, sim.u, rtol=0, atol=1e-5 * np.abs(sim.u).max())
     np.testing.assert_array_equal(got.switches(), sim.switches())
     kinds = [e.kind for e in r.gateway.events]
+    assert r.codec.is_fd(State) is fd
     assert "module_lost" not in kinds and r.gateway.guard.rejected == 0
     assert r.gateway.counters.late_steps == 0 and r.gateway.counters.tx_failed == 0
 
@@ -230,6 +237,13 @@ def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
     timing = r.gateway.timing()
     assert timing.steps == 100 and timing.period == 0.002
     assert timing.start_error is not None and timing.loop.max > 0
+    # where the loop time went: the longest step's send, collect and hand-off make it up
+    assert list(timing.phases) == list(timing.worst) == list(PHASES)
+    worst = timing.worst
+    assert worst["send"] + worst["collect"] + worst["hand-off"] == pytest.approx(
+        timing.loop.max, rel=1e-5
+    )
+    assert "the longest step: leader" in str(timing) and "% of the steps did not fit" in str(timing)
     assert r.rack is None and r.boards_pid is not None  # real time: boards in their own process
     assert r.gateway.answers > 0 and r.gateway.liveness.alive == [1, 2, 3, 4]
 

@@ -28,10 +28,11 @@ C_DIR = ROOT / "firmware_model" / "c"
 
 
 def test_generated_code_is_up_to_date(tmp_path: Path) -> None:
-    """The C packing code and the Python enums of the DBC's value tables (the one list of
-    codes: C and Python use them as generated)."""
+    """The C packing code, the Python enums of the DBC's value tables (the one list of codes:
+    C and Python use them as generated) and the frames' formats for C."""
     subprocess.run([str(ROOT / "tools" / "gen_c"), str(tmp_path), str(tmp_path)], check=True)
-    generated = {"thmas.c": C_DIR, "thmas.h": C_DIR, "codes.py": ROOT / "thmas_hil" / "protocol"}
+    generated = {"thmas.c": C_DIR, "thmas.h": C_DIR, "thmas_formats.h": C_DIR,
+                 "codes.py": ROOT / "thmas_hil" / "protocol"}  # fmt: skip
     for name, where in generated.items():
         assert (tmp_path / name).read_text() == (where / name).read_text(), (
             f"{where / name} is stale: run tools/gen_c"

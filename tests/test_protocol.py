@@ -238,6 +238,52 @@ def test_exported_dbc_decodes_every_module_frame_with_plain_cantools(
     assert "0x181-0x184  STATE" in table and "0x200        SYNC" in table
 
 
+def test_on_a_can_fd_network_the_protocols_frames_are_fd_and_cia_301s_classic() -> None:
+    """The DBC's ThmasFrameFormat: SYNC, REF, GAIN, SAFE and STATE are CAN FD frames with bit
+    rate switching (``can.fd``), NMT, EMCY, SDO and heartbeat stay classic; a frame of the other
+    format is dropped as such, naming why (with or without bit rate switching is the same
+    frame: BRS is the bus's speed, not its content)."""
+    fd, classic = Codec(4, fd=True), Codec(4)
+    network = (Sync(0, 5, 0b1011), Reference(10.0, 0, 2, 1), Gain(0.25, 4, TopologyCode.RING,
+               True, 1), Safe(0), State(2, 1.5, 5, 1, True, False, False, 3))  # fmt: skip
+    cia = (Nmt(NmtCommand.START, 0), Heartbeat(1, NmtState.OPERATIONAL),
+           Emcy(1, FaultCode.NONE, 0, NmtState.OPERATIONAL, 0, 1), SdoRequest(1, 0x40, 0x1000,
+           0, 0), SdoResponse(1, 0x43, 0x1000, 0, 0))  # fmt: skip
+    for frame in network + cia:
+        msg, plain = fd.encode(frame), classic.encode(frame)
+        assert msg.is_fd is msg.bitrate_switch is (frame in network), frame
+        assert bytes(msg.data) == bytes(plain.data) and not plain.is_fd
+        assert fd.decode(msg) == frame
+    guard = RxGuard(fd)
+    state = fd.encode(network[-1])
+    assert guard.accept(classic.encode(network[-1])) is None  # classic STATE on an FD network
+    assert "STATE is a CAN FD frame on this network (can.fd)" in str(guard.recent[-1])
+    nmt = classic.encode(cia[0])
+    fd_nmt = can.Message(arbitration_id=0, data=nmt.data, is_fd=True, is_extended_id=False)
+    assert guard.accept(fd_nmt) is None
+    assert "NMT is a classic frame on every network (CiA 301's)" in str(guard.recent[-1])
+    assert guard.counts == {RejectReason.WRONG_FORMAT: 2}
+    slow = can.Message(arbitration_id=state.arbitration_id, data=state.data, is_fd=True,
+                       is_extended_id=False)  # fmt: skip
+    assert guard.accept(slow) == network[-1]
+    assert RxGuard(classic).accept(state) is None  # and an FD STATE on a classic network
+
+
+def test_an_fd_networks_exported_dbc_says_so_to_cantools(tmp_path: Path) -> None:
+    out = tmp_path / "fd.dbc"
+    assert main(["dbc", "--modules", "4", "--fd", "--export", str(out)]) == 0
+    db = cantools.database.load_file(str(out))
+    assert isinstance(db, cantools.database.can.Database)
+    fd = {m.name for m in db.messages if m.is_fd}
+    assert fd == {"SYNC", "REF", "GAIN", "SAFE"} | {f"STATE_{i}" for i in range(1, 5)}
+    msg = Codec(4, fd=True).encode(State(3, 101.5, 7, 1, True, False, False, 2))
+    decoded = db.decode_message(msg.arbitration_id, bytes(msg.data))
+    assert isinstance(decoded, dict) and decoded["X"] == 101.5
+    classic = tmp_path / "classic.dbc"
+    assert main(["dbc", "--modules", "4", "--export", str(classic)]) == 0
+    assert not any(m.is_fd for m in cantools.database.load_file(str(classic)).messages)  # type: ignore[union-attr]
+
+
 @pytest.mark.parametrize("n_modules", [1, 127])
 @given(data=st.data())
 def test_compiled_layouts_agree_with_cantools(n_modules: int, data: st.DataObject) -> None:

@@ -36,6 +36,7 @@ from thmas_hil.protocol.frames import (
     Sync,
     active_ids,
 )
+from thmas_hil.results.rerun_recorder import recorded_followers
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import arm_config, resolve
 from thmas_hil.transport.canbus import open_bus
@@ -482,6 +483,56 @@ def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
     print(checked.stdout)
     assert checked.returncode == 0, checked.stdout + checked.stderr
     assert "301 steps" in checked.stdout and "conforms" in checked.stdout
+
+
+@pytest.mark.parametrize(("name", "impl"), [("mmc", "python"), ("pumps", "c")])
+def test_both_examples_run_over_can_fd(vcan0: str, tmp_path: Path, name: str, impl: str) -> None:
+    """Issue 26: ``can.fd: true`` over kernel SocketCAN (vcan, MTU 72): ``thmas-hil run`` with
+    the Python boards and with the C boards' SocketCAN program equals the simulator bit for bit;
+    candump's trace holds the protocol's frames as CAN FD with bit rate switching and passes
+    ``thmas-hil check``."""
+    data = example(name)
+    data["can"] = {"fd": True}
+    path = tmp_path / f"{name}-fd.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out, trace = tmp_path / "run", tmp_path / "candump.log"
+    bus = f"socketcan:{vcan0}"
+    cmd = [sys.executable, "-m", "thmas_hil.cli.main", "run", str(path), "--bus", bus,
+           "--steps", str(STEPS), "--out", str(out), "--impl", impl]  # fmt: skip
+    with trace.open("w") as sink:
+        dump = subprocess.Popen(["candump", "-L", "-r", "8388608", vcan0], stdout=sink)
+        time.sleep(0.5)
+        try:
+            done = subprocess.run(
+                cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, check=False
+            )
+        finally:
+            time.sleep(0.5)
+            dump.send_signal(signal.SIGINT)
+            dump.wait(10)
+    assert done.returncode == 0, done.stdout + done.stderr
+    cfg = config.load(path)
+    sim = simulate(resolve(cfg, STEPS), heard="float32")
+    got = recorded_followers(out / "recording.rrd", cfg.system.N)
+    np.testing.assert_array_equal(
+        got, sim.followers.astype(np.float32).astype(np.float64), _explain(out, "", done)
+    )
+    lines = trace.read_text().splitlines()
+    codec = codec_for(cfg)
+    state, heartbeat = (f"{codec.frame_id(c, 1):03X}" for c in (State, Heartbeat))
+    # candump writes an FD frame as ID##F DATA, F its flags (1: bit rate switch, 4: FDF)
+    flags = [int(line.split("##")[1][0], 16) for line in lines if f" {state}##" in line]
+    assert len(flags) >= STEPS and all(f & 1 for f in flags)  # STATE: FD, with BRS
+    assert not any(f" {state}#" in line and "##" not in line for line in lines)
+    assert any(f" {heartbeat}#" in line for line in lines)  # heartbeat: classic (CiA 301)
+    assert not any(f" {heartbeat}##" in line for line in lines)
+    checked = subprocess.run(
+        [sys.executable, "-m", "thmas_hil.cli.main", "check", str(trace), "--config",
+         str(path), "--steps", str(STEPS)],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
+    )  # fmt: skip
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    assert f"{STEPS + 1} steps" in checked.stdout and "conforms" in checked.stdout
 
 
 def _explain(out: Path, suffix: str, done: subprocess.CompletedProcess[str]) -> str:

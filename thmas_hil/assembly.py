@@ -30,6 +30,7 @@ from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import BusError, ConfigError
+from thmas_hil.protocol.bustime import BitRates
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.system import ResolvedSystem
 from thmas_hil.transport.canbus import Trace, kernel_filters, open_bus
@@ -63,7 +64,13 @@ CURRENT_CHUNK = 1 << 20
 
 def codec_for(cfg: Config) -> Codec:
     """The rig's one codec (frame layouts compiled once)."""
-    return Codec(cfg.system.N, cfg.can.id_offset)
+    return Codec(cfg.system.N, cfg.can.id_offset, fd=cfg.can.fd)
+
+
+def bus_options(cfg: Config, bus_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """python-can's options for a bus of ``cfg``'s network: ``fd`` on a CAN FD network
+    (``can.fd``; SocketCAN then takes CAN FD frames), the caller's own options winning."""
+    return {"fd": True} | bus_kwargs if cfg.can.fd else bus_kwargs
 
 
 def gateway_ids(codec: Codec) -> list[int]:
@@ -91,7 +98,7 @@ def module_rack(
 ) -> ModuleRack:
     """Emulated boards (all of them by default; ``impl`` overrides ``modules.impl``) on a bus
     handle of their own; ``rig`` links them to a gateway of this process."""
-    handle = open_bus(bus, filters=receive_ids(codec), **kwargs)
+    handle = open_bus(bus, filters=receive_ids(codec), **bus_options(cfg, kwargs))
     ids = ids if ids is not None else range(1, cfg.system.N + 1)
     return ModuleRack.from_config(cfg, ids, handle, codec=codec, impl=impl, rig=rig)
 
@@ -154,15 +161,19 @@ def hil_rig(
     real boards do. Everything is shut down when the block ends."""
     cfg = system.config
     codec = codec_for(cfg)
+    bus_kwargs = bus_options(cfg, bus_kwargs)
     mode = mode or cfg.gateway.mode
     if boards is None:
         boards = cfg.gateway.realtime.boards if mode == "realtime" else "thread"
     spec = BusSpec.parse(bus)
     paired = modules and boards == "process" and spec.interface in UNTIMED
-    bitrate = (
+    rates = (
         None
         if paired or spec.interface in UNTIMED
-        else (bus_kwargs.get("bitrate") or cfg.can.bitrate)
+        else BitRates(
+            bus_kwargs.get("bitrate") or cfg.can.bitrate,
+            bus_kwargs.get("data_bitrate") or cfg.can.data_bitrate,
+        )
     )
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
@@ -184,7 +195,7 @@ def hil_rig(
             handle = wrap(handle)
             stack.callback(handle.shutdown)
         gateway = Gateway(
-            system, handle, source, mode=mode, codec=codec, bitrate=bitrate, boards=evidence
+            system, handle, source, mode=mode, codec=codec, rates=rates, boards=evidence
         )
         yield Rig(system, codec, gateway, rack, bus, pid)
 

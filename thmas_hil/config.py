@@ -352,6 +352,21 @@ class CanConfig(_Strict):
     id_offset: int = Field(default=0, ge=0, le=126)
     #: the bus's (nominal) bit rate (bit/s): a real-time period must carry a step's frames
     bitrate: int = Field(default=1_000_000, ge=10_000, le=1_000_000)
+    #: a CAN FD network: the protocol's own frames (SYNC, REF, GAIN, SAFE, STATE) are CAN FD
+    #: frames with bit rate switching, CiA 301's stay classic (the DBC's ThmasFrameFormat);
+    #: every board and the gateway must be set alike
+    fd: bool = False
+    #: CAN FD's data-phase bit rate (bit/s), with ``fd``
+    data_bitrate: int = Field(default=5_000_000, ge=10_000, le=8_000_000)
+
+    @model_validator(mode="after")
+    def _rates(self) -> Self:
+        if self.fd and self.data_bitrate < self.bitrate:
+            raise ValueError(
+                f"can.data_bitrate {self.data_bitrate} is below can.bitrate {self.bitrate}: "
+                "CAN FD's data phase is at least as fast as its arbitration"
+            )
+        return self
 
 
 class Config(_Strict):

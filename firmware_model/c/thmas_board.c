@@ -5,6 +5,7 @@
 #include "thmas_board.h"
 
 #include "thmas.h"
+#include "thmas_formats.h"
 #include "thmas_topology.h"
 
 #define NONE8 0xFFu
@@ -41,10 +42,17 @@ static uint16_t node_of(const thmas_board_t *b)
     return (uint16_t)(b->id_offset + b->module);
 }
 
-static void seal_and_send(thmas_board_t *b, uint32_t id, uint8_t *data, uint8_t len)
+static bool protected_frame(uint32_t base);
+
+/* codec.encode: one of the board's frames (DBC frame ID `base`, + its node-ID), its E2E CRC
+   in the last byte where it has one, CAN FD on a CAN FD network where the DBC says so */
+static void transmit(thmas_board_t *b, uint32_t base, uint8_t *data, uint8_t len)
 {
-    data[len - 1u] = thmas_frame_crc(id, data, len, (uint8_t)(len - 1u));
-    b->hw.send(b->hw.ctx, id, data, len);
+    uint32_t id = base + node_of(b);
+    if (protected_frame(base)) {
+        data[len - 1u] = thmas_frame_crc(id, data, len, (uint8_t)(len - 1u));
+    }
+    b->hw.send(b->hw.ctx, id, data, len, b->fd && thmas_network_format(base));
 }
 
 /* board._on_the_wire: the state a heartbeat says (safe state is operational: STATE goes on) */
@@ -67,7 +75,7 @@ static void send_heartbeat(thmas_board_t *b, uint8_t state, double now)
 {
     uint8_t data[THMAS_HEARTBEAT_LENGTH] = {on_the_wire(state)};
     b->last_heartbeat = now;
-    b->hw.send(b->hw.ctx, THMAS_HEARTBEAT_FRAME_ID + node_of(b), data, sizeof data);
+    transmit(b, THMAS_HEARTBEAT_FRAME_ID, data, sizeof data);
 }
 
 /* board._emcy */
@@ -82,7 +90,7 @@ static void send_emcy(thmas_board_t *b)
     s.k = b->k_wire;
     s.alive = b->alive_emcy;
     (void)thmas_emcy_pack(data, &s, sizeof data);
-    seal_and_send(b, THMAS_EMCY_FRAME_ID + node_of(b), data, sizeof data);
+    transmit(b, THMAS_EMCY_FRAME_ID, data, sizeof data);
 }
 
 /* board._state */
@@ -99,12 +107,12 @@ static void send_state(thmas_board_t *b, uint16_t k)
     s.fault = b->fault != THMAS_FAULT_NONE;
     s.alive = b->alive_state;
     (void)thmas_state_pack(data, &s, sizeof data);
-    seal_and_send(b, THMAS_STATE_FRAME_ID + node_of(b), data, sizeof data);
+    transmit(b, THMAS_STATE_FRAME_ID, data, sizeof data);
 }
 
 /* -- life cycle ------------------------------------------------------------------------------ */
 bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uint16_t id_offset,
-                      double watchdog, double heartbeat, bool autostart, thmas_hw_t hw)
+                      double watchdog, double heartbeat, bool autostart, bool fd, thmas_hw_t hw)
 {
     if (n_modules < 1u || module < 1u || module > n_modules ||
         (uint32_t)id_offset + n_modules > THMAS_MAX_MODULES || !(watchdog >= 0.0005) ||
@@ -118,6 +126,7 @@ bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uin
     b->watchdog_ms = b->watchdog_ms0 = (uint16_t)(watchdog * 1000.0 + 0.5); /* board.ms */
     b->heartbeat_ms = b->heartbeat_ms0 = (uint16_t)(heartbeat * 1000.0 + 0.5);
     b->autostart = autostart;
+    b->fd = fd;
     b->hw = hw;
     b->nmt = THMAS_BOOT_UP;
     b->quantised = true;
@@ -305,7 +314,7 @@ static void sdo_send(thmas_board_t *b, uint8_t command, const struct thmas_sdo_r
     struct thmas_sdo_response_t s = {command, r->index, r->subindex, data};
     uint8_t out[THMAS_SDO_RESPONSE_LENGTH];
     (void)thmas_sdo_response_pack(out, &s, sizeof out);
-    b->hw.send(b->hw.ctx, THMAS_SDO_RESPONSE_FRAME_ID + node_of(b), out, sizeof out);
+    transmit(b, THMAS_SDO_RESPONSE_FRAME_ID, out, sizeof out);
 }
 
 /* objects.sdo_answer: expedited upload and download */
@@ -785,20 +794,20 @@ static thmas_rx_t rx_state(thmas_board_t *b, const frame_of_t *fr, const thmas_f
 thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
 {
     frame_of_t fr;
-    if (f->extended || f->remote || f->error || f->fd) {
+    if (f->extended || f->remote || f->error) {
         return reject(b, THMAS_RX_WRONG_FORMAT);
     }
-    if (f->len > 8u) {
-        return reject(b, THMAS_RX_WRONG_LENGTH);
-    }
     bool known = frame_of(b, f->id, &fr);
-    if (fr.module == b->module && fr.base != THMAS_SDO_REQUEST_FRAME_ID) {
+    if (known && f->fd != (b->fd && thmas_network_format(fr.base))) {
+        return reject(b, THMAS_RX_WRONG_FORMAT); /* CAN FD where classic, or back */
+    }
+    if (f->len <= 8u && fr.module == b->module && fr.base != THMAS_SDO_REQUEST_FRAME_ID) {
         return reject(b, THMAS_RX_OWN_ID); /* its STATE, EMCY, heartbeat or SDO answer */
     }
     if (!known) {
         return reject(b, THMAS_RX_UNKNOWN_ID);
     }
-    if (f->len != length_of(fr.base)) {
+    if (f->len != length_of(fr.base)) { /* (over 8 bytes: no frame of the protocol) */
         return reject(b, THMAS_RX_WRONG_LENGTH);
     }
     if (protected_frame(fr.base) &&

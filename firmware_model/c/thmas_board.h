@@ -58,7 +58,7 @@ enum { THMAS_FAULT_NONE = THMAS_EMCY_ERROR_CODE_NONE_CHOICE,
 /* Why a received frame was dropped (as thmas_hil.protocol.codec.RejectReason). */
 typedef enum {
     THMAS_RX_OK = 0,
-    THMAS_RX_WRONG_FORMAT, /* extended, remote, error or FD frame */
+    THMAS_RX_WRONG_FORMAT, /* extended, remote or error frame; CAN FD where classic, or back */
     THMAS_RX_UNKNOWN_ID,
     THMAS_RX_WRONG_LENGTH,
     THMAS_RX_BAD_CRC,
@@ -71,7 +71,8 @@ typedef enum {
     THMAS_RX_REASONS
 } thmas_rx_t;
 
-/* A received CAN frame. */
+/* A received CAN frame (len over 8: a CAN FD frame longer than any of the protocol's, its
+   first 8 bytes in data). */
 typedef struct {
     uint32_t id;
     bool extended, remote, error, fd;
@@ -82,8 +83,9 @@ typedef struct {
 /* The hardware seam. */
 typedef struct {
     void *ctx;
-    /* queue a classic standard-ID data frame for transmission */
-    void (*send)(void *ctx, uint32_t id, const uint8_t *data, uint8_t len);
+    /* queue a standard-ID data frame for transmission: a CAN FD frame with bit rate switching
+       when fd, else a classic one */
+    void (*send)(void *ctx, uint32_t id, const uint8_t *data, uint8_t len, bool fd);
     /* the state the board measures: capacitor voltage, flow */
     double (*read_state)(void *ctx);
     /* apply the input of step `step` (the steps applied so far): u_i, or n_i in {-1, 0, 1}
@@ -105,6 +107,7 @@ typedef struct {
     uint16_t module, n_modules, id_offset;
     uint16_t watchdog_ms, heartbeat_ms, watchdog_ms0, heartbeat_ms0; /* now, at power-on */
     bool autostart;
+    bool fd; /* a CAN FD network (can.fd): the protocol's own frames are CAN FD frames */
     thmas_hw_t hw;
     /* NMT and parameters */
     uint8_t nmt;
@@ -139,10 +142,10 @@ typedef struct {
 } thmas_board_t;
 
 /* Set up board `module` (1..n_modules) of a system (node-ID id_offset + module <= 127); the
-   watchdog and heartbeat in s (to ms, as objects 2003h and 1017h hold them); false for ids out
-   of range. */
+   watchdog and heartbeat in s (to ms, as objects 2003h and 1017h hold them); fd: a CAN FD
+   network; false for ids out of range. */
 bool thmas_board_init(thmas_board_t *b, uint16_t module, uint16_t n_modules, uint16_t id_offset,
-                      double watchdog, double heartbeat, bool autostart, thmas_hw_t hw);
+                      double watchdog, double heartbeat, bool autostart, bool fd, thmas_hw_t hw);
 /* Power on: boot-up, then pre-operational (operational with autostart), each a heartbeat. */
 void thmas_board_boot(thmas_board_t *b, double now);
 /* Timers: the SYNC watchdog and the heartbeat; call every few ms. */

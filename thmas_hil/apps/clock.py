@@ -28,7 +28,7 @@ from thmas_hil.apps.pacing import Pacer, StepTimes, TimingReport
 from thmas_hil.apps.realtime import RealtimeThread, loop_floor
 from thmas_hil.config import Config, RealtimeConfig
 from thmas_hil.errors import ConfigError
-from thmas_hil.protocol.bustime import step_bus_time
+from thmas_hil.protocol.bustime import BitRates, step_bus_time
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.transport.evidence import BoardsEvidence
 
@@ -191,14 +191,14 @@ class RealTime:
     @classmethod
     def checked(
         cls, period: float, key: str, realtime: RealtimeConfig, codec: Codec, n_modules: int,
-        bitrate: int | None, nominal: int,
+        rates: BitRates | None, configured: BitRates,
     ) -> "RealTime":  # fmt: skip
         """The clock of ``period`` s, refused (:class:`ConfigError` naming ``key``) when the bus
-        cannot carry a step's frames at ``bitrate`` (``None``: a bus without wire time) or the
-        loop measurably needs longer here."""
+        cannot carry a step's frames at ``rates`` (``None``: a bus without wire time; the
+        ``configured`` rates then count the frames) or the loop measurably needs longer here."""
         clock = cls(period, realtime)
-        bus = step_bus_time(codec, n_modules, bitrate or nominal)
-        if bitrate is not None:
+        bus = step_bus_time(codec, n_modules, rates or configured)
+        if rates is not None:
             refusal, warning = bus.verdict(period)
             if refusal is not None:
                 raise ConfigError(f"{key} = {period:g} s: {refusal}", key=key)
@@ -257,7 +257,7 @@ def clock_for(
     cfg: Config,
     mode: str,
     codec: Codec,
-    bitrate: int | None,
+    rates: BitRates | None,
     boards: BoardsEvidence | None,
 ) -> StepClock:
     """The strategy of ``mode`` for ``cfg``'s gateway (real time checked against the bus and
@@ -266,5 +266,6 @@ def clock_for(
     if mode != "realtime":
         return Lockstep(gw.step_timeout, cfg.modules.watchdog / 4, boards)
     key = "gateway.period" if gw.period else "system.Ts"
+    configured = BitRates(cfg.can.bitrate, cfg.can.data_bitrate)
     return RealTime.checked(gw.period or cfg.system.Ts, key, gw.realtime, codec, cfg.system.N,
-                            bitrate, cfg.can.bitrate)  # fmt: skip
+                            rates, configured)  # fmt: skip

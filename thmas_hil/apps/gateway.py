@@ -37,6 +37,7 @@ from thmas_hil.config import MmcPlant
 from thmas_hil.errors import HaltError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.link.presence import RUN_END
+from thmas_hil.protocol.bustime import BitRates
 from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import (
     Emcy,
@@ -75,8 +76,8 @@ class Gateway:
         Override ``gateway.mode``.
     codec : Codec, optional
         The rig's codec (default: one for this system).
-    bitrate : int, optional
-        The bus's bit rate, for the real-time period check; ``None``: a bus without wire
+    rates : BitRates, optional
+        The bus's bit rates, for the real-time period check; ``None``: a bus without wire
         time (python-can virtual).
     boards : BoardsEvidence, optional
         Evidence of how far the boards have got, when the rig emulates them: lockstep then
@@ -85,7 +86,7 @@ class Gateway:
     Raises
     ------
     ConfigError
-        In real time, when the period cannot carry a step's frames at ``bitrate`` or is
+        In real time, when the period cannot carry a step's frames at ``rates`` or is
         shorter than the loop measurably needs here.
     """
 
@@ -101,7 +102,7 @@ class Gateway:
         source: CommandSource | None = None,
         mode: Literal["lockstep", "realtime"] | None = None,
         codec: Codec | None = None,
-        bitrate: int | None = None,
+        rates: BitRates | None = None,
         boards: BoardsEvidence | None = None,
     ) -> None:
         cfg = system.config
@@ -110,14 +111,14 @@ class Gateway:
         self.cfg = cfg
         self.mode = mode or gw.mode
         self.N, self.M = system.N, system.M
-        self.codec = codec if codec is not None else Codec(self.N, cfg.can.id_offset)
+        self.codec = codec if codec is not None else Codec(self.N, cfg.can.id_offset, fd=cfg.can.fd)
         self.counters = BusCounters()
         self.events: deque[Event] = deque(maxlen=1000)
         self.event_hooks: list[EventHook] = []
         self.hooks: list[Hook] = []
         self.k = 0
         self.boards = boards
-        self.clock = clock_for(cfg, self.mode, self.codec, bitrate, boards)
+        self.clock = clock_for(cfg, self.mode, self.codec, rates, boards)
         #: warnings about this run's timing, said before step 0
         self.warnings = list(self.clock.warnings)
         sender = Sender(bus, self.codec, gw.send_attempts, self.counters, self.emit)
@@ -202,20 +203,25 @@ class Gateway:
         self.watch.before_step(k, self.source.silent_for, self.clock.holds, self._stop,
                                self._resume)  # fmt: skip
         self.clock.admit(k, self._stop)
+        t0 = time.perf_counter()
         decision = self._boundary(k) if k % self.M == 0 else None
         st = self.leader.step(k, decision, self.roster.x)
+        leader = time.perf_counter() - t0
         self.roster.say_schedule(not self.leader.available, st.clipped, st.ctx.sigma, st.sigma)
         active = tuple(int(i) + 1 for i in st.active)
         late = self.clock.pace(k, self._stop)
         began = time.perf_counter()
         self.out.parameters(k, st.ctx.x_leader, st.sigma or st.ctx.sigma, st.ctx.k_fb)
         self.out.sync(k, active)
+        sent = time.perf_counter()
         answered = self._answers(k)
+        heard = time.perf_counter()
         self._alive(answered)
         rec = self._telemetry(k, st.sigma, st.x_leader_heard, answered, active)
         for hook in self.hooks:
             hook(rec)
-        self._timed(late, time.perf_counter() - began)
+        end = time.perf_counter()
+        self._timed(late, end - began, (leader, sent - began, heard - sent, end - heard))
         self.k += 1
         return rec
 
@@ -252,8 +258,8 @@ class Gateway:
         for i in back:
             self.guard.forget(State, i)
 
-    def _timed(self, late: float, loop: float) -> None:
-        self.clock.times.record(late, loop)
+    def _timed(self, late: float, loop: float, phases: tuple[float, ...]) -> None:
+        self.clock.times.record(late, loop, phases)
         self.counters.overruns = self.clock.overruns
         if self.clock.period is not None and late > self.clock.period:
             self.counters.late_steps += 1

@@ -3,11 +3,12 @@
 The pacer starts step k at t0 + k * period with sleep-then-spin (as cyclictest measures it),
 counts overruns and never absorbs them; in its slack it runs the caller's housekeeping (the
 garbage collector, see :mod:`thmas_hil.apps.realtime`). :class:`StepTimes` keeps the start
-error and the loop time of the last steps in preallocated arrays (nothing grows per step).
+error, the loop time and where it went (:data:`PHASES`) of the last steps in preallocated
+arrays (nothing grows per step).
 """
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,6 +19,11 @@ SPIN = 200e-6
 SLACK = 500e-6
 #: steps whose times are kept for the report (a ring: the last ones)
 KEEP = 1 << 17
+#: where a step's time goes: the leader's step (eq. 1 at k = mM, the scheduler, what the
+#: followers hear; in real time before the period starts), sending REF/GAIN/SYNC (encoding
+#: and the bus), collecting the STATEs (waiting on the bus and decoding), handing the step
+#: off (liveness, telemetry, the hooks); the loop time is the last three
+PHASES = ("leader", "send", "collect", "hand-off")
 
 
 @dataclass(frozen=True)
@@ -57,6 +63,9 @@ class TimingReport:
     overruns: int
     start_error: Spread | None
     loop: Spread
+    #: each of :data:`PHASES` over the steps, and in the step of the longest loop time (s)
+    phases: dict[str, Spread] = field(default_factory=dict)
+    worst: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -66,16 +75,27 @@ class TimingReport:
             "overruns": self.overruns,
             "start_error": None if self.start_error is None else self.start_error.us(),
             "loop_time": self.loop.us(),
+            "phases": {name: s.us() for name, s in self.phases.items()},
+            "worst_step_us": {name: round(v * 1e6, 1) for name, v in self.worst.items()},
         }
 
+    def breakdown(self) -> str:
+        """Where the longest step's time went, phase by phase."""
+        if not self.worst:
+            return ""
+        parts = ", ".join(f"{name} {v * 1e6:.0f}" for name, v in self.worst.items())
+        return f"; the longest step: {parts} us"
+
     def __str__(self) -> str:
-        loop = f"loop time per step {self.loop}"
+        loop = f"loop time per step {self.loop}{self.breakdown()}"
         if self.period is None:
             return f"timing: lockstep, {self.steps} steps; {loop}"
         assert self.start_error is not None
+        share = 100 * self.overruns / max(self.steps, 1)
         return (
             f"timing: real time, period {self.period * 1e6:g} us, {self.steps} steps, "
-            f"{self.overruns} overruns; start error {self.start_error}; {loop}"
+            f"{self.overruns} overruns ({share:.2f} % of the steps did not fit); start error "
+            f"{self.start_error}; {loop}"
         )
 
 
@@ -87,22 +107,30 @@ class StepTimes:
         # the process's from the start, not a growth over its first KEEP steps
         self.late = np.full(keep, 0.0)
         self.loop = np.full(keep, 0.0)
+        self.phases = np.full((keep, len(PHASES)), np.nan, dtype=np.float32)
         self.n = 0
 
-    def record(self, late: float, loop: float) -> None:
+    def record(self, late: float, loop: float, phases: Sequence[float] = ()) -> None:
+        """One step: its start error, its loop time and (optionally) each of :data:`PHASES`."""
         i = self.n % self.late.size
         self.late[i] = late
         self.loop[i] = loop
+        self.phases[i] = phases if phases else np.nan
         self.n += 1
 
     def report(self, period: float | None, overruns: int) -> TimingReport:
         kept = min(self.n, self.late.size)
+        phases = self.phases[:kept]
+        timed = kept > 0 and not np.isnan(phases).any()
+        longest = int(np.argmax(self.loop[:kept])) if timed else 0
         return TimingReport(
             self.n,
             period,
             overruns,
             None if period is None else Spread.of(self.late[:kept]),
             Spread.of(self.loop[:kept]),
+            {n: Spread.of(phases[:, j]) for j, n in enumerate(PHASES)} if timed else {},
+            dict(zip(PHASES, map(float, phases[longest]), strict=True)) if timed else {},
         )
 
 

@@ -57,7 +57,7 @@ def _check(args: argparse.Namespace, cfg: "Config", rrd: "Output | None") -> int
     from thmas_hil.system import resolve
 
     report = ConformanceReport()
-    frames = read_trace(args.trace, Codec(cfg.system.N, cfg.can.id_offset), report)
+    frames = read_trace(args.trace, Codec(cfg.system.N, cfg.can.id_offset, fd=cfg.can.fd), report)
     system = resolve(cfg, args.steps)
     if rrd is None:
         result = check(system, frames, report, partial=args.partial)

@@ -21,6 +21,13 @@ def add_parser(sub: Any, full: bool = True) -> None:
         "can.id_offset)",
     )
     p.add_argument(
+        "--fd",
+        action="store_true",
+        default=None,
+        help="a CAN FD network: the protocol's own frames are CAN FD (default: the config's "
+        "can.fd)",
+    )
+    p.add_argument(
         "--export",
         metavar="FILE",
         help="write a DBC with one message per module, for candump | cantools "
@@ -48,10 +55,11 @@ def run(args: argparse.Namespace) -> int:
             out.file.write(eds().encode())
         print(f"wrote {args.eds}: the module board's object dictionary")
         return 0
-    n, offset = 12, 0
+    n, offset, fd = 12, 0, False
     if args.config:
         cfg = config.load(args.config)
-        n, offset = cfg.system.N, cfg.can.id_offset
+        n, offset, fd = cfg.system.N, cfg.can.id_offset, cfg.can.fd
+    fd = args.fd or fd
     n = args.modules if args.modules is not None else n
     offset = args.offset if args.offset is not None else offset
     if not 1 <= n <= MAX_NODES:
@@ -59,13 +67,15 @@ def run(args: argparse.Namespace) -> int:
     Codec(n, offset)  # the node-IDs must fit one CANopen network: refused in one line
     if args.export:
         with output(args.export, args.force, "DBC") as out:
-            out.file.write(expanded_dbc(n, offset).encode())
-        print(f"wrote {args.export}: {n} modules, ID offset 0x{offset:X}")
+            out.file.write(expanded_dbc(n, offset, fd).encode())
+        network = "CAN FD" if fd else "classic CAN"
+        print(f"wrote {args.export}: {n} modules, ID offset 0x{offset:X}, {network}")
         return 0
-    rows = frame_rows(n, offset)
+    rows = frame_rows(n, offset, fd)
+    network = "CAN FD with bit rate switching where (FD)" if fd else "classic CAN"
     print(
         f"source: {dbc_path()}  (N = {n}, ID offset 0x{offset:X}; all little-endian, "
-        "classic CAN, 11-bit IDs)"
+        f"{network}, 11-bit IDs)"
     )
     head = ("ID", "frame", "sender", "sent", "DLC", "layout (signal@start:bits)")
     table = [head] + [(r.ids, r.name, r.sender, r.period, str(r.length), r.layout) for r in rows]

@@ -1,21 +1,62 @@
 """How long a step's frames occupy the bus: the floor under a real-time period.
 
-A classic CAN data frame with an 11-bit ID and ``n`` data bytes is 47 + 8n bits on the wire
-(SOF, arbitration, control, data, CRC, delimiters, ACK, EOF and the 3-bit intermission), plus
-up to one stuff bit per four of the 34 + 8n bits from SOF to the end of the CRC (ISO 11898-1):
-111 to 135 bits for 8 bytes, i.e. 111-135 us at 1 Mbit/s.
+Frame lengths as ISO 11898-1:2015 gives them, for data frames with an 11-bit ID:
+
+- **Classic CAN**, ``n`` data bytes: 47 + 8n bits (SOF, arbitration, control, data, CRC-15,
+  delimiters, ACK, EOF and the 3-bit intermission), plus up to one stuff bit per four of the
+  34 + 8n bits from SOF to the end of the CRC: 111 to 135 bits for 8 bytes.
+- **CAN FD** (FBFF): at the nominal rate SOF, ID, RRS, IDE, FDF, res and BRS (17 bits), and
+  the CRC delimiter, ACK, ACK delimiter, EOF and intermission (13 bits); at the data rate
+  (with bit rate switching) ESI and DLC (5 bits), the data, the stuff count (4 bits) and the
+  CRC (17 bits up to 16 data bytes, 21 above), with one fixed stuff bit before the stuff count
+  and after every 4 bits of it and the CRC. Dynamic stuff bits (at most one per four bits from
+  SOF to the end of the data; at most 4 of them in the 17 nominal-rate bits) come on top.
+
+An 8-byte FD frame at 1/5 Mbit/s is 30 us + 96 bits / 5 Mbit/s = 49.2 us unstuffed (classic:
+111 us at 1 Mbit/s).
 """
 
 from dataclasses import dataclass
 
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import MASK_BITS, Gain, Reference, State, Sync
+from thmas_hil.protocol.frames import MASK_BITS, Frame, Gain, Reference, State, Sync
+
+#: CAN FD's data lengths (DLC 0..15)
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+#: CAN FD bits at the nominal rate: SOF ID RRS IDE FDF res BRS, and CRC delimiter, ACK, ACK
+#: delimiter, EOF, intermission
+_FD_ARBITRATION, _FD_TAIL = 17, 13
 
 
 def frame_bits(length: int, *, worst: bool) -> int:
     """Bits on the wire of a classic standard-ID data frame of ``length`` bytes."""
     bits = 47 + 8 * length
     return bits + ((34 + 8 * length - 1) // 4 if worst else 0)
+
+
+def fd_frame_bits(length: int, *, worst: bool) -> tuple[int, int]:
+    """(bits at the nominal rate, bits at the data rate) of a CAN FD standard-ID data frame of
+    ``length`` bytes (a length FD has: :data:`FD_LENGTHS`), ISO 11898-1:2015."""
+    if length not in FD_LENGTHS:
+        raise ValueError(f"CAN FD has no data length of {length} bytes")
+    crc = 17 if length <= 16 else 21
+    checked = 4 + crc  # stuff count and CRC, with a fixed stuff bit before every 4 of them
+    nominal = _FD_ARBITRATION + _FD_TAIL
+    data = 5 + 8 * length + checked + -(-checked // 4)
+    if worst:
+        dynamic = (_FD_ARBITRATION + 5 + 8 * length - 1) // 4
+        arbitration = (_FD_ARBITRATION - 1) // 4
+        nominal += arbitration
+        data += dynamic - arbitration
+    return nominal, data
+
+
+@dataclass(frozen=True)
+class BitRates:
+    """A bus's bit rates (bit/s): nominal, and CAN FD's data phase."""
+
+    nominal: int
+    data: int
 
 
 @dataclass(frozen=True)
@@ -26,19 +67,27 @@ class StepBusTime:
     best: float
     worst: float
     bitrate: int
+    #: CAN FD's data-phase bit rate (None: classic CAN frames)
+    data_bitrate: int | None = None
+
+    def rates(self) -> str:
+        if self.data_bitrate is None:
+            return f"{self.bitrate / 1e6:g} Mbit/s"
+        return f"{self.bitrate / 1e6:g}/{self.data_bitrate / 1e6:g} Mbit/s CAN FD"
 
     def verdict(self, period: float) -> tuple[str | None, str | None]:
         """(refusal, warning) for a real-time ``period``: refused when even unstuffed frames
         do not fit it, warned when worst-case bit stuffing would not."""
         what = (
             f"a step's {self.frames} frames take {self.best * 1e6:.0f}-{self.worst * 1e6:.0f} us "
-            f"at {self.bitrate / 1e6:g} Mbit/s; the real-time period is {period * 1e6:g} us"
+            f"at {self.rates()}; the real-time period is {period * 1e6:g} us"
         )
         if self.best > period:
             fit = self.worst / 0.8
+            fd = "CAN FD (can.fd), " if self.data_bitrate is None else ""
             return (
                 f"{what}: the bus cannot carry it (a period of at least {fit * 1e6:.0f} us "
-                "leaves 20 % headroom; or fewer modules per bus, or lockstep)",
+                f"leaves 20 % headroom; or fewer modules per bus, {fd}or lockstep)",
                 None,
             )
         if self.worst > period:
@@ -46,13 +95,17 @@ class StepBusTime:
         return None, None
 
 
-def step_bus_time(codec: Codec, n_modules: int, bitrate: int) -> StepBusTime:
-    """The busiest step of a system of ``n_modules`` on a bus of ``bitrate`` bit/s."""
-    lengths = (
-        [codec.length(Sync)] * -(-n_modules // MASK_BITS)
-        + [codec.length(State)] * n_modules
-        + [codec.length(Reference), codec.length(Gain)]
-    )
-    best = sum(frame_bits(n, worst=False) for n in lengths) / bitrate
-    worst = sum(frame_bits(n, worst=True) for n in lengths) / bitrate
-    return StepBusTime(len(lengths), best, worst, bitrate)
+def step_bus_time(codec: Codec, n_modules: int, rates: BitRates) -> StepBusTime:
+    """The busiest step of a system of ``n_modules`` on a bus of ``rates`` (the data rate
+    for the data phase of the codec's CAN FD frames)."""
+    classes = [Sync] * -(-n_modules // MASK_BITS) + [State] * n_modules + [Reference, Gain]
+
+    def seconds(cls: type[Frame], worst: bool) -> float:
+        if codec.is_fd(cls):
+            nominal, data = fd_frame_bits(codec.length(cls), worst=worst)
+            return nominal / rates.nominal + data / rates.data
+        return frame_bits(codec.length(cls), worst=worst) / rates.nominal
+
+    best = sum(seconds(c, False) for c in classes)
+    worst = sum(seconds(c, True) for c in classes)
+    return StepBusTime(len(classes), best, worst, rates.nominal, rates.data if codec.fd else None)

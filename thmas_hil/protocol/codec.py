@@ -2,9 +2,11 @@
 
 The frame layouts live only in ``thmas.dbc``, and so do the IDs: its ``ThmasIdLayout`` says
 how each is formed (``fixed``: NMT's 0x000; ``system``: the base + ``id_offset``; ``node``:
-the base + the module's CANopen node-ID, ``id_offset`` + module id). This module adds the
-checks a receiver needs: unknown ID, wrong length or format, E2E CRC (the frames whose DBC
-message has a ``CRC`` signal), non-finite or out-of-range values.
+the base + the module's CANopen node-ID, ``id_offset`` + module id), and so do the frame
+formats: its ``ThmasFrameFormat`` (``network``: CAN FD with bit rate switching on a CAN FD
+network, classic otherwise; ``classic``: CiA 301's frames, classic everywhere). This module
+adds the checks a receiver needs: unknown ID, wrong length or format, E2E CRC (the frames whose
+DBC message has a ``CRC`` signal), non-finite or out-of-range values.
 """
 
 import math
@@ -65,12 +67,13 @@ def database(path: Path | None = None) -> Any:
     return cantools.database.load_file(str(path or dbc_path()), strict=True)
 
 
-def id_layout(db: Any, message: Any) -> str:
-    """How the DBC message's IDs are formed: ``fixed``, ``system`` or ``node`` (its
-    ``ThmasIdLayout``, else the attribute's default in the DBC)."""
-    if "ThmasIdLayout" in message.dbc.attributes:
-        return str(message.dbc.attributes["ThmasIdLayout"].value)
-    return str(db.dbc.attribute_definitions["ThmasIdLayout"].default_value)
+def attribute(db: Any, message: Any, name: str) -> str:
+    """The DBC message's attribute ``name`` (else the attribute's default in the DBC):
+    ``ThmasIdLayout`` (how its IDs are formed: ``fixed``, ``system`` or ``node``),
+    ``ThmasFrameFormat`` (``network`` or ``classic``)."""
+    if name in message.dbc.attributes:
+        return str(message.dbc.attributes[name].value)
+    return str(db.dbc.attribute_definitions[name].default_value)
 
 
 @cache
@@ -90,6 +93,10 @@ class _Layout:
     fields: tuple[tuple[str, int, Any], ...]
     #: the byte that holds the E2E CRC (the DBC's ``CRC`` signal); None: CiA 301's frames
     crc_byte: int | None
+    #: the DBC's ThmasFrameFormat is ``network`` (not ``classic``: CiA 301's frames)
+    network: bool
+    #: sent and taken as CAN FD frames (with bit rate switching), else classic ones
+    fd: bool
 
 
 class Codec:
@@ -102,9 +109,13 @@ class Codec:
     id_offset : int
         Module i is CANopen node ``id_offset + i``; the gateway's frames move by it too, so
         systems sharing a bus never collide.
+    fd : bool
+        A CAN FD network (``can.fd``): the DBC's ``network`` frames are CAN FD frames.
     """
 
-    def __init__(self, n_modules: int, id_offset: int = 0, dbc: Path | None = None) -> None:
+    def __init__(
+        self, n_modules: int, id_offset: int = 0, *, fd: bool = False, dbc: Path | None = None
+    ) -> None:
         if id_offset < 0:
             raise ProtocolError(f"can.id_offset {id_offset}: node-IDs are id_offset + 1.. (>= 0)")
         if n_modules < 1 or n_modules + id_offset > MAX_NODES:
@@ -115,6 +126,7 @@ class Codec:
             )
         self.n_modules = n_modules
         self.id_offset = id_offset
+        self.fd = fd
         db = database(dbc)
         #: the frames whose ID every network has (``fixed``: NMT's 0x000), which systems that
         #: share a bus share too (their content tells them apart)
@@ -137,13 +149,15 @@ class Codec:
             crc = next((s for s in compiled.signals if s.name == "CRC"), None)
             if crc is not None and (crc.start % 8 or crc.length != 8):
                 raise ProtocolError(f"{cls.MESSAGE}.CRC must be one whole byte")
-            how = id_layout(db, msg)
+            how = attribute(db, msg, "ThmasIdLayout")
             if (how == "node") != (cls in PER_MODULE):
                 raise ProtocolError(f"{cls.MESSAGE}: ThmasIdLayout 'node' is for per-module frames")
             if how == "fixed":
                 self.shared.append(cls)
             base = int(msg.frame_id) + (0 if how == "fixed" else id_offset)
-            layout = _Layout(cls, compiled, base, flds, None if crc is None else crc.start // 8)
+            crc_byte = None if crc is None else crc.start // 8
+            network = attribute(db, msg, "ThmasFrameFormat") == "network"
+            layout = _Layout(cls, compiled, base, flds, crc_byte, network, fd and network)
             self._layouts[cls] = layout
             modules = range(1, n_modules + 1) if cls in PER_MODULE else range(1)
             for module in modules:
@@ -170,6 +184,10 @@ class Codec:
         """The data length (bytes) of ``cls``'s frames."""
         return self._layouts[cls].layout.length
 
+    def is_fd(self, cls: type[Frame]) -> bool:
+        """Whether ``cls``'s frames are CAN FD frames on this network."""
+        return self._layouts[cls].fd
+
     def own_ids(self) -> list[int]:
         """The IDs of this system alone: every frame's but the shared ones (two systems on
         one bus must not both use any of these)."""
@@ -180,7 +198,8 @@ class Codec:
         return sorted(i for i, (lay, _) in self._by_id.items() if lay.cls in classes)
 
     def encode(self, frame: Frame) -> can.Message:
-        """``frame`` as a classic CAN data frame; values outside the DBC raise ProtocolError."""
+        """``frame`` as a CAN data frame of its format (:meth:`is_fd`); values outside the DBC
+        raise ProtocolError."""
         lay = self._layouts[type(frame)]
         limits = lay.layout.limits
         values: list[float] = [0.0] * len(limits)
@@ -201,7 +220,13 @@ class Codec:
         data = bytearray(lay.layout.pack(values))
         if lay.crc_byte is not None:
             data[lay.crc_byte] = frame_crc(frame_id, data, lay.crc_byte)
-        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+        return can.Message(
+            arbitration_id=frame_id,
+            data=data,
+            is_extended_id=False,
+            is_fd=lay.fd,
+            bitrate_switch=lay.fd,
+        )
 
     def seal(self, frame_id: int, data: bytes) -> bytes:
         """``data`` with the CRC this system's frame ``frame_id`` must carry (for tools that
@@ -230,18 +255,20 @@ class Codec:
         :class:`FrameError` with the first that fails (format, ID, length, CRC, range). (On
         the receive path of every frame: one test per check, the messages built only for a
         frame that is refused.)"""
-        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             raise _reject(
                 msg,
                 data,
                 RejectReason.WRONG_FORMAT,
-                f"{_format(msg)}; the protocol uses classic data frames",
+                f"{_format(msg)}; the protocol uses data frames with 11-bit IDs",
             )
         entry = self._by_id.get(msg.arbitration_id)
         if entry is None:
             raise _reject(msg, data, RejectReason.UNKNOWN_ID, "no frame of this system has this ID")
         lay, module = entry
         layout = lay.layout
+        if msg.is_fd is not lay.fd:
+            raise _reject(msg, data, RejectReason.WRONG_FORMAT, _wrong_format(msg, lay))
         if len(data) != layout.length:
             raise _reject(
                 msg,
@@ -286,6 +313,14 @@ def _format(msg: can.Message) -> str:
     """What kind of frame of another format ``msg`` is."""
     if msg.is_extended_id:
         return "extended ID"
-    if msg.is_remote_frame:
-        return "remote frame"
-    return "error frame" if msg.is_error_frame else "CAN FD frame"
+    return "remote frame" if msg.is_remote_frame else "error frame"
+
+
+def _wrong_format(msg: can.Message, lay: _Layout) -> str:
+    """Why a frame on a known ID is of the wrong format (CAN FD where classic, or back)."""
+    got = "a CAN FD frame" if msg.is_fd else "a classic frame"
+    if lay.fd:
+        return f"{got}; {lay.layout.name} is a CAN FD frame on this network (can.fd)"
+    if lay.network:
+        return f"{got}; {lay.layout.name} is a classic frame on this network (can.fd: false)"
+    return f"{got}; {lay.layout.name} is a classic frame on every network (CiA 301's)"

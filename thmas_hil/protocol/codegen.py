@@ -1,8 +1,12 @@
-"""The DBC's value tables as Python enums: ``codes.py`` is written from ``thmas.dbc`` by
-``tools/gen_c`` (with the boards' C packing code, whose ``*_CHOICE`` macros are the same tables
-for C), and a test checks both are up to date. The DBC is the one list of codes.
+"""What cantools' C generator leaves out of the DBC, generated from ``thmas.dbc`` by
+``tools/gen_c`` (with the boards' C packing code, whose ``*_CHOICE`` macros are the value
+tables for C), and a test checks all is up to date: the value tables as Python enums
+(``codes.py``; the DBC is the one list of codes) and the frames' formats for C
+(``thmas_formats.h``: which frames are CAN FD on a CAN FD network, the DBC's
+``ThmasFrameFormat``).
 
-Usage: ``python -m thmas_hil.protocol.codegen OUT_DIR`` writes ``OUT_DIR/codes.py``.
+Usage: ``python -m thmas_hil.protocol.codegen PY_DIR C_DIR`` writes ``PY_DIR/codes.py`` and
+``C_DIR/thmas_formats.h``.
 """
 
 import sys
@@ -11,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from thmas_hil.protocol import dbc_path
-from thmas_hil.protocol.codec import database
+from thmas_hil.protocol.codec import attribute, database
 
 #: (message, signal) of each value table -> the enum's name
 ENUMS = {
@@ -48,9 +52,42 @@ def python_codes(db: Any) -> str:
     return "\n".join(out) + "\n"
 
 
+def c_formats(db: Any) -> str:
+    """The text of ``thmas_formats.h``: ``thmas_network_format(base)``, true for the frames
+    (by their DBC frame ID) whose ThmasFrameFormat is ``network``."""
+    network = [m for m in db.messages if attribute(db, m, "ThmasFrameFormat") == "network"]
+    cases = [f"    case THMAS_{m.name}_FRAME_ID:" for m in network]
+    return "\n".join([
+        "/* The frames' formats, the DBC's ThmasFrameFormat: generated from thmas.dbc by",
+        "   tools/gen_c (thmas_hil/protocol/codegen.py), do not edit. */",
+        "#ifndef THMAS_FORMATS_H",
+        "#define THMAS_FORMATS_H",
+        "",
+        "#include <stdbool.h>",
+        "#include <stdint.h>",
+        "",
+        '#include "thmas.h"',
+        "",
+        "/* Whether the frame of DBC frame ID `base` is a CAN FD frame on a CAN FD network (else",
+        "   it is classic on every network: CiA 301's). */",
+        "static inline bool thmas_network_format(uint32_t base)",
+        "{",
+        "    switch (base) {",
+        *cases,
+        "        return true;",
+        "    default: return false;",
+        "    }",
+        "}",
+        "",
+        "#endif",
+        "",
+    ])  # fmt: skip
+
+
 def main(argv: list[str]) -> int:
-    target = Path(argv[0]) / "codes.py"
-    target.write_text(python_codes(database(dbc_path())))
+    db = database(dbc_path())
+    (Path(argv[0]) / "codes.py").write_text(python_codes(db))
+    (Path(argv[1]) / "thmas_formats.h").write_text(c_formats(db))
     return 0
 
 

@@ -9,7 +9,11 @@ occurrences:
 - ``active_set``: a step's SYNC active set is not the scheduler's (losses and rejoins followed);
 - ``ref_missing`` / ``gain_missing``: no REF / GAIN before the SYNC of a step k = mM;
 - ``state_missing`` / ``state_duplicate`` / ``state_wrong_step``: not exactly one STATE of the
-  step from every live module before the next SYNC, or one carrying another step;
+  step from every live module before the next SYNC, or one carrying a step that is none of the
+  last few;
+- ``state_late``: a module's STATE of step k came, but after the SYNC of a later step (a late
+  board, or a replay that stalled): lateness, told apart from a wrong value; the law is
+  checked on it all the same, as the step's state;
 - ``wrong_input`` / ``wrong_state``: an active board's reported input n_i(k) or state
   x_i(k+1) is not eq. (23)/(30) applied to what it heard and eq. (2) (within float32); an
   inactive board that moved or applied an input;
@@ -52,6 +56,8 @@ from thmas_hil.system import ResolvedSystem
 #: first occurrences kept per kind of violation
 EXAMPLES = 3
 LEADER = 0
+#: how many steps back a STATE's step is looked for (beyond: a wrong step)
+LATE_WINDOW = 8
 
 
 @dataclass
@@ -60,6 +66,8 @@ class _Step:
     t: float
     segments: list[Sync] = field(default_factory=list)
     states: dict[int, list[tuple[float, State]]] = field(default_factory=lambda: defaultdict(list))
+    #: the STATEs of this step that came after a later SYNC, and how many steps late
+    late: dict[int, list[tuple[State, int]]] = field(default_factory=lambda: defaultdict(list))
     ref: Reference | None = None
     gain: Gain | None = None
 
@@ -124,9 +132,21 @@ def _steps(frames: Iterable[tuple[float, Frame]], report: ConformanceReport) -> 
         elif isinstance(f, Gain):
             gain = f
         elif isinstance(f, State) and steps:
-            steps[-1].states[f.module].append((t, f))
+            back = _steps_back(steps, f.k)
+            if back is None:  # of this step (or of none of the last few: a wrong step)
+                steps[-1].states[f.module].append((t, f))
+            else:
+                steps[-1 - back].late[f.module].append((f, back))
     report.steps = len(steps)
     return steps
+
+
+def _steps_back(steps: list[_Step], k: int) -> int | None:
+    """How many steps back the step of wire step ``k`` is, when it is one of the last
+    :data:`LATE_WINDOW` but not the current one."""
+    if steps[-1].k == k:
+        return None
+    return next((j for j in range(1, min(LATE_WINDOW, len(steps))) if steps[-1 - j].k == k), None)
 
 
 class TraceError(ThmasError):
@@ -283,9 +303,23 @@ def _check_states(
         if ours and ours[0][1].operational:
             answered.add(module)
             report.answer_times[module].append(ours[0][0] - step.t)
+        elif module in expected and step.late.get(module):
+            late = step.late[module][0][1]
+            report.violation(
+                "state_late",
+                f"k = {k}: module {module}'s STATE came after the SYNC of step {k + late}",
+            )
         elif module in expected:
             report.violation("state_missing", f"k = {k}: module {module}")
     return answered
+
+
+def _state_of(step: _Step, module: int) -> State | None:
+    """Module ``module``'s operational STATE of ``step`` (of its k; on time, else late)."""
+    on_time = [s for _, s in step.states.get(module, []) if s.k == step.k]
+    late = [s for s, _ in step.late.get(module, [])]
+    found = (on_time + late)[:1]
+    return found[0] if found and found[0].operational else None
 
 
 def _ulps(x: float) -> float:
@@ -305,10 +339,12 @@ def _check_law(
     plant: Plant,
 ) -> None:
     """Each board's STATE of step k+1 against eqs. (2), (23), (30) applied at step k."""
-    x_now = {m: s[0][1].x for m, s in step.states.items() if s and s[0][1].operational}
-    x_next = {m: s[0][1] for m, s in after.states.items() if s}
+    modules = set(step.states) | set(step.late) | set(after.states) | set(after.late)
+    now = {m: s for m in modules if (s := _state_of(step, m)) is not None}
+    x_now = {m: s.x for m, s in now.items()}
+    x_next = {m: s for m in modules if (s := _state_of(after, m)) is not None}
     for module, nxt in x_next.items():
-        if module not in x_now or not nxt.operational:
+        if module not in x_now:
             continue
         own = x_now[module]
         if module in active:

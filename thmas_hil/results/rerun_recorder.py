@@ -378,6 +378,13 @@ def read_recording(path: Path) -> dict[str, dict[int, Any]]:
     return out
 
 
+def recorded_followers(path: Path, n: int) -> np.ndarray:
+    """x_i(k) of the ``n`` followers in a recording (its ``/x`` holds x_L last), as float64,
+    one row per step recorded."""
+    rows = read_recording(path)["/x"]
+    return np.array([rows[k] for k in sorted(rows)], dtype=np.float64).reshape(len(rows), -1)[:, :n]
+
+
 #: steps of the converter's currents logged at a time
 CURRENT_CHUNK = 1 << 20
 

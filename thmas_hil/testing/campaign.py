@@ -162,7 +162,7 @@ class Injector:
     KINDS = (
         "unknown_id",
         "wrong_length",
-        "fd",
+        "other_format",
         "extended",
         "nan",
         "inf",
@@ -176,7 +176,7 @@ class Injector:
         self.rng = random.Random(seed)
         self.codec = codec
         self.n = cfg.system.N
-        self.bus = open_bus(bus)
+        self.bus = open_bus(bus, fd=True)  # frames of either format
         self.system_ids = set(self.codec.ids(*FRAME_TYPES))
         self.gateway_ids = set(gateway_ids(self.codec))
         self.rack_ids = set(receive_ids(codec))
@@ -199,7 +199,8 @@ class Injector:
         kind = rng.choice(self.KINDS)
         state_id = self.codec.frame_id(State, rng.randrange(1, self.n + 1))
         data = bytes(rng.getrandbits(8) for _ in range(8))
-        std = {"is_extended_id": False}
+        fd = self.codec.is_fd(State)  # the network's format, and the other one
+        std = {"is_extended_id": False, "is_fd": fd, "bitrate_switch": fd}
         if kind == "replay" and state_id not in self.last:
             kind = "wrong_length"
         if kind == "unknown_id":
@@ -207,10 +208,13 @@ class Injector:
             return can.Message(arbitration_id=ident, data=data[: rng.randrange(9)], **std), kind
         if kind == "wrong_length":
             return can.Message(arbitration_id=state_id, data=data[: rng.randrange(8)], **std), kind
-        if kind == "fd":
-            return can.Message(arbitration_id=state_id, data=data, is_fd=True, **std), kind
+        if kind == "other_format":
+            return can.Message(
+                arbitration_id=state_id, data=data, is_extended_id=False, is_fd=not fd
+            ), kind
         if kind == "extended":
-            return can.Message(arbitration_id=state_id, data=data, is_extended_id=True), kind
+            ext = can.Message(arbitration_id=state_id, data=data, is_extended_id=True, is_fd=fd)
+            return ext, kind
         if kind in ("nan", "inf", "out_of_range"):
             value = {"nan": float("nan"), "inf": float("inf"), "out_of_range": 3.0e7}[kind]
             ident = rng.choice([state_id, self.codec.frame_id(Reference)])

@@ -30,6 +30,8 @@ SEND_QUEUE = 4 * 1024 * 1024
 #: first wait between them (s; it doubles: 100 us ... 0.4 s, 0.8 s in all)
 SEND_ATTEMPTS = 14
 BACKOFF = 100e-6
+#: trace writers that lose CAN FD frames, and how
+NO_FD_WRITERS = {".trc": "drops CAN FD frames", ".csv": "does not keep the CAN FD flag"}
 #: how long (s) a trace's reader thread may take to end (it ends within one receive)
 TRACE_JOIN = 60.0
 #: more exact IDs than this and the kernel filter is left off (the receive guard still drops
@@ -155,7 +157,14 @@ class Trace:
     from a handle of its own: it hears both directions, as candump does."""
 
     def __init__(self, spec: str, out: Output, **kwargs: Any) -> None:
-        writer = can.io.logger.MESSAGE_WRITERS[out.path.suffix.lower()]
+        suffix = out.path.suffix.lower()
+        if kwargs.get("fd") and suffix in NO_FD_WRITERS:
+            out.close()
+            raise BusError(
+                f"--log {out.path}: python-can's {suffix} writer {NO_FD_WRITERS[suffix]}; "
+                "on a CAN FD bus use .blf, .asc or .log"
+            )
+        writer = can.io.logger.MESSAGE_WRITERS[suffix]
         # the writer opens the file made for it, by its descriptor (held open until the end:
         # the SQLite writer opens it later, in a thread of its own)
         self.out = out
@@ -167,14 +176,22 @@ class Trace:
         self.path = out.path
         self.bus = open_bus(spec, **kwargs)
         # (a plain callable: the notifier does not stop the writer, close() does)
-        self.notifier = can.Notifier(self.bus, [self.logger.on_message_received])
+        self.notifier = can.Notifier(self.bus, [self._write])
+
+    def _write(self, msg: can.Message) -> None:
+        """``msg`` written; a channel whose number BLF and ASC cannot hold (a run's virtual
+        bus, ``run-pumps-20261215-111345``) as the writer's default channel."""
+        number = can.util.channel2int(msg.channel)
+        if number is not None and not 0 <= number <= 0xFFFF:
+            msg.channel = None
+        self.logger.on_message_received(msg)
 
     def close(self) -> None:
         """The notifier's thread stopped, then whatever it had not read yet (on a busy host
         it lags behind the bus) written too, then the writer flushed and closed."""
         self.notifier.stop(timeout=TRACE_JOIN)
         while (msg := self.bus.recv(timeout=0.0)) is not None:
-            self.logger.on_message_received(msg)
+            self._write(msg)
         self.logger.stop()
         self.bus.shutdown()
         self.out.close()

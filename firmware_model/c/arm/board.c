@@ -4,12 +4,13 @@
 
 static thmas_board_t board;
 
-static void send(void *ctx, uint32_t id, const uint8_t *data, uint8_t len)
+static void send(void *ctx, uint32_t id, const uint8_t *data, uint8_t len, bool fd)
 {
     (void)ctx;
     (void)id;
     (void)data;
     (void)len;
+    (void)fd;
 }
 
 static double read_state(void *ctx)
@@ -33,7 +34,7 @@ static void enter_safe(void *ctx)
 bool board_start(uint16_t module, uint16_t n_modules)
 {
     thmas_hw_t hw = {0, send, read_state, apply_input, enter_safe};
-    return thmas_board_init(&board, module, n_modules, 0, 0.5, 1.0, false, hw);
+    return thmas_board_init(&board, module, n_modules, 0, 0.5, 1.0, false, false, hw);
 }
 
 thmas_rx_t board_rx(const thmas_frame_t *f, double now)

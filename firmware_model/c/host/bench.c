@@ -8,9 +8,9 @@
 #include "thmas_board.h"
 
 static double x = 100.0;
-static void hw_send(void *c, uint32_t id, const uint8_t *d, uint8_t n)
+static void hw_send(void *c, uint32_t id, const uint8_t *d, uint8_t n, bool fd)
 {
-    (void)c; (void)id; (void)d; (void)n;
+    (void)c; (void)id; (void)d; (void)n; (void)fd;
 }
 static double hw_read(void *c)
 {
@@ -51,7 +51,7 @@ int main(void)
     static thmas_board_t b;
     thmas_hw_t hw = {0, hw_send, hw_read, hw_apply, hw_safe};
     uint8_t d[8];
-    (void)thmas_board_init(&b, 2, N, 0, 60.0, 0.0, false, hw); /* no watchdog trip, heartbeat */
+    (void)thmas_board_init(&b, 2, N, 0, 60.0, 0.0, false, false, hw); /* no watchdog trip, heartbeat */
     thmas_board_boot(&b, 0.0);
     thmas_frame_t f = {0};
     f.id = THMAS_NMT_FRAME_ID; /* CiA 301 NMT START to every node: no E2E CRC */

@@ -4,7 +4,7 @@
  * replaces this file: the seam is thmas_hw_t (send, read_state, apply_input, enter_safe).
  *
  *   thmas_board_socketcan --iface vcan0 --n 4 --ids 1-4 --x0 0,4,8,15 --w 200
- *       [--offset 0] [--watchdog 0.5] [--heartbeat 1] [--autostart]
+ *       [--offset 0] [--watchdog 0.5] [--heartbeat 1] [--autostart] [--fd]
  *       [--i-ac A --omega W --ts T --phase P --scale S]   (MMC: w(k) = (w + A sin(W k T + P)) S)
  *       [--duration S]
  *
@@ -15,7 +15,6 @@
 #include <errno.h>
 #include <linux/can.h>
 #include <linux/can/raw.h>
-#include <math.h>
 #include <net/if.h>
 #include <poll.h>
 #include <signal.h>
@@ -28,6 +27,7 @@
 #include <unistd.h>
 
 #include "thmas_board.h"
+#include "thmas_plant.h"
 
 #define MAX_QUEUE 4096u
 
@@ -36,9 +36,7 @@ typedef struct {
     uint16_t module;
 } plant_t;
 
-static struct {
-    double w, i_ac, omega, ts, phase, scale;
-} gain = {1.0, 0.0, 0.0, 0.0, 0.0, 1.0};
+static thmas_plant_t gain = {1.0, 0.0, 0.0, 0.0, 0.0, 1.0};
 
 static int sock = -1;
 static thmas_board_t boards[THMAS_MAX_MODULES];
@@ -58,15 +56,17 @@ static double now_s(void)
 }
 
 /* -- the seam ----------------------------------------------------------------------------- */
-static void hw_send(void *ctx, uint32_t id, const uint8_t *data, uint8_t len)
+static void hw_send(void *ctx, uint32_t id, const uint8_t *data, uint8_t len, bool fd)
 {
     plant_t *p = ctx;
-    struct can_frame f;
+    struct canfd_frame f; /* a classic frame is its first CAN_MTU bytes */
+    size_t size = fd ? CANFD_MTU : CAN_MTU;
     memset(&f, 0, sizeof f);
     f.can_id = id;
-    f.can_dlc = len;
+    f.len = len;
+    f.flags = fd ? CANFD_BRS : 0u;
     memcpy(f.data, data, len);
-    if (write(sock, &f, sizeof f) != (ssize_t)sizeof f) {
+    if (write(sock, &f, size) != (ssize_t)size) {
         tx_errors++;
         return;
     }
@@ -77,6 +77,7 @@ static void hw_send(void *ctx, uint32_t id, const uint8_t *data, uint8_t len)
     thmas_frame_t *q = &queue[q_tail];
     memset(q, 0, sizeof *q);
     q->id = id;
+    q->fd = fd;
     q->len = len;
     memcpy(q->data, data, len);
     queue_from[q_tail] = p->module;
@@ -88,18 +89,10 @@ static double hw_read(void *ctx)
     return ((plant_t *)ctx)->x;
 }
 
-/* plant.py: Plant.abs_gain and Plant.step */
 static void hw_apply(void *ctx, double applied, uint32_t step)
 {
     plant_t *p = ctx;
-    double g;
-    if (gain.i_ac == 0.0) {
-        g = fabs(gain.w * gain.scale);
-    } else {
-        g = fabs((gain.w + gain.i_ac * sin(gain.omega * ((double)step * gain.ts) + gain.phase)) *
-                 gain.scale);
-    }
-    p->x = g * applied + p->x;
+    p->x = thmas_plant_step(&gain, p->x, applied, step);
 }
 
 static void hw_safe(void *ctx)
@@ -151,7 +144,7 @@ static void on_signal(int sig)
 static void usage(void)
 {
     fprintf(stderr, "usage: thmas_board_socketcan --iface IF --n N --ids A-B --x0 X1,X2,... "
-                    "--w W [--offset O] [--watchdog S] [--heartbeat S] [--autostart] "
+                    "--w W [--offset O] [--watchdog S] [--heartbeat S] [--autostart] [--fd] "
                     "[--i-ac A --omega W --ts T --phase P --scale S] [--duration S]\n");
 }
 
@@ -160,13 +153,17 @@ int main(int argc, char **argv)
     const char *iface = NULL;
     unsigned long n = 0, lo = 0, hi = 0, offset = 0;
     double watchdog = 0.5, heartbeat = 1.0, duration = -1.0;
-    bool autostart = false;
+    bool autostart = false, fd = false;
     static double x0[THMAS_MAX_MODULES];
     int nx = -1;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
         if (!strcmp(a, "--autostart")) {
             autostart = true;
+            continue;
+        }
+        if (!strcmp(a, "--fd")) {
+            fd = true;
             continue;
         }
         if (v == NULL) {
@@ -215,6 +212,11 @@ int main(int argc, char **argv)
         fprintf(stderr, "thmas_board_socketcan: no interface %s: %s\n", iface, strerror(errno));
         return 1;
     }
+    int on = 1; /* CAN FD frames in and out (classic ones still come as CAN_MTU) */
+    if (fd && setsockopt(sock, SOL_CAN_RAW, CAN_RAW_FD_FRAMES, &on, sizeof on) < 0) {
+        fprintf(stderr, "thmas_board_socketcan: CAN FD on %s: %s\n", iface, strerror(errno));
+        return 1;
+    }
     struct sockaddr_can addr;
     memset(&addr, 0, sizeof addr);
     addr.can_family = AF_CAN;
@@ -230,7 +232,7 @@ int main(int argc, char **argv)
         plants[i] = (plant_t){x0[module - 1u], module};
         thmas_hw_t hw = {&plants[i], hw_send, hw_read, hw_apply, hw_safe};
         if (!thmas_board_init(&boards[i], module, (uint16_t)n, (uint16_t)offset, watchdog,
-                              heartbeat, autostart, hw)) {
+                              heartbeat, autostart, fd, hw)) {
             fprintf(stderr, "thmas_board_socketcan: --watchdog and --heartbeat: 0.001 .. 65.535 s\n");
             return 2;
         }
@@ -242,7 +244,8 @@ int main(int argc, char **argv)
         thmas_board_boot(&boards[i], now_s() - t0);
     }
     drain(now_s() - t0);
-    fprintf(stderr, "thmas_board_socketcan: boards %lu-%lu of N = %lu on %s\n", lo, hi, n, iface);
+    fprintf(stderr, "thmas_board_socketcan: boards %lu-%lu of N = %lu on %s%s\n", lo, hi, n, iface,
+            fd ? " (CAN FD)" : "");
     double next_tick = 0.0;
     while (!stopping && (duration < 0.0 || now_s() - t0 < duration)) {
         struct pollfd pfd = {sock, POLLIN, 0};

@@ -1,0 +1,233 @@
+"""Frame scripts for one board: a random but valid life of a gateway and the other boards, and
+the ways a bus spoils it (losses, reorderings, stale and repeated frames, junk, NMT, SDO, EMCY),
+played into anything that takes frames (:class:`Driven`): the Python and C boards side by side
+(tests/test_firmware_c.py) or a script file for the Cortex-M4F binary under QEMU
+(tests/test_firmware_target.py)."""
+
+import contextlib
+import random
+import struct
+from collections.abc import Iterator
+from typing import Any, Protocol
+
+import can
+
+from firmware_model.rack import board_spec
+from thmas_hil import config
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import (
+    ALIVE_MODULO,
+    FRAME_TYPES,
+    K_MODULO,
+    Emcy,
+    FaultCode,
+    Gain,
+    Nmt,
+    NmtCommand,
+    NmtState,
+    Reference,
+    Safe,
+    SdoRequest,
+    State,
+    sync_frames,
+    topology_code,
+)
+from thmas_hil.system import plant_for
+
+
+class Driven(Protocol):
+    """What a scenario drives: a board (or boards) that boots, takes frames and keeps time."""
+
+    def boot(self) -> None: ...
+
+    def frame(self, msg: can.Message) -> None: ...
+
+    def wait(self, dt: float) -> None: ...
+
+
+def system(
+    n: int, quantised: bool, topology: str, mmc: bool, x0: list[float], fd: bool = False
+) -> config.Config:
+    plant: dict[str, Any] = {"kind": "integrator", "w": 0.5}
+    if mmc:
+        plant = {"kind": "mmc", "C": 0.5, "i_arm": 10.0, "i_ac": 40.0, "f_ac": 50.0}
+    return config.parse({
+        "system": {"name": "diff", "N": n, "Ts": 1.0e-4, "M": 10, "steps": 100},
+        "plant": plant,
+        "control": {"k_fb": 0.01, "quantised": quantised, "topology": topology,
+                    "allow_unstable_gain": True},
+        "initial": {"x": x0},
+        "supervisor": {"profile": [{"m": 0, "sigma": 1, "x_L": 100.0}]},
+        "modules": {"watchdog": 0.5, "heartbeat": 1.0},
+        "can": {"fd": fd},
+    })  # fmt: skip
+
+
+class Script:
+    """A gateway and the other boards, as frames: valid steps, and the ways a bus spoils them."""
+
+    def __init__(self, cfg: config.Config, module: int, rng: random.Random) -> None:
+        self.cfg, self.module, self.rng = cfg, module, rng
+        self.n = cfg.system.N
+        self.codec = Codec(self.n, cfg.can.id_offset, fd=cfg.can.fd)
+        self.k = 0
+        self.alive = {"ref": 0, "gain": 0} | {j: 0 for j in range(1, self.n + 1)}
+
+    def _next(self, key: str | int) -> int:
+        """The next alive counter; now and then a jump (frames lost, or an old one replayed)."""
+        jump = 1 if self.rng.random() > 0.08 else self.rng.randint(2, ALIVE_MODULO - 1)
+        self.alive[key] = (self.alive[key] + jump) % ALIVE_MODULO
+        return self.alive[key]
+
+    def parameters(self) -> list[can.Message]:
+        r = self.rng
+        topo = r.choice(["ring", "bidirectional-ring", "star"])
+        return [
+            self.codec.encode(Reference(r.uniform(-500, 500), 0, 1, self._next("ref"))),
+            self.codec.encode(Gain(r.choice([0.001, 0.01, 0.1, 0.25]), self.n,
+                                   topology_code(topo), r.random() < 0.6,
+                                   self._next("gain"))),
+        ]  # fmt: skip
+
+    def step(self) -> list[can.Message]:
+        """SYNC of step k (a random active set, the board often in it) and the others'
+        STATEs, with losses, reorderings, duplicates and stale ones now and then."""
+        r = self.rng
+        others = [j for j in range(1, self.n + 1) if j != self.module]
+        active = r.sample(range(1, self.n + 1), r.randint(1, self.n))
+        if r.random() < 0.7 and self.module not in active:
+            active[r.randrange(len(active))] = self.module
+        out = [self.codec.encode(s) for s in sync_frames(self.k, sorted(set(active)), self.n)]
+        for j in r.sample(others, len(others)):
+            k = self.k if r.random() > 0.05 else (self.k - 1) % K_MODULO
+            st = State(j, r.uniform(-900, 900), k, r.choice([-1, 0, 1]), True, False, False,
+                       self._next(j) if r.random() > 0.05 else self.alive[j])  # fmt: skip
+            out.append(self.codec.encode(st))
+        if r.random() < 0.2:  # lost frames
+            out = [m for m in out if r.random() > 0.15]
+        if r.random() < 0.2 and len(out) > 1:  # two frames swapped
+            i = r.randrange(len(out) - 1)
+            out[i], out[i + 1] = out[i + 1], out[i]
+        if r.random() < 0.05:  # a SYNC that does not follow on (forged or a gateway restart)
+            self.k = r.randrange(K_MODULO)
+        else:
+            self.k = (self.k + 1) % K_MODULO
+        return out
+
+    def junk(self) -> can.Message:
+        """A frame on one of the system's IDs with random bytes, sealed with a good CRC half
+        of the time (so the checks behind the CRC are exercised), or malformed: of the other
+        format (CAN FD where classic, or back; FD lengths over 8 too), extended, remote."""
+        r = self.rng
+        ids = self.codec.ids(*FRAME_TYPES)
+        frame_id = r.choice(ids) if r.random() < 0.9 else r.randrange(0x800)
+        kind = r.random()
+        fd = self.cfg.can.fd and r.random() < 0.7
+        if 0.08 < kind <= 0.16:
+            fd = not fd
+        lengths = [8, 8, 8, 2, 1, 0, 7] + ([12, 64] if fd else [])
+        data = bytes(r.randrange(256) for _ in range(r.choice(lengths)))
+        if r.random() < 0.5 and frame_id in ids:
+            with contextlib.suppress(KeyError, IndexError):  # a length its frame has not
+                data = self.codec.seal(frame_id, data)
+        return can.Message(
+            arbitration_id=frame_id if kind > 0.05 else frame_id | 0x10000,
+            data=data,
+            is_extended_id=kind <= 0.05,
+            is_remote_frame=0.05 < kind <= 0.08 and not fd,
+            is_fd=fd,
+            bitrate_switch=fd and r.random() < 0.8,
+        )
+
+    def nmt(self) -> can.Message:
+        """CiA 301 NMT to all, to this board or another, or the gateway's SAFE."""
+        r = self.rng
+        if r.random() < 0.15:
+            return self.codec.encode(Safe(r.choice([0, self.module, (self.module % self.n) + 1])))
+        command = r.choice([NmtCommand.START] * 4 + list(NmtCommand))
+        node = r.choice([0, 0, self.module, (self.module % self.n) + 1])
+        return self.codec.encode(Nmt(command, self.codec.node(node) if node else 0))
+
+    def sdo(self) -> can.Message:
+        """An SDO request to this board (or another): reads and writes of its objects (the
+        heartbeat and watchdog times too), of objects it has not, and bad commands."""
+        r = self.rng
+        index, sub = r.choice([(0x1000, 0), (0x1001, 0), (0x1017, 0), (0x1018, 0), (0x1018, 1),
+                               (0x1018, 2), (0x1018, 3), (0x1018, 4), (0x1018, 9), (0x2000, 0),
+                               (0x2001, 0), (0x2002, 0), (0x2003, 0), (0x6000, 0)])  # fmt: skip
+        command = r.choice([0x40, 0x40, 0x2B, 0x2F, 0x23, 0x22, 0x21, 0x60, r.randrange(256)])
+        data = r.choice([0, 1, 50, 300, 1000, r.randrange(2**32)])
+        module = self.module if r.random() < 0.9 else (self.module % self.n) + 1
+        return self.codec.encode(SdoRequest(module, command, index, sub, data))
+
+    def emcy(self) -> can.Message:
+        """Another board's emergency (its alive counter as the board tracks it, or repeated)."""
+        r = self.rng
+        j = (self.module % self.n) + 1
+        code = r.choice(list(FaultCode))
+        em = Emcy(j, code, r.randrange(256), r.choice(list(NmtState)), self.k, self._next(j))
+        return self.codec.encode(em)
+
+
+def scenario(pair: Driven, script: Script, ops: int) -> Iterator[str]:
+    """Drive both boards through ``ops`` random operations; yields what each was."""
+    r = script.rng
+    pair.boot()
+    pair.frame(script.codec.encode(Nmt(NmtCommand.START, 0)))
+    for msg in script.parameters():
+        pair.frame(msg)
+    for _ in range(ops):
+        what = r.random()
+        if what < 0.6:
+            for msg in script.step():
+                pair.frame(msg)
+            pair.wait(r.choice([1e-4, 1e-3, 5e-3]))
+        elif what < 0.7:
+            for msg in script.parameters():
+                pair.frame(msg)
+        elif what < 0.8:
+            pair.frame(script.junk())
+        elif what < 0.85:
+            pair.frame(script.nmt())
+        elif what < 0.89:
+            pair.frame(script.sdo())
+        elif what < 0.9:
+            pair.frame(script.emcy())
+        else:  # a watchdog gap or a heartbeat's worth of silence
+            pair.wait(r.choice([0.2, 0.6, 1.1]))
+        yield "ok"
+
+
+def _bits(v: float) -> str:
+    """A double as the hex of its IEEE-754 bits (what the script runner reads)."""
+    return f"{struct.unpack('<Q', struct.pack('<d', v))[0]:x}"
+
+
+class ScriptFile:
+    """A scenario written as ``firmware_model/c/arm/script.c`` reads it (its docstring gives
+    the format): board ``module`` of ``cfg`` set up as the rack sets it up."""
+
+    def __init__(self, cfg: config.Config, module: int) -> None:
+        spec, p = board_spec(cfg, module, plant_for(cfg)), plant_for(cfg)
+        numbers = [_bits(v) for v in (spec.watchdog, spec.heartbeat)]
+        plant = [_bits(v) for v in (p.i_dc, p.i_ac, p.omega, p.Ts, p.phase, p.scale, spec.x0)]
+        self.lines = [" ".join(["I", f"{module:x}", f"{spec.n_modules:x}", f"{spec.id_offset:x}",
+                                *numbers, f"{int(spec.autostart):x}", f"{int(spec.fd):x}",
+                                *plant])]  # fmt: skip
+        self.t = 0.0
+
+    def boot(self) -> None:
+        self.lines.append(f"B {_bits(self.t)}")
+
+    def frame(self, msg: can.Message) -> None:
+        flags = (msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
+                 | msg.is_fd << 3)  # fmt: skip
+        head = f"R {_bits(self.t)} {msg.arbitration_id:x} {flags:x} {len(msg.data):x}"
+        self.lines.append(f"{head} {bytes(msg.data).hex()}")
+
+    def wait(self, dt: float) -> None:
+        self.t += dt
+        self.lines.append(f"T {_bits(self.t)}")
+
+    def text(self) -> str:
+        return "\n".join(self.lines) + "\n"
