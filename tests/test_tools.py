@@ -32,3 +32,17 @@ def test_every_tool_loads_and_prints_its_usage(tool: str) -> None:
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "usage" in (done.stdout + done.stderr).lower(), done.stdout
+
+
+def test_the_hil_benchmark_runs_to_its_end() -> None:
+    """``tools/bench_hil`` on a few steps (figures are not asserted: a benchmark's, not a
+    test's): every section runs, the real-time one beside its cyclictest anchor where
+    rt-tests is there."""
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "bench_hil"), "--steps", "30", "--rt-steps", "300"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
+        env=os.environ | {"PYTHONPATH": str(ROOT)},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("gateway: timing: real time") == 2, done.stdout
+    assert "the longest step: leader" in done.stdout
