@@ -42,14 +42,12 @@ static uint16_t node_of(const thmas_board_t *b)
     return (uint16_t)(b->id_offset + b->module);
 }
 
-static bool protected_frame(uint32_t base);
-
 /* codec.encode: one of the board's frames (DBC frame ID `base`, + its node-ID), its E2E CRC
    in the last byte where it has one, CAN FD on a CAN FD network where the DBC says so */
 static void transmit(thmas_board_t *b, uint32_t base, uint8_t *data, uint8_t len)
 {
     uint32_t id = base + node_of(b);
-    if (protected_frame(base)) {
+    if (thmas_protected(base)) {
         data[len - 1u] = thmas_frame_crc(id, data, len, (uint8_t)(len - 1u));
     }
     b->hw.send(b->hw.ctx, id, data, len, b->fd && thmas_network_format(base));
@@ -637,12 +635,6 @@ static uint8_t length_of(uint32_t base)
 }
 
 /* the frames with an E2E CRC (a CRC signal in the DBC): the project's own and EMCY */
-static bool protected_frame(uint32_t base)
-{
-    return base != THMAS_NMT_FRAME_ID && base != THMAS_HEARTBEAT_FRAME_ID &&
-           base != THMAS_SDO_REQUEST_FRAME_ID && base != THMAS_SDO_RESPONSE_FRAME_ID;
-}
-
 static bool nmt_state_choice(uint32_t v, bool safe_too)
 {
     return v == THMAS_BOOT_UP || v == THMAS_STOPPED || v == THMAS_OPERATIONAL ||
@@ -810,7 +802,7 @@ thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
     if (f->len != length_of(fr.base)) { /* (over 8 bytes: no frame of the protocol) */
         return reject(b, THMAS_RX_WRONG_LENGTH);
     }
-    if (protected_frame(fr.base) &&
+    if (thmas_protected(fr.base) &&
         f->data[f->len - 1u] != thmas_frame_crc(f->id, f->data, f->len, (uint8_t)(f->len - 1u))) {
         return reject(b, THMAS_RX_BAD_CRC);
     }

@@ -8,11 +8,27 @@
 
 #include "thmas.h"
 
-/* Whether the frame of DBC frame ID `base` is a CAN FD frame on a CAN FD network (else
-   it is classic on every network: CiA 301's). */
+/* Whether the frame of DBC frame ID `base` is a CAN FD frame on a CAN FD network
+   (else it is classic on every network: CiA 301's). */
 static inline bool thmas_network_format(uint32_t base)
 {
     switch (base) {
+    case THMAS_STATE_FRAME_ID:
+    case THMAS_SYNC_FRAME_ID:
+    case THMAS_REF_FRAME_ID:
+    case THMAS_GAIN_FRAME_ID:
+    case THMAS_SAFE_FRAME_ID:
+        return true;
+    default: return false;
+    }
+}
+
+/* Whether the frame of DBC frame ID `base` carries the E2E CRC in its last byte
+   (its DBC message has a CRC signal). */
+static inline bool thmas_protected(uint32_t base)
+{
+    switch (base) {
+    case THMAS_EMCY_FRAME_ID:
     case THMAS_STATE_FRAME_ID:
     case THMAS_SYNC_FRAME_ID:
     case THMAS_REF_FRAME_ID:

@@ -3,7 +3,7 @@
 tables for C), and a test checks all is up to date: the value tables as Python enums
 (``codes.py``; the DBC is the one list of codes) and the frames' formats for C
 (``thmas_formats.h``: which frames are CAN FD on a CAN FD network, the DBC's
-``ThmasFrameFormat``).
+``ThmasFrameFormat``, and which carry the E2E CRC, those with a ``CRC`` signal).
 
 Usage: ``python -m thmas_hil.protocol.codegen PY_DIR C_DIR`` writes ``PY_DIR/codes.py`` and
 ``C_DIR/thmas_formats.h``.
@@ -52,11 +52,32 @@ def python_codes(db: Any) -> str:
     return "\n".join(out) + "\n"
 
 
+def _c_predicate(name: str, doc: list[str], messages: list[Any]) -> list[str]:
+    """A C function true for the DBC frame IDs of ``messages``."""
+    return [
+        *doc,
+        f"static inline bool {name}(uint32_t base)",
+        "{",
+        "    switch (base) {",
+        *(f"    case THMAS_{m.name}_FRAME_ID:" for m in messages),
+        "        return true;",
+        "    default: return false;",
+        "    }",
+        "}",
+        "",
+    ]
+
+
 def c_formats(db: Any) -> str:
     """The text of ``thmas_formats.h``: ``thmas_network_format(base)``, true for the frames
-    (by their DBC frame ID) whose ThmasFrameFormat is ``network``."""
+    (by their DBC frame ID) whose ThmasFrameFormat is ``network``, and
+    ``thmas_protected(base)``, true for those with the E2E CRC."""
     network = [m for m in db.messages if attribute(db, m, "ThmasFrameFormat") == "network"]
-    cases = [f"    case THMAS_{m.name}_FRAME_ID:" for m in network]
+    crc = [m for m in db.messages if any(s.name == "CRC" for s in m.signals)]
+    for m in crc:  # the C core takes the CRC from the last byte
+        s = m.get_signal_by_name("CRC")
+        if (s.start, s.length) != (8 * (m.length - 1), 8):
+            raise ValueError(f"{m.name}.CRC is not the frame's last byte")
     return "\n".join([
         "/* The frames' formats, the DBC's ThmasFrameFormat: generated from thmas.dbc by",
         "   tools/gen_c (thmas_hil/protocol/codegen.py), do not edit. */",
@@ -68,17 +89,12 @@ def c_formats(db: Any) -> str:
         "",
         '#include "thmas.h"',
         "",
-        "/* Whether the frame of DBC frame ID `base` is a CAN FD frame on a CAN FD network (else",
-        "   it is classic on every network: CiA 301's). */",
-        "static inline bool thmas_network_format(uint32_t base)",
-        "{",
-        "    switch (base) {",
-        *cases,
-        "        return true;",
-        "    default: return false;",
-        "    }",
-        "}",
-        "",
+        *_c_predicate("thmas_network_format", [
+            "/* Whether the frame of DBC frame ID `base` is a CAN FD frame on a CAN FD network",
+            "   (else it is classic on every network: CiA 301's). */"], network),
+        *_c_predicate("thmas_protected", [
+            "/* Whether the frame of DBC frame ID `base` carries the E2E CRC in its last byte",
+            "   (its DBC message has a CRC signal). */"], crc),
         "#endif",
         "",
     ])  # fmt: skip
