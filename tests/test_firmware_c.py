@@ -95,7 +95,7 @@ class Pair:
         self.check(self.py.tick(t), self.c.tick(t), f"tick at {t}")
 
 
-#: random scenarios per run (tools/c_check --fuzz N runs many more, under the sanitizers)
+#: random scenarios per run (tools/c_check runs them under the sanitizers)
 EXAMPLES = int(os.environ.get("THMAS_C_EXAMPLES", "60"))
 
 
