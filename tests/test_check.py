@@ -61,6 +61,19 @@ def test_an_fd_networks_trace_keeps_the_format_and_conforms(tmp_path: Path, suff
     assert check(resolve(cfg, 40), read_trace(str(path), codec, report)).ok
 
 
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_run_logs_its_default_bus_in_the_formats_that_number_channels(
+    tmp_path: Path, suffix: str
+) -> None:
+    """``run --log x.blf`` on the embedded default bus (``virtual:run-<folder>``, whose name
+    ends in the folder's time: a channel number BLF cannot hold) writes the trace, and it
+    conforms (it raised struct.error in the trace's thread)."""
+    log, out = tmp_path / f"run{suffix}", tmp_path / "pumps-20261215-111345"  # as runs/ names it
+    args = ["run", "config/pumps.yaml", "--steps", "20", "--out", str(out), "--log", str(log)]
+    assert main(args) == 0
+    assert main(["check", str(log), "--config", "config/pumps.yaml", "--steps", "20"]) == 0
+
+
 @pytest.mark.parametrize("suffix", [".trc", ".csv"])
 def test_a_trace_writer_that_loses_fd_frames_is_refused(tmp_path: Path, suffix: str) -> None:
     path = tmp_path / f"run{suffix}"

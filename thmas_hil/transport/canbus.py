@@ -175,14 +175,15 @@ class Trace:
             raise BusError(f"--log {out.path}: {e}") from None
         self.path = out.path
         self.bus = open_bus(spec, **kwargs)
+        # a channel whose number BLF and ASC cannot hold (a run's virtual bus,
+        # run-pumps-20261215-111345) is written as the writer's default channel
+        number = can.util.channel2int(BusSpec.parse(spec).channel)
+        self._unwritable = number is not None and not 0 <= number <= 0xFFFF
         # (a plain callable: the notifier does not stop the writer, close() does)
         self.notifier = can.Notifier(self.bus, [self._write])
 
     def _write(self, msg: can.Message) -> None:
-        """``msg`` written; a channel whose number BLF and ASC cannot hold (a run's virtual
-        bus, ``run-pumps-20261215-111345``) as the writer's default channel."""
-        number = can.util.channel2int(msg.channel)
-        if number is not None and not 0 <= number <= 0xFFFF:
+        if self._unwritable:
             msg.channel = None
         self.logger.on_message_received(msg)
 
