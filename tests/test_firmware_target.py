@@ -4,8 +4,11 @@ hard-float ABI, soft double from libgcc, newlib, -Os) linked into the frame-scri
 differential tests' scenarios; its output must equal the host build's byte for byte (every
 frame sent, its format, and x_i, the NMT state, the fault, the step and the receive verdict
 after every operation), and the host core is the one the differential tests prove equal to
-the Python board. tools/test installs the toolchain and QEMU; without them this fails, it does
-not skip."""
+the Python board. QEMU runs it with ``-icount shift=0`` (one instruction a nanosecond), so the
+runner's SysTick counts show the instructions the core spends on each STATE and SYNC it takes
+(40 a tick of the 25 MHz SysTick; a real Cortex-M4F needs about as many cycles, more on its
+flash wait states and libgcc's soft double). tools/test installs the toolchain and QEMU;
+without them this fails, it does not skip."""
 
 import random
 import shutil
@@ -19,6 +22,8 @@ from tests.board_scripts import Script, ScriptFile, scenario, system
 
 ELF = SOURCE / "build" / "arm" / "script.elf"
 HOST = SOURCE / "build" / "script"
+#: instructions a SysTick tick stands for under -icount shift=0 (mps2-an386: 25 MHz)
+PER_TICK = 40
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +42,7 @@ def built() -> None:
 def _qemu(script: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         ["qemu-system-arm", "-M", "mps2-an386", "-cpu", "cortex-m4", "-nographic",
-         "-monitor", "none", "-semihosting-config",
+         "-monitor", "none", "-icount", "shift=0", "-semihosting-config",
          f"enable=on,target=native,arg=script,arg={script}", "-kernel", str(ELF)],
         capture_output=True, text=True, timeout=600, check=False,
     )  # fmt: skip
@@ -63,9 +68,16 @@ def test_the_cortex_m4f_binary_runs_as_the_host_core(
     target = _qemu(path)
     assert host.returncode == 0, host.stdout[-2000:]
     assert target.returncode == 0, target.stdout[-2000:] + target.stderr[-2000:]
-    assert target.stdout == host.stdout
+    assert "\nC " in target.stdout, f"no cost line: {target.stdout[-500:]!r} {target.stderr!r}"
+    output, _, costs = target.stdout.rpartition("\nC ")  # the Cortex-M's own last line
+    assert output + "\n" == host.stdout
     sent = host.stdout.count("\nS ")
     states = host.stdout.count(f"\nS {0x180 + module:x} {int(fd)} 8 ")
+    _, state_n, state_ticks, _, sync_n, sync_ticks = ("C " + costs).split()[1:]
+    per_state = int(state_ticks) * PER_TICK / max(int(state_n), 1)
+    per_sync = int(sync_ticks) * PER_TICK / max(int(sync_n), 1)
     print(f"seed {seed}: N = {n}, {len(writer.lines)} operations, {sent} frames sent "
-          f"({states} STATE), equal on the Cortex-M4F")  # fmt: skip
-    assert sent > 20 and states > 5
+          f"({states} STATE), equal on the Cortex-M4F; instructions per frame taken: STATE "
+          f"{per_state:.0f} ({state_n}), SYNC {per_sync:.0f} ({sync_n})")  # fmt: skip
+    assert sent > 20 and states > 5 and int(sync_n) > 0
+    assert 0 < per_sync < 100_000

@@ -14,7 +14,10 @@
  *   T t                      timers (watchdog, heartbeat)
  *   R t id flags len data    a received frame (flags: 1 extended, 2 remote, 4 error, 8 FD)
  * Output: each frame the board sends, `S id fd len data`, then after each operation
- * `X x nmt fault step rx` (x as its IEEE-754 bits; rx the receive verdict, thmas_rx_t).
+ * `X x nmt fault step rx` (x as its IEEE-754 bits; rx the receive verdict, thmas_rx_t). On the
+ * Cortex-M, a last line `C kind frames ticks` per kind of frame taken (STATE, SYNC): SysTick's
+ * ticks in thmas_board_rx, which under `qemu-system-arm -icount shift=0` (1 ns an instruction,
+ * the 25 MHz SysTick) are 40 instructions each.
  * The plant is eq. (2) as thmas_hil/algorithm/plant.py (thmas_plant.h).
  */
 #include <stdint.h>
@@ -26,6 +29,34 @@
 
 static thmas_plant_t plant;
 static double x;
+
+#if defined(__arm__)
+#define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
+#define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
+#define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
+static uint32_t ticks_now(void)
+{
+    return SYST_CVR; /* counts down, 24 bits */
+}
+static void ticks_start(void)
+{
+    SYST_RVR = 0xFFFFFFu;
+    SYST_CVR = 0u;
+    SYST_CSR = 5u; /* on, the processor's clock */
+}
+#else
+static uint32_t ticks_now(void)
+{
+    return 0u;
+}
+static void ticks_start(void)
+{
+}
+#endif
+
+/* frames taken and ticks spent in thmas_board_rx: STATE, SYNC */
+static unsigned long taken[2];
+static unsigned long long spent[2];
 
 static double bits_to_double(unsigned long long bits)
 {
@@ -93,6 +124,7 @@ int main(int argc, char **argv)
     }
     char op;
     int ok = 1;
+    ticks_start();
     thmas_rx_t rx = THMAS_RX_OK;
     while (ok && fscanf(in, " %c", &op) == 1) {
         if (op == 'I') {
@@ -134,7 +166,14 @@ int main(int argc, char **argv)
                     f.data[i] = (uint8_t)byte;
                 }
             }
+            uint32_t before = ticks_now();
             rx = thmas_board_rx(&board, &f, t);
+            uint32_t ticks = (before - ticks_now()) & 0xFFFFFFu;
+            int kind = (f.id & 0x780u) == 0x180u ? 0 : (f.id & 0x780u) == 0x200u ? 1 : -1;
+            if (rx == THMAS_RX_OK && kind >= 0 && !f.extended) {
+                taken[kind]++;
+                spent[kind] += ticks;
+            }
         } else {
             ok = 0;
         }
@@ -146,5 +185,8 @@ int main(int argc, char **argv)
         printf("script: malformed script\n");
         return 2;
     }
+#if defined(__arm__)
+    printf("C STATE %lu %llu SYNC %lu %llu\n", taken[0], spent[0], taken[1], spent[1]);
+#endif
     return 0;
 }
