@@ -154,7 +154,9 @@ class ModuleRack:
         self.superseded = 0
         self._skipped = 0
         self._max_age = watchdog
-        self._gateway_ids = frozenset(codec.ids(Sync, Nmt, Reference, Gain, Safe))
+        # (not NMT: its 0x000 is every system's on a shared bus, and another gateway's NMT to
+        # its own nodes is no sign of this one; SYNC and the REF keepalives are)
+        self._gateway_ids = frozenset(codec.ids(Sync, Reference, Gain, Safe))
         self._sync_id = codec.frame_id(Sync)
         self._segments = -(-codec.n_modules // MASK_BITS)
         #: frames taken from the queue in one poll at most

@@ -21,11 +21,12 @@ import can
 import numpy as np
 import pytest
 
+from firmware_model.rack import ModuleRack, thread_link
 from tests.conftest import ROOT
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import Sync
+from thmas_hil.protocol.frames import Gain, Reference, Sync, TopologyCode
 from thmas_hil.results.rerun_recorder import RerunRecorder, read_recording, recorded_followers
 from thmas_hil.runner import run_system
 from thmas_hil.simulation.simulator import simulate
@@ -83,6 +84,40 @@ def test_boards_that_do_not_get_the_cpu_for_seconds_are_neither_late_nor_lost(
     _, gw, _, starved = _starved_run(cfg, linked=False)
     assert starved.stalled and gw.counters.late_steps > 0
     assert len({e.data["module"] for e in gw.events if e.kind == "module_lost"}) == 4
+
+
+def test_another_systems_nmt_is_no_sign_of_this_gateway(pumps_data: dict[str, Any]) -> None:
+    """On a bus shared by several systems (a three-phase converter's arms) NMT's 0x000 is
+    every system's: while this rack's gateway is silent (starved, still there), the NMT frames
+    another gateway sends its own nodes must not count as this gateway's, or the silence is not
+    left out of the boards' time and their watchdog trips (seen under load: an arm's six
+    boards tripped at once)."""
+    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True}
+    cfg = config.parse(pumps_data)
+    now = [0.0]
+    gateway = can.Bus(interface="virtual", channel="shared-nmt")
+    boards = can.Bus(interface="virtual", channel="shared-nmt")
+    try:
+        rack = ModuleRack.from_config(cfg, range(1, 5), boards, clock=lambda: now[0],
+                                      rig=thread_link())  # fmt: skip
+        rack.start()
+        codec = Codec(4)
+        for frame in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1),
+                      Sync(0, 0, 0b1111)):  # fmt: skip
+            gateway.send(codec.encode(frame))
+        for _ in range(10):
+            rack.poll(0.0)
+        other = can.Message(arbitration_id=0, data=bytes([1, 100]), is_extended_id=False)
+        for i in range(150):  # 3 s of silence of this gateway, another's NMT every 50 ms
+            now[0] += 0.02
+            if i % 2 == 0:
+                gateway.send(other)
+            rack.poll(0.0)
+        assert all(b.counters.watchdog_trips == 0 for b in rack.boards)
+        assert rack.excused >= 2.0
+    finally:
+        gateway.shutdown()
+        boards.shutdown()
 
 
 def test_a_halted_boards_process_is_lost_and_rejoins(
