@@ -580,6 +580,10 @@ def test_three_phase_on_one_socketcan_bus(vcan0: str, tmp_path: Path) -> None:
     data = example("mmc-3phase")
     for i, arm in enumerate(data["arms"]):
         arm["id_offset"] = 16 * i
+    # a watchdog as wide as the lane's other tests give it: this test asserts the six arms'
+    # logic on one bus; six gateways and racks in one process of a guest starved by a busy host
+    # still trip it now and then (loop time 1-2 s a step; issue 23, open), which is not its topic
+    data["modules"] = {**data.get("modules", {}), "watchdog": 30.0}
     path = tmp_path / "three-phase.yaml"
     path.write_text(yaml.safe_dump(data))
     out = tmp_path / "run"
