@@ -7,11 +7,13 @@ played into anything that takes frames (:class:`Driven`): the Python and C board
 import contextlib
 import random
 import struct
+import subprocess
 from collections.abc import Iterator
 from typing import Any, Protocol
 
 import can
 
+from firmware_model.cboard import SOURCE
 from firmware_model.rack import board_spec
 from thmas_hil import config
 from thmas_hil.protocol.codec import Codec
@@ -33,6 +35,20 @@ from thmas_hil.protocol.frames import (
     topology_code,
 )
 from thmas_hil.system import plant_for
+
+
+def make(target: str, needs: str, timeout: float = 600) -> str:
+    """``make -s TARGET`` of the C firmware's Makefile (its output); a failure names what the
+    target ``needs`` (tools/test installs it: without it the test fails, it does not skip)."""
+    done = subprocess.run(
+        ["make", "-s", "-C", str(SOURCE), target],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+    assert done.returncode == 0, f"make {target} failed ({needs}?):\n{done.stderr}"
+    return done.stdout
 
 
 class Driven(Protocol):

@@ -16,9 +16,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware_model.board import ModuleBoard
-from firmware_model.cboard import SOURCE, CBoard, socketcan_command
+from firmware_model.cboard import CBoard, socketcan_command
 from firmware_model.rack import board_spec
-from tests.board_scripts import Script, scenario, system
+from tests.board_scripts import Script, make, scenario, system
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.errors import ThmasError
@@ -184,15 +184,8 @@ def test_the_core_fits_a_cortex_m4() -> None:
     """``make size``: the core cross-compiled for a Cortex-M4F and linked (soft double from
     libgcc, memset from newlib): .text <= 16 KB, .data + .bss <= 4 KB for N <= 127. The
     toolchain is installed by tools/test; without it this fails, it does not skip."""
-    done = subprocess.run(
-        ["make", "-s", "-C", str(SOURCE), "size"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert done.returncode == 0, f"make size failed (arm-none-eabi-gcc?):\n{done.stderr}"
-    rows = {line.split()[-1]: line.split()[:3] for line in done.stdout.splitlines()[1:]}
+    out = make("size", "arm-none-eabi-gcc")
+    rows = {line.split()[-1]: line.split()[:3] for line in out.splitlines()[1:]}
     text, data, bss = map(int, rows["build/arm/core.elf"])
     print(f"Cortex-M4F core.elf: text {text} B, data {data} B, bss {bss} B")
     assert text <= 16 * 1024 and data + bss <= 4 * 1024

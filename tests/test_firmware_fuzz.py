@@ -10,19 +10,13 @@ import subprocess
 from pathlib import Path
 
 from firmware_model.cboard import SOURCE
+from tests.board_scripts import make
 
 CORPUS = SOURCE / "fuzz" / "corpus"
 
 
 def test_libfuzzer_finds_nothing_in_the_receive_path(tmp_path: Path) -> None:
-    done = subprocess.run(
-        ["make", "-s", "-C", str(SOURCE), "fuzz"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
-    assert done.returncode == 0, f"make fuzz failed (clang-14 with libFuzzer?):\n{done.stderr}"
+    make("fuzz", "clang-14 with libFuzzer")
     seeds = sorted(CORPUS.glob("*.bin"))
     assert len(seeds) >= 8
     corpus = tmp_path / "corpus"

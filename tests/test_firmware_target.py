@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from firmware_model.cboard import SOURCE
-from tests.board_scripts import Script, ScriptFile, scenario, system
+from tests.board_scripts import Script, ScriptFile, make, scenario, system
 
 ELF = SOURCE / "build" / "arm" / "script.elf"
 HOST = SOURCE / "build" / "script"
@@ -28,14 +28,7 @@ PER_TICK = 40
 
 @pytest.fixture(scope="module")
 def built() -> None:
-    done = subprocess.run(
-        ["make", "-s", "-C", str(SOURCE), "target"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert done.returncode == 0, f"make target failed (arm-none-eabi-gcc?):\n{done.stderr}"
+    make("target", "arm-none-eabi-gcc")
     assert shutil.which("qemu-system-arm"), "qemu-system-arm is missing (tools/test installs it)"
 
 
