@@ -55,7 +55,17 @@ def test_fd_frame_bits_are_those_of_iso_11898_2015() -> None:
         fd_frame_bits(9, worst=False)
 
 
-def test_n12_at_1_ms_fits_can_fd_and_not_classic_can(pumps_data: dict[str, Any]) -> None:
+@pytest.fixture
+def bus_time_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The real-time check of the bus time alone: the loop's own floor is measured on this
+    machine (encoding and decoding a step's frames), which a busy host makes longer than 1 ms;
+    it has its own test (``test_a_period_shorter_than_the_loop_is_refused``)."""
+    monkeypatch.setattr("thmas_hil.apps.clock.loop_floor", lambda codec, frames: 0.0)
+
+
+def test_n12_at_1_ms_fits_can_fd_and_not_classic_can(
+    pumps_data: dict[str, Any], bus_time_only: None
+) -> None:
     """Issue 26: N = 12 at Ts = 1 ms is accepted at 1/5 Mbit/s CAN FD and refused at classic
     1 Mbit/s, with the numbers."""
     classic = step_bus_time(Codec(12), 12, CLASSIC)
@@ -87,7 +97,7 @@ def _realtime(data: dict[str, Any], period: float, n: int = 4) -> config.Config:
 
 
 def test_a_period_the_bus_cannot_carry_is_refused_before_step_0(
-    pumps_data: dict[str, Any],
+    pumps_data: dict[str, Any], bus_time_only: None
 ) -> None:
     cfg = _realtime(pumps_data, 0.001, n=12)
     bus = can.Bus(interface="virtual", channel="refused")
