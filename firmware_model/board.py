@@ -16,6 +16,7 @@ from REF), computes u_i with the consensus protocol (eq. 23), quantises it to n_
 when told to (eq. 30), and applies it to its plant. Inactive boards hold (bypassed).
 """
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cache
@@ -123,6 +124,10 @@ class ModuleBoard(Board):
     @property
     def nmt(self) -> NmtState:
         return self._nmt
+
+    @property
+    def fed_at(self) -> float:
+        return -math.inf if self._last_sync is None else self._last_sync
 
     @property
     def fault(self) -> FaultCode:

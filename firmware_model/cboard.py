@@ -10,6 +10,7 @@ same :class:`~thmas_hil.algorithm.plant.Plant` as the Python board's.
 """
 
 import ctypes
+import math
 import os
 from collections.abc import Sequence
 from functools import cache
@@ -109,6 +110,8 @@ def library() -> ctypes.CDLL:
     lib.thmas_board_step.restype = ctypes.c_int32
     lib.thmas_board_fault.argtypes = [ctypes.c_void_p]
     lib.thmas_board_fault.restype = ctypes.c_uint16
+    lib.thmas_board_fed.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)]
+    lib.thmas_board_fed.restype = ctypes.c_bool
     lib.thmas_board_nmt.restype = ctypes.c_uint8
     lib.thmas_board_counters.argtypes = [ctypes.c_void_p]
     lib.thmas_board_counters.restype = ctypes.POINTER(_Counters)
@@ -206,6 +209,11 @@ class CBoard(Board):
     @property
     def fault(self) -> FaultCode:
         return FaultCode(self._lib.thmas_board_fault(self._mem))
+
+    @property
+    def fed_at(self) -> float:
+        at = ctypes.c_double()
+        return at.value if self._lib.thmas_board_fed(self._mem, ctypes.byref(at)) else -math.inf
 
     @property
     def counters(self) -> BoardCounters:

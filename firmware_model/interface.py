@@ -89,6 +89,12 @@ class Board(ABC):
 
     @property
     @abstractmethod
+    def fed_at(self) -> float:
+        """When its SYNC watchdog was last fed (a SYNC of the next step, REF, a command): the
+        ``now`` it was given with that frame; -inf before the first."""
+
+    @property
+    @abstractmethod
     def x(self) -> float:
         """Its plant's state x_i (the capacitor voltage, the flow)."""
 

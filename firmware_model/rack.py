@@ -12,8 +12,9 @@ dropped, not replayed, and the watchdog trips. In a rig whose gateway is ours (a
 :class:`RigLink`: ``thmas-hil run``, ``gateway --with-modules``) the rack reports its progress to
 the gateway (:class:`thmas_hil.transport.evidence.RackProgress`), and the boards' time leaves
 out what the gateway cannot be blamed for: the rack's own stalls (it did not run) and the
-silences of a gateway that is still there (starved by a busy host, or holding its step). Their
-watchdog then trips only when the gateway's thread or process has halted or gone; a SYNC that a
+silences of a gateway that is still there (starved by a busy host, or holding its step), as the
+boards tell them (when their watchdog was last fed: :attr:`Board.fed_at`). Their watchdog then
+trips only when the gateway's thread or process has halted or gone; a SYNC that a
 later one waiting in the same queue supersedes is skipped (the boards were stopped while the
 gateway went on: they resume at the present step instead of replaying the past).
 """
@@ -50,6 +51,7 @@ from thmas_hil.protocol.frames import (
     MASK_BITS,
     Gain,
     Nmt,
+    NmtState,
     Reference,
     Safe,
     SdoRequest,
@@ -137,7 +139,6 @@ class ModuleRack:
         self.excused = 0.0
         self._accounted = clock()
         self._asked = 0.0
-        self._heard = clock()  # when a frame of the gateway's last arrived
         self._delayed: list[tuple[float, int, can.Message, int]] = []
         #: frames this rack sent (and by which board), still to be heard by its other boards
         self._loopback: deque[tuple[can.Message, int]] = deque()
@@ -154,9 +155,6 @@ class ModuleRack:
         self.superseded = 0
         self._skipped = 0
         self._max_age = watchdog
-        # (not NMT: its 0x000 is every system's on a shared bus, and another gateway's NMT to
-        # its own nodes is no sign of this one; SYNC and the REF keepalives are)
-        self._gateway_ids = frozenset(codec.ids(Sync, Reference, Gain, Safe))
         self._sync_id = codec.frame_id(Sync)
         self._segments = -(-codec.n_modules // MASK_BITS)
         #: frames taken from the queue in one poll at most
@@ -222,7 +220,10 @@ class ModuleRack:
             self._dispatch(*self._loopback.popleft())
 
     def _dispatch(self, msg: can.Message, sender: int) -> None:
-        for board, out in self._kind.receive_all(self.boards, msg, self.now(), sender):
+        # the boards' time as accounted when the batch came in (a frame's handling is no
+        # stall; the next account sees how long the batch took)
+        now = self.clock() - self.excused
+        for board, out in self._kind.receive_all(self.boards, msg, now, sender):
             self._send(board, out)
 
     def poll(self, timeout: float) -> None:
@@ -252,9 +253,7 @@ class ModuleRack:
             batch = self._fresh(batch)
         syncs = 0
         for msg in batch:
-            if msg.arbitration_id in self._gateway_ids:
-                self._heard = self.clock()
-                syncs += msg.arbitration_id == self._sync_id
+            syncs += msg.arbitration_id == self._sync_id
             self.handle(msg)
         now = self.clock()
         while self._delayed and self._delayed[0][0] <= now:
@@ -284,14 +283,18 @@ class ModuleRack:
 
     def _account(self) -> None:
         """In a rig: leave out of the boards' time the rack's own stalls (time passed that
-        it did not wait for: it did not run) and any silence of a gateway that has not
-        halted."""
+        it did not wait for: it did not run) and, while the gateway has not halted, any time
+        that would leave a running watchdog unfed for over half its time. The boards say when
+        they were fed (:attr:`Board.fed_at`): frames that do not feed a watchdog (another
+        system's NMT on a shared bus, a GAIN, a stray SYNC) are no sign of this gateway."""
         t = self.clock()
         gap, self._accounted = t - self._accounted, t
         left_out = max(gap - self._asked - STALL, 0.0)
         self._asked = 0.0
         assert self.rig is not None
-        if t - self._heard > self._max_age / 2 and not self.rig.gateway_halted():
+        running = [b.fed_at for b in self.boards if b.nmt == NmtState.OPERATIONAL]
+        fed = min(running, default=math.inf)
+        if t - self.excused - fed > self._max_age / 2 and not self.rig.gateway_halted():
             left_out = gap
         self.excused += left_out
 

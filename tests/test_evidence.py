@@ -21,7 +21,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_model.rack import ModuleRack, thread_link
+from firmware_model.rack import ModuleRack, RigLink
 from tests.conftest import ROOT
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
@@ -86,35 +86,53 @@ def test_boards_that_do_not_get_the_cpu_for_seconds_are_neither_late_nor_lost(
     assert len({e.data["module"] for e in gw.events if e.kind == "module_lost"}) == 4
 
 
-def test_another_systems_nmt_is_no_sign_of_this_gateway(pumps_data: dict[str, Any]) -> None:
-    """On a bus shared by several systems (a three-phase converter's arms) NMT's 0x000 is
-    every system's: while this rack's gateway is silent (starved, still there), the NMT frames
-    another gateway sends its own nodes must not count as this gateway's, or the silence is not
-    left out of the boards' time and their watchdog trips (seen under load: an arm's six
-    boards tripped at once)."""
-    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True}
+#: frames on the bus during a silence of this rack's gateway that feed no board's watchdog
+UNFED = {
+    # NMT's 0x000 is every system's on a shared bus (a three-phase converter's arms): another
+    # gateway's NMT to its own nodes (seen under load: an arm's six boards tripped at once)
+    "another system's NMT": lambda i: can.Message(arbitration_id=0, data=bytes([1, 100])),
+    # GAIN (a new k_fb) feeds no watchdog; nor does a SYNC of a step the boards do not expect
+    "this system's GAIN": lambda i: Codec(4).encode(
+        Gain(0.1 + i / 1000, 4, TopologyCode.RING, True, (i + 2) % 16)
+    ),
+    "a stray SYNC": lambda i: Codec(4).encode(Sync(0, 1000 + 7 * i, 0b1111)),
+}
+
+
+@pytest.mark.parametrize("frame", UNFED.values(), ids=UNFED.keys())
+@pytest.mark.parametrize("halted", [False, True], ids=["gateway there", "gateway halted"])
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_frames_that_feed_no_watchdog_are_no_sign_of_this_gateway(
+    pumps_data: dict[str, Any], frame: Any, halted: bool, impl: str
+) -> None:
+    """While this rack's gateway is silent (starved, still there), frames that feed no board's
+    watchdog must not count as the gateway's voice, or the silence is not left out of the
+    boards' time and their watchdog trips: the rack asks the boards when they were fed. A
+    gateway that has halted is charged: the same silence trips every watchdog."""
+    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True, "impl": impl}
     cfg = config.parse(pumps_data)
     now = [0.0]
-    gateway = can.Bus(interface="virtual", channel="shared-nmt")
-    boards = can.Bus(interface="virtual", channel="shared-nmt")
+    gateway = can.Bus(interface="virtual", channel="unfed")
+    boards = can.Bus(interface="virtual", channel="unfed")
     try:
+        rig = RigLink(RackProgress(), lambda: halted)
         rack = ModuleRack.from_config(cfg, range(1, 5), boards, clock=lambda: now[0],
-                                      rig=thread_link())  # fmt: skip
+                                      rig=rig)  # fmt: skip
         rack.start()
         codec = Codec(4)
-        for frame in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1),
-                      Sync(0, 0, 0b1111)):  # fmt: skip
-            gateway.send(codec.encode(frame))
+        for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1),
+                  Sync(0, 0, 0b1111)):  # fmt: skip
+            gateway.send(codec.encode(f))
         for _ in range(10):
             rack.poll(0.0)
-        other = can.Message(arbitration_id=0, data=bytes([1, 100]), is_extended_id=False)
-        for i in range(150):  # 3 s of silence of this gateway, another's NMT every 50 ms
+        for i in range(150):  # 3 s of silence of this gateway, a frame every 50 ms
             now[0] += 0.02
             if i % 2 == 0:
-                gateway.send(other)
+                gateway.send(frame(i))
             rack.poll(0.0)
-        assert all(b.counters.watchdog_trips == 0 for b in rack.boards)
-        assert rack.excused >= 2.0
+        trips = [b.counters.watchdog_trips for b in rack.boards]
+        assert trips == ([1] * 4 if halted else [0] * 4)
+        assert rack.excused == (0.0 if halted else pytest.approx(3.0 - 0.25, abs=0.05))
     finally:
         gateway.shutdown()
         boards.shutdown()

@@ -160,6 +160,12 @@ uint16_t thmas_board_fault(const thmas_board_t *b)
     return b->fault;
 }
 
+bool thmas_board_fed(const thmas_board_t *b, double *at)
+{
+    *at = b->last_sync;
+    return b->have_last_sync;
+}
+
 const thmas_counters_t *thmas_board_counters(const thmas_board_t *b)
 {
     return &b->counters;

@@ -159,6 +159,9 @@ uint8_t thmas_board_nmt(const thmas_board_t *b);
 int32_t thmas_board_step(const thmas_board_t *b);
 /* the fault it reports (EMCY.ERROR_CODE; 0: none) */
 uint16_t thmas_board_fault(const thmas_board_t *b);
+/* whether its SYNC watchdog has been fed (a SYNC of the next step, REF, a command), and when
+   (in *at: the `now` of that frame) */
+bool thmas_board_fed(const thmas_board_t *b, double *at);
 const thmas_counters_t *thmas_board_counters(const thmas_board_t *b);
 /* CRC-8 SAE J1850 of a frame's data ID and data bytes but `crc_byte` (the E2E check). */
 uint8_t thmas_frame_crc(uint32_t id, const uint8_t *data, uint8_t len, uint8_t crc_byte);
