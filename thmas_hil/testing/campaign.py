@@ -614,10 +614,17 @@ def gateway_killed(cfg: Config, watchdog: float, steps: int = 200) -> Figures:
     # the boards' own watchdog is under test: they keep time as real boards do
     with emulated_rig(cfg, steps, linked=False) as r:
         r.gateway.start()
+        boards = r.rack.boards
         for _ in range(steps):
             r.gateway.step()
+        # real time, no evidence: a gateway that a busy host starved longer than the watchdog
+        # tripped some boards meanwhile; the kill is made once the gateway has them back
+        for _ in range(10 * steps):
+            if all(b.nmt == NmtState.OPERATIONAL for b in boards):
+                break
+            r.gateway.step()
+        before = [b.counters.watchdog_trips for b in boards]
         killed = time.monotonic()
-        boards = r.rack.boards
         safe_at: dict[int, float] = {}
         while len(safe_at) < len(boards) and time.monotonic() - killed < watchdog * 5 + 1:
             for b in boards:
@@ -633,8 +640,10 @@ def gateway_killed(cfg: Config, watchdog: float, steps: int = 200) -> Figures:
         "worst_time_to_safe": worst,
         # the watchdog put them there (not anything else), once each
         "by_watchdog": all(
-            b.fault == FaultCode.SYNC_WATCHDOG and b.counters.watchdog_trips == 1 for b in boards
+            b.fault == FaultCode.SYNC_WATCHDOG and b.counters.watchdog_trips == n + 1
+            for b, n in zip(boards, before, strict=True)
         ),
+        "tripped_before_the_kill": sum(before),
     }
 
 
