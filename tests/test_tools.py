@@ -4,6 +4,7 @@ moved or was renamed fails here, not the first time someone runs it."""
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -46,3 +47,28 @@ def test_the_hil_benchmark_runs_to_its_end() -> None:
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("gateway: timing: real time") == 2, done.stdout
     assert "the longest step: leader" in done.stdout
+
+
+def children(pid: int) -> list[int]:
+    done = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True, check=False)
+    return [int(p) for p in done.stdout.split()]
+
+
+def test_a_terminated_load_stops_its_load_and_its_command() -> None:
+    """``kill`` (SIGTERM) of ``tools/load`` stops what it started, as Ctrl-C does: a CPU hog
+    left behind would load every run after it (seen: a second load's runs went on)."""
+    load = subprocess.Popen(
+        [sys.executable, str(ROOT / "tools" / "load"), "--hogs", "1", "--no-guest", "--no-run",
+         "--", "sleep", "600"],
+        cwd=ROOT, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert load.stderr is not None
+    assert "CPU hogs" in load.stderr.readline()  # the load is under way
+    started = children(load.pid)
+    while len(started) < 2:  # the hog, then the command
+        time.sleep(0.05)
+        started = children(load.pid)
+    load.terminate()
+    assert load.wait(60) == 143
+    for pid in started:  # gone (reaped by tools/load), not merely signalled
+        assert not os.path.exists(f"/proc/{pid}"), pid
