@@ -75,6 +75,31 @@ def pytest_sessionstart(session: pytest.Session) -> None:
             f.write("session started\n")
 
 
+#: the vcan lane's one file: its slow emulated guest collects this file alone (tools/test)
+LANE = "test_vcan.py"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A ``vcan`` test anywhere but in :data:`LANE` would never run in the lane: refused."""
+    stray = [i.nodeid for i in items if i.get_closest_marker("vcan") and i.path.name != LANE]
+    if stray:
+        raise pytest.UsageError(f"vcan tests belong in tests/{LANE} (the lane's file): {stray}")
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """How many tests the session is to run: those a killed lane never reached did not run."""
+    if path := os.environ.get("THMAS_OUTCOMES"):
+        with open(path, "a") as f:
+            f.write(f"collected {len(session.items)}\n")
+
+
+def pytest_runtest_logstart(nodeid: str, location: tuple[str, int | None, str]) -> None:
+    """Which test is running: the one a killed lane was in the middle of."""
+    if path := os.environ.get("THMAS_OUTCOMES"):
+        with open(path, "a") as f:
+            f.write(f"start {nodeid}\n")
+
+
 def pytest_collectreport(report: pytest.CollectReport) -> None:
     """A module that failed to collect is a failure too."""
     if report.failed and (path := os.environ.get("THMAS_OUTCOMES")):

@@ -26,6 +26,7 @@ from tests.conftest import ROOT, example
 from thmas_hil import config
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.assembly import codec_for, open_gateway_bus
+from thmas_hil.cli.main import main as cli_main
 from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import (
     Emcy,
@@ -44,7 +45,9 @@ from thmas_hil.transport.canbus import open_bus
 # the guest is software-emulated: on a busy host it runs many times slower; a test's time limit
 # is for a hang, not for speed
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(1800)]
-STEPS = 300
+#: enough for consensus (the pumps' error falls below 1e-3 at step 120), no more: each step
+#: is a round trip between processes of a guest that a busy host starves
+STEPS = 150
 
 
 def require_vcan(channel: str) -> None:
@@ -454,7 +457,7 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
         bus.shutdown()
 
 
-def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
+def test_run_over_socketcan(vcan0: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """``thmas-hil run --bus socketcan:vcan0``: the whole system over the kernel's SocketCAN,
     with the same figures as the simulator; candump's trace of it passes ``thmas-hil check``."""
     out = tmp_path / "run"
@@ -470,23 +473,19 @@ def test_run_over_socketcan(vcan0: str, tmp_path: Path) -> None:
             dump.wait(10)
     assert done.returncode == 0, done.stdout + done.stderr
     summary = json.loads((out / "summary.json").read_text())
-    sim = simulate(resolve(config.load(ROOT / "config/pumps.yaml"), 300), heard="float32")
+    sim = simulate(resolve(config.load(ROOT / "config/pumps.yaml"), STEPS), heard="float32")
     why = _explain(out, "", done)
-    assert summary["steps"] == 300 and summary["lost_by_recorder"] == 0, why
+    assert summary["steps"] == STEPS and summary["lost_by_recorder"] == 0, why
     assert summary["switches_total"] == sim.summary()["switches_total"], why
     assert summary["final_error"] == pytest.approx(sim.summary()["final_error"], abs=1e-6), why
-    checked = subprocess.run(
-        [sys.executable, "-m", "thmas_hil.cli.main", "check", str(trace), "--config",
-         "config/pumps.yaml", "--steps", "300"],
-        cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
-    )  # fmt: skip
-    print(checked.stdout)
-    assert checked.returncode == 0, checked.stdout + checked.stderr
-    assert "301 steps" in checked.stdout and "conforms" in checked.stdout
+    checked = check(trace, ROOT / "config/pumps.yaml", STEPS, capsys)
+    assert f"{STEPS + 1} steps" in checked and "conforms" in checked, checked
 
 
 @pytest.mark.parametrize(("name", "impl"), [("mmc", "python"), ("pumps", "c")])
-def test_both_examples_run_over_can_fd(vcan0: str, tmp_path: Path, name: str, impl: str) -> None:
+def test_both_examples_run_over_can_fd(
+    vcan0: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, impl: str
+) -> None:
     """Issue 26: ``can.fd: true`` over kernel SocketCAN (vcan, MTU 72): ``thmas-hil run`` with
     the Python boards and with the C boards' SocketCAN program equals the simulator bit for bit;
     candump's trace holds the protocol's frames as CAN FD with bit rate switching and passes
@@ -526,13 +525,19 @@ def test_both_examples_run_over_can_fd(vcan0: str, tmp_path: Path, name: str, im
     assert not any(f" {state}#" in line and "##" not in line for line in lines)
     assert any(f" {heartbeat}#" in line for line in lines)  # heartbeat: classic (CiA 301)
     assert not any(f" {heartbeat}##" in line for line in lines)
-    checked = subprocess.run(
-        [sys.executable, "-m", "thmas_hil.cli.main", "check", str(trace), "--config",
-         str(path), "--steps", str(STEPS)],
-        cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
-    )  # fmt: skip
-    assert checked.returncode == 0, checked.stdout + checked.stderr
-    assert f"{STEPS + 1} steps" in checked.stdout and "conforms" in checked.stdout
+    checked = check(trace, path, STEPS, capsys)
+    assert f"{STEPS + 1} steps" in checked and "conforms" in checked, checked
+
+
+def check(trace: Path, cfg: Path, steps: int, capsys: pytest.CaptureFixture[str]) -> str:
+    """``thmas-hil check`` of ``trace`` (in this process: one interpreter fewer to start in the
+    guest); what it printed, once it said the trace conforms (exit 0)."""
+    capsys.readouterr()
+    code = cli_main(["check", str(trace), "--config", str(cfg), "--steps", str(steps)])
+    said = capsys.readouterr()
+    print(said.out)
+    assert code == 0, said.out + said.err
+    return said.out
 
 
 def _explain(out: Path, suffix: str, done: subprocess.CompletedProcess[str]) -> str:
@@ -561,7 +566,7 @@ def _run_over(vcan0: str, out: Path) -> subprocess.CompletedProcess[str]:
             "--bus",
             f"socketcan:{vcan0}",
             "--steps",
-            "300",
+            str(STEPS),
             "--out",
             str(out),
         ],
