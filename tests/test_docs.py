@@ -42,8 +42,8 @@ def _parsers() -> dict[str, argparse.ArgumentParser]:
 def test_the_readme_opens_with_the_two_commands_ci_runs() -> None:
     first = _blocks((ROOT / "README.md").read_text())[0].split("\n")
     assert first[:2] == ["./tools/thmas-hil run config/mmc.yaml", "./tools/test"], first
-    ci = (ROOT / ".ci" / "run").read_text()
-    assert first[0] in ci and "./tools/test --busy" in ci
+    ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if line[:1] != "#"]
+    assert first[0] in ci and first[1] in ci, ci
 
 
 def test_every_link_of_every_page_resolves() -> None:
