@@ -167,14 +167,7 @@ def hil_rig(
         boards = cfg.gateway.realtime.boards if mode == "realtime" else "thread"
     spec = BusSpec.parse(bus)
     paired = modules and boards == "process" and spec.interface in UNTIMED
-    rates = (
-        None
-        if paired or spec.interface in UNTIMED
-        else BitRates(
-            bus_kwargs.get("bitrate") or cfg.can.bitrate,
-            bus_kwargs.get("data_bitrate") or cfg.can.data_bitrate,
-        )
-    )
+    rates = None if spec.interface in UNTIMED else _bit_rates(cfg, bus_kwargs)
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
     priority = rt.priority - 1 if mode == "realtime" and rt.priority and rt.priority > 1 else None
@@ -198,6 +191,14 @@ def hil_rig(
             system, handle, source, mode=mode, codec=codec, rates=rates, boards=evidence
         )
         yield Rig(system, codec, gateway, rack, bus, pid)
+
+
+def _bit_rates(cfg: Config, bus_kwargs: dict[str, Any]) -> BitRates:
+    """The bus's bit rates: the bus options' where given, else the config's (``can.*``)."""
+    return BitRates(
+        bus_kwargs.get("bitrate") or cfg.can.bitrate,
+        bus_kwargs.get("data_bitrate") or cfg.can.data_bitrate,
+    )
 
 
 def _attach_boards(
