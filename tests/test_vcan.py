@@ -457,20 +457,44 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
         bus.shutdown()
 
 
-def test_run_over_socketcan(vcan0: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """``thmas-hil run --bus socketcan:vcan0``: the whole system over the kernel's SocketCAN,
-    with the same figures as the simulator; candump's trace of it passes ``thmas-hil check``."""
-    out = tmp_path / "run"
-    trace = tmp_path / "candump.log"
+@contextmanager
+def candump_into(channel: str, trace: Path) -> Iterator[None]:
+    """can-utils ``candump -L`` of ``channel`` into ``trace`` for the block."""
     with trace.open("w") as sink:
-        dump = subprocess.Popen(["candump", "-L", "-r", "8388608", vcan0], stdout=sink)
+        dump = subprocess.Popen(["candump", "-L", "-r", "8388608", channel], stdout=sink)
         time.sleep(0.5)
         try:
-            done = _run_over(vcan0, out)
+            yield
         finally:
             time.sleep(0.5)
             dump.send_signal(signal.SIGINT)
             dump.wait(10)
+
+
+def stalled(trace: Path, out: Path, step: int, module: int, stall: float) -> Path:
+    """``trace`` (candump -L) as a file to replay: a frame a millisecond, but from ``module``'s
+    STATE of ``step`` on, ``stall`` s later (a replay that stalled there)."""
+    lines = trace.read_text().splitlines()
+    syncs = [i for i, line in enumerate(lines) if " 200#" in line]
+    state = f" {0x180 + module:03X}#"
+    at = next(i for i in range(syncs[step], len(lines)) if state in lines[i])
+    out.write_text("".join(
+        f"({1e9 + i / 1000 + (stall if i >= at else 0.0):.6f}) {line.split(' ', 1)[1]}\n"
+        for i, line in enumerate(lines)
+    ))  # fmt: skip
+    return out
+
+
+def test_run_over_socketcan(vcan0: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``thmas-hil run --bus socketcan:vcan0``: the whole system over the kernel's SocketCAN,
+    with the same figures as the simulator; candump's trace of it passes ``thmas-hil check``.
+    python-can's own player (``python -m can.player``) replays that trace onto the bus with
+    one stall of 3 s (module 2's STATE of step 60 waits): ``check`` of what candump heard then
+    shows the lateness (module 2's longest answer) and nothing wrong (issue 28)."""
+    out = tmp_path / "run"
+    trace = tmp_path / "candump.log"
+    with candump_into(vcan0, trace):
+        done = _run_over(vcan0, out)
     assert done.returncode == 0, done.stdout + done.stderr
     summary = json.loads((out / "summary.json").read_text())
     sim = simulate(resolve(config.load(ROOT / "config/pumps.yaml"), STEPS), heard="float32")
@@ -480,6 +504,18 @@ def test_run_over_socketcan(vcan0: str, tmp_path: Path, capsys: pytest.CaptureFi
     assert summary["final_error"] == pytest.approx(sim.summary()["final_error"], abs=1e-6), why
     checked = check(trace, ROOT / "config/pumps.yaml", STEPS, capsys)
     assert f"{STEPS + 1} steps" in checked and "conforms" in checked, checked
+    replay = tmp_path / "replay.log"
+    with candump_into(vcan0, replay):
+        played = subprocess.run(
+            [sys.executable, "-m", "can.player", "-i", "socketcan", "-c", vcan0,
+             str(stalled(trace, tmp_path / "stalled.log", step=60, module=2, stall=3.0))],
+            cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
+        )  # fmt: skip
+    assert played.returncode == 0, played.stdout + played.stderr
+    replayed = check(replay, ROOT / "config/pumps.yaml", STEPS, capsys)
+    assert f"{STEPS + 1} steps" in replayed and "conforms" in replayed, replayed
+    late = re.search(r"module 2: \d+ answers, .* max (\d+) us", replayed)
+    assert late is not None and int(late.group(1)) >= 3_000_000, replayed
 
 
 @pytest.mark.parametrize(("name", "impl"), [("mmc", "python"), ("pumps", "c")])
@@ -498,17 +534,10 @@ def test_both_examples_run_over_can_fd(
     bus = f"socketcan:{vcan0}"
     cmd = [sys.executable, "-m", "thmas_hil.cli.main", "run", str(path), "--bus", bus,
            "--steps", str(STEPS), "--out", str(out), "--impl", impl]  # fmt: skip
-    with trace.open("w") as sink:
-        dump = subprocess.Popen(["candump", "-L", "-r", "8388608", vcan0], stdout=sink)
-        time.sleep(0.5)
-        try:
-            done = subprocess.run(
-                cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, check=False
-            )
-        finally:
-            time.sleep(0.5)
-            dump.send_signal(signal.SIGINT)
-            dump.wait(10)
+    with candump_into(vcan0, trace):
+        done = subprocess.run(
+            cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, check=False
+        )
     assert done.returncode == 0, done.stdout + done.stderr
     cfg = config.load(path)
     sim = simulate(resolve(cfg, STEPS), heard="float32")
