@@ -284,16 +284,18 @@ class ModuleRack:
     def _account(self) -> None:
         """In a rig: leave out of the boards' time the rack's own stalls (time passed that
         it did not wait for: it did not run) and, while the gateway has not halted, any time
-        that would leave a running watchdog unfed for over half its time. The boards say when
-        they were fed (:attr:`Board.fed_at`): frames that do not feed a watchdog (another
+        in which no running watchdog would have been fed for over half its time. The boards
+        say when they were fed (:attr:`Board.fed_at`): frames that feed no watchdog (another
         system's NMT on a shared bus, a GAIN, a stray SYNC) are no sign of this gateway."""
         t = self.clock()
         gap, self._accounted = t - self._accounted, t
         left_out = max(gap - self._asked - STALL, 0.0)
         self._asked = 0.0
         assert self.rig is not None
+        # the latest feed of any running watchdog: a board that a scripted drop-out keeps deaf
+        # is not fed while the others are, and its watchdog runs on the rack's time
         running = [b.fed_at for b in self.boards if b.nmt == NmtState.OPERATIONAL]
-        fed = min(running, default=math.inf)
+        fed = max(running, default=math.inf)
         if t - self.excused - fed > self._max_age / 2 and not self.rig.gateway_halted():
             left_out = gap
         self.excused += left_out
