@@ -21,7 +21,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_model.rack import ModuleRack, RigLink
+from firmware_model.rack import ModuleRack, RigLink, thread_link
 from tests.conftest import ROOT
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
@@ -133,6 +133,36 @@ def test_frames_that_feed_no_watchdog_are_no_sign_of_this_gateway(
         trips = [b.counters.watchdog_trips for b in rack.boards]
         assert trips == ([1] * 4 if halted else [0] * 4)
         assert rack.excused == (0.0 if halted else pytest.approx(3.0 - 0.25, abs=0.05))
+    finally:
+        gateway.shutdown()
+        boards.shutdown()
+
+
+def test_one_deaf_board_is_no_silence_of_the_gateway(pumps_data: dict[str, Any]) -> None:
+    """The gateway talks (a SYNC every 20 ms) but board 4 hears nothing: its watchdog trips on
+    the rack's time, the others' does not, and nothing is left out of the boards' time (the
+    silence is the latest feed's, not the deaf board's)."""
+    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True}
+    cfg = config.parse(pumps_data)
+    now = [0.0]
+    gateway = can.Bus(interface="virtual", channel="deaf")
+    boards = can.Bus(interface="virtual", channel="deaf")
+    try:
+        rack = ModuleRack.from_config(cfg, range(1, 5), boards, clock=lambda: now[0],
+                                      rig=thread_link())  # fmt: skip
+        rack.start()
+        codec = Codec(4)
+        for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1)):
+            gateway.send(codec.encode(f))
+        rack.poll(0.0)
+        deaf = rack.boards[3]
+        deaf.take = lambda decoded, msg, now: []  # type: ignore[attr-defined]
+        for k in range(150):
+            now[0] += 0.02
+            gateway.send(codec.encode(Sync(0, k, 0b0111)))
+            rack.poll(0.0)
+        assert [b.counters.watchdog_trips for b in rack.boards] == [0, 0, 0, 1]
+        assert rack.excused == 0.0
     finally:
         gateway.shutdown()
         boards.shutdown()
