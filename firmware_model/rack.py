@@ -292,8 +292,8 @@ class ModuleRack:
         left_out = max(gap - self._asked - STALL, 0.0)
         self._asked = 0.0
         assert self.rig is not None
-        # the latest feed of any running watchdog: a board that a scripted drop-out keeps deaf
-        # is not fed while the others are, and its watchdog runs on the rack's time
+        # the latest feed of any running watchdog: one board that hears no valid SYNC while
+        # the others do is no silence of the gateway, and its watchdog runs on the rack's time
         running = [b.fed_at for b in self.boards if b.nmt == NmtState.OPERATIONAL]
         fed = max(running, default=math.inf)
         if t - self.excused - fed > self._max_age / 2 and not self.rig.gateway_halted():
