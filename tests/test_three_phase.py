@@ -23,7 +23,7 @@ from thmas_hil.protocol.frames import Frame, Nmt, NmtCommand, Safe
 from thmas_hil.results.rerun_recorder import blueprint, read_recording
 from thmas_hil.runner import RunResult, run_system
 from thmas_hil.simulation.simulator import simulate
-from thmas_hil.system import arm_config, resolve
+from thmas_hil.system import arm_config, resolve, resolve_arms
 from thmas_hil.testing.campaign import emulated_rig
 
 STEPS = 600
@@ -171,19 +171,19 @@ def test_arms_sharing_a_bus_need_id_ranges_apart() -> None:
     before anything opens; ``arms[i].bus`` gives an arm a bus of its own."""
     data = example("mmc-3phase")
     cfg = config.parse(data)
-    systems = {a.name: resolve(arm_config(cfg, a, 40), 40) for a in cfg.arms}
-    virtual = arm_buses(cfg, "virtual:run-x", systems)
+    systems = resolve_arms(cfg, 40)
+    virtual = arm_buses("virtual:run-x", systems)
     assert virtual == {a.name: f"virtual:run-x-{a.name}" for a in cfg.arms}
     with pytest.raises(ConfigError) as e:
-        arm_buses(cfg, "socketcan:vcan0", systems)
+        arm_buses("socketcan:vcan0", systems)
     assert e.value.key == "arms[1].id_offset"
     assert "arms a-upper and a-lower share bus socketcan:vcan0" in str(e.value)
     for i, arm in enumerate(data["arms"]):
         arm["id_offset"] = 16 * i
     data["arms"][5]["bus"] = "socketcan:vcan5"
     cfg = config.parse(data)
-    systems = {a.name: resolve(arm_config(cfg, a, 40), 40) for a in cfg.arms}
-    shared = arm_buses(cfg, "socketcan:vcan0", systems)
+    systems = resolve_arms(cfg, 40)
+    shared = arm_buses("socketcan:vcan0", systems)
     assert list(shared.values()) == ["socketcan:vcan0"] * 5 + ["socketcan:vcan5"]
     assert systems["b-upper"].config.can.id_offset == 32
     assert systems["c-lower"].config.can.interface == "socketcan"

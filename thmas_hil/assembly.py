@@ -32,7 +32,7 @@ from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import BusError, ConfigError
 from thmas_hil.protocol.bustime import BitRates
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.system import ResolvedSystem
+from thmas_hil.system import GATEWAY, ResolvedSystem, codec_for
 from thmas_hil.transport.canbus import Trace, kernel_filters, open_bus
 from thmas_hil.transport.evidence import BoardsEvidence
 from thmas_hil.transport.files import Folder, Output
@@ -56,15 +56,6 @@ __all__ = [
     "rack_thread",
     "receive_ids",
 ]
-
-GATEWAY = "gw0"
-#: steps of the converter's currents logged at a time
-CURRENT_CHUNK = 1 << 20
-
-
-def codec_for(cfg: Config) -> Codec:
-    """The rig's one codec (frame layouts compiled once)."""
-    return Codec(cfg.system.N, cfg.can.id_offset, fd=cfg.can.fd)
 
 
 def bus_options(cfg: Config, bus_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -160,7 +151,7 @@ def hil_rig(
     (:mod:`thmas_hil.apps.clock`, :mod:`firmware_model.rack`); unlinked boards keep time as
     real boards do. Everything is shut down when the block ends."""
     cfg = system.config
-    codec = codec_for(cfg)
+    codec = system.codec
     bus_kwargs = bus_options(cfg, bus_kwargs)
     mode = mode or cfg.gateway.mode
     if boards is None:
@@ -242,13 +233,13 @@ def _attach_boards(
     return handle, None, None, None
 
 
-def arm_buses(cfg: Config, bus: str, systems: dict[str, ResolvedSystem]) -> dict[str, str]:
+def arm_buses(bus: str, systems: dict[str, ResolvedSystem]) -> dict[str, str]:
     """Each arm's bus: its own ``arms[i].bus``, else on the run's virtual default a channel of
     its own (``<bus>-<arm>``), else the run's bus, shared. Arms sharing a bus must use ID
     ranges apart (``arms[i].id_offset``): refused, naming both, when they would not."""
     out: dict[str, str] = {}
-    for name in systems:
-        arm = next((a for a in cfg.arms if a.name == name), None)
+    for name, system in systems.items():
+        arm = system.arm
         if arm is not None and arm.bus is not None:
             out[name] = arm.bus
         elif len(systems) > 1 and BusSpec.parse(bus).interface == "virtual":
@@ -257,7 +248,7 @@ def arm_buses(cfg: Config, bus: str, systems: dict[str, ResolvedSystem]) -> dict
             out[name] = bus
     used: dict[str, dict[int, str]] = {}
     for i, (name, system) in enumerate(systems.items()):
-        ids = set(codec_for(system.config).own_ids())
+        ids = set(system.codec.own_ids())
         taken = used.setdefault(out[name], {})
         clash = sorted(ids & taken.keys())
         if clash:

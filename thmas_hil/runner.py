@@ -23,20 +23,14 @@ from thmas_hil.apps.clock import Lockstep
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.apps.pacing import TimingReport
 from thmas_hil.apps.supervisor import Policy, Supervisor, policy_for
-from thmas_hil.assembly import (
-    CREDENTIALS,
-    GATEWAY,
-    arm_buses,
-    hil_rig,
-    loopback_deployment,
-)
+from thmas_hil.assembly import CREDENTIALS, arm_buses, hil_rig, loopback_deployment
 from thmas_hil.config import Config
 from thmas_hil.errors import StoppedError, ThmasError
 from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.results.link_recorder import LinkRecorder, RecorderPace
 from thmas_hil.results.rerun_recorder import log_currents, open_stream
 from thmas_hil.results.trajectory import Trajectory
-from thmas_hil.system import ResolvedSystem, arm_config, resolve
+from thmas_hil.system import ResolvedSystem, resolve_arms
 from thmas_hil.transport.files import Folder, Output
 from thmas_hil.transport.zenoh_roles import (
     RECORDER_USER,
@@ -150,18 +144,18 @@ def run_system(
     if log is not None and len(cfg.arms) > 1:
         raise ThmasError("--log: one trace per bus; a three-phase run has one bus per arm")
     cfg = loopback_deployment(cfg, folder)
-    arms = {arm.name: arm_config(cfg, arm, steps) for arm in cfg.arms} or {GATEWAY: cfg}
-    systems = {name: resolve(arm, steps) for name, arm in arms.items()}
+    systems = resolve_arms(cfg, steps)
+    arms = list(systems)
     for w in dict.fromkeys(w for s in systems.values() for w in s.warnings):
         warn(w)
-    stream = _recording(cfg, folder, list(arms), connect, steps)
+    stream = _recording(cfg, folder, systems, connect)
     with ExitStack() as stack:
         stack.callback(stream.disconnect)
-        sup_session, link = _sessions(stack, cfg, list(arms), stream)
-        policy = policy_for(cfg, steps)
+        sup_session, link = _sessions(stack, cfg, arms, stream)
+        policy = policy_for(cfg, systems)
         run = _wire(stack, cfg, systems, link, bus, policy, log=log, boards=boards, stop=stop,
                     progress=progress, bus_kwargs=bus_kwargs or {}, warn=warn)  # fmt: skip
-        supervisor = Supervisor(sup_session, cfg, list(arms), policy=policy, report=lambda s: None)
+        supervisor = Supervisor(sup_session, cfg, arms, policy=policy, report=lambda s: None)
         stack.callback(supervisor.close)
         begun = _started(run, {name: policy.pending(name) for name in arms}, supervisor, stop)
         stop_supervisor = supervisor.start()  # it takes in telemetry all along (bounded)
@@ -195,7 +189,7 @@ def _sessions(
 
 
 def _recording(
-    cfg: Config, folder: Folder, names: list[str], connect: str | None, steps: int | None
+    cfg: Config, folder: Folder, systems: dict[str, ResolvedSystem], connect: str | None
 ) -> rr.RecordingStream:
     """``config.json`` (the credentials by their file's name) and the recording's stream,
     the converter's currents logged already."""
@@ -207,9 +201,9 @@ def _recording(
         connect=connect,
         recording_id=folder.path.name,
         n_modules=cfg.system.N,
-        groups=names if cfg.arms else None,
+        groups=list(systems) if cfg.arms else None,
     )
-    log_currents(stream, cfg, steps)
+    log_currents(stream, systems)
     return stream
 
 
@@ -232,7 +226,7 @@ def _wire(
     the recorder paces the loop (nothing lost to speed), and so does a policy that decides
     every period (each decision applied at its boundary)."""
     run = _Arms(systems, {}, {})
-    channels = arm_buses(cfg, bus, systems)
+    channels = arm_buses(bus, systems)
     for name, system in systems.items():
         rig = stack.enter_context(
             hil_rig(system, channels[name], log=log, boards=boards, stop=stop, **bus_kwargs)

@@ -16,7 +16,10 @@ from thmas_hil.algorithm.schedulers import scheduler
 from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.config import ArmConfig, Config, MmcPlant
 from thmas_hil.errors import ConfigError, GainBoundError
+from thmas_hil.protocol.codec import Codec
 
+#: the gateway's name in a system without arms
+GATEWAY = "gw0"
 #: periods nearest-level modulation decides ahead at most (a profile entry each change)
 MAX_NLM_PERIODS = 10**7
 
@@ -93,6 +96,12 @@ def arm_config(cfg: Config, arm: ArmConfig, steps: int | None = None) -> Config:
     return config.parse(data, source=f"{cfg.source} (arm {arm.name})")
 
 
+def codec_for(cfg: Config) -> Codec:
+    """The codec of ``cfg``'s frames, for a tool that reads or writes them without running
+    the system (a run takes :attr:`ResolvedSystem.codec`)."""
+    return Codec(cfg.system.N, cfg.can.id_offset, fd=cfg.can.fd)
+
+
 def readable_count(n: int) -> str:
     """A count as people read it: exact up to 10^6, else in scientific notation."""
     return str(n) if n < 10**6 else f"{n:.3e}".replace("e+", "e")
@@ -107,6 +116,8 @@ class ResolvedSystem:
     decisions: dict[int, Decision]
     gain_check: GainCheck
     warnings: tuple[str, ...]
+    #: the arm of a three-phase converter this system is (None: a system without arms)
+    arm: ArmConfig | None = None
 
     @property
     def N(self) -> int:
@@ -123,6 +134,11 @@ class ResolvedSystem:
     @cached_property
     def plant(self) -> Plant:
         return plant_for(self.config)
+
+    @cached_property
+    def codec(self) -> Codec:
+        """Its frames' codec (layouts compiled once; IDs after ``can.id_offset``)."""
+        return codec_for(self.config)
 
     @property
     def x0(self) -> NDArray[np.float64]:
@@ -151,8 +167,9 @@ class ResolvedSystem:
         )
 
 
-def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
-    """Resolve ``cfg`` for ``steps`` steps (default ``system.steps``); checks Theorem 1."""
+def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None) -> ResolvedSystem:
+    """Resolve ``cfg`` (the system of ``arm``, when it is one) for ``steps`` steps (default
+    ``system.steps``); checks Theorem 1."""
     k_steps = steps if steps is not None else cfg.system.steps
     decisions: dict[int, Decision] = {}
     for entry in cfg.supervisor.profile:
@@ -205,5 +222,18 @@ def resolve(cfg: Config, steps: int | None = None) -> ResolvedSystem:
                     "consider control.scheduler: rotating or sorted"
                 )
     return ResolvedSystem(
-        config=cfg, steps=k_steps, decisions=used, gain_check=worst, warnings=tuple(warnings)
+        config=cfg,
+        steps=k_steps,
+        decisions=used,
+        gain_check=worst,
+        warnings=tuple(warnings),
+        arm=arm,
     )
+
+
+def resolve_arms(cfg: Config, steps: int | None = None) -> dict[str, ResolvedSystem]:
+    """Every gateway's system, by gateway name, each resolved once: the arms of a three-phase
+    config (:func:`arm_config`), or the config itself as gateway :data:`GATEWAY`."""
+    if not cfg.arms:
+        return {GATEWAY: resolve(cfg, steps)}
+    return {arm.name: resolve(arm_config(cfg, arm, steps), steps, arm) for arm in cfg.arms}

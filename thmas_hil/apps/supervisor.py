@@ -15,6 +15,7 @@ from typing import Any, Protocol
 
 import zenoh
 
+from thmas_hil.algorithm.leader import Decision
 from thmas_hil.apps.commands import profile_commands
 from thmas_hil.config import Config
 from thmas_hil.errors import WireError
@@ -27,7 +28,7 @@ from thmas_hil.link.wire import (
     decode_event,
     decode_telemetry,
 )
-from thmas_hil.system import arm_config, resolve
+from thmas_hil.system import ResolvedSystem, resolve_arms
 
 BLOCK = zenoh.CongestionControl.BLOCK
 #: telemetry samples waiting for the supervisor at most: this many periods of them (a
@@ -66,8 +67,8 @@ class ProfilePolicy:
 
     every_period = False
 
-    def __init__(self, cfg: Config, steps: int | None = None) -> None:
-        self.commands = profile_commands(resolve(cfg, steps).decisions)
+    def __init__(self, decisions: dict[int, Decision]) -> None:
+        self.commands = profile_commands(decisions)
 
     def pending(self, gateway: str) -> int:
         """How many commands ``gateway`` gets before its first step."""
@@ -135,10 +136,8 @@ class NlmPolicy:
 
     every_period = False
 
-    def __init__(self, cfg: Config, steps: int | None = None) -> None:
-        self.arms = {
-            arm.name: ProfilePolicy(arm_config(cfg, arm, steps), steps) for arm in cfg.arms
-        }
+    def __init__(self, systems: dict[str, ResolvedSystem]) -> None:
+        self.arms = {name: ProfilePolicy(s.decisions) for name, s in systems.items()}
 
     def pending(self, gateway: str) -> int:
         """How many commands ``gateway`` gets before its first step."""
@@ -153,14 +152,18 @@ class NlmPolicy:
             self.arms[gateway].on_period(sup, gateway, rec)
 
 
-def policy_for(cfg: Config, steps: int | None = None) -> Policy:
+def policy_for(cfg: Config, systems: dict[str, ResolvedSystem] | None = None) -> Policy:
     """The higher layer ``supervisor.policy`` names, for every app that decides (the
-    supervisor, ``thmas-hil run``); ``steps`` bounds the periods a timed policy lays out."""
-    if cfg.supervisor.policy == "nlm":
-        return NlmPolicy(cfg, steps)
+    supervisor, ``thmas-hil run``), over the gateways' resolved ``systems`` (by default
+    :func:`~thmas_hil.system.resolve_arms` of ``cfg``: their steps bound the periods a timed
+    policy lays out)."""
     if cfg.supervisor.policy == "demand":
         return DemandPolicy(cfg)
-    return ProfilePolicy(cfg, steps)
+    systems = systems if systems is not None else resolve_arms(cfg)
+    if cfg.supervisor.policy == "nlm":
+        return NlmPolicy(systems)
+    # (every gateway replays the one profile: the arms' systems keep the config's)
+    return ProfilePolicy(next(iter(systems.values())).decisions)
 
 
 class Throttle:

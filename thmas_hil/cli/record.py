@@ -43,6 +43,7 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
     from thmas_hil.apps.viewer import spawn_viewer
     from thmas_hil.results.link_recorder import LinkRecorder
     from thmas_hil.results.rerun_recorder import log_currents, open_stream
+    from thmas_hil.system import resolve_arms
     from thmas_hil.transport.zenoh_roles import client_spec
     from thmas_hil.transport.zenoh_session import open_session
 
@@ -58,7 +59,7 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
         n_modules=cfg.system.N,
         groups=names if len(names) > 1 else None,
     )
-    log_currents(stream, cfg)
+    log_currents(stream, resolve_arms(cfg))
     try:
         with open_session(client_spec(cfg, "recorder", names)) as session:
             link = LinkRecorder(

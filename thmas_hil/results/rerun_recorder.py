@@ -28,10 +28,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
-from thmas_hil.config import Config
 from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.results.trajectory import Trajectory
-from thmas_hil.system import arm_config, plant_for
+from thmas_hil.system import ResolvedSystem
 from thmas_hil.transport.files import Output, new_file
 
 APP_ID = "thmas-hil"
@@ -389,21 +388,25 @@ def recorded_followers(path: Path, n: int) -> np.ndarray:
 CURRENT_CHUNK = 1 << 20
 
 
-def log_currents(stream: rr.RecordingStream, cfg: Config, steps: int | None = None) -> None:
+def log_currents(stream: rr.RecordingStream, systems: dict[str, ResolvedSystem]) -> None:
     """A three-phase converter's currents over the run, from each arm's plant: the arm
     currents ``/currents/i_arm/<arm>`` and each leg's phase current (upper minus lower arm)
-    ``/currents/phase/leg<degrees>``. Nothing for a config without arms."""
-    if not cfg.arms:
+    ``/currents/phase/leg<degrees>``. Nothing for a system without arms."""
+    arms = {name: s for name, s in systems.items() if s.arm is not None}
+    if not arms:
         return
-    plants = {arm.name: plant_for(arm_config(cfg, arm, steps)) for arm in cfg.arms}
-    total = (steps or cfg.system.steps) + 1
+    first = next(iter(arms.values()))
+    total, Ts = first.steps + 1, first.config.system.Ts
     for start in range(0, total, CURRENT_CHUNK):  # a chunk at a time: memory O(1) in K
         k = np.arange(start, min(start + CURRENT_CHUNK, total))
-        current = {name: plant.current(k) for name, plant in plants.items()}
+        current = {name: s.plant.current(k) for name, s in arms.items()}
         for name, values in current.items():
-            log_series(stream, f"/currents/i_arm/{name}", k, values, cfg.system.Ts)
-        for leg in sorted({arm.leg for arm in cfg.arms}):
-            sides = {a.side: current[a.name] for a in cfg.arms if a.leg == leg}
+            log_series(stream, f"/currents/i_arm/{name}", k, values, Ts)
+        legs: dict[float, dict[str, np.ndarray]] = {}
+        for name, s in arms.items():
+            assert s.arm is not None
+            legs.setdefault(s.arm.leg, {})[s.arm.side] = current[name]
+        for leg, sides in sorted(legs.items()):
             if len(sides) == 2:
                 log_series(stream, f"/currents/phase/leg{leg:g}", k,
-                           sides["upper"] - sides["lower"], cfg.system.Ts)  # fmt: skip
+                           sides["upper"] - sides["lower"], Ts)  # fmt: skip
