@@ -616,10 +616,10 @@ def test_three_phase_on_one_socketcan_bus(vcan0: str, tmp_path: Path) -> None:
     data = example("mmc-3phase")
     for i, arm in enumerate(data["arms"]):
         arm["id_offset"] = 16 * i
-    # a watchdog as wide as the lane's other tests give it: this test asserts the six arms'
-    # logic on one bus; six gateways and racks in one process of a guest starved by a busy host
-    # still trip it now and then (loop time 1-2 s a step; issue 23, open), which is not its topic
-    data["modules"] = {**data.get("modules", {}), "watchdog": 30.0}
+    # the boards' own watchdog as configured (0.5 s): six gateways and racks in one process of
+    # an emulated guest on a busy host take 1-2 s a step, and the racks' boards keep time by
+    # their gateway's feeds (a starved gateway's silence is no silence of the boards), so none
+    # trips and none is lost
     path = tmp_path / "three-phase.yaml"
     path.write_text(yaml.safe_dump(data))
     out = tmp_path / "run"
@@ -636,6 +636,7 @@ def test_three_phase_on_one_socketcan_bus(vcan0: str, tmp_path: Path) -> None:
         sim = simulate(resolve(arm_config(cfg, arm, steps), steps), heard="float32").summary()
         why = f"{arm.name}: {_explain(out, f'-{arm.name}', done)}"
         assert summary["steps"] == steps and summary["counters"]["rejected"] == 0, why
+        assert not summary["faults"], why  # no watchdog trip, no module lost
         assert summary["switches_total"] == sim["switches_total"], why
         assert summary["final_error"] == pytest.approx(sim["final_error"], abs=1e-5), why
 
