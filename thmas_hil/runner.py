@@ -151,7 +151,7 @@ def run_system(
     stream = _recording(cfg, folder, systems, connect)
     with ExitStack() as stack:
         stack.callback(stream.disconnect)
-        sup_session, link = _sessions(stack, cfg, arms, stream)
+        sup_session, link = _sessions(stack, cfg, arms, stream, live=connect is not None)
         policy = policy_for(cfg, systems)
         run = _wire(stack, cfg, systems, link, bus, policy, log=log, boards=boards, stop=stop,
                     progress=progress, bus_kwargs=bus_kwargs or {}, warn=warn)  # fmt: skip
@@ -174,15 +174,17 @@ def run_system(
 
 
 def _sessions(
-    stack: ExitStack, cfg: Config, names: list[str], stream: rr.RecordingStream
+    stack: ExitStack, cfg: Config, names: list[str], stream: rr.RecordingStream, live: bool
 ) -> tuple[Any, LinkRecorder]:
     """The router (when the config has one: every app is its client), the supervisor's
-    session and the recorder, started on its own session."""
+    session and the recorder (for a ``live`` viewer too), started on its own session."""
     if cfg.zenoh.router is not None:
         stack.enter_context(open_session(router_spec(cfg)))
     sup_session = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
     rec_session = stack.enter_context(open_session(client_spec(cfg, RECORDER_USER)))
-    link = LinkRecorder(rec_session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts)
+    link = LinkRecorder(
+        rec_session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts, live=live
+    )
     stack.callback(link.close)
     link.start()
     return sup_session, link

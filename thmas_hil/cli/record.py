@@ -63,7 +63,13 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
     try:
         with open_session(client_spec(cfg, "recorder", names)) as session:
             link = LinkRecorder(
-                session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts
+                session,
+                cfg.system.name,
+                names,
+                stream,
+                cfg.system.N,
+                cfg.system.Ts,
+                live=connect is not None,
             )
             link.start()
             _follow(session, link, cfg.system.name, names, args, stop)

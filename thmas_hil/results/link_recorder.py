@@ -13,7 +13,7 @@ from thmas_hil.link.keys import GatewayKeys, SystemKeys
 from thmas_hil.link.messages import Event, Level
 from thmas_hil.link.presence import RUN_END, Presence
 from thmas_hil.link.wire import decode_event, decode_telemetry
-from thmas_hil.results.rerun_recorder import RerunRecorder
+from thmas_hil.results.rerun_recorder import LIVE_LATENCY, LONG_RUN_BATCH, RerunRecorder
 
 #: events a gateway gets recorded a second at most (its own are far fewer: a flood is not)
 EVENTS_PER_S = 200
@@ -21,7 +21,8 @@ EVENTS_PER_S = 200
 
 class LinkRecorder:
     """One :class:`RerunRecorder` per gateway (entity prefix ``/<gateway>`` when there are several),
-    fed from Zenoh by a polling thread (channels, not callbacks: no exit hang). Pass the
+    fed from Zenoh by a polling thread (channels, not callbacks: no exit hang), in chunks of
+    :data:`LONG_RUN_BATCH` steps, or of :data:`LIVE_LATENCY` s for a ``live`` viewer. Pass the
     ``recorders`` of an earlier link to carry on after a restart (gaps are then counted)."""
 
     def __init__(
@@ -33,6 +34,7 @@ class LinkRecorder:
         n_modules: int,
         Ts: float,
         recorders: dict[str, RerunRecorder] | None = None,
+        live: bool = False,
     ) -> None:
         fifo = zenoh.handlers.FifoChannel
         self.recorders: dict[str, RerunRecorder] = {}
@@ -40,8 +42,11 @@ class LinkRecorder:
         for g in gateways:
             keys = GatewayKeys(system, g)
             prefix = f"/{g}" if len(gateways) > 1 else ""
+            latency = LIVE_LATENCY if live else None
             self.recorders[g] = (
-                recorders[g] if recorders else RerunRecorder(stream, n_modules, Ts, prefix=prefix)
+                recorders[g]
+                if recorders
+                else RerunRecorder(stream, n_modules, Ts, LONG_RUN_BATCH, prefix, latency)
             )
             self._subs.append((g, "t", session.declare_subscriber(keys.telemetry, fifo(1_000_000))))
             self._subs.append((g, "e", session.declare_subscriber(keys.events, fifo(100_000))))

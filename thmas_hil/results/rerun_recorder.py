@@ -19,6 +19,7 @@ Entities (timelines ``k`` step, ``t`` simulated time k T_s and ``wall`` clock):
 ==================  ============================================================
 """
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,13 @@ from thmas_hil.system import ResolvedSystem
 from thmas_hil.transport.files import Output, new_file
 
 APP_ID = "thmas-hil"
+#: steps a recorder of a long run buffers per ``send_columns`` call: each call is a chunk per
+#: entity, and an .rrd file sink keeps an index entry of every chunk (its footer's manifest,
+#: about 0.7 kB each) until the file is closed, so few big chunks keep a long run's memory
+#: small (measured: 1,000 steps a chunk grew it 18 MB per million steps, 10,000 steps 6 MB)
+LONG_RUN_BATCH = 10_000
+#: seconds a live viewer waits for the steps a recorder buffers, at most
+LIVE_LATENCY = 1.0
 LEVELS = {
     Level.DEBUG: rr.TextLogLevel.DEBUG,
     Level.INFO: rr.TextLogLevel.INFO,
@@ -140,6 +148,8 @@ class RerunRecorder:
         Sampling time, for the ``t`` timeline.
     batch : int
         Steps buffered per ``send_columns`` call.
+    latency : float, optional
+        Seconds after which the buffered steps are sent however few (for a live viewer).
     """
 
     def __init__(
@@ -149,11 +159,15 @@ class RerunRecorder:
         Ts: float,
         batch: int = 1000,
         prefix: str = "",
+        latency: float | None = None,
     ) -> None:
         self.rec = stream
         self.n = n_modules
         self.Ts = Ts
         self.batch = batch
+        self.latency = latency
+        #: when the first step now buffered came (monotonic s)
+        self._since = 0.0
         self.prefix = prefix
         self.logged = 0
         self.lost = 0
@@ -202,6 +216,8 @@ class RerunRecorder:
             )
         self._last_k = t.k
         b = self._block
+        if not b.k:
+            self._since = time.monotonic()
         b.k.append(t.k)
         b.wall.append(t.wall)
         b.x.append(t.x)
@@ -213,7 +229,9 @@ class RerunRecorder:
         b.sigma.append(t.sigma)
         b.m.append(t.m)
         b.counters.append(t.counters | {"lost_by_recorder": self.lost})
-        if len(b.k) >= self.batch:
+        if len(b.k) >= self.batch or (
+            self.latency is not None and time.monotonic() - self._since >= self.latency
+        ):
             self.flush()
 
     def on_event(self, e: Event) -> None:
