@@ -12,11 +12,9 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 from contextlib import ExitStack
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
-
-import rerun as rr
 
 from thmas_hil.apps.bridge import GatewayBridge, wait_for
 from thmas_hil.apps.clock import Lockstep
@@ -28,7 +26,7 @@ from thmas_hil.config import Config
 from thmas_hil.errors import StoppedError, ThmasError
 from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.results.link_recorder import LinkRecorder, RecorderPace
-from thmas_hil.results.rerun_recorder import log_currents, open_stream
+from thmas_hil.results.rerun_recorder import Segments, blueprint, log_currents, open_stream
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem, resolve_arms
 from thmas_hil.transport.files import Folder, Output
@@ -41,6 +39,8 @@ from thmas_hil.transport.zenoh_roles import (
 )
 from thmas_hil.transport.zenoh_session import open_session
 
+#: the recording's (first) file in the run folder
+RECORDING = "recording.rrd"
 #: how long (s) the supervisor and the recorder may take to come up on loopback Zenoh
 START_TIMEOUT = 30.0
 
@@ -50,6 +50,7 @@ class RunResult:
     """What a run leaves behind."""
 
     folder: Path
+    #: the recording's first file (:data:`RECORDING`)
     recording: Path
     trajectory: Trajectory
     events: list[Event]
@@ -61,6 +62,8 @@ class RunResult:
     timing: TimingReport
     #: why the run failed (no module answered, all lost at the end), or None
     failure: str | None = None
+    #: every file of the recording (the first, then its segments: one recording id)
+    segments: list[Path] = field(default_factory=list)
 
     @property
     def faults(self) -> dict[str, int]:
@@ -80,6 +83,7 @@ class RunResult:
             "stopped": self.stopped,
             "timing": self.timing.as_dict(),
             "recording": str(self.recording),
+            "recording_segments": [str(p) for p in self.segments],
         }
 
     def report(self, title: str, steps: int, tolerance: float | None) -> str:
@@ -148,10 +152,10 @@ def run_system(
     arms = list(systems)
     for w in dict.fromkeys(w for s in systems.values() for w in s.warnings):
         warn(w)
-    stream = _recording(cfg, folder, systems, connect)
+    segments = _recording(cfg, folder, systems, connect)
     with ExitStack() as stack:
-        stack.callback(stream.disconnect)
-        sup_session, link = _sessions(stack, cfg, arms, stream, live=connect is not None)
+        stack.callback(segments.stream.disconnect)
+        sup_session, link = _sessions(stack, cfg, arms, segments, live=connect is not None)
         policy = policy_for(cfg, systems)
         run = _wire(stack, cfg, systems, link, bus, policy, log=log, boards=boards, stop=stop,
                     progress=progress, bus_kwargs=bus_kwargs or {}, warn=warn)  # fmt: skip
@@ -174,7 +178,7 @@ def run_system(
 
 
 def _sessions(
-    stack: ExitStack, cfg: Config, names: list[str], stream: rr.RecordingStream, live: bool
+    stack: ExitStack, cfg: Config, names: list[str], segments: Segments, live: bool
 ) -> tuple[Any, LinkRecorder]:
     """The router (when the config has one: every app is its client), the supervisor's
     session and the recorder (for a ``live`` viewer too), started on its own session."""
@@ -183,7 +187,14 @@ def _sessions(
     sup_session = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
     rec_session = stack.enter_context(open_session(client_spec(cfg, RECORDER_USER)))
     link = LinkRecorder(
-        rec_session, cfg.system.name, names, stream, cfg.system.N, cfg.system.Ts, live=live
+        rec_session,
+        cfg.system.name,
+        names,
+        segments.stream,
+        cfg.system.N,
+        cfg.system.Ts,
+        live=live,
+        segments=segments,
     )
     stack.callback(link.close)
     link.start()
@@ -192,21 +203,28 @@ def _sessions(
 
 def _recording(
     cfg: Config, folder: Folder, systems: dict[str, ResolvedSystem], connect: str | None
-) -> rr.RecordingStream:
-    """``config.json`` (the credentials by their file's name) and the recording's stream,
-    the converter's currents logged already."""
+) -> Segments:
+    """``config.json`` (the credentials by their file's name) and the recording's stream in
+    segments of the run folder, the converter's currents logged already."""
     record = cfg.model_dump(mode="json")
     record["zenoh"]["credentials"] = str(folder.path / CREDENTIALS)
     folder.write("config.json", json.dumps(record, indent=2), 0o644)
+    groups = list(systems) if cfg.arms else None
     stream = open_stream(
-        folder.output("recording.rrd"),
+        folder.output(RECORDING),
         connect=connect,
         recording_id=folder.path.name,
         n_modules=cfg.system.N,
-        groups=list(systems) if cfg.arms else None,
+        groups=groups,
     )
     log_currents(stream, systems)
-    return stream
+    return Segments(
+        stream,
+        folder.path / RECORDING,
+        lambda path: folder.output(path.name),
+        connect,
+        blueprint(cfg.system.N, groups),
+    )
 
 
 def _wire(
@@ -290,7 +308,8 @@ def _result(
         failure = f"the recorder lost {lost} of {gw.k + 1} steps (lockstep loses none)"
     return RunResult(
         folder=folder.path,
-        recording=folder.path / "recording.rrd",
+        recording=folder.path / RECORDING,
+        segments=list(link.segments.paths) if link.segments is not None else [],
         trajectory=traj,
         events=list(gw.events),
         counters=gw.counters.as_dict()

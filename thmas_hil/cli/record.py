@@ -42,8 +42,9 @@ def run(args: argparse.Namespace) -> int:
 def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
     from thmas_hil.apps.viewer import spawn_viewer
     from thmas_hil.results.link_recorder import LinkRecorder
-    from thmas_hil.results.rerun_recorder import log_currents, open_stream
+    from thmas_hil.results.rerun_recorder import Segments, blueprint, log_currents, open_stream
     from thmas_hil.system import resolve_arms
+    from thmas_hil.transport.files import new_file
     from thmas_hil.transport.zenoh_roles import client_spec
     from thmas_hil.transport.zenoh_session import open_session
 
@@ -53,13 +54,17 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
         _, connect = spawn_viewer()
     stop = StopFlag().install()
     # several gateways (the arms of a converter): side by side, as run records them
-    stream = open_stream(
-        out,
-        connect=connect,
-        n_modules=cfg.system.N,
-        groups=names if len(names) > 1 else None,
-    )
+    groups = names if len(names) > 1 else None
+    stream = open_stream(out, connect=connect, n_modules=cfg.system.N, groups=groups)
     log_currents(stream, resolve_arms(cfg))
+    # a recording as long as the gateways run: in segments out-2.rrd, ... (bounded memory)
+    segments = Segments(
+        stream,
+        out.path,
+        lambda path: new_file(path, args.force, "recording segment"),
+        connect,
+        blueprint(cfg.system.N, groups),
+    )
     try:
         with open_session(client_spec(cfg, "recorder", names)) as session:
             link = LinkRecorder(
@@ -70,6 +75,7 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
                 cfg.system.N,
                 cfg.system.Ts,
                 live=connect is not None,
+                segments=segments,
             )
             link.start()
             _follow(session, link, cfg.system.name, names, args, stop)
@@ -134,7 +140,7 @@ def _report(link: "LinkRecorder", out: str) -> int:
             f"{link.events_dropped} events beyond the rate recorded",
             file=sys.stderr,
         )
-    print(f"wrote {out}")
+    print(f"wrote {' '.join(str(p) for p in link.segments.paths) if link.segments else out}")
     if link.failure is not None:
         print(f"thmas-hil record: error: the recorder stopped: {link.failure}", file=sys.stderr)
         return 1

@@ -136,7 +136,8 @@ def _run(args: argparse.Namespace, cfg: "Config", folder: "Folder", log: "Output
         if result.failure is not None:
             failures.append(f"{title}: {result.failure}")
     first = next(iter(results.values()))
-    print(f"recording: {first.recording}  (open it with: rerun {first.recording})")
+    files = " ".join(str(p) for p in first.segments or [first.recording])
+    print(f"recording: {files}  (open it with: rerun {files})")
     for failure in failures:
         print(f"thmas-hil run: error: {failure}", file=sys.stderr)
     if failures:

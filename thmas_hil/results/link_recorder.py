@@ -13,7 +13,13 @@ from thmas_hil.link.keys import GatewayKeys, SystemKeys
 from thmas_hil.link.messages import Event, Level
 from thmas_hil.link.presence import RUN_END, Presence
 from thmas_hil.link.wire import decode_event, decode_telemetry
-from thmas_hil.results.rerun_recorder import LIVE_LATENCY, LONG_RUN_BATCH, RerunRecorder
+from thmas_hil.results.rerun_recorder import (
+    LIVE_LATENCY,
+    LONG_RUN_BATCH,
+    SEGMENT_CHUNKS,
+    RerunRecorder,
+    Segments,
+)
 
 #: events a gateway gets recorded a second at most (its own are far fewer: a flood is not)
 EVENTS_PER_S = 200
@@ -22,8 +28,9 @@ EVENTS_PER_S = 200
 class LinkRecorder:
     """One :class:`RerunRecorder` per gateway (entity prefix ``/<gateway>`` when there are several),
     fed from Zenoh by a polling thread (channels, not callbacks: no exit hang), in chunks of
-    :data:`LONG_RUN_BATCH` steps, or of :data:`LIVE_LATENCY` s for a ``live`` viewer. Pass the
-    ``recorders`` of an earlier link to carry on after a restart (gaps are then counted)."""
+    :data:`LONG_RUN_BATCH` steps, or of :data:`LIVE_LATENCY` s for a ``live`` viewer; with
+    ``segments``, in a new file every :data:`SEGMENT_CHUNKS` chunks. Pass the ``recorders`` of
+    an earlier link to carry on after a restart (gaps are then counted)."""
 
     def __init__(
         self,
@@ -35,8 +42,10 @@ class LinkRecorder:
         Ts: float,
         recorders: dict[str, RerunRecorder] | None = None,
         live: bool = False,
+        segments: Segments | None = None,
     ) -> None:
         fifo = zenoh.handlers.FifoChannel
+        self.segments = segments
         self.recorders: dict[str, RerunRecorder] = {}
         self._subs = []
         for g in gateways:
@@ -65,6 +74,21 @@ class LinkRecorder:
         self.failure: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        #: chunks sent when the current segment began
+        self._segment_start = self._chunks()
+
+    def _chunks(self) -> int:
+        return sum(r.chunks for r in self.recorders.values())
+
+    def _next_segment(self) -> None:
+        """A new file once this one holds :data:`SEGMENT_CHUNKS` chunks (names and styles
+        logged again in it)."""
+        if self.segments is None or self._chunks() - self._segment_start < SEGMENT_CHUNKS:
+            return
+        self.segments.next()
+        for rec in self.recorders.values():
+            rec.log_static()
+        self._segment_start = self._chunks()
 
     def poll(self) -> int:
         """Log everything that arrived; returns how many samples. A bad sample is counted and
@@ -92,6 +116,7 @@ class LinkRecorder:
                 except WireError as e:
                     self.bad += 1
                     self.first_bad = self.first_bad or f"gateway {g}: {e}"
+        self._next_segment()
         return count
 
     def _admit(self, g: str, now: float, k: int) -> bool:

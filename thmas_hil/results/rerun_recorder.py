@@ -20,6 +20,7 @@ Entities (timelines ``k`` step, ``t`` simulated time k T_s and ``wall`` clock):
 """
 
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -179,11 +180,17 @@ class RerunRecorder:
         self._active_count = np.zeros(n_modules)
         self._switches = np.zeros(n_modules)
         self._last_sign: NDArray[np.float64] | None = None
-        names = [f"x_{i}" for i in range(1, n_modules + 1)]
-        stream.log(prefix + "/x", rr.SeriesLines(names=[*names, "x_L"]), static=True)
+        #: chunks sent so far (a call of ``send_columns`` or ``log``)
+        self.chunks = 0
+        self.log_static()
+
+    def log_static(self) -> None:
+        """The series' names and styles (once per recording file: again in each segment)."""
+        names = [f"x_{i}" for i in range(1, self.n + 1)]
+        self.rec.log(self.prefix + "/x", rr.SeriesLines(names=[*names, "x_L"]), static=True)
         for name in names:
-            stream.log(
-                f"{prefix}/x_active/{name}",
+            self.rec.log(
+                f"{self.prefix}/x_active/{name}",
                 rr.SeriesPoints(names=[name], marker_sizes=[3.0]),
                 static=True,
             )
@@ -193,9 +200,9 @@ class RerunRecorder:
             ("/duty", "duty"),
             ("/switches", "switches"),
         ):
-            stream.log(
-                prefix + path,
-                rr.SeriesLines(names=[f"{symbol}_{i}" for i in range(1, n_modules + 1)]),
+            self.rec.log(
+                self.prefix + path,
+                rr.SeriesLines(names=[f"{symbol}_{i}" for i in range(1, self.n + 1)]),
                 static=True,
             )
 
@@ -240,6 +247,7 @@ class RerunRecorder:
         self.rec.log(
             self.prefix + "/events", rr.TextLog(f"{e.kind}: {e.text}", level=LEVELS[e.level])
         )
+        self.chunks += 1
 
     def log_trajectory(self, traj: Trajectory, wall0: float = 0.0) -> None:
         """A whole simulated (or recorded) run at once: the same entities as telemetry."""
@@ -295,6 +303,7 @@ class RerunRecorder:
             path, indexes=idx, columns=cols.partition([width] * rows) if width > 1 else cols
         )
         self.scalars += values.size
+        self.chunks += 1
 
     def _send(
         self,
@@ -366,26 +375,84 @@ def open_stream(
     :mod:`thmas_hil.transport.files` (closed here once Rerun has opened it), or a path that is
     replaced (made there the same way)."""
     stream = rr.RecordingStream(APP_ID, recording_id=recording_id)
-    sinks: list[rr.FileSink | rr.GrpcSink] = []
     out = new_file(file, force=True, what="recording") if isinstance(file, Path) else file
-    if out is not None:
-        sinks.append(rr.FileSink(out.fd_path))  # Rerun opens the file made here, by its fd
-    if connect is not None:
-        sinks.append(rr.GrpcSink(connect))
-    try:
-        stream.set_sinks(*sinks, default_blueprint=blueprint(n_modules, groups))
-    finally:
-        if out is not None:
-            out.close()
+    _sinks(stream, out, connect, blueprint(n_modules, groups))
     return stream
 
 
+def _sinks(
+    stream: rr.RecordingStream, out: Output | None, connect: str | None, bp: rrb.Blueprint
+) -> None:
+    """Point ``stream`` at the file ``out`` (closed here once Rerun has opened it by its
+    descriptor) and/or a viewer at ``connect``."""
+    sinks: list[rr.FileSink | rr.GrpcSink] = []
+    if out is not None:
+        sinks.append(rr.FileSink(out.fd_path))
+    if connect is not None:
+        sinks.append(rr.GrpcSink(connect))
+    try:
+        stream.set_sinks(*sinks, default_blueprint=bp)
+    finally:
+        if out is not None:
+            out.close()
+
+
+#: chunks one .rrd file of a long recording holds at most (its footer's index then costs about
+#: 6 MB of memory until it is written); the recording goes on in the next segment
+SEGMENT_CHUNKS = 8192
+
+
+def segment_path(first: Path, n: int) -> Path:
+    """Segment ``n`` of the recording whose first file is ``first``: ``recording.rrd``,
+    ``recording-2.rrd``, ``recording-3.rrd``, ... (one recording id: Rerun shows them as one)."""
+    return first if n == 1 else first.with_name(f"{first.stem}-{n}{first.suffix}")
+
+
+def recording_segments(first: Path) -> list[Path]:
+    """Every segment of the recording whose first file is ``first``, in order."""
+    out = [first]
+    while (path := segment_path(first, len(out) + 1)).exists():
+        out.append(path)
+    return out
+
+
+@dataclass
+class Segments:
+    """Where a long recording goes on: each :meth:`next` closes the stream's current file
+    (its footer written, its index freed) and opens the next segment, made by ``make`` (as the
+    first one was), with the viewer at ``connect`` still attached. Rerun's .rrd file sink keeps
+    an index entry of every chunk until the file closes: a recording as long as the converter
+    runs keeps its memory bounded this way."""
+
+    stream: rr.RecordingStream
+    first: Path
+    make: Callable[[Path], Output]
+    connect: str | None
+    blueprint: rrb.Blueprint
+    #: the segments so far
+    paths: list[Path] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.paths.append(self.first)
+
+    def next(self) -> None:
+        path = segment_path(self.first, len(self.paths) + 1)
+        _sinks(self.stream, self.make(path), self.connect, self.blueprint)
+        self.paths.append(path)
+
+
+def _temporal_chunks(path: Path) -> Iterator[Any]:
+    """The non-static chunks of every segment of a recording, in order."""
+    for segment in recording_segments(path):
+        stream = rr.chunk.RrdReader(str(segment)).stream()
+        yield from stream.filter(content="/**", is_static=False).to_chunks()
+
+
 def read_recording(path: Path) -> dict[str, dict[int, Any]]:
-    """entity path -> {k: value} for every non-static row of a recording (the first value
-    logged at each k; a one-value list as that value)."""
+    """entity path -> {k: value} for every non-static row of a recording, all its segments
+    (the first value logged at each k; a one-value list as that value)."""
     out: dict[str, dict[int, Any]] = {}
-    chunks = rr.chunk.RrdReader(str(path)).stream().filter(content="/**", is_static=False)
-    for chunk in chunks.to_chunks():
+    for chunk in _temporal_chunks(path):
         batch = chunk.to_record_batch()
         name = next(c for c in batch.schema.names if c.endswith((":scalars", ":text")))
         rows = out.setdefault(str(chunk.entity_path), {})
