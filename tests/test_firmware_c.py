@@ -20,6 +20,7 @@ from firmware_model.cboard import CBoard, socketcan_command
 from firmware_model.rack import board_spec
 from tests.board_scripts import Script, make, scenario, system
 from thmas_hil import config
+from thmas_hil.algorithm.topology import TOPOLOGIES
 from thmas_hil.assembly import hil_rig
 from thmas_hil.errors import ThmasError
 from thmas_hil.protocol.frames import (
@@ -104,7 +105,7 @@ EXAMPLES = int(os.environ.get("THMAS_C_EXAMPLES", "60"))
     n=st.integers(1, 90),
     seed=st.integers(0, 2**32 - 1),
     quantised=st.booleans(),
-    topology=st.sampled_from(["ring", "bidirectional-ring", "star"]),
+    topology=st.sampled_from(sorted(TOPOLOGIES)),  # every one: a new topology is tested in C
     mmc=st.booleans(),
     fd=st.booleans(),
 )

@@ -10,6 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from thmas_hil import config
+from thmas_hil.algorithm.topology import TOPOLOGIES
 from thmas_hil.simulation.simulator import leader_context, measure, simulate
 from thmas_hil.system import resolve
 
@@ -45,7 +46,7 @@ def _system(n: int, steps: int, m: int, seed: int, **choice: Any) -> config.Conf
     m=st.integers(1, 40),
     seed=st.integers(0, 2**31),
     scheduler=st.sampled_from(["paper", "rotating", "sorted"]),
-    topology=st.sampled_from(["ring", "bidirectional-ring", "star"]),
+    topology=st.sampled_from(sorted(TOPOLOGIES)),  # every one: a new topology is tested in C
     quantised=st.booleans(),
     mmc=st.booleans(),
     heard=st.sampled_from(["float64", "float32"]),
