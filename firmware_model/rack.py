@@ -208,21 +208,20 @@ class ModuleRack:
         for board in self.boards:
             self._send(board, board.boot(now))
 
-    def handle(self, msg: can.Message) -> None:
-        """Process one received frame, then the frames the rack's own boards sent meanwhile
-        (delivered here, as the bus would deliver them to other nodes)."""
+    def handle(self, msg: can.Message, now: float | None = None) -> None:
+        """Process one received frame at the boards' time ``now`` (default: this moment), then
+        the frames the rack's own boards sent meanwhile (delivered here, as the bus would
+        deliver them to other nodes)."""
         self.received += 1
-        self._dispatch(msg, 0)
-        self._drain_loopback()
+        now = self.clock() - self.excused if now is None else now
+        self._dispatch(msg, 0, now)
+        self._drain_loopback(now)
 
-    def _drain_loopback(self) -> None:
+    def _drain_loopback(self, now: float) -> None:
         while self._loopback:
-            self._dispatch(*self._loopback.popleft())
+            self._dispatch(*self._loopback.popleft(), now)
 
-    def _dispatch(self, msg: can.Message, sender: int) -> None:
-        # the boards' time as accounted when the batch came in (a frame's handling is no
-        # stall; the next account sees how long the batch took)
-        now = self.clock() - self.excused
+    def _dispatch(self, msg: can.Message, sender: int, now: float) -> None:
         for board, out in self._kind.receive_all(self.boards, msg, now, sender):
             self._send(board, out)
 
@@ -251,10 +250,14 @@ class ModuleRack:
             batch = self._current(batch)
         else:
             batch = self._fresh(batch)
+        # the boards' time of the whole batch: as accounted when it came in (its handling is
+        # no time of the boards: a thread starved half way through a batch would otherwise
+        # trip the watchdogs of boards the batch feeds; the next account sees how long it took)
+        at = self.clock() - self.excused
         syncs = 0
         for msg in batch:
             syncs += msg.arbitration_id == self._sync_id
-            self.handle(msg)
+            self.handle(msg, at)
         now = self.clock()
         while self._delayed and self._delayed[0][0] <= now:
             _, _, late, sender = heapq.heappop(self._delayed)
@@ -262,7 +265,7 @@ class ModuleRack:
         if now >= self._next_tick:
             self._next_tick = now + TICK
             self.tick(self.now())
-        self._drain_loopback()
+        self._drain_loopback(self.clock() - self.excused)
         if self.rig is not None:
             self.rig.progress.synced(syncs + self._skipped)
             self._skipped = 0

@@ -471,26 +471,31 @@ def candump_into(channel: str, trace: Path) -> Iterator[None]:
             dump.wait(10)
 
 
-def stalled(trace: Path, out: Path, step: int, module: int, stall: float) -> Path:
-    """``trace`` (candump -L) as a file to replay: a frame a millisecond, but from ``module``'s
-    STATE of ``step`` on, ``stall`` s later (a replay that stalled there)."""
+#: the replay's stall (s)
+STALL = 3.0
+
+
+def split_at(trace: Path, step: int, module: int) -> tuple[Path, Path]:
+    """``trace`` (candump -L) as two files to replay, a frame a millisecond: up to ``module``'s
+    STATE of ``step``, and from it on."""
     lines = trace.read_text().splitlines()
     syncs = [i for i, line in enumerate(lines) if " 200#" in line]
     state = f" {0x180 + module:03X}#"
     at = next(i for i in range(syncs[step], len(lines)) if state in lines[i])
-    out.write_text("".join(
-        f"({1e9 + i / 1000 + (stall if i >= at else 0.0):.6f}) {line.split(' ', 1)[1]}\n"
-        for i, line in enumerate(lines)
-    ))  # fmt: skip
-    return out
+    parts = (trace.with_name("before.log"), trace.with_name("after.log"))
+    for part, chunk in zip(parts, (lines[:at], lines[at:]), strict=True):
+        part.write_text("".join(
+            f"({1e9 + i / 1000:.6f}) {line.split(' ', 1)[1]}\n" for i, line in enumerate(chunk)
+        ))  # fmt: skip
+    return parts
 
 
 def test_run_over_socketcan(vcan0: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """``thmas-hil run --bus socketcan:vcan0``: the whole system over the kernel's SocketCAN,
     with the same figures as the simulator; candump's trace of it passes ``thmas-hil check``.
     python-can's own player (``python -m can.player``) replays that trace onto the bus with
-    one stall of 3 s (module 2's STATE of step 60 waits): ``check`` of what candump heard then
-    shows the lateness (module 2's longest answer) and nothing wrong (issue 28)."""
+    one stall of STALL s (module 2's STATE of step 60 waits): ``check`` of what candump heard
+    then shows the lateness (module 2's longest answer) and nothing wrong (issue 28)."""
     out = tmp_path / "run"
     trace = tmp_path / "candump.log"
     with candump_into(vcan0, trace):
@@ -506,18 +511,20 @@ def test_run_over_socketcan(vcan0: str, tmp_path: Path, capsys: pytest.CaptureFi
     assert f"{STEPS + 1} steps" in checked and "conforms" in checked, checked
     replay = tmp_path / "replay.log"
     with candump_into(vcan0, replay):
-        played = subprocess.run(
-            [sys.executable, "-m", "can.player", "-i", "socketcan", "-c", vcan0,
-             str(stalled(trace, tmp_path / "stalled.log", step=60, module=2, stall=3.0))],
-            cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
-        )  # fmt: skip
-    assert played.returncode == 0, played.stdout + played.stderr
+        # the stall between two runs of the player: a player late on a busy machine makes up
+        # its lag (it sends what it is late for at once), so a stall within one file shrinks
+        for part in split_at(trace, step=60, module=2):
+            played = subprocess.run(
+                [sys.executable, "-m", "can.player", "-i", "socketcan", "-c", vcan0, str(part)],
+                cwd=ROOT, capture_output=True, text=True, timeout=600, check=False,
+            )  # fmt: skip
+            assert played.returncode == 0, played.stdout + played.stderr
+            if part.name == "before.log":
+                time.sleep(STALL)
     replayed = check(replay, ROOT / "config/pumps.yaml", STEPS, capsys)
     assert f"{STEPS + 1} steps" in replayed and "conforms" in replayed, replayed
     late = re.search(r"module 2: \d+ answers, .* max (\d+) us", replayed)
-    # most of the stall: the player sends a frame it is late for at once, so a lag it had
-    # before the stall is made up within it (seen in the guest: 2.95 s)
-    assert late is not None and int(late.group(1)) >= 2_500_000, replayed
+    assert late is not None and int(late.group(1)) >= STALL * 1e6, replayed
 
 
 @pytest.mark.parametrize(("name", "impl"), [("mmc", "python"), ("pumps", "c")])
