@@ -167,6 +167,22 @@ class ResolvedSystem:
         )
 
 
+def _traversal_warnings(cfg: Config, sigmas: set[int]) -> list[str]:
+    """Remark 2: the paper's scheduler should traverse Phi(m) several times a period."""
+    if cfg.control.scheduler != "paper":
+        return []
+    n, out = cfg.system.N, []
+    for s in sorted(sigmas):
+        p = math.comb(n, s)
+        if p > cfg.system.M:
+            out.append(
+                f"p(m) = C({n}, {s}) = {readable_count(p)} > M = {cfg.system.M}: Phi(m) is "
+                "not traversed even once per supervisor period (Remark 2 asks for several); "
+                "consider control.scheduler: rotating or sorted"
+            )
+    return out
+
+
 def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None) -> ResolvedSystem:
     """Resolve ``cfg`` (the system of ``arm``, when it is one) for ``steps`` steps (default
     ``system.steps``); checks Theorem 1."""
@@ -210,17 +226,7 @@ def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None)
             ) from None
         if w:
             warnings.append(w)
-    warnings += late
-    if cfg.control.scheduler == "paper":
-        n = cfg.system.N
-        for s in sorted(sigmas):
-            p = math.comb(n, s)
-            if p > cfg.system.M:
-                warnings.append(
-                    f"p(m) = C({n}, {s}) = {readable_count(p)} > M = {cfg.system.M}: Phi(m) is "
-                    "not traversed even once per supervisor period (Remark 2 asks for several); "
-                    "consider control.scheduler: rotating or sorted"
-                )
+    warnings += late + _traversal_warnings(cfg, sigmas)
     return ResolvedSystem(
         config=cfg,
         steps=k_steps,
