@@ -133,7 +133,10 @@ class _Block:
     n: list[NDArray[np.float64]] = field(default_factory=list)
     sigma: list[int] = field(default_factory=list)
     m: list[int] = field(default_factory=list)
-    counters: list[dict[str, int]] = field(default_factory=list)
+    #: the counters' names (the first step's) and each step's values in that order (a row of
+    #: ints, not a dict a step: 10,000 steps of dicts held 16 MB)
+    counter_names: tuple[str, ...] = ()
+    counters: list[tuple[int, ...]] = field(default_factory=list)
 
 
 class RerunRecorder:
@@ -235,7 +238,10 @@ class RerunRecorder:
         b.n.append(t.n_prev.astype(np.float64))
         b.sigma.append(t.sigma)
         b.m.append(t.m)
-        b.counters.append(t.counters | {"lost_by_recorder": self.lost})
+        counters = t.counters | {"lost_by_recorder": self.lost}
+        if not b.counter_names:
+            b.counter_names = tuple(counters)
+        b.counters.append(tuple(counters.get(name, 0) for name in b.counter_names))
         if len(b.k) >= self.batch or (
             self.latency is not None and time.monotonic() - self._since >= self.latency
         ):
@@ -281,7 +287,7 @@ class RerunRecorder:
             active=np.vstack(b.active),
             sigma=np.array(b.sigma),
             m=np.array(b.m),
-            counters=b.counters,
+            counters=(b.counter_names, np.array(b.counters, dtype=np.float64)),
         )
         # the inputs reported with x(k) were applied in step k-1
         keep = k > 0
@@ -315,7 +321,7 @@ class RerunRecorder:
         active: NDArray[np.bool_],
         sigma: NDArray[np.int_],
         m: NDArray[np.int_],
-        counters: list[dict[str, int]] | None,
+        counters: tuple[tuple[str, ...], NDArray[np.float64]] | None,
     ) -> None:
         idx = self._index(k, wall)
         self._series(self.prefix + "/x", idx, np.column_stack([x, x_leader]))
@@ -340,13 +346,10 @@ class RerunRecorder:
         done = self._active_count + np.cumsum(active, axis=0)
         self._series(self.prefix + "/duty", idx, done / (k + 1)[:, None])
         self._active_count = done[-1]
-        if counters:
-            for name in counters[0]:
-                self._series(
-                    f"{self.prefix}/bus/{name}",
-                    idx,
-                    np.array([c.get(name, 0) for c in counters], dtype=np.float64),
-                )
+        if counters is not None:
+            names, values = counters
+            for i, name in enumerate(names):
+                self._series(f"{self.prefix}/bus/{name}", idx, values[:, i])
         self.logged += k.shape[0]
 
     def _send_inputs(self, k: NDArray[np.int_], applied: NDArray[np.float64]) -> None:
