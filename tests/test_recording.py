@@ -175,12 +175,12 @@ def test_a_long_recording_goes_on_in_segments(
     tmp_path: Path, pumps_data: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Rerun's .rrd file sink indexes every chunk until the file closes: a run's recording goes
-    on in a new file every SEGMENT_CHUNKS chunks (here few, with small chunks), each a whole
-    .rrd with the series' names, all one recording: read together they hold every step."""
-    monkeypatch.setattr("thmas_hil.results.link_recorder.LONG_RUN_BATCH", 50)
-    monkeypatch.setattr("thmas_hil.results.link_recorder.SEGMENT_CHUNKS", 200)
+    on in a new file every SEGMENT_CHUNKS chunks (here a batch of 1,000 steps fills one), each
+    a whole .rrd with the series' names, all one recording: read together they hold every
+    step."""
+    monkeypatch.setattr("thmas_hil.results.link_recorder.SEGMENT_CHUNKS", 20)
     cfg = config.parse(pumps_data)
-    (result,) = run_system(cfg, tmp_path / "run", bus="virtual:segments", steps=1500).values()
+    (result,) = run_system(cfg, tmp_path / "run", bus="virtual:segments", steps=3500).values()
     assert result.failure is None and result.lost_by_recorder == 0
     names = [p.name for p in result.segments]
     assert len(names) >= 3 and names[:3] == ["recording.rrd", "recording-2.rrd", "recording-3.rrd"]
@@ -190,9 +190,9 @@ def test_a_long_recording_goes_on_in_segments(
         static = {str(c.entity_path) for c in reader.stream().filter(is_static=True).to_chunks()}
         assert {"/x", "/q", "/n"} <= static, path
     data = read_recording(result.recording)
-    assert sorted(data["/x"]) == list(range(1501))
+    assert sorted(data["/x"]) == list(range(3501))
     np.testing.assert_array_equal(
-        np.array([data["/x"][k][:4] for k in range(1501)], dtype=np.float32),
+        np.array([data["/x"][k][:4] for k in range(3501)], dtype=np.float32),
         result.trajectory.followers.astype(np.float32),
     )
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())

@@ -15,7 +15,6 @@ from thmas_hil.link.presence import RUN_END, Presence
 from thmas_hil.link.wire import decode_event, decode_telemetry
 from thmas_hil.results.rerun_recorder import (
     LIVE_LATENCY,
-    LONG_RUN_BATCH,
     SEGMENT_CHUNKS,
     RerunRecorder,
     Segments,
@@ -28,7 +27,7 @@ EVENTS_PER_S = 200
 class LinkRecorder:
     """One :class:`RerunRecorder` per gateway (entity prefix ``/<gateway>`` when there are several),
     fed from Zenoh by a polling thread (channels, not callbacks: no exit hang), in chunks of
-    :data:`LONG_RUN_BATCH` steps, or of :data:`LIVE_LATENCY` s for a ``live`` viewer; with
+    1,000 steps, and at least every :data:`LIVE_LATENCY` s for a ``live`` viewer; with
     ``segments``, in a new file every :data:`SEGMENT_CHUNKS` chunks. Pass the ``recorders`` of
     an earlier link to carry on after a restart (gaps are then counted)."""
 
@@ -55,7 +54,7 @@ class LinkRecorder:
             self.recorders[g] = (
                 recorders[g]
                 if recorders
-                else RerunRecorder(stream, n_modules, Ts, LONG_RUN_BATCH, prefix, latency)
+                else RerunRecorder(stream, n_modules, Ts, prefix=prefix, latency=latency)
             )
             self._subs.append((g, "t", session.declare_subscriber(keys.telemetry, fifo(1_000_000))))
             self._subs.append((g, "e", session.declare_subscriber(keys.events, fifo(100_000))))

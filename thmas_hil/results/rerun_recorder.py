@@ -30,17 +30,13 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
+from thmas_hil.errors import WireError
 from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem
 from thmas_hil.transport.files import Output, new_file
 
 APP_ID = "thmas-hil"
-#: steps a recorder of a long run buffers per ``send_columns`` call: each call is a chunk per
-#: entity, and an .rrd file sink keeps an index entry of every chunk (its footer's manifest,
-#: about 0.7 kB each) until the file is closed, so few big chunks keep a long run's memory
-#: small (measured: 1,000 steps a chunk grew it 18 MB per million steps, 10,000 steps 6 MB)
-LONG_RUN_BATCH = 10_000
 #: seconds a live viewer waits for the steps a recorder buffers, at most
 LIVE_LATENCY = 1.0
 LEVELS = {
@@ -123,20 +119,24 @@ def log_series(
     )
 
 
-@dataclass
 class _Block:
-    k: list[int] = field(default_factory=list)
-    wall: list[float] = field(default_factory=list)
-    x: list[NDArray[np.float64]] = field(default_factory=list)
-    x_leader: list[float] = field(default_factory=list)
-    active: list[NDArray[np.bool_]] = field(default_factory=list)
-    n: list[NDArray[np.float64]] = field(default_factory=list)
-    sigma: list[int] = field(default_factory=list)
-    m: list[int] = field(default_factory=list)
-    #: the counters' names (the first step's) and each step's values in that order (a row of
-    #: ints, not a dict a step: 10,000 steps of dicts held 16 MB)
-    counter_names: tuple[str, ...] = ()
-    counters: list[tuple[int, ...]] = field(default_factory=list)
+    """A batch of steps in arrays made once (each step's telemetry copied into its row): what
+    a recorder buffers is fixed by the batch, not a list of objects a step (10,000 steps of
+    those held 20 MB)."""
+
+    def __init__(self, rows: int, n: int) -> None:
+        self.rows = 0
+        self.k = np.empty(rows, np.int64)
+        self.wall = np.empty(rows)
+        self.x = np.empty((rows, n))
+        self.x_leader = np.empty(rows)
+        self.active = np.zeros((rows, n), dtype=bool)
+        self.n = np.empty((rows, n))
+        self.sigma = np.empty(rows, np.int64)
+        self.m = np.empty(rows, np.int64)
+        #: the counters' names (the first step's) and each step's values in that order
+        self.counter_names: tuple[str, ...] = ()
+        self.counters = np.empty((rows, 0))
 
 
 class RerunRecorder:
@@ -179,7 +179,7 @@ class RerunRecorder:
         #: the last step heard; a run starts at k = 0, so steps before the first one heard
         #: are lost too
         self._last_k = -1
-        self._block = _Block()
+        self._block = _Block(batch, n_modules)
         self._active_count = np.zeros(n_modules)
         self._switches = np.zeros(n_modules)
         self._last_sign: NDArray[np.float64] | None = None
@@ -212,6 +212,8 @@ class RerunRecorder:
     # -- input --------------------------------------------------------------------------------
     def on_telemetry(self, t: StepTelemetry) -> None:
         """Buffer one step (from the gateway's hook or from Zenoh); gaps in k are counted."""
+        if t.x.shape != (self.n,):  # (another system's telemetry): dropped, said by the caller
+            raise WireError(f"telemetry of {t.x.shape[0]} modules for a recording of {self.n}")
         if t.k > self._last_k + 1:
             gap = t.k - self._last_k - 1
             self.lost += gap
@@ -226,23 +228,20 @@ class RerunRecorder:
             )
         self._last_k = t.k
         b = self._block
-        if not b.k:
+        i = b.rows
+        if i == 0:
             self._since = time.monotonic()
-        b.k.append(t.k)
-        b.wall.append(t.wall)
-        b.x.append(t.x)
-        b.x_leader.append(t.x_leader)
-        mask = np.zeros(self.n, dtype=bool)
-        mask[[i - 1 for i in t.active]] = True
-        b.active.append(mask)
-        b.n.append(t.n_prev.astype(np.float64))
-        b.sigma.append(t.sigma)
-        b.m.append(t.m)
+        b.k[i], b.wall[i], b.x[i], b.x_leader[i] = t.k, t.wall, t.x, t.x_leader
+        b.active[i] = False
+        b.active[i, [j - 1 for j in t.active]] = True
+        b.n[i], b.sigma[i], b.m[i] = t.n_prev, t.sigma, t.m
         counters = t.counters | {"lost_by_recorder": self.lost}
         if not b.counter_names:
             b.counter_names = tuple(counters)
-        b.counters.append(tuple(counters.get(name, 0) for name in b.counter_names))
-        if len(b.k) >= self.batch or (
+            b.counters = np.empty((b.k.shape[0], len(b.counter_names)))
+        b.counters[i] = [counters.get(name, 0) for name in b.counter_names]
+        b.rows += 1
+        if b.rows >= self.batch or (
             self.latency is not None and time.monotonic() - self._since >= self.latency
         ):
             self.flush()
@@ -276,23 +275,24 @@ class RerunRecorder:
     def flush(self) -> None:
         """Send what is buffered."""
         b = self._block
-        if not b.k:
+        if not b.rows:
             return
-        k = np.array(b.k)
+        r = b.rows
+        k = b.k[:r].copy()  # (copies: the block's arrays take the next batch)
         self._send(
             k,
-            wall=np.array(b.wall),
-            x=np.vstack(b.x),
-            x_leader=np.array(b.x_leader),
-            active=np.vstack(b.active),
-            sigma=np.array(b.sigma),
-            m=np.array(b.m),
-            counters=(b.counter_names, np.array(b.counters, dtype=np.float64)),
+            wall=b.wall[:r].copy(),
+            x=b.x[:r].copy(),
+            x_leader=b.x_leader[:r].copy(),
+            active=b.active[:r].copy(),
+            sigma=b.sigma[:r].copy(),
+            m=b.m[:r].copy(),
+            counters=(b.counter_names, b.counters[:r].copy()),
         )
         # the inputs reported with x(k) were applied in step k-1
         keep = k > 0
-        self._send_inputs(k[keep] - 1, np.vstack(b.n)[keep])
-        self._block = _Block()
+        self._send_inputs(k[keep] - 1, b.n[:r][keep])
+        b.rows = 0
 
     # -- output -------------------------------------------------------------------------------
     def _index(self, k: NDArray[np.int_], wall: NDArray[np.float64] | None) -> list[rr.TimeColumn]:
@@ -400,9 +400,11 @@ def _sinks(
             out.close()
 
 
-#: chunks one .rrd file of a long recording holds at most (its footer's index then costs about
-#: 6 MB of memory until it is written); the recording goes on in the next segment
-SEGMENT_CHUNKS = 8192
+#: chunks one .rrd file of a long recording holds at most: rerun's file sink keeps an index
+#: entry of every chunk (its footer's manifest, a few hundred bytes each) until the file
+#: closes, so the recording goes on in the next segment (at 1 kHz, one every two minutes or so:
+#: about 3 MB of index at most; measured, bigger chunks instead cost a one-time 16-20 MB)
+SEGMENT_CHUNKS = 4096
 
 
 def segment_path(first: Path, n: int) -> Path:
