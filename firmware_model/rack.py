@@ -58,7 +58,7 @@ from thmas_hil.protocol.frames import (
     State,
     Sync,
 )
-from thmas_hil.system import plant_for
+from thmas_hil.system import codec_for, plant_for
 from thmas_hil.transport import canbus
 from thmas_hil.transport.canbus import kernel_filters, open_bus
 from thmas_hil.transport.evidence import BoardsEvidence, RackProgress, process_halted
@@ -186,8 +186,7 @@ class ModuleRack:
             if inj is not None:
                 injectors[i] = inj
             boards.append(kind(spec, inj.measure if inj is not None else None))
-        codec = codec if codec is not None else Codec(cfg.system.N, cfg.can.id_offset,
-                                                     fd=cfg.can.fd)  # fmt: skip
+        codec = codec if codec is not None else codec_for(cfg)
         return cls(boards, bus, watchdog=mc.watchdog, codec=codec, injectors=injectors,
                    clock=clock, rig=rig)  # fmt: skip
 
@@ -434,7 +433,7 @@ def _serve(
         # the gateway's own note says so)
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    codec = Codec(cfg.system.N, cfg.can.id_offset, fd=cfg.can.fd)
+    codec = codec_for(cfg)
     filters = receive_ids(codec)
     handle: can.BusABC
     if isinstance(bus, socket.socket):

@@ -52,12 +52,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace, cfg: "Config", rrd: "Output | None") -> int:
-    from thmas_hil.protocol.codec import Codec
     from thmas_hil.results.conformance import ConformanceReport, check, read_trace
-    from thmas_hil.system import resolve
+    from thmas_hil.system import codec_for, resolve
 
     report = ConformanceReport()
-    frames = read_trace(args.trace, Codec(cfg.system.N, cfg.can.id_offset, fd=cfg.can.fd), report)
+    frames = read_trace(args.trace, codec_for(cfg), report)
     system = resolve(cfg, args.steps)
     if rrd is None:
         result = check(system, frames, report, partial=args.partial)
