@@ -178,7 +178,7 @@ def test_a_long_recording_goes_on_in_segments(
     on in a new file every SEGMENT_CHUNKS chunks (here a batch of 1,000 steps fills one), each
     a whole .rrd with the series' names, all one recording: read together they hold every
     step."""
-    monkeypatch.setattr("thmas_hil.results.link_recorder.SEGMENT_CHUNKS", 20)
+    monkeypatch.setattr("thmas_hil.results.rerun_recorder.SEGMENT_CHUNKS", 20)
     cfg = config.parse(pumps_data)
     (result,) = run_system(cfg, tmp_path / "run", bus="virtual:segments", steps=3500).values()
     assert result.failure is None and result.lost_by_recorder == 0

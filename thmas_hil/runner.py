@@ -26,7 +26,7 @@ from thmas_hil.config import Config
 from thmas_hil.errors import StoppedError, ThmasError
 from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.results.link_recorder import LinkRecorder, RecorderPace
-from thmas_hil.results.rerun_recorder import Segments, blueprint, log_currents, open_stream
+from thmas_hil.results.rerun_recorder import Segments, log_currents
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import ResolvedSystem, resolve_arms
 from thmas_hil.transport.files import Folder, Output
@@ -171,7 +171,9 @@ def run_system(
         stop_supervisor()
         if errors:
             raise errors[0]
-    results = {name: _result(run, name, trajectories[name], link, begun, folder) for name in arms}
+    results = {
+        name: _result(run, name, trajectories[name], link, begun, folder, segments) for name in arms
+    }
     for name, result in results.items():
         result.write(folder, "" if len(arms) == 1 else f"-{name}")
     return results
@@ -209,22 +211,16 @@ def _recording(
     record = cfg.model_dump(mode="json")
     record["zenoh"]["credentials"] = str(folder.path / CREDENTIALS)
     folder.write("config.json", json.dumps(record, indent=2), 0o644)
-    groups = list(systems) if cfg.arms else None
-    stream = open_stream(
+    segments = Segments.open(
         folder.output(RECORDING),
+        lambda path: folder.output(path.name),
         connect=connect,
         recording_id=folder.path.name,
         n_modules=cfg.system.N,
-        groups=groups,
+        groups=list(systems) if cfg.arms else None,
     )
-    log_currents(stream, systems)
-    return Segments(
-        stream,
-        folder.path / RECORDING,
-        lambda path: folder.output(path.name),
-        connect,
-        blueprint(cfg.system.N, groups),
-    )
+    log_currents(segments.stream, systems)
+    return segments
 
 
 def _wire(
@@ -295,7 +291,13 @@ def _started(
 
 
 def _result(
-    run: _Arms, name: str, traj: Trajectory, link: LinkRecorder, begun: bool, folder: Folder
+    run: _Arms,
+    name: str,
+    traj: Trajectory,
+    link: LinkRecorder,
+    begun: bool,
+    folder: Folder,
+    segments: Segments,
 ) -> RunResult:
     """Gateway ``name``'s result; a lockstep run whose recorder lost steps failed."""
     gw = run.gateways[name]
@@ -309,7 +311,7 @@ def _result(
     return RunResult(
         folder=folder.path,
         recording=folder.path / RECORDING,
-        segments=list(link.segments.paths) if link.segments is not None else [],
+        segments=list(segments.paths),
         trajectory=traj,
         events=list(gw.events),
         counters=gw.counters.as_dict()

@@ -10,6 +10,8 @@ from thmas_hil.cli.common import add_force, add_watch_arguments, output, watched
 from thmas_hil.cli.stopping import StopFlag
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     import zenoh
 
     from thmas_hil.config import Config
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
 def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
     from thmas_hil.apps.viewer import spawn_viewer
     from thmas_hil.results.link_recorder import LinkRecorder
-    from thmas_hil.results.rerun_recorder import Segments, blueprint, log_currents, open_stream
+    from thmas_hil.results.rerun_recorder import Segments, log_currents
     from thmas_hil.system import resolve_arms
     from thmas_hil.transport.files import new_file
     from thmas_hil.transport.zenoh_roles import client_spec
@@ -54,17 +56,16 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
         _, connect = spawn_viewer()
     stop = StopFlag().install()
     # several gateways (the arms of a converter): side by side, as run records them
-    groups = names if len(names) > 1 else None
-    stream = open_stream(out, connect=connect, n_modules=cfg.system.N, groups=groups)
-    log_currents(stream, resolve_arms(cfg))
     # a recording as long as the gateways run: in segments out-2.rrd, ... (bounded memory)
-    segments = Segments(
-        stream,
-        out.path,
+    segments = Segments.open(
+        out,
         lambda path: new_file(path, args.force, "recording segment"),
-        connect,
-        blueprint(cfg.system.N, groups),
+        connect=connect,
+        n_modules=cfg.system.N,
+        groups=names if len(names) > 1 else None,
     )
+    stream = segments.stream
+    log_currents(stream, resolve_arms(cfg))
     try:
         with open_session(client_spec(cfg, "recorder", names)) as session:
             link = LinkRecorder(
@@ -82,7 +83,7 @@ def _record(args: argparse.Namespace, cfg: "Config", out: "Output") -> int:
             link.close()
     finally:
         stream.disconnect()
-    return _report(link, args.out)
+    return _report(link, segments.paths)
 
 
 def _follow(
@@ -124,7 +125,7 @@ def _follow(
     tokens.undeclare()  # type: ignore[no-untyped-call]
 
 
-def _report(link: "LinkRecorder", out: str) -> int:
+def _report(link: "LinkRecorder", paths: "list[Path]") -> int:
     """What was recorded and lost per gateway; 1 when the recorder stopped on an error."""
     for g, rec in link.recorders.items():
         end = link.ended_at.get(g)
@@ -140,7 +141,7 @@ def _report(link: "LinkRecorder", out: str) -> int:
             f"{link.events_dropped} events beyond the rate recorded",
             file=sys.stderr,
         )
-    print(f"wrote {' '.join(str(p) for p in link.segments.paths) if link.segments else out}")
+    print(f"wrote {' '.join(str(p) for p in paths)}")
     if link.failure is not None:
         print(f"thmas-hil record: error: the recorder stopped: {link.failure}", file=sys.stderr)
         return 1

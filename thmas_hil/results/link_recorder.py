@@ -15,7 +15,6 @@ from thmas_hil.link.presence import RUN_END, Presence
 from thmas_hil.link.wire import decode_event, decode_telemetry
 from thmas_hil.results.rerun_recorder import (
     LIVE_LATENCY,
-    SEGMENT_CHUNKS,
     RerunRecorder,
     Segments,
 )
@@ -28,7 +27,7 @@ class LinkRecorder:
     """One :class:`RerunRecorder` per gateway (entity prefix ``/<gateway>`` when there are several),
     fed from Zenoh by a polling thread (channels, not callbacks: no exit hang), in chunks of
     1,000 steps, and at least every :data:`LIVE_LATENCY` s for a ``live`` viewer; with
-    ``segments``, in a new file every :data:`SEGMENT_CHUNKS` chunks. Pass the ``recorders`` of
+    ``segments``, in a new file as each fills (:class:`Segments`). Pass the ``recorders`` of
     an earlier link to carry on after a restart (gaps are then counted)."""
 
     def __init__(
@@ -47,10 +46,10 @@ class LinkRecorder:
         self.segments = segments
         self.recorders: dict[str, RerunRecorder] = {}
         self._subs = []
+        latency = LIVE_LATENCY if live else None
         for g in gateways:
             keys = GatewayKeys(system, g)
             prefix = f"/{g}" if len(gateways) > 1 else ""
-            latency = LIVE_LATENCY if live else None
             self.recorders[g] = (
                 recorders[g]
                 if recorders
@@ -73,21 +72,8 @@ class LinkRecorder:
         self.failure: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        #: chunks sent when the current segment began
-        self._segment_start = self._chunks()
-
-    def _chunks(self) -> int:
-        return sum(r.chunks for r in self.recorders.values())
-
-    def _next_segment(self) -> None:
-        """A new file once this one holds :data:`SEGMENT_CHUNKS` chunks (names and styles
-        logged again in it)."""
-        if self.segments is None or self._chunks() - self._segment_start < SEGMENT_CHUNKS:
-            return
-        self.segments.next()
-        for rec in self.recorders.values():
-            rec.log_static()
-        self._segment_start = self._chunks()
+        if segments is not None:
+            segments.on_new_file.extend(r.log_static for r in self.recorders.values())
 
     def poll(self) -> int:
         """Log everything that arrived; returns how many samples. A bad sample is counted and
@@ -115,7 +101,8 @@ class LinkRecorder:
                 except WireError as e:
                     self.bad += 1
                     self.first_bad = self.first_bad or f"gateway {g}: {e}"
-        self._next_segment()
+        if self.segments is not None:
+            self.segments.sent(sum(r.chunks for r in self.recorders.values()))
         return count
 
     def _admit(self, g: str, now: float, k: int) -> bool:

@@ -235,11 +235,11 @@ class RerunRecorder:
         b.active[i] = False
         b.active[i, [j - 1 for j in t.active]] = True
         b.n[i], b.sigma[i], b.m[i] = t.n_prev, t.sigma, t.m
-        counters = t.counters | {"lost_by_recorder": self.lost}
-        if not b.counter_names:
-            b.counter_names = tuple(counters)
+        if not b.counter_names:  # the gateway's counters, then the recorder's own
+            b.counter_names = (*t.counters, "lost_by_recorder")
             b.counters = np.empty((b.k.shape[0], len(b.counter_names)))
-        b.counters[i] = [counters.get(name, 0) for name in b.counter_names]
+        b.counters[i, :-1] = [t.counters.get(name, 0) for name in b.counter_names[:-1]]
+        b.counters[i, -1] = self.lost
         b.rows += 1
         if b.rows >= self.batch or (
             self.latency is not None and time.monotonic() - self._since >= self.latency
@@ -278,16 +278,18 @@ class RerunRecorder:
         if not b.rows:
             return
         r = b.rows
-        k = b.k[:r].copy()  # (copies: the block's arrays take the next batch)
+        # k, wall and the counters can reach Rerun as they are: copies, for the block's arrays
+        # take the next batch (the other columns are converted into new arrays on their way)
+        k = b.k[:r].copy()
         self._send(
             k,
             wall=b.wall[:r].copy(),
-            x=b.x[:r].copy(),
-            x_leader=b.x_leader[:r].copy(),
-            active=b.active[:r].copy(),
-            sigma=b.sigma[:r].copy(),
-            m=b.m[:r].copy(),
-            counters=(b.counter_names, b.counters[:r].copy()),
+            x=b.x[:r],
+            x_leader=b.x_leader[:r],
+            active=b.active[:r],
+            sigma=b.sigma[:r],
+            m=b.m[:r],
+            counters=(b.counter_names, b.counters[:r].copy()),  # (a column can pass as is)
         )
         # the inputs reported with x(k) were applied in step k-1
         keep = k > 0
@@ -377,9 +379,15 @@ def open_stream(
     :func:`blueprint` of one system or of ``groups`` side by side. ``file``: an output made by
     :mod:`thmas_hil.transport.files` (closed here once Rerun has opened it), or a path that is
     replaced (made there the same way)."""
-    stream = rr.RecordingStream(APP_ID, recording_id=recording_id)
     out = new_file(file, force=True, what="recording") if isinstance(file, Path) else file
-    _sinks(stream, out, connect, blueprint(n_modules, groups))
+    return _stream(out, connect, recording_id, blueprint(n_modules, groups))
+
+
+def _stream(
+    out: Output | None, connect: str | None, recording_id: str | None, bp: rrb.Blueprint
+) -> rr.RecordingStream:
+    stream = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    _sinks(stream, out, connect, bp)
     return stream
 
 
@@ -423,27 +431,53 @@ def recording_segments(first: Path) -> list[Path]:
 
 @dataclass
 class Segments:
-    """Where a long recording goes on: each :meth:`next` closes the stream's current file
-    (its footer written, its index freed) and opens the next segment, made by ``make`` (as the
-    first one was), with the viewer at ``connect`` still attached. Rerun's .rrd file sink keeps
-    an index entry of every chunk until the file closes: a recording as long as the converter
-    runs keeps its memory bounded this way."""
+    """A long recording's files: once the current one holds ``chunks`` chunks (default
+    :data:`SEGMENT_CHUNKS`, read when needed; :meth:`sent` says how many so far), it is closed
+    (its footer written, its index freed) and the next segment opened, made by ``make`` as the first one was, with the viewer at ``connect``
+    still attached; ``on_new_file`` then logs again what each file needs (the recorders'
+    names and styles). Rerun's .rrd file sink keeps an index entry of every chunk until the
+    file closes: a recording as long as the converter runs keeps its memory bounded this way."""
 
     stream: rr.RecordingStream
     first: Path
     make: Callable[[Path], Output]
     connect: str | None
     blueprint: rrb.Blueprint
+    chunks: int | None = None
     #: the segments so far
     paths: list[Path] = field(default_factory=list)
+    on_new_file: list[Callable[[], None]] = field(default_factory=list)
+    #: chunks sent when the current file began
+    _start: int = 0
+
+    @classmethod
+    def open(
+        cls,
+        first: Output,
+        make: Callable[[Path], Output],
+        *,
+        connect: str | None = None,
+        recording_id: str | None = None,
+        n_modules: int = 1,
+        groups: list[str] | None = None,
+    ) -> "Segments":
+        """The stream of :func:`open_stream`, to ``first`` and then its segments."""
+        path, bp = first.path, blueprint(n_modules, groups)
+        return cls(_stream(first, connect, recording_id, bp), path, make, connect, bp)
 
     def __post_init__(self) -> None:
         self.paths.append(self.first)
 
-    def next(self) -> None:
+    def sent(self, chunks: int) -> None:
+        """``chunks`` were sent to the stream so far: the next file once this one is full."""
+        if chunks - self._start < (self.chunks or SEGMENT_CHUNKS):
+            return
         path = segment_path(self.first, len(self.paths) + 1)
         _sinks(self.stream, self.make(path), self.connect, self.blueprint)
         self.paths.append(path)
+        for log_again in self.on_new_file:
+            log_again()
+        self._start = chunks
 
 
 def _temporal_chunks(path: Path) -> Iterator[Any]:
