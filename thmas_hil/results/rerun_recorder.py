@@ -433,10 +433,11 @@ def recording_segments(first: Path) -> list[Path]:
 class Segments:
     """A long recording's files: once the current one holds ``chunks`` chunks (default
     :data:`SEGMENT_CHUNKS`, read when needed; :meth:`sent` says how many so far), it is closed
-    (its footer written, its index freed) and the next segment opened, made by ``make`` as the first one was, with the viewer at ``connect``
-    still attached; ``on_new_file`` then logs again what each file needs (the recorders'
-    names and styles). Rerun's .rrd file sink keeps an index entry of every chunk until the
-    file closes: a recording as long as the converter runs keeps its memory bounded this way."""
+    (its footer written, its index freed) and the next segment opened, made by ``make`` as
+    the first one was, with the viewer at ``connect`` still attached; ``on_new_file`` then
+    logs again what each file needs (the recorders' names and styles). Rerun's .rrd file
+    sink keeps an index entry of every chunk until the file closes: a recording as long as
+    the converter runs keeps its memory bounded this way."""
 
     stream: rr.RecordingStream
     first: Path
