@@ -198,8 +198,8 @@ class ModuleRack:
         """The boards' time: the rack's clock, less what it leaves out in a rig (accounted
         up to this moment, whenever the boards are told the time)."""
         if self.rig is not None:
-            self._account()
-        return self.clock() - self.excused
+            return self._account()
+        return self.clock()
 
     def start(self) -> None:
         """Power the boards on (boot-up frames)."""
@@ -212,7 +212,7 @@ class ModuleRack:
         the frames the rack's own boards sent meanwhile (delivered here, as the bus would
         deliver them to other nodes)."""
         self.received += 1
-        now = self.clock() - self.excused if now is None else now
+        now = self.now() if now is None else now
         self._dispatch(msg, 0, now)
         self._drain_loopback(now)
 
@@ -244,15 +244,15 @@ class ModuleRack:
                     drained_at = t
                     break
                 batch.append(msg)
-        if self.rig is not None:
-            self._account()
-            batch = self._current(batch)
-        else:
-            batch = self._fresh(batch)
         # the boards' time of the whole batch: as accounted when it came in (its handling is
         # no time of the boards: a thread starved half way through a batch would otherwise
         # trip the watchdogs of boards the batch feeds; the next account sees how long it took)
-        at = self.clock() - self.excused
+        if self.rig is not None:
+            at = self._account()
+            batch = self._current(batch)
+        else:
+            batch = self._fresh(batch)
+            at = self.clock()
         syncs = 0
         for msg in batch:
             syncs += msg.arbitration_id == self._sync_id
@@ -264,7 +264,7 @@ class ModuleRack:
         if now >= self._next_tick:
             self._next_tick = now + TICK
             self.tick(self.now())
-        self._drain_loopback(self.clock() - self.excused)
+        self._drain_loopback(self.now())
         if self.rig is not None:
             self.rig.progress.synced(syncs + self._skipped)
             self._skipped = 0
@@ -283,12 +283,14 @@ class ModuleRack:
             self.tick(self.now())
         return fresh
 
-    def _account(self) -> None:
+    def _account(self) -> float:
         """In a rig: leave out of the boards' time the rack's own stalls (time passed that
         it did not wait for: it did not run) and, while the gateway has not halted, any time
         in which no running watchdog would have been fed for over half its time. The boards
         say when they were fed (:attr:`Board.fed_at`): frames that feed no watchdog (another
-        system's NMT on a shared bus, a GAIN, a stray SYNC) are no sign of this gateway."""
+        system's NMT on a shared bus, a GAIN, a stray SYNC) are no sign of this gateway.
+        Returns the boards' time so accounted: the clock is read once (a thread preempted
+        between a second reading and the boards' timers would charge them that delay)."""
         t = self.clock()
         gap, self._accounted = t - self._accounted, t
         left_out = max(gap - self._asked - STALL, 0.0)
@@ -301,6 +303,7 @@ class ModuleRack:
         if t - self.excused - fed > self._max_age / 2 and not self.rig.gateway_halted():
             left_out = gap
         self.excused += left_out
+        return t - self.excused
 
     def _current(self, batch: list[can.Message]) -> list[can.Message]:
         """In a rig: the frames of a batch but the SYNCs of steps that a later SYNC of the next

@@ -138,6 +138,45 @@ def test_frames_that_feed_no_watchdog_are_no_sign_of_this_gateway(
         boards.shutdown()
 
 
+@pytest.mark.parametrize("every", range(2, 13))
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_a_rack_preempted_between_two_readings_of_its_clock_trips_nothing(
+    pumps_data: dict[str, Any], impl: str, every: int
+) -> None:
+    """The rack's own thread loses the CPU for 0.3 s (over half the 0.5 s watchdog) now and
+    then, between two readings of its clock (at every ``every``-th reading: each place that
+    can land), while its gateway, still there, is silent for 30 s: the boards' timers run at
+    the time the rack accounted, so no watchdog trips (seen under load: all six boards of one
+    three-phase arm tripping at once)."""
+    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True, "impl": impl}
+    cfg = config.parse(pumps_data)
+    codec = Codec(4)
+    now, reads = [0.0], [0]
+
+    def preempted() -> float:
+        reads[0] += 1
+        now[0] += 0.3 if reads[0] % every == 0 else 0.005
+        return now[0]
+
+    gateway = can.Bus(interface="virtual", channel=f"preempted-{impl}-{every}")
+    boards = can.Bus(interface="virtual", channel=f"preempted-{impl}-{every}")
+    try:
+        rack = ModuleRack.from_config(cfg, range(1, 5), boards, clock=preempted,
+                                      rig=thread_link())  # fmt: skip
+        rack.start()
+        for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1),
+                  Sync(0, 0, 0b1111)):  # fmt: skip
+            gateway.send(codec.encode(f))
+        rack.poll(0.0)
+        assert all(b.fed_at > 0 for b in rack.boards)  # the SYNC fed them
+        while now[0] < 30.0:
+            rack.poll(0.0)
+        assert [b.counters.watchdog_trips for b in rack.boards] == [0] * 4
+    finally:
+        gateway.shutdown()
+        boards.shutdown()
+
+
 def test_one_deaf_board_is_no_silence_of_the_gateway(pumps_data: dict[str, Any]) -> None:
     """The gateway talks (a SYNC every 20 ms) but board 4 hears nothing: its watchdog trips on
     the rack's time, the others' does not, and nothing is left out of the boards' time (the

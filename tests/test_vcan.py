@@ -623,13 +623,9 @@ def test_three_phase_on_one_socketcan_bus(vcan0: str, tmp_path: Path) -> None:
     data = example("mmc-3phase")
     for i, arm in enumerate(data["arms"]):
         arm["id_offset"] = 16 * i
-    # a watchdog as wide as the lane's other tests give it: six gateways and racks in one
-    # process of an emulated guest on a busy host take 0.5-16 s a step, and with the default
-    # 0.5 s all six boards of one arm still trip at once now and then (tools/test --busy: arm
-    # a-lower at k = 42, its modules then lost; a lane run beside tools/load: b-upper at k = 116
-    # and 156, its run still the simulation's); not yet explained (issue 23, open), and not
-    # this test's topic
-    data["modules"] = {**data.get("modules", {}), "watchdog": 30.0}
+    # the boards' own 0.5 s watchdog: six gateways and racks in one process of an emulated
+    # guest on a busy host take 0.5-16 s a step, yet no board may trip (their rack accounts
+    # their time once per reading of its clock: tests/test_evidence.py)
     path = tmp_path / "three-phase.yaml"
     path.write_text(yaml.safe_dump(data))
     out = tmp_path / "run"
