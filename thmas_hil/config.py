@@ -393,7 +393,7 @@ class Config(_Strict):
         if len(self.initial.x) != n:
             raise ValueError(f"initial.x has {len(self.initial.x)} values; expected N = {n}")
         first = self.supervisor.profile[0]
-        if self.period_of(first) != 0 or first.sigma is None or self._reference(first) is None:
+        if self.period_of(first) != 0 or first.sigma is None or self.reference_of(first) is None:
             raise ValueError(
                 "supervisor.profile[0] must be at m = 0 (or t = 0) and set sigma "
                 "and a reference (x_L or v_C_sum_ref)"
@@ -453,14 +453,11 @@ class Config(_Strict):
         assert entry.t is not None
         return math.ceil(entry.t / (self.system.M * self.system.Ts) - 1e-9)
 
-    def _reference(self, entry: ProfileEntry) -> float | None:
+    def reference_of(self, entry: ProfileEntry) -> float | None:
         """u_L(m): x_L directly, or x_L = v_C_sum_ref / N for an MMC (eq. 29)."""
         if entry.v_C_sum_ref is not None:
             return leader_reference(entry.v_C_sum_ref, self.system.N)
         return entry.x_L
-
-    def reference_of(self, entry: ProfileEntry) -> float | None:
-        return self._reference(entry)
 
 
 class _Loader(yaml.SafeLoader):

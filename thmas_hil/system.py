@@ -187,9 +187,9 @@ def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None)
     """Resolve ``cfg`` (the system of ``arm``, when it is one) for ``steps`` steps (default
     ``system.steps``); checks Theorem 1."""
     k_steps = steps if steps is not None else cfg.system.steps
+    periods = [cfg.period_of(entry) for entry in cfg.supervisor.profile]
     decisions: dict[int, Decision] = {}
-    for entry in cfg.supervisor.profile:
-        m = cfg.period_of(entry)
+    for m, entry in zip(periods, cfg.supervisor.profile, strict=True):
         later = Decision(sigma=entry.sigma, x_leader=cfg.reference_of(entry), k_fb=entry.k_fb)
         decisions[m] = decisions.get(m, Decision()).then(later)
     last_m = (k_steps - 1) // cfg.system.M
@@ -203,8 +203,7 @@ def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None)
     # where each gain comes from, for a refusal that names file and key
     where = {cfg.control.k_fb: "control.k_fb"}
     late: list[str] = []
-    for i, entry in enumerate(cfg.supervisor.profile):
-        m = cfg.period_of(entry)
+    for i, (m, entry) in enumerate(zip(periods, cfg.supervisor.profile, strict=True)):
         if m > last_m and steps is None:  # (a shorter run asked for leaves them out knowingly)
             late.append(
                 f"{cfg.source}: supervisor.profile[{i}] is for period m = {m}, after the run's "
