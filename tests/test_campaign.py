@@ -36,10 +36,12 @@ def test_frame_flood_every_bad_frame_dropped_and_nothing_changed(cfg: config.Con
 
 
 def test_forged_states_are_the_documented_harm(cfg: config.Config) -> None:
-    """Well-formed frames with a sniffed step and alive counter pass (CAN has no sender
-    authentication): they do change what the gateway sees. This is the account, asserted."""
+    """Well-formed frames with the step and the next alive counter pass (CAN has no sender
+    authentication): each one ahead of the real frame is taken, the real one dropped as a
+    repeated alive counter. This is the account, asserted."""
     f = campaign.forged_states(cfg, count=20, seed=1)
-    assert f["forged"] == 20 and f["max_state_deviation"] > 1.0
+    assert f["forged"] == 20 and f["max_state_deviation"] == pytest.approx(5.0)
+    assert f["steps_with_a_difference"] == 20 and f["gateway_dropped"] == {"repeated_alive": 20}
 
 
 def test_bus_errors_retried_counted_survived(cfg: config.Config) -> None:

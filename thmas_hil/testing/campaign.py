@@ -51,7 +51,7 @@ from thmas_hil.protocol.frames import (
 )
 from thmas_hil.results.link_recorder import LinkRecorder, RecorderPace
 from thmas_hil.results.rerun_recorder import open_stream
-from thmas_hil.system import resolve
+from thmas_hil.system import codec_for, resolve
 from thmas_hil.transport.canbus import open_bus
 from thmas_hil.transport.files import Folder
 from thmas_hil.transport.zenoh_roles import (
@@ -303,33 +303,33 @@ def frame_flood(cfg: Config, n_frames: int, seed: int, steps: int = 600) -> Figu
 
 
 def forged_states(cfg: Config, count: int, seed: int, steps: int = 600) -> Figures:
-    """The account of harm: an attacker on the bus reads each SYNC and at once sends a
-    well-formed STATE for module 2 with that step, the next alive counter and x + 5. CAN has
-    no sender authentication: whichever of the forged and the real frame comes first is taken,
-    the other is dropped as a repeated alive counter. This measures what that does."""
+    """The account of harm: an attacker on the bus who knows the step (it counts up) sends a
+    well-formed STATE of module 2 for it, with the next alive counter and x + 5, as the SYNC
+    goes out (:class:`ForgingBus`). CAN has no sender authentication: whichever of the forged
+    and the real frame comes first is taken, the other is dropped as a repeated alive counter;
+    here the forged one is always first (on the bus before the SYNC that makes the board
+    answer). This measures what that does."""
     cfg = cfg.derive(gateway={"step_timeout": 5.0})
     with emulated_rig(cfg, steps) as r:
         clean = r.gateway.run(steps)
-    rng = random.Random(seed)
-    with emulated_rig(cfg, steps) as r:
-        codec = r.codec
-        tap = open_bus(r.bus)
-        stop = threading.Event()
-        forged: list[int] = []
-        thread = threading.Thread(
-            target=lambda: forged.append(_forge(tap, codec, r.gateway, rng, count, stop)),
-            daemon=True,
-        )
-        thread.start()
-        faulty = r.gateway.run(steps)
-        stop.set()
-        thread.join(10)
-        tap.shutdown()
+    forger: list[ForgingBus] = []
+
+    def wrap(bus: can.BusABC) -> can.BusABC:
+        forger.append(ForgingBus(bus, codec_for(cfg), random.Random(seed), count))
+        return forger[0]
+
+    with emulated_rig(cfg, steps, wrap=wrap) as r:
+        (attacker,) = forger
+        attacker.tap = open_bus(r.bus)
+        try:
+            faulty = r.gateway.run(steps)
+        finally:
+            attacker.tap.shutdown()
         reasons = {k.value: v for k, v in r.gateway.guard.counts.items()}
     n = min(clean.steps, faulty.steps)
     diff = np.abs(clean.x[: n + 1] - faulty.x[: n + 1])
     return {
-        "forged": forged[0] if forged else 0,
+        "forged": attacker.forged,
         "gateway_dropped": reasons,
         "max_state_deviation": float(np.nanmax(diff)),
         "steps_with_a_difference": int(np.sum(np.nanmax(diff, axis=1) > 1e-6)),
@@ -337,39 +337,44 @@ def forged_states(cfg: Config, count: int, seed: int, steps: int = 600) -> Figur
     }
 
 
-def _forge(
-    tap: can.BusABC,
-    codec: Codec,
-    gateway: Gateway,
-    rng: random.Random,
-    count: int,
-    stop: threading.Event,
-) -> int:
-    """The attacker of :func:`forged_states`: after step 100, at one SYNC in five, module 2's
-    last STATE with the next alive counter and x + 5; how many it sent."""
-    forged = 0
-    last: State | None = None
-    while not stop.is_set() and forged < count:
-        m = tap.recv(0.05)
-        if m is None:
-            continue
-        if m.arbitration_id == codec.frame_id(State, 2):
-            frame = codec.decode(m)
-            assert isinstance(frame, State)
-            last = frame
-        elif (
-            m.arbitration_id == codec.frame_id(Sync)
-            and last is not None
-            and gateway.k > 100
-            and rng.random() < 0.2
-        ):
-            k = int.from_bytes(m.data[:2], "little") >> 4
-            alive = (last.alive + 1) % 16
-            tap.send(
-                codec.encode(State(2, last.x + 5.0, k, last.n_applied, True, False, False, alive))
-            )
-            forged += 1
-    return forged
+class ForgingBus(can.BusABC):
+    """The gateway's bus handle beside the attacker of :func:`forged_states`: after step 100,
+    at one SYNC in five (``count`` at most), module 2's last STATE heard with that step, the
+    next alive counter and x + 5 is sent from ``tap`` (another node on the bus) just before
+    the SYNC itself."""
+
+    def __init__(self, inner: can.BusABC, codec: Codec, rng: random.Random, count: int) -> None:
+        self.inner, self.codec, self.rng, self.count = inner, codec, rng, count
+        self.tap: can.BusABC | None = None
+        self.last: State | None = None
+        self.forged = 0
+        self._sync, self._state = codec.frame_id(Sync), codec.frame_id(State, 2)
+        super().__init__(channel=inner.channel_info)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.arbitration_id == self._sync and self.forged < self.count:
+            sync, last = self.codec.decode(msg), self.last
+            if (
+                self.tap is not None and last is not None and isinstance(sync, Sync)
+                and sync.k > 100 and self.rng.random() < 0.2
+            ):  # fmt: skip
+                alive = (last.alive + 1) % 16
+                forged = State(2, last.x + 5.0, sync.k, last.n_applied, True, False, False, alive)
+                self.tap.send(self.codec.encode(forged))
+                self.forged += 1
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self.inner.recv(timeout)
+        if msg is not None and msg.arbitration_id == self._state:
+            frame = self.codec.decode(msg)
+            if isinstance(frame, State):
+                self.last = frame
+        return msg, False
+
+    def shutdown(self) -> None:
+        self.inner.shutdown()
+        super().shutdown()
 
 
 # -- 3. bus errors ---------------------------------------------------------------------------------
