@@ -19,7 +19,6 @@ when told to (eq. 30), and applies it to its plant. Inactive boards hold (bypass
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import cache
 from typing import cast
 
 import can
@@ -28,7 +27,7 @@ import numpy as np
 from firmware_model.interface import Board, BoardCounters, BoardSpec, Measure
 from thmas_hil.algorithm.follower import follower_input, quantise
 from thmas_hil.algorithm.topology import Topology, topology
-from thmas_hil.protocol.codec import Codec, Rejected, RejectReason, signal_range
+from thmas_hil.protocol.codec import Rejected, RejectReason, signal_range
 from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
     K_MODULO,
@@ -76,12 +75,6 @@ class _Step:
     needed: dict[int, float | None] = field(default_factory=dict)  # module id -> x_j heard
 
 
-@cache
-def _codec(n_modules: int, id_offset: int, fd: bool) -> Codec:
-    """One codec per system for all its boards (its frame layouts compiled once)."""
-    return Codec(n_modules, id_offset, fd=fd)
-
-
 class ModuleBoard(Board):
     """One module board, the Python reference (see the module's docstring)."""
 
@@ -90,7 +83,7 @@ class ModuleBoard(Board):
     def __init__(self, spec: BoardSpec, measure: Measure | None = None) -> None:
         super().__init__(spec, measure)
         self._x = spec.x0
-        self.codec = _codec(spec.n_modules, spec.id_offset, spec.fd)
+        self.codec = spec.codec
         self.guard = RxGuard(self.codec)
         self._own_ids = frozenset(
             self.codec.frame_id(f, self.module) for f in (State, Emcy, Heartbeat, SdoResponse)

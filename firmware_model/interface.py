@@ -7,11 +7,13 @@ and the C core in this process (:class:`firmware_model.cboard.CBoard`) are both 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cache
 from typing import ClassVar
 
 import can
 
 from thmas_hil.algorithm.plant import Plant
+from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import FaultCode, NmtState
 
 #: a fault injector's view of the measurement: x_i as measured, from x_i and the step index
@@ -34,6 +36,17 @@ class BoardSpec:
     id_offset: int = 0
     #: a CAN FD network (``can.fd``): the protocol's own frames are CAN FD frames
     fd: bool = False
+
+    @property
+    def codec(self) -> Codec:
+        """The codec of its system's frames (one per system for all its boards)."""
+        return _codec(self.n_modules, self.id_offset, self.fd)
+
+
+@cache
+def _codec(n_modules: int, id_offset: int, fd: bool) -> Codec:
+    """One codec per system (its frame layouts compiled once)."""
+    return Codec(n_modules, id_offset, fd=fd)
 
 
 @dataclass

@@ -43,7 +43,7 @@ from firmware_model.cboard import CBoard
 from firmware_model.faults import FaultInjector
 from firmware_model.interface import Board, BoardSpec
 from thmas_hil.algorithm.plant import Plant
-from thmas_hil.config import Config
+from thmas_hil.config import Config, FaultConfig
 from thmas_hil.errors import FrameError, StoppedError, ThmasError
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
@@ -58,9 +58,8 @@ from thmas_hil.protocol.frames import (
     State,
     Sync,
 )
-from thmas_hil.system import codec_for, plant_for
 from thmas_hil.transport import canbus
-from thmas_hil.transport.canbus import kernel_filters, open_bus
+from thmas_hil.transport.canbus import fd_options, kernel_filters, open_bus
 from thmas_hil.transport.evidence import BoardsEvidence, RackProgress, process_halted
 from thmas_hil.transport.pairbus import PairBus
 
@@ -109,11 +108,47 @@ def board_spec(cfg: Config, module: int, plant: Plant) -> BoardSpec:
                      mc.heartbeat, mc.autostart, cfg.can.id_offset, cfg.can.fd)  # fmt: skip
 
 
+@dataclass(frozen=True)
+class RackSpec:
+    """How a rack's boards are set up, resolved once (:func:`rack_spec`): a
+    :class:`BoardSpec` each (one system's), their firmware and the faults injected into some;
+    plain values, as a rack in a process of its own is handed them."""
+
+    boards: tuple[BoardSpec, ...]
+    impl: Literal["python", "c"] = "python"
+    #: ``modules.faults`` of these boards
+    faults: tuple[FaultConfig, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.boards:
+            raise ThmasError("a rack has at least one board")
+
+    @property
+    def codec(self) -> Codec:
+        """The boards' codec (their system's frames)."""
+        return self.boards[0].codec
+
+    @property
+    def watchdog(self) -> float:
+        return self.boards[0].watchdog
+
+
+def rack_spec(
+    cfg: Config, ids: Iterable[int], plant: Plant, impl: Literal["python", "c"] | None = None
+) -> RackSpec:
+    """Boards ``ids`` of ``cfg`` driving ``plant`` (the resolved system's), in firmware
+    ``impl`` (default ``modules.impl``), with the faults ``modules.faults`` gives them."""
+    boards = tuple(board_spec(cfg, i, plant) for i in ids)
+    mine = {b.module for b in boards}
+    faults = tuple(f for f in cfg.modules.faults if f.module in mine)
+    return RackSpec(boards, impl or cfg.modules.impl, faults)
+
+
 class ModuleRack:
     """Emulated boards behind one bus handle: a list of :class:`Board` of one implementation
     (the Python reference or the C core, which check every raw frame themselves as a board on
     the bus does), the fault injectors of some of them, and the timing of all (see the
-    module's docstring). :meth:`from_config` builds it from a config."""
+    module's docstring). :meth:`from_spec` builds it."""
 
     def __init__(
         self,
@@ -161,33 +196,25 @@ class ModuleRack:
         self._drain = 4 * codec.n_modules + 64
 
     @classmethod
-    def from_config(
+    def from_spec(
         cls,
-        cfg: Config,
-        ids: Iterable[int],
+        spec: RackSpec,
         bus: can.BusABC,
         *,
-        codec: Codec | None = None,
-        impl: Literal["python", "c"] | None = None,
         clock: Clock = time.monotonic,
         rig: RigLink | None = None,
     ) -> "ModuleRack":
-        """Boards ``ids`` of ``cfg``: ``impl`` (default ``modules.impl``), each with the
-        faults ``modules.faults`` gives it."""
-        kind: type[Board] = CBoard if (impl or cfg.modules.impl) == "c" else ModuleBoard
-        plant = plant_for(cfg)
-        mc = cfg.modules
+        """The boards ``spec`` sets up, each with its faults injected."""
+        kind: type[Board] = CBoard if spec.impl == "c" else ModuleBoard
         boards: list[Board] = []
         injectors = {}
-        for i in ids:
-            spec = board_spec(cfg, i, plant)
-            faults = [f for f in mc.faults if f.module == i]
+        for board in spec.boards:
+            faults = [f for f in spec.faults if f.module == board.module]
             inj = FaultInjector(faults) if faults else None
             if inj is not None:
-                injectors[i] = inj
-            boards.append(kind(spec, inj.measure if inj is not None else None))
-        codec = codec if codec is not None else codec_for(cfg)
-        return cls(boards, bus, watchdog=mc.watchdog, codec=codec, injectors=injectors,
+                injectors[board.module] = inj
+            boards.append(kind(board, inj.measure if inj is not None else None))
+        return cls(boards, bus, watchdog=spec.watchdog, codec=spec.codec, injectors=injectors,
                    clock=clock, rig=rig)  # fmt: skip
 
     def board(self, module: int) -> Board:
@@ -387,6 +414,51 @@ class ModuleRack:
         self._loopback.append((msg, sender))
 
 
+def module_rack(
+    spec: RackSpec, bus: str | None, rig: RigLink | None = None, **kwargs: Any
+) -> ModuleRack:
+    """The emulated boards of ``spec`` on a bus handle of their own; ``rig`` links them to a
+    gateway of this process."""
+    codec = spec.codec
+    handle = open_bus(bus, filters=receive_ids(codec), **fd_options(codec.fd, kwargs))
+    return ModuleRack.from_spec(spec, handle, rig=rig)
+
+
+@dataclass
+class RiggedBoards:
+    """A rig's boards once running: their rack (in a thread of this process) or their
+    process, and the evidence of their progress (when linked to the gateway)."""
+
+    rack: ModuleRack | None
+    pid: int | None
+    evidence: BoardsEvidence | None
+
+
+@contextmanager
+def rig_boards(
+    spec: RackSpec,
+    bus: socket.socket | str,
+    *,
+    process: bool,
+    priority: int | None = None,
+    linked: bool = True,
+    stop: Callable[[], bool] = lambda: False,
+    **kwargs: Any,
+) -> Iterator[RiggedBoards]:
+    """The boards of ``spec`` beside a gateway of this process, on ``bus`` (or one end of a
+    socket pair, whose other end is the gateway's): in a process of their own
+    (:func:`rack_process`; always for a socket pair), else in a thread (:func:`rack_thread`);
+    ``linked``: they and the gateway tell each other their progress. Stopped when the block
+    ends."""
+    if process or isinstance(bus, socket.socket):
+        with rack_process(spec, bus, priority, linked=linked, stop=stop, **kwargs) as (pid, ev):
+            yield RiggedBoards(None, pid, ev)
+        return
+    rack = module_rack(spec, bus, rig=thread_link() if linked else None, **kwargs)
+    with rack_thread(rack) as evidence:
+        yield RiggedBoards(rack, None, evidence)
+
+
 def thread_link() -> RigLink:
     """The link of a rack in a thread of the gateway's own process: the gateway cannot halt
     alone (a stop of the process stops both)."""
@@ -419,8 +491,7 @@ def rack_thread(rack: ModuleRack) -> Iterator[BoardsEvidence | None]:
 
 
 def _serve(
-    cfg: Config,
-    ids: list[int],
+    spec: RackSpec,
     bus: socket.socket | str,
     kwargs: dict[str, Any],
     ready: Any,
@@ -436,8 +507,7 @@ def _serve(
         # the gateway's own note says so)
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    codec = codec_for(cfg)
-    filters = receive_ids(codec)
+    filters = receive_ids(spec.codec)
     handle: can.BusABC
     if isinstance(bus, socket.socket):
         handle = PairBus(bus, "boards", can_filters=kernel_filters(filters))
@@ -449,7 +519,7 @@ def _serve(
     if link is not None:
         progress, gateway = link
         rig = RigLink(progress, lambda: process_halted(gateway))
-    rack = ModuleRack.from_config(cfg, ids, handle, codec=codec, rig=rig)
+    rack = ModuleRack.from_spec(spec, handle, rig=rig)
     rack.start()
     ready.set()
     try:
@@ -460,8 +530,7 @@ def _serve(
 
 @contextmanager
 def rack_process(
-    cfg: Config,
-    ids: Iterable[int],
+    spec: RackSpec,
     bus: socket.socket | str,
     priority: int | None = None,
     *,
@@ -469,7 +538,7 @@ def rack_process(
     stop: Callable[[], bool] = lambda: False,
     **kwargs: Any,
 ) -> Iterator[tuple[int, BoardsEvidence | None]]:
-    """Run boards ``ids`` in a process of their own (no interpreter lock shared with the
+    """Run the boards of ``spec`` in a process of their own (no interpreter lock shared with the
     gateway); yields its process id and, when ``linked`` (a rig whose gateway is this
     process), the evidence of the boards' progress. ``bus`` is either one end of a
     :func:`thmas_hil.transport.pairbus.pair` whose other end is the gateway's (the process ends
@@ -481,7 +550,7 @@ def rack_process(
     link = None if progress is None else (progress, os.getpid())
     proc = ctx.Process(
         target=_serve,
-        args=(cfg, list(ids), bus, kwargs, ready, priority, link),
+        args=(spec, bus, kwargs, ready, priority, link),
         name="modules",
         daemon=True,
     )

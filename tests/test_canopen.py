@@ -19,11 +19,12 @@ import pytest
 
 from tests.zenoh_rig import wait
 from thmas_hil import config
-from thmas_hil.assembly import codec_for, module_rack, rack_thread
+from thmas_hil.assembly import module_rack, rack_spec, rack_thread
 from thmas_hil.cli.main import main
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import FaultCode, Sync, sync_frames
 from thmas_hil.protocol.objects import OBJECTS, PRODUCT_CODE, REVISION
+from thmas_hil.system import plant_for
 
 _channels = itertools.count()
 
@@ -61,7 +62,8 @@ def master_and_boards(
     tap = can.Bus(interface="virtual", channel=channel)
     notifier = can.Notifier(tap, [sniffer.append] if sniffer is not None else [])
     try:
-        rack = module_rack(cfg, f"virtual:{channel}", codec_for(cfg))
+        spec = rack_spec(cfg, range(1, cfg.system.N + 1), plant_for(cfg))
+        rack = module_rack(spec, f"virtual:{channel}")
         with rack_thread(rack):
             yield network, rack
     finally:

@@ -13,10 +13,10 @@ from tests.zenoh_rig import write_system
 from thmas_hil import config
 from thmas_hil.cli.main import main
 from thmas_hil.cli.progress import StatusLine
-from thmas_hil.cli.run import run_folder
 from thmas_hil.errors import ConfigError, GainBoundError
 from thmas_hil.results.rerun_recorder import read_recording
 from thmas_hil.system import resolve
+from thmas_hil.transport.files import Folder
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -115,7 +115,7 @@ def test_outputs_are_not_overwritten_without_force(
 def test_run_folders_are_never_shared(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Two runs started in the same second get two folders (and two buses)."""
     monkeypatch.chdir(tmp_path)
-    a, b = run_folder("x", None, False), run_folder("x", None, False)
+    a, b = Folder.for_run("x"), Folder.for_run("x")
     assert a.path != b.path and a.path.is_dir() and b.path.is_dir()
     a.close()
     b.close()

@@ -21,7 +21,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_model.rack import ModuleRack, RigLink, thread_link
+from firmware_model.rack import ModuleRack, RigLink, rack_spec, thread_link
 from tests.conftest import ROOT
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
@@ -30,7 +30,7 @@ from thmas_hil.protocol.frames import Gain, Reference, Sync, TopologyCode
 from thmas_hil.results.rerun_recorder import RerunRecorder, read_recording, recorded_followers
 from thmas_hil.runner import run_system
 from thmas_hil.simulation.simulator import simulate
-from thmas_hil.system import resolve
+from thmas_hil.system import plant_for, resolve
 from thmas_hil.transport.evidence import TRANSIT, BoardsEvidence, RackProgress, process_halted
 
 
@@ -116,8 +116,8 @@ def test_frames_that_feed_no_watchdog_are_no_sign_of_this_gateway(
     boards = can.Bus(interface="virtual", channel="unfed")
     try:
         rig = RigLink(RackProgress(), lambda: halted)
-        rack = ModuleRack.from_config(cfg, range(1, 5), boards, clock=lambda: now[0],
-                                      rig=rig)  # fmt: skip
+        spec = rack_spec(cfg, range(1, 5), plant_for(cfg))
+        rack = ModuleRack.from_spec(spec, boards, clock=lambda: now[0], rig=rig)
         rack.start()
         codec = Codec(4)
         for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1),
@@ -161,8 +161,8 @@ def test_a_rack_preempted_between_two_readings_of_its_clock_trips_nothing(
     gateway = can.Bus(interface="virtual", channel=f"preempted-{impl}-{every}")
     boards = can.Bus(interface="virtual", channel=f"preempted-{impl}-{every}")
     try:
-        rack = ModuleRack.from_config(cfg, range(1, 5), boards, clock=preempted,
-                                      rig=thread_link())  # fmt: skip
+        spec = rack_spec(cfg, range(1, 5), plant_for(cfg))
+        rack = ModuleRack.from_spec(spec, boards, clock=preempted, rig=thread_link())
         rack.start()
         for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1),
                   Sync(0, 0, 0b1111)):  # fmt: skip
@@ -187,8 +187,8 @@ def test_one_deaf_board_is_no_silence_of_the_gateway(pumps_data: dict[str, Any])
     gateway = can.Bus(interface="virtual", channel="deaf")
     boards = can.Bus(interface="virtual", channel="deaf")
     try:
-        rack = ModuleRack.from_config(cfg, range(1, 5), boards, clock=lambda: now[0],
-                                      rig=thread_link())  # fmt: skip
+        spec = rack_spec(cfg, range(1, 5), plant_for(cfg))
+        rack = ModuleRack.from_spec(spec, boards, clock=lambda: now[0], rig=thread_link())
         rack.start()
         codec = Codec(4)
         for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1)):

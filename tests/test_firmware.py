@@ -9,7 +9,7 @@ import pytest
 
 from firmware_model.board import ModuleBoard
 from firmware_model.interface import BoardSpec
-from firmware_model.rack import ModuleRack, parse_ids
+from firmware_model.rack import ModuleRack, parse_ids, rack_spec
 from thmas_hil import config
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.cli.main import main
@@ -32,7 +32,7 @@ from thmas_hil.protocol.frames import (
 from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.simulation.simulator import simulate
-from thmas_hil.system import resolve
+from thmas_hil.system import plant_for, resolve
 
 _channels = itertools.count()
 
@@ -54,9 +54,8 @@ class Stub:
         self.clock = FakeClock()
         rack_bus = can.Bus(interface="virtual", channel=channel)
         n = cfg.system.N
-        self.rack = ModuleRack.from_config(
-            cfg, ids or list(range(1, n + 1)), rack_bus, clock=self.clock
-        )
+        spec = rack_spec(cfg, ids or range(1, n + 1), plant_for(cfg))
+        self.rack = ModuleRack.from_spec(spec, rack_bus, clock=self.clock)
         self.codec = Codec(n, cfg.can.id_offset)
         self.guard = RxGuard(self.codec)
         self.cfg = cfg

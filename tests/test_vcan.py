@@ -180,7 +180,7 @@ def gateway_of(tmp_path: Path) -> Iterator[Any]:
         modules = Modules(path, channel, tmp_path / f"{name}-modules.log", impl)
         started.append((bus, modules))
         wait_for_boot(bus, codec, cfg.system.N)
-        return Gateway(resolve(cfg), bus, codec=codec), modules, cfg
+        return Gateway(resolve(cfg), bus), modules, cfg
 
     yield make
     for bus, modules in started:
@@ -320,7 +320,7 @@ def test_stopped_boards_trip_their_watchdog_and_replay_nothing(vcan0: str, tmp_p
     modules = Modules(path, vcan0, tmp_path / "stop-modules.log")
     try:
         wait_for_boot(bus, codec, cfg.system.N)
-        gateway = Gateway(resolve(cfg), bus, codec=codec)
+        gateway = Gateway(resolve(cfg), bus)
 
         def pause() -> None:
             while gateway.k < 100:

@@ -9,7 +9,7 @@ the tests all build their rigs here (and only here does :mod:`thmas_hil` import
 
 import secrets
 import socket
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -19,12 +19,12 @@ import can
 from firmware_model.cboard import socketcan_command
 from firmware_model.rack import (
     ModuleRack,
-    RigLink,
+    module_rack,
     parse_ids,
-    rack_process,
+    rack_spec,
     rack_thread,
     receive_ids,
-    thread_link,
+    rig_boards,
 )
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
@@ -33,7 +33,7 @@ from thmas_hil.errors import BusError, ConfigError
 from thmas_hil.protocol.bustime import BitRates
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.system import GATEWAY, ResolvedSystem, codec_for
-from thmas_hil.transport.canbus import Trace, kernel_filters, open_bus
+from thmas_hil.transport.canbus import Trace, fd_options, kernel_filters, open_bus
 from thmas_hil.transport.evidence import BoardsEvidence
 from thmas_hil.transport.files import Folder, Output
 from thmas_hil.transport.loopback import zenoh_endpoint
@@ -53,15 +53,10 @@ __all__ = [
     "native_boards",
     "open_gateway_bus",
     "parse_ids",
+    "rack_spec",
     "rack_thread",
     "receive_ids",
 ]
-
-
-def bus_options(cfg: Config, bus_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """python-can's options for a bus of ``cfg``'s network: ``fd`` on a CAN FD network
-    (``can.fd``; SocketCAN then takes CAN FD frames), the caller's own options winning."""
-    return {"fd": True} | bus_kwargs if cfg.can.fd else bus_kwargs
 
 
 def gateway_ids(codec: Codec) -> list[int]:
@@ -78,22 +73,6 @@ def open_gateway_bus(
     return open_bus(bus, filters=gateway_ids(codec) if filtered else None, **kwargs)
 
 
-def module_rack(
-    cfg: Config,
-    bus: str | None,
-    codec: Codec,
-    ids: Iterable[int] | None = None,
-    impl: Literal["python", "c"] | None = None,
-    rig: RigLink | None = None,
-    **kwargs: Any,
-) -> ModuleRack:
-    """Emulated boards (all of them by default; ``impl`` overrides ``modules.impl``) on a bus
-    handle of their own; ``rig`` links them to a gateway of this process."""
-    handle = open_bus(bus, filters=receive_ids(codec), **bus_options(cfg, kwargs))
-    ids = ids if ids is not None else range(1, cfg.system.N + 1)
-    return ModuleRack.from_config(cfg, ids, handle, codec=codec, impl=impl, rig=rig)
-
-
 def native_boards(
     cfg: Config, bus: str, ids: list[int], impl: str | None, duration: float | None
 ) -> list[str] | None:
@@ -108,7 +87,8 @@ def native_boards(
 
 @dataclass
 class Rig:
-    """A gateway and (optionally) the emulated boards on one bus, sharing one codec."""
+    """A gateway and (optionally) the emulated boards on one bus; ``codec``: the system's
+    (the gateway's; the boards make theirs from their own settings, as boards on a bus do)."""
 
     system: ResolvedSystem
     codec: Codec
@@ -152,7 +132,7 @@ def hil_rig(
     real boards do. Everything is shut down when the block ends."""
     cfg = system.config
     codec = system.codec
-    bus_kwargs = bus_options(cfg, bus_kwargs)
+    bus_kwargs = fd_options(cfg.can.fd, bus_kwargs)
     mode = mode or cfg.gateway.mode
     if boards is None:
         boards = cfg.gateway.realtime.boards if mode == "realtime" else "thread"
@@ -178,9 +158,7 @@ def hil_rig(
         if wrap is not None:
             handle = wrap(handle)
             stack.callback(handle.shutdown)
-        gateway = Gateway(
-            system, handle, source, mode=mode, codec=codec, rates=rates, boards=evidence
-        )
+        gateway = Gateway(system, handle, source, mode=mode, rates=rates, boards=evidence)
         yield Rig(system, codec, gateway, rack, bus, pid)
 
 
@@ -209,28 +187,25 @@ def _attach_boards(
     """The gateway's bus handle and the emulated boards (``modules``: in a thread, in a
     process, or none): on a virtual bus a process reaches the gateway through a socket pair.
     Returns the handle, the boards' rack (in a thread), their process and their evidence."""
-    cfg = system.config
-    ids = range(1, system.N + 1)
+    boards = rack_spec(system.config, range(1, system.N + 1), system.plant)
+    handle: can.BusABC
+    reach: socket.socket | str
     if paired:
-        mine, theirs = pair()
-        handle: can.BusABC = PairBus(mine, bus, can_filters=kernel_filters(gateway_ids(codec)))
-        stack.callback(handle.shutdown)
-        pid, evidence = stack.enter_context(
-            rack_process(cfg, ids, theirs, priority, linked=linked, stop=stop)
-        )
-        stack.callback(mine.shutdown, socket.SHUT_WR)  # after the last command: boards end
-        return handle, None, pid, evidence
-    handle = open_gateway_bus(bus, codec, filtered=filtered, **bus_kwargs)
+        mine, reach = pair()
+        handle = PairBus(mine, bus, can_filters=kernel_filters(gateway_ids(codec)))
+    else:
+        reach = bus
+        handle = open_gateway_bus(bus, codec, filtered=filtered, **bus_kwargs)
     stack.callback(handle.shutdown)
-    if modules == "process":
-        pid, evidence = stack.enter_context(
-            rack_process(cfg, ids, bus, priority, linked=linked, stop=stop, **bus_kwargs)
-        )
-        return handle, None, pid, evidence
-    if modules == "thread":
-        rack = module_rack(cfg, bus, codec, rig=thread_link() if linked else None, **bus_kwargs)
-        return handle, rack, None, stack.enter_context(rack_thread(rack))
-    return handle, None, None, None
+    if not modules:
+        return handle, None, None, None
+    racked = stack.enter_context(
+        rig_boards(boards, reach, process=modules == "process", priority=priority,
+                   linked=linked, stop=stop, **bus_kwargs)
+    )  # fmt: skip
+    if paired:  # after the gateway's last command (its end shut for writing), the boards end
+        stack.callback(mine.shutdown, socket.SHUT_WR)
+    return handle, racked.rack, racked.pid, racked.evidence
 
 
 def arm_buses(bus: str, systems: dict[str, ResolvedSystem]) -> dict[str, str]:

@@ -12,7 +12,7 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 from contextlib import ExitStack
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -50,8 +50,9 @@ class RunResult:
     """What a run leaves behind."""
 
     folder: Path
-    #: the recording's first file (:data:`RECORDING`)
-    recording: Path
+    #: every file of the recording (the first, :data:`RECORDING`, then its segments: one
+    #: recording id)
+    segments: list[Path]
     trajectory: Trajectory
     events: list[Event]
     counters: dict[str, int]
@@ -62,8 +63,11 @@ class RunResult:
     timing: TimingReport
     #: why the run failed (no module answered, all lost at the end), or None
     failure: str | None = None
-    #: every file of the recording (the first, then its segments: one recording id)
-    segments: list[Path] = field(default_factory=list)
+
+    @property
+    def recording(self) -> Path:
+        """The recording's first file (:data:`RECORDING`)."""
+        return self.segments[0]
 
     @property
     def faults(self) -> dict[str, int]:
@@ -310,7 +314,6 @@ def _result(
         failure = f"the recorder lost {lost} of {gw.k + 1} steps (lockstep loses none)"
     return RunResult(
         folder=folder.path,
-        recording=folder.path / RECORDING,
         segments=list(segments.paths),
         trajectory=traj,
         events=list(gw.events),

@@ -38,7 +38,7 @@ from thmas_hil.errors import HaltError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.link.presence import RUN_END
 from thmas_hil.protocol.bustime import BitRates
-from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
+from thmas_hil.protocol.codec import Rejected, RejectReason
 from thmas_hil.protocol.frames import (
     Emcy,
     Gain,
@@ -74,8 +74,6 @@ class Gateway:
         The higher layer (default: the config's profile).
     mode : {"lockstep", "realtime"}, optional
         Override ``gateway.mode``.
-    codec : Codec, optional
-        The rig's codec (default: one for this system).
     rates : BitRates, optional
         The bus's bit rates, for the real-time period check; ``None``: a bus without wire
         time (python-can virtual).
@@ -101,7 +99,6 @@ class Gateway:
         bus: can.BusABC,
         source: CommandSource | None = None,
         mode: Literal["lockstep", "realtime"] | None = None,
-        codec: Codec | None = None,
         rates: BitRates | None = None,
         boards: BoardsEvidence | None = None,
     ) -> None:
@@ -111,7 +108,7 @@ class Gateway:
         self.cfg = cfg
         self.mode = mode or gw.mode
         self.N, self.M = system.N, system.M
-        self.codec = codec if codec is not None else Codec(self.N, cfg.can.id_offset, fd=cfg.can.fd)
+        self.codec = system.codec
         self.counters = BusCounters()
         self.events: deque[Event] = deque(maxlen=1000)
         self.event_hooks: list[EventHook] = []

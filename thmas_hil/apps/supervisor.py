@@ -28,7 +28,7 @@ from thmas_hil.link.wire import (
     decode_event,
     decode_telemetry,
 )
-from thmas_hil.system import ResolvedSystem, resolve_arms
+from thmas_hil.system import ResolvedSystem
 
 BLOCK = zenoh.CongestionControl.BLOCK
 #: telemetry samples waiting for the supervisor at most: this many periods of them (a
@@ -152,14 +152,13 @@ class NlmPolicy:
             self.arms[gateway].on_period(sup, gateway, rec)
 
 
-def policy_for(cfg: Config, systems: dict[str, ResolvedSystem] | None = None) -> Policy:
+def policy_for(cfg: Config, systems: dict[str, ResolvedSystem]) -> Policy:
     """The higher layer ``supervisor.policy`` names, for every app that decides (the
-    supervisor, ``thmas-hil run``), over the gateways' resolved ``systems`` (by default
-    :func:`~thmas_hil.system.resolve_arms` of ``cfg``: their steps bound the periods a timed
-    policy lays out)."""
+    supervisor, ``thmas-hil run``, a gateway), over the gateways' resolved ``systems``
+    (:func:`~thmas_hil.system.resolve_arms`: their steps bound the periods a timed policy
+    lays out)."""
     if cfg.supervisor.policy == "demand":
         return DemandPolicy(cfg)
-    systems = systems if systems is not None else resolve_arms(cfg)
     if cfg.supervisor.policy == "nlm":
         return NlmPolicy(systems)
     # (every gateway replays the one profile: the arms' systems keep the config's)
@@ -228,11 +227,11 @@ class Supervisor:
         session: zenoh.Session,
         cfg: Config,
         gateways: list[str],
-        policy: Policy | None = None,
+        policy: Policy,
         report: Report = print,
     ) -> None:
         self.keys = SystemKeys(cfg.system.name)
-        self.policy = policy if policy is not None else policy_for(cfg)
+        self.policy = policy
         self.report = report
         self.view = {g: GatewayView() for g in gateways}
         self._ids = itertools.count(1)

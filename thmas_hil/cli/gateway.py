@@ -212,7 +212,7 @@ def _link(
     lossless = gateway.clock.mode == "lockstep"
     bridge = GatewayBridge.from_config(session, cfg, name, lossless=lossless)
     stack.callback(bridge.close)
-    policy = policy_for(cfg)
+    policy = policy_for(cfg, {name: gateway.system})
     bridge.attach(gateway, policy.every_period)
     if args.wait_recorder:
         _wait_recorder(bridge, name, args.wait_recorder, stop)

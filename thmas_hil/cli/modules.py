@@ -32,9 +32,9 @@ def add_parser(sub: Any, full: bool = True) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
-    from thmas_hil.assembly import codec_for, module_rack, native_boards, parse_ids
+    from thmas_hil.assembly import module_rack, native_boards, parse_ids, rack_spec
     from thmas_hil.errors import ConfigError
-    from thmas_hil.system import arm_named
+    from thmas_hil.system import arm_named, plant_for
 
     whole = config.load(args.config)
     if args.arm is not None and not whole.arms:
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"modules {ids[0]}..{ids[-1]}: {' '.join(native)}", file=sys.stderr, flush=True)
         os.execv(native[0], native)
     stop = StopFlag().install()
-    rack = module_rack(cfg, bus_name, codec_for(cfg), ids, impl=args.impl, **kwargs)
+    rack = module_rack(rack_spec(cfg, ids, plant_for(cfg), args.impl), bus_name, **kwargs)
     bus = rack.bus
     deadline = None if args.duration is None else time.monotonic() + args.duration
     print(

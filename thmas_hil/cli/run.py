@@ -2,11 +2,8 @@
 on embedded defaults (python-can virtual bus, Zenoh peers on loopback, a .rrd file)."""
 
 import argparse
-import datetime
-import os
 import sys
 from contextlib import ExitStack
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from thmas_hil.cli.common import (
@@ -18,7 +15,6 @@ from thmas_hil.cli.common import (
 )
 from thmas_hil.cli.progress import ProgressBar
 from thmas_hil.cli.stopping import StopFlag
-from thmas_hil.errors import ThmasError
 
 if TYPE_CHECKING:
     from thmas_hil.config import Config
@@ -56,29 +52,9 @@ def add_parser(sub: Any, full: bool = True) -> None:
     p.set_defaults(run=run)
 
 
-def run_folder(name: str, out: str | None, force: bool) -> "Folder":
-    """The run's folder, made and entered by descriptor (:class:`Folder`): ``--out``
-    (refused when it exists, unless ``--force``, which replaces the files it writes) or a new
-    ``runs/<system>-<time>[-n]`` that no other run shares."""
-    from thmas_hil.transport.files import Folder
-
-    if out is not None:
-        return Folder.create(out, force)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    for n in range(1, 1000):
-        folder = Path("runs") / (f"{name}-{stamp}" + (f"-{n}" if n > 1 else ""))
-        if os.path.lexists(folder):
-            continue
-        try:
-            return Folder.create(folder)
-        except ThmasError:
-            if not os.path.lexists(folder):  # not taken meanwhile by another run: an error
-                raise
-    raise ThmasError(f"runs/{name}-{stamp}: no free run folder name")
-
-
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
+    from thmas_hil.transport.files import Folder
 
     cfg = config.load(args.config)
     if args.impl:
@@ -90,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
             from thmas_hil.transport.canbus import trace_output
 
             log = stack.enter_context(trace_output(args.log, args.force))
-        folder = stack.enter_context(run_folder(cfg.system.name, args.out, args.force))
+        folder = stack.enter_context(Folder.for_run(cfg.system.name, args.out, args.force))
         return _run(args, cfg, folder, log)
 
 
@@ -136,7 +112,7 @@ def _run(args: argparse.Namespace, cfg: "Config", folder: "Folder", log: "Output
         if result.failure is not None:
             failures.append(f"{title}: {result.failure}")
     first = next(iter(results.values()))
-    files = " ".join(str(p) for p in first.segments or [first.recording])
+    files = " ".join(str(p) for p in first.segments)
     print(f"recording: {files}  (open it with: rerun {files})")
     for failure in failures:
         print(f"thmas-hil run: error: {failure}", file=sys.stderr)

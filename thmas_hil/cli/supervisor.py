@@ -23,7 +23,8 @@ def add_parser(sub: Any, full: bool = True) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from thmas_hil import config
-    from thmas_hil.apps.supervisor import Supervisor
+    from thmas_hil.apps.supervisor import Supervisor, policy_for
+    from thmas_hil.system import resolve_arms
     from thmas_hil.transport.zenoh_roles import SUPERVISOR_USER, client_spec
     from thmas_hil.transport.zenoh_session import open_session
 
@@ -33,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
     deadline = None if args.duration is None else time.monotonic() + args.duration
     with open_session(client_spec(cfg, SUPERVISOR_USER, names)) as session:
         status = StatusLine(enabled=sys.stderr.isatty())
-        sup = Supervisor(session, cfg, names, report=status.say)
+        policy = policy_for(cfg, resolve_arms(cfg))
+        sup = Supervisor(session, cfg, names, policy, report=status.say)
         print(
             f"supervisor of {cfg.system.name}: waiting for gateways {', '.join(names)} ...",
             file=sys.stderr,

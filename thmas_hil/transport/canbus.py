@@ -84,6 +84,12 @@ def open_bus(
     return bus
 
 
+def fd_options(fd: bool, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """python-can's options for a bus of a CAN FD network (``can.fd``): ``fd`` (SocketCAN then
+    takes CAN FD frames), the caller's own options winning."""
+    return {"fd": True} | kwargs if fd else kwargs
+
+
 def _deep_queues(bus: can.BusABC) -> None:
     """A SocketCAN socket's queues made room for seconds of a busy bus: a process that does
     not get the CPU for a while must find its frames there, not dropped by the kernel, and a

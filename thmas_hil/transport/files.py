@@ -10,6 +10,7 @@ name (Rerun, Zenoh's credentials) are given ``/proc/self/fd/N``: the very file (
 created here, whatever its name points to by then.
 """
 
+import datetime
 import errno
 import os
 import stat
@@ -122,6 +123,24 @@ class Folder:
             raise ThmasError(f"{what} {p}: it belongs to another user (uid {st.st_uid})")
         os.fchmod(fd, 0o700)
         return cls(p, fd)
+
+    @classmethod
+    def for_run(cls, name: str, out: str | None = None, force: bool = False) -> "Folder":
+        """A run's folder: ``out`` (refused when it exists, unless ``force``, which replaces
+        the files it writes) or a new ``runs/<name>-<time>[-n]`` that no other run shares."""
+        if out is not None:
+            return cls.create(out, force)
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        for n in range(1, 1000):
+            folder = Path("runs") / (f"{name}-{stamp}" + (f"-{n}" if n > 1 else ""))
+            if os.path.lexists(folder):
+                continue
+            try:
+                return cls.create(folder)
+            except ThmasError:
+                if not os.path.lexists(folder):  # not taken meanwhile by another run: an error
+                    raise
+        raise ThmasError(f"runs/{name}-{stamp}: no free run folder name")
 
     def fd_path(self, name: str) -> str:
         """``name`` in this folder, as a path that reaches it through the descriptor."""
