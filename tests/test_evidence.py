@@ -6,6 +6,7 @@ when the gateway has halted; a side that really stopped (SIGSTOP of the boards' 
 is still lost and rejoins. The starvation is made here on purpose (a thread that does not run
 for seconds), so these tests do not depend on how busy the machine is."""
 
+import itertools
 import json
 import multiprocessing
 import os
@@ -14,6 +15,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +89,34 @@ def test_boards_that_do_not_get_the_cpu_for_seconds_are_neither_late_nor_lost(
     assert len({e.data["module"] for e in gw.events if e.kind == "module_lost"}) == 4
 
 
+_benches = itertools.count()
+
+
+@contextmanager
+def rack_on_a_bench(
+    pumps_data: dict[str, Any], clock: Callable[[], float], rig: RigLink, impl: str = "python"
+) -> Iterator[tuple[can.BusABC, ModuleRack]]:
+    """Four booted boards (0.5 s watchdog, autostart) in a rack on the ``clock`` given, and
+    the gateway's end of their virtual bus: frames are sent and polled by hand."""
+    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True, "impl": impl}
+    cfg = config.parse(pumps_data)
+    channel = f"bench-{next(_benches)}"
+    gateway = can.Bus(interface="virtual", channel=channel)
+    boards = can.Bus(interface="virtual", channel=channel)
+    try:
+        spec = rack_spec(cfg, range(1, 5), plant_for(cfg))
+        rack = ModuleRack.from_spec(spec, boards, clock=clock, rig=rig)
+        rack.start()
+        yield gateway, rack
+    finally:
+        gateway.shutdown()
+        boards.shutdown()
+
+
+#: what the gateway says first: the reference and the gain
+HELLO = (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1))
+
+
 #: frames on the bus during a silence of this rack's gateway that feed no board's watchdog
 UNFED = {
     # NMT's 0x000 is every system's on a shared bus (a three-phase converter's arms): another
@@ -109,19 +140,11 @@ def test_frames_that_feed_no_watchdog_are_no_sign_of_this_gateway(
     watchdog must not count as the gateway's voice, or the silence is not left out of the
     boards' time and their watchdog trips: the rack asks the boards when they were fed. A
     gateway that has halted is charged: the same silence trips every watchdog."""
-    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True, "impl": impl}
-    cfg = config.parse(pumps_data)
     now = [0.0]
-    gateway = can.Bus(interface="virtual", channel="unfed")
-    boards = can.Bus(interface="virtual", channel="unfed")
-    try:
-        rig = RigLink(RackProgress(), lambda: halted)
-        spec = rack_spec(cfg, range(1, 5), plant_for(cfg))
-        rack = ModuleRack.from_spec(spec, boards, clock=lambda: now[0], rig=rig)
-        rack.start()
+    rig = RigLink(RackProgress(), lambda: halted)
+    with rack_on_a_bench(pumps_data, lambda: now[0], rig, impl) as (gateway, rack):
         codec = Codec(4)
-        for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1),
-                  Sync(0, 0, 0b1111)):  # fmt: skip
+        for f in (*HELLO, Sync(0, 0, 0b1111)):
             gateway.send(codec.encode(f))
         for _ in range(10):
             rack.poll(0.0)
@@ -133,9 +156,6 @@ def test_frames_that_feed_no_watchdog_are_no_sign_of_this_gateway(
         trips = [b.counters.watchdog_trips for b in rack.boards]
         assert trips == ([1] * 4 if halted else [0] * 4)
         assert rack.excused == (0.0 if halted else pytest.approx(3.0 - 0.25, abs=0.05))
-    finally:
-        gateway.shutdown()
-        boards.shutdown()
 
 
 @pytest.mark.parametrize("every", range(2, 13))
@@ -148,8 +168,6 @@ def test_a_rack_preempted_between_two_readings_of_its_clock_trips_nothing(
     can land), while its gateway, still there, is silent for 30 s: the boards' timers run at
     the time the rack accounted, so no watchdog trips (seen under load: all six boards of one
     three-phase arm tripping at once)."""
-    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True, "impl": impl}
-    cfg = config.parse(pumps_data)
     codec = Codec(4)
     now, reads = [0.0], [0]
 
@@ -158,40 +176,24 @@ def test_a_rack_preempted_between_two_readings_of_its_clock_trips_nothing(
         now[0] += 0.3 if reads[0] % every == 0 else 0.005
         return now[0]
 
-    gateway = can.Bus(interface="virtual", channel=f"preempted-{impl}-{every}")
-    boards = can.Bus(interface="virtual", channel=f"preempted-{impl}-{every}")
-    try:
-        spec = rack_spec(cfg, range(1, 5), plant_for(cfg))
-        rack = ModuleRack.from_spec(spec, boards, clock=preempted, rig=thread_link())
-        rack.start()
-        for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1),
-                  Sync(0, 0, 0b1111)):  # fmt: skip
+    with rack_on_a_bench(pumps_data, preempted, thread_link(), impl) as (gateway, rack):
+        for f in (*HELLO, Sync(0, 0, 0b1111)):
             gateway.send(codec.encode(f))
         rack.poll(0.0)
         assert all(b.fed_at > 0 for b in rack.boards)  # the SYNC fed them
         while now[0] < 30.0:
             rack.poll(0.0)
         assert [b.counters.watchdog_trips for b in rack.boards] == [0] * 4
-    finally:
-        gateway.shutdown()
-        boards.shutdown()
 
 
 def test_one_deaf_board_is_no_silence_of_the_gateway(pumps_data: dict[str, Any]) -> None:
     """The gateway talks (a SYNC every 20 ms) but board 4 hears nothing: its watchdog trips on
     the rack's time, the others' does not, and nothing is left out of the boards' time (the
     silence is the latest feed's, not the deaf board's)."""
-    pumps_data["modules"] = {"watchdog": 0.5, "autostart": True}
-    cfg = config.parse(pumps_data)
     now = [0.0]
-    gateway = can.Bus(interface="virtual", channel="deaf")
-    boards = can.Bus(interface="virtual", channel="deaf")
-    try:
-        spec = rack_spec(cfg, range(1, 5), plant_for(cfg))
-        rack = ModuleRack.from_spec(spec, boards, clock=lambda: now[0], rig=thread_link())
-        rack.start()
+    with rack_on_a_bench(pumps_data, lambda: now[0], thread_link()) as (gateway, rack):
         codec = Codec(4)
-        for f in (Reference(10.0, 0, 4, 1), Gain(0.1, 4, TopologyCode.RING, True, 1)):
+        for f in HELLO:
             gateway.send(codec.encode(f))
         rack.poll(0.0)
         deaf = rack.boards[3]
@@ -202,9 +204,6 @@ def test_one_deaf_board_is_no_silence_of_the_gateway(pumps_data: dict[str, Any])
             rack.poll(0.0)
         assert [b.counters.watchdog_trips for b in rack.boards] == [0, 0, 0, 1]
         assert rack.excused == 0.0
-    finally:
-        gateway.shutdown()
-        boards.shutdown()
 
 
 def test_a_halted_boards_process_is_lost_and_rejoins(
