@@ -16,7 +16,7 @@ import pytest
 import zenoh
 
 from tests.conftest import ROOT, example
-from tests.zenoh_rig import USERS, gateway_process, wait, write_system
+from tests.zenoh_rig import USERS, gateway_process, release, wait, write_system
 from thmas_hil import config
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.supervisor import Supervisor
@@ -171,7 +171,7 @@ def test_only_the_supervisor_steers(tmp_path: Path, supervise: Any) -> None:
     cfg = config.load(path)
     endpoint = cfg.zenoh.gateways["gw0"]
     key = GatewayKeys(cfg.system.name, "gw0").cmd
-    with gateway_process(path, "gw0", tmp_path / "gw0.log") as proc:
+    with gateway_process(path, "gw0", tmp_path / "gw0.log", held=True) as proc:
         rec = supervise(path, ["gw0"], [Command(x_leader=13.0, m=4)])
         wait(lambda: rec.sup.view["gw0"].alive, 120, "the gateway", rec.poll)
         forged = {
@@ -183,8 +183,9 @@ def test_only_the_supervisor_steers(tmp_path: Path, supervise: Any) -> None:
             who: put_as(endpoint, c, key, command_json(Command(sigma=1, m=2, id=99)))
             for who, c in forged.items()
         }
-        wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
-        wait(lambda: len(rec.records["gw0"]) == 501, 120, "telemetry", rec.poll)
+        with release(cfg):
+            wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
+            wait(lambda: len(rec.records["gw0"]) == 501, 120, "telemetry", rec.poll)
     acks = rec.sup.view["gw0"].acks
     assert [(a["id"], a["status"], a["k"]) for a in acks] == [(1, "applied", 400)]
     tel = {r.k: r for r in rec.records["gw0"]}
@@ -225,12 +226,13 @@ def test_malformed_commands_are_refused_and_change_nothing(
 ) -> None:
     path = write_system(tmp_path, ["gw0"], steps=300)
     cfg = config.load(path)
-    with gateway_process(path, "gw0", tmp_path / "gw0.log") as proc:
+    with gateway_process(path, "gw0", tmp_path / "gw0.log", held=True) as proc:
         rec = supervise(path, ["gw0"], [])
         wait(lambda: rec.sup.view["gw0"].alive, 120, "the gateway", rec.poll)
         rec.sup._pubs["gw0"].put(payload)
-        wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
-        wait(lambda: len(rec.records["gw0"]) == 301, 120, "telemetry", rec.poll)
+        with release(cfg):
+            wait(lambda: proc.poll() is not None, 120, "the gateway to finish", rec.poll)
+            wait(lambda: len(rec.records["gw0"]) == 301, 120, "telemetry", rec.poll)
     # one event: the command's own refusal at its boundary, or the period's summary of the
     # malformed ones (saying the first of them)
     kinds = ("command_refused", "commands_refused")

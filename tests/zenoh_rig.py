@@ -11,7 +11,11 @@ from typing import Any
 import yaml
 
 from tests.conftest import ROOT, example
+from thmas_hil.config import Config
+from thmas_hil.link.keys import SystemKeys
 from thmas_hil.transport.loopback import zenoh_endpoint
+from thmas_hil.transport.zenoh_roles import client_spec
+from thmas_hil.transport.zenoh_session import open_session
 
 USERS = {"supervisor": "sup-pw", "gateway": "gw-pw", "recorder": "rec-pw"}
 
@@ -34,8 +38,12 @@ def write_system(tmp: Path, gateways: list[str], *, steps: int = 600, **over: An
 
 
 @contextmanager
-def gateway_process(cfg_path: Path, name: str, log: Path) -> Iterator[subprocess.Popen[str]]:
-    """``thmas-hil gateway --zenoh --with-modules`` in a process of its own."""
+def gateway_process(
+    cfg_path: Path, name: str, log: Path, *, held: bool = False
+) -> Iterator[subprocess.Popen[str]]:
+    """``thmas-hil gateway --zenoh --with-modules`` in a process of its own; ``held``: it
+    holds step 0 (``--wait-recorder``) until :func:`release` lets it go, so that a test can
+    act on a gateway that is there, however fast or slow its run would be."""
     with log.open("w") as out:
         proc = subprocess.Popen(
             [
@@ -53,6 +61,7 @@ def gateway_process(cfg_path: Path, name: str, log: Path) -> Iterator[subprocess
                 "--with-modules",
                 "--wait-supervisor",
                 "30",
+                *(["--wait-recorder", "600"] if held else []),
             ],
             cwd=ROOT,
             stdout=out,
@@ -65,6 +74,19 @@ def gateway_process(cfg_path: Path, name: str, log: Path) -> Iterator[subprocess
             if proc.poll() is None:
                 proc.terminate()
             proc.wait(30)
+
+
+@contextmanager
+def release(cfg: Config) -> Iterator[None]:
+    """Let a ``held`` gateway take its first step: a recorder's token, declared (for as long
+    as this lasts) by the recorder's account; the test's supervisor already subscribes to the
+    telemetry, which is what the gateway waits for besides."""
+    with open_session(client_spec(cfg, "recorder")) as session:
+        token = session.liveliness().declare_token(SystemKeys(cfg.system.name).recorder_alive)
+        try:
+            yield
+        finally:
+            token.undeclare()  # type: ignore[no-untyped-call]
 
 
 def wait_progress(cond: Any, progress: Any, idle: float, what: str) -> None:
