@@ -72,3 +72,24 @@ def test_a_terminated_load_stops_its_load_and_its_command() -> None:
     assert load.wait(60) == 143
     for pid in started:  # gone (reaped by tools/load), not merely signalled
         assert not os.path.exists(f"/proc/{pid}"), pid
+
+
+def test_a_load_terminated_as_it_starts_its_command_leaves_nothing_running() -> None:
+    """SIGTERM right as ``tools/load`` starts its command (no load: it starts at once) is
+    taken once the command is known, and the command is stopped with the rest: a SIGTERM
+    between the command's fork and its exec used to leave it running (seen under load)."""
+    marker = f"{600 + os.getpid() % 1000}.{time.monotonic_ns() % 10**6}"
+    for _ in range(15):
+        load = subprocess.Popen(
+            [sys.executable, str(ROOT / "tools" / "load"), "--hogs", "0", "--no-guest",
+             "--no-run", "--", "sleep", marker],
+            cwd=ROOT, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        assert load.stderr is not None
+        assert "CPU hogs" in load.stderr.readline()
+        load.terminate()
+        assert load.wait(60) == 143
+    left = subprocess.run(
+        ["pgrep", "-f", f"sleep {marker}"], capture_output=True, text=True, check=False
+    )
+    assert left.stdout == "", f"commands left running: {left.stdout.split()}"
