@@ -43,19 +43,13 @@ from firmware_model.cboard import CBoard
 from firmware_model.faults import FaultInjector
 from firmware_model.interface import Board, BoardSpec
 from thmas_hil.algorithm.plant import Plant
-from thmas_hil.config import Config, FaultConfig
+from thmas_hil.config import BusSpec, Config, FaultConfig
 from thmas_hil.errors import FrameError, StoppedError, ThmasError
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
     K_MODULO,
     MASK_BITS,
-    Gain,
-    Nmt,
     NmtState,
-    Reference,
-    Safe,
-    SdoRequest,
-    State,
     Sync,
 )
 from thmas_hil.transport import canbus
@@ -93,12 +87,6 @@ def parse_ids(text: str, n_modules: int) -> list[int]:
             raise ValueError(f"--ids {text!r}: ids must be in 1..{n_modules}")
         ids.update(range(a, b + 1))
     return sorted(ids)
-
-
-def receive_ids(codec: Codec) -> list[int]:
-    """The frame IDs boards listen to (kernel filters): NMT, the gateway's frames, all STATEs
-    and their SDO requests."""
-    return codec.ids(Nmt, Sync, Reference, Gain, Safe, State, SdoRequest)
 
 
 def board_spec(cfg: Config, module: int, plant: Plant) -> BoardSpec:
@@ -415,12 +403,13 @@ class ModuleRack:
 
 
 def module_rack(
-    spec: RackSpec, bus: str | None, rig: RigLink | None = None, **kwargs: Any
+    spec: RackSpec, bus: BusSpec, rig: RigLink | None = None, **kwargs: Any
 ) -> ModuleRack:
     """The emulated boards of ``spec`` on a bus handle of their own; ``rig`` links them to a
     gateway of this process."""
     codec = spec.codec
-    handle = open_bus(bus, filters=receive_ids(codec), **fd_options(codec.fd, kwargs))
+    options = fd_options(codec.fd, kwargs)
+    handle = open_bus(bus, filters=codec.board_ids(), **options)
     return ModuleRack.from_spec(spec, handle, rig=rig)
 
 
@@ -437,7 +426,7 @@ class RiggedBoards:
 @contextmanager
 def rig_boards(
     spec: RackSpec,
-    bus: socket.socket | str,
+    bus: socket.socket | BusSpec,
     *,
     process: bool,
     priority: int | None = None,
@@ -492,7 +481,7 @@ def rack_thread(rack: ModuleRack) -> Iterator[BoardsEvidence | None]:
 
 def _serve(
     spec: RackSpec,
-    bus: socket.socket | str,
+    bus: socket.socket | BusSpec,
     kwargs: dict[str, Any],
     ready: Any,
     priority: int | None,
@@ -507,7 +496,7 @@ def _serve(
         # the gateway's own note says so)
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    filters = receive_ids(spec.codec)
+    filters = spec.codec.board_ids()
     handle: can.BusABC
     if isinstance(bus, socket.socket):
         handle = PairBus(bus, "boards", can_filters=kernel_filters(filters))
@@ -531,7 +520,7 @@ def _serve(
 @contextmanager
 def rack_process(
     spec: RackSpec,
-    bus: socket.socket | str,
+    bus: socket.socket | BusSpec,
     priority: int | None = None,
     *,
     linked: bool = False,

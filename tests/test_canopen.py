@@ -21,6 +21,7 @@ from tests.zenoh_rig import wait
 from thmas_hil import config
 from thmas_hil.assembly import module_rack, rack_spec, rack_thread
 from thmas_hil.cli.main import main
+from thmas_hil.config import BusSpec
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import FaultCode, Sync, sync_frames
 from thmas_hil.protocol.objects import OBJECTS, PRODUCT_CODE, REVISION
@@ -63,7 +64,7 @@ def master_and_boards(
     notifier = can.Notifier(tap, [sniffer.append] if sniffer is not None else [])
     try:
         spec = rack_spec(cfg, range(1, cfg.system.N + 1), plant_for(cfg))
-        rack = module_rack(spec, f"virtual:{channel}")
+        rack = module_rack(spec, BusSpec("virtual", channel))
         with rack_thread(rack):
             yield network, rack
     finally:

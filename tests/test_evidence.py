@@ -28,6 +28,7 @@ from firmware_model.rack import ModuleRack, RigLink, rack_spec, thread_link
 from tests.conftest import ROOT
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
+from thmas_hil.config import BusSpec
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Gain, Reference, Sync, TopologyCode
 from thmas_hil.results.rerun_recorder import RerunRecorder, read_recording, recorded_followers
@@ -60,7 +61,9 @@ class StarvedRack(can.BusABC):
 
 
 def _starved_run(cfg: config.Config, linked: bool, steps: int = 150) -> Any:
-    with hil_rig(resolve(cfg, steps), f"virtual:starved-{linked}", linked=linked) as rig:
+    with hil_rig(
+        resolve(cfg, steps), BusSpec.parse(f"virtual:starved-{linked}"), linked=linked
+    ) as rig:
         assert rig.rack is not None
         starved = StarvedRack(rig.rack.bus, rig.codec, at=60, stall=1.5)
         rig.rack.bus = starved
@@ -226,7 +229,7 @@ def test_a_halted_boards_process_is_lost_and_rejoins(
     (result,) = run_system(
         config.parse(pumps_data),
         tmp_path,
-        bus="virtual:halted",
+        bus=BusSpec.parse("virtual:halted"),
         boards="process",
         steps=400,
         progress=freeze,
@@ -318,7 +321,9 @@ def test_lockstep_waits_for_a_slow_recorder_and_loses_nothing(
     the recording holds every step."""
     monkeypatch.setattr(RerunRecorder, "on_telemetry", _slow(0.002))
     cfg = config.parse(pumps_data)
-    (result,) = run_system(cfg, tmp_path, bus="virtual:slow-recorder", steps=600).values()
+    (result,) = run_system(
+        cfg, tmp_path, bus=BusSpec.parse("virtual:slow-recorder"), steps=600
+    ).values()
     assert result.failure is None and result.lost_by_recorder == 0
     assert result.counters["telemetry_dropped"] == 0
     rows = read_recording(result.recording)["/x"]
@@ -337,7 +342,7 @@ def test_a_recorder_that_dies_fails_the_run(
 
     monkeypatch.setattr(RerunRecorder, "on_telemetry", dies)
     (result,) = run_system(
-        config.parse(pumps_data), tmp_path, bus="virtual:dying-recorder", steps=600
+        config.parse(pumps_data), tmp_path, bus=BusSpec.parse("virtual:dying-recorder"), steps=600
     ).values()
     assert result.failure is not None and "the recorder stopped: MemoryError" in result.failure
     assert result.stopped  # the loop did not outrun a recorder that was gone

@@ -22,6 +22,7 @@ from tests.board_scripts import Script, make, scenario, system
 from thmas_hil import config
 from thmas_hil.algorithm.topology import TOPOLOGIES
 from thmas_hil.assembly import hil_rig
+from thmas_hil.config import BusSpec
 from thmas_hil.errors import ThmasError
 from thmas_hil.protocol.frames import (
     MAX_NODES,
@@ -204,7 +205,7 @@ def test_a_rack_of_c_boards_runs_the_hil_loop_as_the_simulator(example: str, fd:
     data["can"]["fd"] = fd
     cfg = config.parse(data)
     system = resolve(cfg, 400)
-    with hil_rig(system, f"virtual:c-rack-{example}") as rig:
+    with hil_rig(system, BusSpec.parse(f"virtual:c-rack-{example}")) as rig:
         assert rig.rack is not None and len(rig.rack.boards) == cfg.system.N
         assert all(isinstance(b, CBoard) for b in rig.rack.boards)
         traj = rig.gateway.run(400)

@@ -17,6 +17,7 @@ from thmas_hil.apps.commands import HORIZON, MAX_PENDING, CommandDesk, Limits
 from thmas_hil.apps.pacing import PHASES
 from thmas_hil.assembly import hil_rig
 from thmas_hil.cli.main import main
+from thmas_hil.config import BusSpec
 from thmas_hil.link.messages import Command
 from thmas_hil.protocol.frames import NmtState, State
 from thmas_hil.simulation.simulator import simulate
@@ -228,7 +229,7 @@ def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
     misses all of the run's 100 steps.)"""
     pumps_data["gateway"] = {"mode": "realtime", "period": 0.002, "lost_after": 100}
     cfg = config.parse(pumps_data)
-    with hil_rig(resolve(cfg, 100), "virtual:realtime-period") as r:
+    with hil_rig(resolve(cfg, 100), BusSpec.parse("virtual:realtime-period")) as r:
         t0 = time.perf_counter()
         r.gateway.run(100)
         elapsed = time.perf_counter() - t0

@@ -13,6 +13,7 @@ import rerun as rr
 
 from thmas_hil import config
 from thmas_hil.cli.main import main
+from thmas_hil.config import BusSpec
 from thmas_hil.link.messages import StepTelemetry
 from thmas_hil.results.rerun_recorder import RerunRecorder, open_stream, read_recording
 from thmas_hil.runner import run_system
@@ -112,7 +113,7 @@ def test_stopping_mid_run_leaves_safe_modules_and_a_complete_recording(
     (result,) = run_system(
         cfg,
         tmp_path / "run",
-        bus="virtual:stop-test",
+        bus=BusSpec.parse("virtual:stop-test"),
         progress=progress,
         stop=lambda: holder["k"] >= 120,
     ).values()
@@ -144,7 +145,9 @@ def test_run_with_the_demand_policy_ends_at_the_total_over_n(
         "demand": [{"m": 0, "total": 40.0}, {"m": 6, "total": 56.0}],
     }
     cfg = config.parse(pumps_data)
-    (result,) = run_system(cfg, tmp_path / "run", bus="virtual:demand", steps=1200).values()
+    (result,) = run_system(
+        cfg, tmp_path / "run", bus=BusSpec.parse("virtual:demand"), steps=1200
+    ).values()
     assert result.failure is None
     x_leader = result.trajectory.x_leader
     assert x_leader[-1] == pytest.approx(14.0)
@@ -152,7 +155,9 @@ def test_run_with_the_demand_policy_ends_at_the_total_over_n(
     assert float(np.max(np.abs(result.trajectory.followers[-1] - 14.0))) < 1.0
     # in lockstep each period's decision is waited for at its boundary: the same run again
     # is the same, bit for bit (sigma too: it depends on the error the supervisor saw)
-    (again,) = run_system(cfg, tmp_path / "again", bus="virtual:demand", steps=1200).values()
+    (again,) = run_system(
+        cfg, tmp_path / "again", bus=BusSpec.parse("virtual:demand"), steps=1200
+    ).values()
     np.testing.assert_array_equal(again.trajectory.x, result.trajectory.x)
     np.testing.assert_array_equal(again.trajectory.sigma, result.trajectory.sigma)
 
@@ -180,7 +185,9 @@ def test_a_long_recording_goes_on_in_segments(
     step."""
     monkeypatch.setattr("thmas_hil.results.rerun_recorder.SEGMENT_CHUNKS", 20)
     cfg = config.parse(pumps_data)
-    (result,) = run_system(cfg, tmp_path / "run", bus="virtual:segments", steps=3500).values()
+    (result,) = run_system(
+        cfg, tmp_path / "run", bus=BusSpec.parse("virtual:segments"), steps=3500
+    ).values()
     assert result.failure is None and result.lost_by_recorder == 0
     names = [p.name for p in result.segments]
     assert len(names) >= 3 and names[:3] == ["recording.rrd", "recording-2.rrd", "recording-3.rrd"]

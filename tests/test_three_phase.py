@@ -16,7 +16,7 @@ from tests.conftest import example
 from thmas_hil import config
 from thmas_hil.apps.commands import ProfileSource
 from thmas_hil.assembly import arm_buses
-from thmas_hil.config import MmcPlant
+from thmas_hil.config import BusSpec, MmcPlant
 from thmas_hil.errors import ConfigError
 from thmas_hil.link.messages import Event
 from thmas_hil.protocol.frames import Frame, Nmt, NmtCommand, Safe
@@ -33,7 +33,7 @@ STEPS = 600
 def three_phase(tmp_path_factory: pytest.TempPathFactory) -> dict[str, RunResult]:
     cfg = config.load("config/mmc-3phase.yaml")
     folder = tmp_path_factory.mktemp("mmc3")
-    return run_system(cfg, folder, bus="virtual:three-phase", steps=STEPS)
+    return run_system(cfg, folder, bus=BusSpec.parse("virtual:three-phase"), steps=STEPS)
 
 
 def test_every_arm_equals_its_simulation(three_phase: dict[str, RunResult]) -> None:
@@ -172,10 +172,10 @@ def test_arms_sharing_a_bus_need_id_ranges_apart() -> None:
     data = example("mmc-3phase")
     cfg = config.parse(data)
     systems = resolve_arms(cfg, 40)
-    virtual = arm_buses("virtual:run-x", systems)
-    assert virtual == {a.name: f"virtual:run-x-{a.name}" for a in cfg.arms}
+    virtual = arm_buses(BusSpec("virtual", "run-x"), systems)
+    assert virtual == {a.name: BusSpec("virtual", f"run-x-{a.name}") for a in cfg.arms}
     with pytest.raises(ConfigError) as e:
-        arm_buses("socketcan:vcan0", systems)
+        arm_buses(BusSpec("socketcan", "vcan0"), systems)
     assert e.value.key == "arms[1].id_offset"
     assert "arms a-upper and a-lower share bus socketcan:vcan0" in str(e.value)
     for i, arm in enumerate(data["arms"]):
@@ -183,7 +183,7 @@ def test_arms_sharing_a_bus_need_id_ranges_apart() -> None:
     data["arms"][5]["bus"] = "socketcan:vcan5"
     cfg = config.parse(data)
     systems = resolve_arms(cfg, 40)
-    shared = arm_buses("socketcan:vcan0", systems)
-    assert list(shared.values()) == ["socketcan:vcan0"] * 5 + ["socketcan:vcan5"]
+    shared = arm_buses(BusSpec("socketcan", "vcan0"), systems)
+    assert [str(b) for b in shared.values()] == ["socketcan:vcan0"] * 5 + ["socketcan:vcan5"]
     assert systems["b-upper"].config.can.id_offset == 32
     assert systems["c-lower"].config.can.interface == "socketcan"

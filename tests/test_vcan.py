@@ -25,8 +25,9 @@ import yaml
 from tests.conftest import ROOT, example
 from thmas_hil import config
 from thmas_hil.apps.gateway import Gateway
-from thmas_hil.assembly import codec_for, open_gateway_bus
+from thmas_hil.assembly import codec_for
 from thmas_hil.cli.main import main as cli_main
+from thmas_hil.config import BusSpec
 from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import (
     Emcy,
@@ -175,7 +176,7 @@ def gateway_of(tmp_path: Path) -> Iterator[Any]:
         path = system_file(tmp_path, name, **over)
         cfg = config.load(path)
         codec = codec_for(cfg)
-        bus = open_gateway_bus(f"socketcan:{channel}", codec)
+        bus = open_bus(BusSpec("socketcan", channel), filters=codec.gateway_ids())
         assert type(bus).__name__ == "SocketcanBus"
         modules = Modules(path, channel, tmp_path / f"{name}-modules.log", impl)
         started.append((bus, modules))
@@ -316,7 +317,7 @@ def test_stopped_boards_trip_their_watchdog_and_replay_nothing(vcan0: str, tmp_p
     )
     cfg = config.load(path)
     codec = codec_for(cfg)
-    bus = open_gateway_bus(f"socketcan:{vcan0}", codec)
+    bus = open_bus(BusSpec("socketcan", vcan0), filters=codec.gateway_ids())
     modules = Modules(path, vcan0, tmp_path / "stop-modules.log")
     try:
         wait_for_boot(bus, codec, cfg.system.N)
@@ -349,8 +350,8 @@ def test_stopped_boards_trip_their_watchdog_and_replay_nothing(vcan0: str, tmp_p
 
 def test_kernel_filters_keep_each_socket_to_its_frames(vcan0: str) -> None:
     codec = Codec(4)
-    gw = open_bus(f"socketcan:{vcan0}", filters=codec.ids(State, Emcy))
-    other = open_bus(f"socketcan:{vcan0}")
+    gw = open_bus(BusSpec("socketcan", vcan0), filters=codec.ids(State, Emcy))
+    other = open_bus(BusSpec("socketcan", vcan0))
     try:
         other.send(can.Message(arbitration_id=0x200, data=bytes(8), is_extended_id=False))
         other.send(can.Message(arbitration_id=0x7F0, data=bytes(2), is_extended_id=False))
@@ -405,7 +406,7 @@ def test_sigkill_of_the_gateway_leaves_every_module_safe_within_its_watchdog(
     )
     cfg = config.load(path)
     codec = Codec(cfg.system.N)
-    bus = open_bus(f"socketcan:{vcan0}", filters=codec.ids(Heartbeat, Emcy, State))
+    bus = open_bus(BusSpec("socketcan", vcan0), filters=codec.ids(Heartbeat, Emcy, State))
     modules = Modules(path, vcan0, tmp_path / "kill-modules.log", impl)
     try:
         wait_for_boot(bus, codec, cfg.system.N)

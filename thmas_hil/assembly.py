@@ -23,7 +23,6 @@ from firmware_model.rack import (
     parse_ids,
     rack_spec,
     rack_thread,
-    receive_ids,
     rig_boards,
 )
 from thmas_hil.apps.commands import CommandSource
@@ -51,37 +50,20 @@ __all__ = [
     "loopback_deployment",
     "module_rack",
     "native_boards",
-    "open_gateway_bus",
     "parse_ids",
     "rack_spec",
     "rack_thread",
-    "receive_ids",
 ]
 
 
-def gateway_ids(codec: Codec) -> list[int]:
-    """The frame IDs a gateway listens to: the boards' STATE, EMCY and heartbeat, and its own
-    frames' IDs (a frame there that it did not send is someone else's: counted, reported)."""
-    return codec.ids(*Gateway.HEARS, *Gateway.SENDS)
-
-
-def open_gateway_bus(
-    bus: str | None, codec: Codec, *, filtered: bool = True, **kwargs: Any
-) -> can.BusABC:
-    """The gateway's bus handle: only the frames of :func:`gateway_ids` wake it (unfiltered:
-    error frames pass too, which python-can otherwise filters out in software)."""
-    return open_bus(bus, filters=gateway_ids(codec) if filtered else None, **kwargs)
-
-
 def native_boards(
-    cfg: Config, bus: str, ids: list[int], impl: str | None, duration: float | None
+    cfg: Config, bus: BusSpec, ids: list[int], impl: str | None, duration: float | None
 ) -> list[str] | None:
     """The command that runs boards ``ids`` as the standalone C program, when the C core is
     asked for on SocketCAN (``None`` otherwise: the boards run in this process)."""
-    spec = BusSpec.parse(bus)
-    if (impl or cfg.modules.impl) != "c" or spec.interface != "socketcan" or not spec.channel:
+    if (impl or cfg.modules.impl) != "c" or bus.interface != "socketcan" or not bus.channel:
         return None
-    cmd = socketcan_command(cfg, spec.channel, ids)
+    cmd = socketcan_command(cfg, bus.channel, ids)
     return cmd + (["--duration", repr(duration)] if duration is not None else [])
 
 
@@ -95,7 +77,7 @@ class Rig:
     gateway: Gateway
     #: the boards when they run in a thread of this process
     rack: ModuleRack | None
-    bus: str
+    bus: BusSpec
     #: the boards' process when they run in one of their own
     boards_pid: int | None = None
 
@@ -107,7 +89,7 @@ UNTIMED = {"virtual"}
 @contextmanager
 def hil_rig(
     system: ResolvedSystem,
-    bus: str,
+    bus: BusSpec,
     *,
     modules: bool = True,
     boards: Literal["thread", "process"] | None = None,
@@ -132,71 +114,66 @@ def hil_rig(
     real boards do. Everything is shut down when the block ends."""
     cfg = system.config
     codec = system.codec
-    bus_kwargs = fd_options(cfg.can.fd, bus_kwargs)
     mode = mode or cfg.gateway.mode
     if boards is None:
         boards = cfg.gateway.realtime.boards if mode == "realtime" else "thread"
-    spec = BusSpec.parse(bus)
-    paired = modules and boards == "process" and spec.interface in UNTIMED
-    rates = None if spec.interface in UNTIMED else _bit_rates(cfg, bus_kwargs)
+    paired = modules and boards == "process" and bus.interface in UNTIMED
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
     priority = rt.priority - 1 if mode == "realtime" and rt.priority and rt.priority > 1 else None
+    if log is not None and paired:
+        raise BusError(
+            "--log with the boards in a process of their own on a virtual bus: the trace "
+            "cannot hear their socket pair (gateway.realtime.boards: thread, or a SocketCAN bus)"
+        )
     with ExitStack() as stack:
-        if log is not None:
-            if paired:
-                raise BusError(
-                    "--log with the boards in a process of their own on a virtual bus: the "
-                    "trace cannot hear their socket pair (gateway.realtime.boards: thread, or "
-                    "a SocketCAN bus)"
-                )
-            stack.callback(Trace(bus, log, **bus_kwargs).close)
         handle, rack, pid, evidence = _attach_boards(
-            stack, system, bus, codec, modules=modules and boards, paired=paired,
+            stack, system, bus, codec, modules=modules and boards, paired=paired, log=log,
             priority=priority, linked=linked, stop=stop, filtered=filtered, bus_kwargs=bus_kwargs,
         )  # fmt: skip
         if wrap is not None:
             handle = wrap(handle)
             stack.callback(handle.shutdown)
+        untimed = bus.interface in UNTIMED
+        rates = None if untimed else BitRates.of(bus_kwargs, cfg.can.bitrate, cfg.can.data_bitrate)
         gateway = Gateway(system, handle, source, mode=mode, rates=rates, boards=evidence)
         yield Rig(system, codec, gateway, rack, bus, pid)
-
-
-def _bit_rates(cfg: Config, bus_kwargs: dict[str, Any]) -> BitRates:
-    """The bus's bit rates: the bus options' where given, else the config's (``can.*``)."""
-    return BitRates(
-        bus_kwargs.get("bitrate") or cfg.can.bitrate,
-        bus_kwargs.get("data_bitrate") or cfg.can.data_bitrate,
-    )
 
 
 def _attach_boards(
     stack: ExitStack,
     system: ResolvedSystem,
-    bus: str,
+    bus: BusSpec,
     codec: Codec,
     *,
     modules: Literal["thread", "process", False],
     paired: bool,
+    log: Output | None,
     priority: int | None,
     linked: bool,
     stop: Callable[[], bool],
     filtered: bool,
     bus_kwargs: dict[str, Any],
 ) -> tuple[can.BusABC, ModuleRack | None, int | None, BoardsEvidence | None]:
-    """The gateway's bus handle and the emulated boards (``modules``: in a thread, in a
-    process, or none): on a virtual bus a process reaches the gateway through a socket pair.
-    Returns the handle, the boards' rack (in a thread), their process and their evidence."""
+    """The gateway's bus handle, the trace (``log``) and the emulated boards (``modules``: in
+    a thread, in a process, or none): on a virtual bus a process reaches the gateway through a
+    socket pair. Returns the handle, the boards' rack (in a thread), their process and their
+    evidence."""
     boards = rack_spec(system.config, range(1, system.N + 1), system.plant)
+    bus_kwargs = fd_options(codec.fd, bus_kwargs)
     handle: can.BusABC
-    reach: socket.socket | str
+    reach: socket.socket | BusSpec
     if paired:
         mine, reach = pair()
-        handle = PairBus(mine, bus, can_filters=kernel_filters(gateway_ids(codec)))
+        handle = PairBus(mine, str(bus), can_filters=kernel_filters(codec.gateway_ids()))
     else:
         reach = bus
-        handle = open_gateway_bus(bus, codec, filtered=filtered, **bus_kwargs)
+        # only the gateway's frames wake it (unfiltered: error frames pass too, which
+        # python-can otherwise filters out in software)
+        handle = open_bus(bus, filters=codec.gateway_ids() if filtered else None, **bus_kwargs)
     stack.callback(handle.shutdown)
+    if log is not None:  # (a handle of its own: it hears both directions, as candump does)
+        stack.callback(Trace(bus, log, **bus_kwargs).close)
     if not modules:
         return handle, None, None, None
     racked = stack.enter_context(
@@ -208,20 +185,20 @@ def _attach_boards(
     return handle, racked.rack, racked.pid, racked.evidence
 
 
-def arm_buses(bus: str, systems: dict[str, ResolvedSystem]) -> dict[str, str]:
+def arm_buses(bus: BusSpec, systems: dict[str, ResolvedSystem]) -> dict[str, BusSpec]:
     """Each arm's bus: its own ``arms[i].bus``, else on the run's virtual default a channel of
     its own (``<bus>-<arm>``), else the run's bus, shared. Arms sharing a bus must use ID
     ranges apart (``arms[i].id_offset``): refused, naming both, when they would not."""
-    out: dict[str, str] = {}
+    out: dict[str, BusSpec] = {}
     for name, system in systems.items():
         arm = system.arm
         if arm is not None and arm.bus is not None:
-            out[name] = arm.bus
-        elif len(systems) > 1 and BusSpec.parse(bus).interface == "virtual":
-            out[name] = f"{bus}-{name}"
+            out[name] = BusSpec.parse(arm.bus)
+        elif len(systems) > 1 and bus.interface == "virtual":
+            out[name] = BusSpec(bus.interface, f"{bus.channel}-{name}")
         else:
             out[name] = bus
-    used: dict[str, dict[int, str]] = {}
+    used: dict[BusSpec, dict[int, str]] = {}
     for i, (name, system) in enumerate(systems.items()):
         ids = set(system.codec.own_ids())
         taken = used.setdefault(out[name], {})

@@ -22,7 +22,7 @@ from thmas_hil.apps.gateway import Gateway
 from thmas_hil.apps.pacing import TimingReport
 from thmas_hil.apps.supervisor import Policy, Supervisor, policy_for
 from thmas_hil.assembly import CREDENTIALS, arm_buses, hil_rig, loopback_deployment
-from thmas_hil.config import Config
+from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import StoppedError, ThmasError
 from thmas_hil.link.messages import Event, Level, StepTelemetry
 from thmas_hil.results.link_recorder import LinkRecorder, RecorderPace
@@ -127,7 +127,7 @@ def run_system(
     cfg: Config,
     folder: Folder | Path,
     *,
-    bus: str,
+    bus: BusSpec,
     bus_kwargs: dict[str, Any] | None = None,
     log: Output | None = None,
     boards: Literal["thread", "process"] | None = None,
@@ -156,10 +156,8 @@ def run_system(
     arms = list(systems)
     for w in dict.fromkeys(w for s in systems.values() for w in s.warnings):
         warn(w)
-    segments = _recording(cfg, folder, systems, connect)
     with ExitStack() as stack:
-        stack.callback(segments.stream.disconnect)
-        sup_session, link = _sessions(stack, cfg, arms, segments, live=connect is not None)
+        sup_session, link, segments = _sessions(stack, cfg, folder, systems, connect)
         policy = policy_for(cfg, systems)
         run = _wire(stack, cfg, systems, link, bus, policy, log=log, boards=boards, stop=stop,
                     progress=progress, bus_kwargs=bus_kwargs or {}, warn=warn)  # fmt: skip
@@ -184,10 +182,17 @@ def run_system(
 
 
 def _sessions(
-    stack: ExitStack, cfg: Config, names: list[str], segments: Segments, live: bool
-) -> tuple[Any, LinkRecorder]:
+    stack: ExitStack,
+    cfg: Config,
+    folder: Folder,
+    systems: dict[str, ResolvedSystem],
+    connect: str | None,
+) -> tuple[Any, LinkRecorder, Segments]:
     """The router (when the config has one: every app is its client), the supervisor's
-    session and the recorder (for a ``live`` viewer too), started on its own session."""
+    session, and the recorder (for a viewer at ``connect`` too) on its own session, started,
+    with the recording it writes (:func:`_recording`)."""
+    segments = _recording(cfg, folder, systems, connect)
+    stack.callback(segments.stream.disconnect)
     if cfg.zenoh.router is not None:
         stack.enter_context(open_session(router_spec(cfg)))
     sup_session = stack.enter_context(open_session(client_spec(cfg, SUPERVISOR_USER)))
@@ -195,16 +200,16 @@ def _sessions(
     link = LinkRecorder(
         rec_session,
         cfg.system.name,
-        names,
+        list(systems),
         segments.stream,
         cfg.system.N,
         cfg.system.Ts,
-        live=live,
+        live=connect is not None,
         segments=segments,
     )
     stack.callback(link.close)
     link.start()
-    return sup_session, link
+    return sup_session, link, segments
 
 
 def _recording(
@@ -232,7 +237,7 @@ def _wire(
     cfg: Config,
     systems: dict[str, ResolvedSystem],
     link: LinkRecorder,
-    bus: str,
+    bus: BusSpec,
     policy: Policy,
     *,
     log: Output | None,

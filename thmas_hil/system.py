@@ -8,11 +8,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from thmas_hil import config
+from thmas_hil.algorithm.combinations import readable_count
 from thmas_hil.algorithm.consensus import GainCheck, check_gain, require_gain
 from thmas_hil.algorithm.leader import Decision, Leader, leader_reference
 from thmas_hil.algorithm.modulation import arm_voltage, nearest_level
 from thmas_hil.algorithm.plant import Plant
-from thmas_hil.algorithm.schedulers import scheduler
+from thmas_hil.algorithm.schedulers import PaperScheduler, scheduler
 from thmas_hil.algorithm.topology import Topology, topology
 from thmas_hil.config import ArmConfig, Config, MmcPlant
 from thmas_hil.errors import ConfigError, GainBoundError
@@ -102,11 +103,6 @@ def codec_for(cfg: Config) -> Codec:
     return Codec(cfg.system.N, cfg.can.id_offset, fd=cfg.can.fd)
 
 
-def readable_count(n: int) -> str:
-    """A count as people read it: exact up to 10^6, else in scientific notation."""
-    return str(n) if n < 10**6 else f"{n:.3e}".replace("e+", "e")
-
-
 @dataclass(frozen=True)
 class ResolvedSystem:
     """Everything a run needs from a :class:`Config`, in the paper's symbols."""
@@ -167,26 +163,11 @@ class ResolvedSystem:
         )
 
 
-def _traversal_warnings(cfg: Config, sigmas: set[int]) -> list[str]:
-    """Remark 2: the paper's scheduler should traverse Phi(m) several times a period."""
-    if cfg.control.scheduler != "paper":
-        return []
-    n, out = cfg.system.N, []
-    for s in sorted(sigmas):
-        p = math.comb(n, s)
-        if p > cfg.system.M:
-            out.append(
-                f"p(m) = C({n}, {s}) = {readable_count(p)} > M = {cfg.system.M}: Phi(m) is "
-                "not traversed even once per supervisor period (Remark 2 asks for several); "
-                "consider control.scheduler: rotating or sorted"
-            )
-    return out
-
-
 def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None) -> ResolvedSystem:
     """Resolve ``cfg`` (the system of ``arm``, when it is one) for ``steps`` steps (default
     ``system.steps``); checks Theorem 1."""
     k_steps = steps if steps is not None else cfg.system.steps
+    plant = plant_for(cfg)
     periods = [cfg.period_of(entry) for entry in cfg.supervisor.profile]
     decisions: dict[int, Decision] = {}
     for m, entry in zip(periods, cfg.supervisor.profile, strict=True):
@@ -196,7 +177,7 @@ def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None)
     used = {m: d for m, d in sorted(decisions.items()) if m <= last_m}
     sigmas = {d.sigma for d in used.values() if d.sigma is not None}
     gains = {cfg.control.k_fb} | {d.k_fb for d in used.values() if d.k_fb is not None}
-    w_max = plant_for(cfg).max_abs_gain(k_steps)
+    w_max = plant.max_abs_gain(k_steps)
     topo = topology(cfg.control.topology)
     checks = [check_gain(g, w_max, topo, sigmas) for g in sorted(gains)]
     worst = max(checks, key=lambda c: c.k_fb * c.max_degree)
@@ -225,7 +206,9 @@ def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None)
             ) from None
         if w:
             warnings.append(w)
-    warnings += late + _traversal_warnings(cfg, sigmas)
+    warnings += late
+    if cfg.control.scheduler == PaperScheduler.name:
+        warnings += PaperScheduler.traversal_warnings(cfg.system.N, cfg.system.M, sigmas)
     return ResolvedSystem(
         config=cfg,
         steps=k_steps,

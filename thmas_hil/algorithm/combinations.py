@@ -17,6 +17,11 @@ def count(n: int, sigma: int) -> int:
     return comb(n, sigma)
 
 
+def readable_count(n: int) -> str:
+    """A count as people read it: exact up to 10^6, else in scientific notation."""
+    return str(n) if n < 10**6 else f"{n:.3e}".replace("e+", "e")
+
+
 def first(n: int, sigma: int) -> list[int]:
     """The first set of Phi(m) in lexicographic order: (0, 1, ..., sigma - 1)."""
     _check(n, sigma)

@@ -12,6 +12,7 @@ All return the active set as a sorted array of follower indices; the array may b
 the next call, so a caller that keeps it must copy it.
 """
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import ClassVar
@@ -82,6 +83,21 @@ class PaperScheduler(Scheduler):
         super().__init__(n_followers)
         self._comb: list[int] = []
         self._active = np.empty(0, dtype=np.intp)
+
+    @staticmethod
+    def traversal_warnings(n: int, m_steps: int, sigmas: set[int]) -> list[str]:
+        """Remark 2: this scheduler should traverse Phi(m), p(m) = C(N, sigma) sets (eq. 18),
+        several times in a period of M steps; a warning for each sigma where it does not once."""
+        out = []
+        for s in sorted(sigmas):
+            p = math.comb(n, s)
+            if p > m_steps:
+                out.append(
+                    f"p(m) = C({n}, {s}) = {combinations.readable_count(p)} > M = {m_steps}: "
+                    "Phi(m) is not traversed even once per supervisor period (Remark 2 asks "
+                    "for several); consider control.scheduler: rotating or sorted"
+                )
+        return out
 
     def _restart(self, sigma: int, x: NDArray[np.float64]) -> IndexArray:
         self._comb = combinations.first(self._available.size, sigma)

@@ -25,10 +25,10 @@ from collections.abc import Callable
 from typing import Protocol
 
 from thmas_hil.apps.pacing import Pacer, StepTimes, TimingReport
-from thmas_hil.apps.realtime import RealtimeThread, loop_floor
+from thmas_hil.apps.realtime import RealtimeThread
 from thmas_hil.config import Config, RealtimeConfig
 from thmas_hil.errors import ConfigError
-from thmas_hil.protocol.bustime import BitRates, step_bus_time
+from thmas_hil.protocol.bustime import BitRates, loop_floor, step_bus_time
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.transport.evidence import BoardsEvidence
 

@@ -8,10 +8,10 @@ then SYNC with q(k) (:mod:`~thmas_hil.apps.broadcast`); every live module's STAT
 (:mod:`~thmas_hil.apps.listen`); who is alive (:mod:`~thmas_hil.apps.roster`); then telemetry
 to whoever listens. On stop every module is commanded into safe state.
 
-Frames on the IDs it sends (:attr:`Gateway.SENDS`) that it did not send are someone else's: a
-CAN controller does not hear its own frames (nor does SocketCAN's socket, nor python-can's
-virtual bus), so each is counted (``foreign_frames``) and reported, and with
-``gateway.on_foreign_frame: stop`` it ends the run.
+Frames on the IDs it sends (:data:`~thmas_hil.protocol.frames.GATEWAY_SENDS`) that it did not
+send are someone else's: a CAN controller does not hear its own frames (nor does SocketCAN's
+socket, nor python-can's virtual bus), so each is counted (``foreign_frames``) and reported,
+and with ``gateway.on_foreign_frame: stop`` it ends the run.
 """
 
 import logging
@@ -40,14 +40,9 @@ from thmas_hil.link.presence import RUN_END
 from thmas_hil.protocol.bustime import BitRates
 from thmas_hil.protocol.codec import Rejected, RejectReason
 from thmas_hil.protocol.frames import (
-    Emcy,
-    Gain,
-    Heartbeat,
+    GATEWAY_SENDS,
     NmtCommand,
-    Reference,
-    Safe,
     State,
-    Sync,
 )
 from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.results.collect import Hook, TrajectoryCollector
@@ -88,11 +83,6 @@ class Gateway:
         shorter than the loop measurably needs here.
     """
 
-    #: the frames a gateway sends
-    SENDS = (Sync, Reference, Gain, Safe)
-    #: what it hears of the boards
-    HEARS = (State, Emcy, Heartbeat)
-
     def __init__(
         self,
         system: ResolvedSystem,
@@ -115,31 +105,21 @@ class Gateway:
         self.hooks: list[Hook] = []
         self.k = 0
         self.boards = boards
-        self.clock = clock_for(cfg, self.mode, self.codec, rates, boards)
-        #: warnings about this run's timing, said before step 0
-        self.warnings = list(self.clock.warnings)
         sender = Sender(bus, self.codec, gw.send_attempts, self.counters, self.emit)
         self.out = Broadcaster(sender, self.N, self.M, system.topology, cfg.control.quantised)
-        self.roster = Roster(self.N, self.M, gw.lost_after, gw.rejoin_after, self.out, self.emit)
-        self.roster.paused = lambda: not self.running or self.held is not None or self.watch.lost
-        self.guard = RxGuard(self.codec, on_reject=self._on_reject)
-        self.listener = Listener(
-            bus, self.guard, frozenset(self.codec.ids(*self.SENDS)), self.roster, self.out,
-            self.counters, self.emit, rejoin_grace=gw.rejoin_grace,
-            stop_on_foreign=gw.on_foreign_frame == "stop",
-        )  # fmt: skip
-        self.listener.halting = lambda: self.halted is not None
         self.watch = SupervisorWatch(gw.supervisor_timeout, self.out, self.counters, self.emit)
         self.desk = CommandDesk(
             source if source is not None else ProfileSource(system.decisions), self.emit
         )
-        self.leader = system.leader(float32=True, nan_heard=True)
-        #: an operator's stop / safe command holds until a start command: no automatic START
-        self.held: Action | None = None
-        #: why the run could not go on (see :class:`HaltError`), or None
-        self.halted: str | None = None
-        self.running = True
-        self._stop: Callable[[], bool] = lambda: False
+        self.roster = Roster(self.N, self.M, gw.lost_after, gw.rejoin_after, self.out, self.emit)
+        self.roster.paused = lambda: not self.running or self.held is not None or self.watch.lost
+        self.guard = RxGuard(self.codec, on_reject=self._on_reject)
+        own = frozenset(self.codec.ids(*GATEWAY_SENDS))
+        self.listener = Listener(
+            bus, self.guard, own, self.roster, self.out, self.counters, self.emit,
+            rejoin_grace=gw.rejoin_grace, stop_on_foreign=gw.on_foreign_frame == "stop",
+        )  # fmt: skip
+        self.listener.halting = lambda: self.halted is not None
         self.collector = TrajectoryCollector(
             self.N, self.M, system.w_max, cfg.control.quantised, system.plant
         )
@@ -151,6 +131,16 @@ class Gateway:
                 "gateway.keep_trajectory: false (telemetry and the recorder still see every step)",
             )
             self.hooks.append(self.collector)
+        self.leader = system.leader(float32=True, nan_heard=True)
+        #: an operator's stop / safe command holds until a start command: no automatic START
+        self.held: Action | None = None
+        #: why the run could not go on (see :class:`HaltError`), or None
+        self.halted: str | None = None
+        self.running = True
+        self._stop: Callable[[], bool] = lambda: False
+        self.clock = clock_for(cfg, self.mode, self.codec, rates, boards)
+        #: warnings about this run's timing, said before step 0
+        self.warnings = list(self.clock.warnings)
 
     @property
     def source(self) -> CommandSource:

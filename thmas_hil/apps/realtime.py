@@ -10,13 +10,10 @@ Each measure is applied when permitted; what was refused is said in one line, ne
 import ctypes
 import gc
 import os
-import time
 from dataclasses import dataclass, field
 
 from thmas_hil.apps.hygiene import libc
 from thmas_hil.config import RealtimeConfig
-from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import State
 
 #: mlockall flags; ONFAULT (Linux >= 4.4) locks pages as they are touched instead of faulting
 #: in every mapped page at once (Zenoh's and python-can's threads reserve large stacks and
@@ -104,19 +101,3 @@ class RealtimeThread:
         if self._policy is not None:
             os.sched_setscheduler(0, self._policy[0], os.sched_param(self._policy[1]))
             self._policy = None
-
-
-def loop_floor(codec: Codec, frames: int, trials: int = 200) -> float:
-    """A measured lower bound (s) of the loop's time for a step of ``frames`` frames here:
-    the codec's encode + decode of one frame, timed ``trials`` times (best of three) in this
-    thread's CPU time: a busy machine makes the loop wait for the CPU, not need more of it
-    (measured by the wall clock beside two CPU hogs, 15 frames took 1463 us, over a 1 ms
-    period the loop keeps)."""
-    frame = State(1, 0.0, 0, 0, True, False, False, 0)
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.thread_time()
-        for _ in range(trials):
-            codec.decode(codec.encode(frame))
-        best = min(best, (time.thread_time() - t0) / trials)
-    return best * frames

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 from thmas_hil.errors import BusError
 
 if TYPE_CHECKING:
-    from thmas_hil.config import Config
+    from thmas_hil.config import BusSpec, Config
     from thmas_hil.transport.files import Output
 
 
@@ -107,9 +107,11 @@ def add_bus_arguments(p: argparse.ArgumentParser, *, log: bool = True) -> None:
 
 def resolve_bus(
     args: argparse.Namespace, cfg: "Config", default: str
-) -> tuple[str, dict[str, Any]]:
-    """``(INTERFACE:CHANNEL, can.Bus keyword arguments)`` for this command; raises
-    :class:`BusError` (one line) for an unknown interface or a missing channel."""
+) -> tuple["BusSpec", dict[str, Any]]:
+    """``(INTERFACE:CHANNEL, can.Bus keyword arguments)`` for this command, the one place that
+    decides it (the command line, the config's ``can.*``, python-can's own configuration, then
+    ``default``); raises :class:`BusError` (one line) for an unknown interface or a missing
+    channel."""
     import can
 
     from thmas_hil.config import BusSpec
@@ -148,4 +150,4 @@ def resolve_bus(
     kwargs.update(getattr(args, "bus_kwargs", None) or {})
     if "bitrate" not in kwargs and cfg.can.bitrate and interface != "virtual":
         kwargs["bitrate"] = cfg.can.bitrate
-    return f"{interface}:{channel}", kwargs
+    return BusSpec(interface, channel), kwargs

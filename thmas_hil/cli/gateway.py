@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from thmas_hil.apps.bridge import GatewayBridge
     from thmas_hil.apps.gateway import Gateway
     from thmas_hil.apps.supervisor import Policy
-    from thmas_hil.config import Config
+    from thmas_hil.config import BusSpec, Config
     from thmas_hil.results.trajectory import Trajectory
     from thmas_hil.system import ResolvedSystem
 
@@ -243,7 +243,7 @@ def _wait_recorder(bridge: "GatewayBridge", name: str, timeout: float, stop: Sto
 
 
 def _report(
-    system: str, bus: str, gateway: "Gateway", traj: "Trajectory", tolerance: float | None
+    system: str, bus: "BusSpec", gateway: "Gateway", traj: "Trajectory", tolerance: float | None
 ) -> str:
     """What ``thmas-hil gateway`` prints at the end."""
     c = gateway.counters

@@ -1,4 +1,5 @@
-"""How long a step's frames occupy the bus: the floor under a real-time period.
+"""How long a step's frames occupy the bus, and what the loop measurably needs to encode and
+decode them here (:func:`loop_floor`): the floors under a real-time period.
 
 Frame lengths as ISO 11898-1:2015 gives them, for data frames with an 11-bit ID:
 
@@ -16,7 +17,9 @@ An 8-byte FD frame at 1/5 Mbit/s is 30 us + 96 bits / 5 Mbit/s = 49.2 us unstuff
 111 us at 1 Mbit/s).
 """
 
+import time
 from dataclasses import dataclass
+from typing import Any
 
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import MASK_BITS, Frame, Gain, Reference, State, Sync
@@ -57,6 +60,11 @@ class BitRates:
 
     nominal: int
     data: int
+
+    @classmethod
+    def of(cls, options: dict[str, Any], nominal: int, data: int) -> "BitRates":
+        """A bus's: its options' (``bitrate``, ``data_bitrate``) where given, else these."""
+        return cls(options.get("bitrate") or nominal, options.get("data_bitrate") or data)
 
 
 @dataclass(frozen=True)
@@ -109,3 +117,19 @@ def step_bus_time(codec: Codec, n_modules: int, rates: BitRates) -> StepBusTime:
     best = sum(seconds(c, False) for c in classes)
     worst = sum(seconds(c, True) for c in classes)
     return StepBusTime(len(classes), best, worst, rates.nominal, rates.data if codec.fd else None)
+
+
+def loop_floor(codec: Codec, frames: int, trials: int = 200) -> float:
+    """A measured lower bound (s) of the loop's time for a step of ``frames`` frames here:
+    the codec's encode + decode of one frame, timed ``trials`` times (best of three) in this
+    thread's CPU time: a busy machine makes the loop wait for the CPU, not need more of it
+    (measured by the wall clock beside two CPU hogs, 15 frames took 1463 us, over a 1 ms
+    period the loop keeps)."""
+    frame = State(1, 0.0, 0, 0, True, False, False, 0)
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.thread_time()
+        for _ in range(trials):
+            codec.decode(codec.encode(frame))
+        best = min(best, (time.thread_time() - t0) / trials)
+    return best * frames

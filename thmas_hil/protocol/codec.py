@@ -22,7 +22,15 @@ import cantools
 from thmas_hil.errors import FrameError, ProtocolError
 from thmas_hil.protocol import dbc_path
 from thmas_hil.protocol.e2e import frame_crc
-from thmas_hil.protocol.frames import FRAME_TYPES, MAX_NODES, PER_MODULE, Frame
+from thmas_hil.protocol.frames import (
+    BOARDS_HEAR,
+    FRAME_TYPES,
+    GATEWAY_HEARS,
+    GATEWAY_SENDS,
+    MAX_NODES,
+    PER_MODULE,
+    Frame,
+)
 from thmas_hil.protocol.layout import MessageLayout
 
 MAX_STANDARD_ID = 0x7FF
@@ -192,6 +200,16 @@ class Codec:
         """The IDs of this system alone: every frame's but the shared ones (two systems on
         one bus must not both use any of these)."""
         return self.ids(*(c for c in FRAME_TYPES if c not in self.shared))
+
+    def gateway_ids(self) -> list[int]:
+        """The frame IDs a gateway listens to: the boards' STATE, EMCY and heartbeat, and its
+        own frames' IDs (a frame there that it did not send is someone else's: counted,
+        reported)."""
+        return self.ids(*GATEWAY_HEARS, *GATEWAY_SENDS)
+
+    def board_ids(self) -> list[int]:
+        """The frame IDs boards listen to (:data:`~thmas_hil.protocol.frames.BOARDS_HEAR`)."""
+        return self.ids(*BOARDS_HEAR)
 
     def ids(self, *classes: type[Frame]) -> list[int]:
         """Every arbitration ID the given frame types use in this system."""

@@ -185,6 +185,12 @@ FRAME_TYPES: tuple[type[Frame], ...] = (
     Nmt, Emcy, State, Sync, Reference, Gain, Safe, SdoResponse, SdoRequest, Heartbeat,
 )  # fmt: skip
 PER_MODULE: tuple[type[Frame], ...] = (Emcy, State, SdoResponse, SdoRequest, Heartbeat)
+#: the frames a gateway sends
+GATEWAY_SENDS: tuple[type[Frame], ...] = (Sync, Reference, Gain, Safe)
+#: what a gateway hears of the boards
+GATEWAY_HEARS: tuple[type[Frame], ...] = (State, Emcy, Heartbeat)
+#: what boards hear: NMT, the gateway's frames, all STATEs and their SDO requests
+BOARDS_HEAR: tuple[type[Frame], ...] = (Nmt, Sync, Reference, Gain, Safe, State, SdoRequest)
 
 
 #: GAIN.K_FB is a float32: a gain it carries is a normal float32 within the DBC's range

@@ -30,12 +30,10 @@ from thmas_hil.apps.gateway import Gateway
 from thmas_hil.assembly import (
     GATEWAY,
     ModuleRack,
-    gateway_ids,
     hil_rig,
     loopback_deployment,
-    receive_ids,
 )
-from thmas_hil.config import Config
+from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import ZenohError
 from thmas_hil.link.keys import GatewayKeys
 from thmas_hil.link.messages import Command
@@ -70,7 +68,7 @@ _runs = iter(range(10**9))
 class CampaignRig:
     gateway: Gateway
     rack: ModuleRack
-    bus: str
+    bus: BusSpec
     codec: Codec
 
 
@@ -88,7 +86,7 @@ def emulated_rig(
     unlinked boards keep time as real ones (their watchdog sees a silent gateway)."""
     with hil_rig(
         resolve(cfg, steps),
-        f"virtual:campaign-{next(_runs)}",
+        BusSpec.parse(f"virtual:campaign-{next(_runs)}"),
         boards="thread",  # the campaign looks into the boards
         wrap=wrap,
         filtered=filtered,
@@ -172,14 +170,14 @@ class Injector:
         "random",
     )
 
-    def __init__(self, cfg: Config, codec: Codec, bus: str, seed: int) -> None:
+    def __init__(self, cfg: Config, codec: Codec, bus: BusSpec, seed: int) -> None:
         self.rng = random.Random(seed)
         self.codec = codec
         self.n = cfg.system.N
         self.bus = open_bus(bus, fd=True)  # frames of either format
         self.system_ids = set(self.codec.ids(*FRAME_TYPES))
-        self.gateway_ids = set(gateway_ids(self.codec))
-        self.rack_ids = set(receive_ids(codec))
+        self.gateway_ids = set(self.codec.gateway_ids())
+        self.rack_ids = set(codec.board_ids())
         self.last: dict[int, bytes] = {}
         self.last_k = 0
         self.last_forged = -10

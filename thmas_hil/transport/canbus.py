@@ -48,7 +48,7 @@ def kernel_filters(ids: list[int]) -> list[can.typechecking.CanFilter] | None:
 
 
 def open_bus(
-    spec: str | BusSpec | None,
+    spec: BusSpec,
     *,
     filters: list[int] | None = None,
     **kwargs: Any,
@@ -57,20 +57,19 @@ def open_bus(
 
     Parameters
     ----------
-    spec : str or BusSpec
-        ``INTERFACE:CHANNEL``.
+    spec : BusSpec
+        ``INTERFACE:CHANNEL`` (a missing part: python-can's own configuration's).
     filters : list of int, optional
         Exact standard IDs this handle needs; installed as kernel filters where the interface
         has them (SocketCAN), so a process only wakes for its own frames.
     """
-    s = spec if isinstance(spec, BusSpec) else BusSpec.parse(spec)
-    if s.interface in FORBIDDEN:
-        raise BusError(f"interface {s.interface!r} is not allowed: it leaves loopback")
+    if spec.interface in FORBIDDEN:
+        raise BusError(f"interface {spec.interface!r} is not allowed: it leaves loopback")
     can_filters = kernel_filters(filters) if filters is not None else None
     try:
         bus = can.Bus(
-            interface=s.interface,
-            channel=s.channel,
+            interface=spec.interface,
+            channel=spec.channel,
             can_filters=can_filters,
             **kwargs,
         )
@@ -78,9 +77,11 @@ def open_bus(
         hint = ""
         if isinstance(e, OSError) and e.errno == 97:
             hint = " (this kernel has no SocketCAN: modprobe can-raw vcan, or another interface)"
-        raise BusError(f"cannot open CAN bus {s}: {type(e).__name__}: {e}{hint}") from None
+        raise BusError(f"cannot open CAN bus {spec}: {type(e).__name__}: {e}{hint}") from None
     _deep_queues(bus)
-    log.debug("opened %s (%s kernel filters)", s, "no" if can_filters is None else len(can_filters))
+    log.debug(
+        "opened %s (%s kernel filters)", spec, "no" if can_filters is None else len(can_filters)
+    )
     return bus
 
 
@@ -162,7 +163,7 @@ class Trace:
     """Every frame on a bus written to a file through python-can's writer for its suffix,
     from a handle of its own: it hears both directions, as candump does."""
 
-    def __init__(self, spec: str, out: Output, **kwargs: Any) -> None:
+    def __init__(self, spec: BusSpec, out: Output, **kwargs: Any) -> None:
         suffix = out.path.suffix.lower()
         if kwargs.get("fd") and suffix in NO_FD_WRITERS:
             out.close()
@@ -183,7 +184,7 @@ class Trace:
         self.bus = open_bus(spec, **kwargs)
         # a channel whose number BLF and ASC cannot hold (a run's virtual bus,
         # run-pumps-20261215-111345) is written as the writer's default channel
-        number = can.util.channel2int(BusSpec.parse(spec).channel)
+        number = can.util.channel2int(spec.channel)
         self._unwritable = number is not None and not 0 <= number <= 0xFFFF
         # (a plain callable: the notifier does not stop the writer, close() does)
         self.notifier = can.Notifier(self.bus, [self._write])
