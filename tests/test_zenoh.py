@@ -16,7 +16,7 @@ import pytest
 import zenoh
 
 from tests.conftest import ROOT, example
-from tests.zenoh_rig import USERS, gateway_process, release, wait, wait_progress, write_system
+from tests.zenoh_rig import USERS, gateway_process, release, wait, write_system
 from thmas_hil import config
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.supervisor import Supervisor
@@ -32,13 +32,11 @@ from thmas_hil.link.wire import (
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing import campaign
-from thmas_hil.transport.loopback import zenoh_endpoint
 from thmas_hil.transport.zenoh_roles import client_spec, gateway_spec
 from thmas_hil.transport.zenoh_session import (
     Credentials,
     SessionSpec,
     build_config,
-    matched,
     open_session,
 )
 
@@ -281,35 +279,6 @@ def test_telemetry_encoding_round_trips() -> None:
         decode_telemetry(b"\x09" + encode_telemetry(rec)[1:])
     cmd = decode_command(command_json(Command(sigma=2, v_c_sum_ref=400.0, m=3, id=8)), "t")
     assert (cmd.sigma, cmd.v_c_sum_ref, cmd.m, cmd.id) == (2, 400.0, 3, 8)
-
-
-def test_a_subscriber_stalled_for_seconds_loses_nothing_published_with_block() -> None:
-    """A subscriber whose callback stalls 7 s (a busy host) while 100,000 messages come with
-    congestion control BLOCK still gets every one: the publisher waits for it (Zenoh's own 5 s
-    limit closed the link and dropped 178,000 of 200,000, silently; ci21's ack battery)."""
-    endpoint = zenoh_endpoint()
-    got: list[int] = []
-
-    def take(sample: zenoh.Sample) -> None:
-        got.append(1)
-        if len(got) == 10:
-            time.sleep(7.0)
-
-    n = 100_000
-    with (
-        open_session(SessionSpec(listen=(endpoint,))) as publisher_side,
-        open_session(SessionSpec(connect=(endpoint,))) as subscriber_side,
-    ):
-        sub = subscriber_side.declare_subscriber("thmas/stall", take)
-        pub = publisher_side.declare_publisher(
-            "thmas/stall", congestion_control=zenoh.CongestionControl.BLOCK
-        )
-        wait(lambda: matched(pub), 120, "the subscriber")
-        for _ in range(n):
-            pub.put(b"x" * 64)
-        wait_progress(lambda: len(got) == n, got.__len__, 60, "the messages")
-        sub.undeclare()  # type: ignore[no-untyped-call]
-    assert len(got) == n
 
 
 @pytest.mark.parametrize("user_file", [False, True])

@@ -27,12 +27,6 @@ LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 #: are a few KB (telemetry of 512 modules 3 KB, its JSON form 20 KB), so a 10 MB payload
 #: from a peer is dropped by the transport before it costs any memory
 MAX_MESSAGE_SIZE = 256 * 1024
-#: how long (s) a publisher with congestion control BLOCK (lockstep telemetry, events, acks,
-#: commands) waits for a peer that takes its messages slowly before Zenoh closes the link and
-#: drops what was queued (Zenoh's default is 5 s: a subscriber stalled 7 s on a busy host lost
-#: 178,000 of 200,000 messages, silently). A peer whose process stopped is still dropped by
-#: Zenoh's lease (10 s) well before this
-BLOCK_BEFORE_CLOSE = 60.0
 
 
 @dataclass(frozen=True)
@@ -167,9 +161,6 @@ def build_config(spec: SessionSpec) -> zenoh.Config:
                 "period_increase_factor": 2,
             },
             "transport/link/rx/max_message_size": MAX_MESSAGE_SIZE,
-            "transport/link/tx/queue/congestion_control/block/wait_before_close": int(
-                BLOCK_BEFORE_CLOSE * 1e6
-            ),
             # off: with it on (Zenoh's default), a local peer's payloads over 3 KB travel in a
             # shared-memory pool that the size limit above never sees (a 10 MB command was
             # taken whole); the apps' messages are small, and /dev/shm is shared by every user
