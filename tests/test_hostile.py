@@ -148,6 +148,10 @@ def test_tokens_and_telemetry_of_a_wrong_account_are_denied(tmp_path: Path) -> N
     del seen
 
 
+#: commands sent before their answers are waited for
+BURST = 2_000
+
+
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -174,21 +178,27 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
     cfg = config.load(path)
     gk = GatewayKeys(cfg.system.name, "gw0")
     acks: dict[int, list[str]] = {}
+    # the acks wait in Zenoh's own channel (no interpreter lock needed to take them in): a
+    # Python callback here was starved by this test's own flood of puts, and once it had not
+    # taken the acks for 5 s Zenoh closed the link and dropped what was queued (ci21, busy)
+    inbox: zenoh.handlers.FifoChannel[zenoh.Sample] = zenoh.handlers.FifoChannel(1_000_000)
 
-    def on_ack(sample: zenoh.Sample) -> None:
-        a = json.loads(sample.payload.to_bytes())
-        acks.setdefault(a["id"], []).append(a["status"])
+    def taken() -> int:
+        while (sample := sub.try_recv()) is not None:
+            a = json.loads(sample.payload.to_bytes())
+            acks.setdefault(a["id"], []).append(a["status"])
+        return len(acks)
 
     with (
         gateway_process(path, "gw0", tmp_path / "gw0.log") as proc,
         open_session(client_spec(cfg, "supervisor")) as sup,
     ):
         token = sup.liveliness().declare_token(SystemKeys(cfg.system.name).supervisor_alive)
-        sub = sup.declare_subscriber(gk.ack, on_ack)
+        sub = sup.declare_subscriber(gk.ack, inbox)
         pub = sup.declare_publisher(gk.cmd, congestion_control=zenoh.CongestionControl.BLOCK)
         wait(lambda: matched(pub), 120, "the gateway's command subscriber")
         pub.put(b'{"schema":1,"id":1,"sigma":999}')
-        wait(lambda: 1 in acks, 120, "the first ack (the gateway hears our ack subscriber)")
+        wait(lambda: 1 in acks, 120, "the first ack (the gateway hears our ack subscriber)", taken)
         n = 20_000  # five batteries: 100,000 commands in all
         kinds = [
             '{{"schema":1,"id":{i},"sigma":"2"}}',
@@ -199,8 +209,14 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
         ]
 
         def battery(first: int) -> None:
-            for i in range(n):
-                pub.put(kinds[i % len(kinds)].format(i=first + i, big=10**18).encode())
+            # in bursts of 2,000, each sent once the one before is answered (by evidence): a
+            # flood with nothing taken for 5 s has Zenoh close the link and drop what was
+            # queued (its BLOCK limit), which a busy host reaches with 20,000 in flight (ci21)
+            for start in range(0, n, BURST):
+                for i in range(start, min(start + BURST, n)):
+                    pub.put(kinds[i % len(kinds)].format(i=first + i, big=10**18).encode())
+                last = first + min(start + BURST, n) - 1
+                wait_progress(lambda last=last: last in acks, taken, 120, "a burst's acks")
             for c in CRASHERS:
                 pub.put(c)
             pub.put(b'{"schema":1,"id":%d,"sigma":999}' % (first - 1))  # its last answer
@@ -211,11 +227,11 @@ def test_a_battery_of_bad_commands_leaves_the_gateway_running_with_one_ack_each(
         for w in range(2, 7):
             battery(w * 10**6)
             last = w * 10**6 - 1
-            wait_progress(lambda last=last: last in acks, acks.__len__, 120, "the acks")
+            wait_progress(lambda last=last: last in acks, taken, 120, "the acks")
             time.sleep(0.5)
             rss.append(_rss_mb(proc.pid))
         pub.put(b'{"schema":1,"id":424242,"sigma":2}')
-        wait(lambda: 424242 in acks, 300, "the good command's ack")
+        wait(lambda: 424242 in acks, 300, "the good command's ack", taken)
         print("gateway RSS (MB) after each battery:", " ".join(f"{r:.1f}" for r in rss))
         assert proc.poll() is None  # still running
         proc.terminate()
