@@ -496,19 +496,18 @@ def _serve(
         # the gateway's own note says so)
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    filters = spec.codec.board_ids()
-    handle: can.BusABC
-    if isinstance(bus, socket.socket):
-        handle = PairBus(bus, "boards", can_filters=kernel_filters(filters))
-    else:
-        handle = open_bus(bus, filters=filters, **kwargs)
     stopping = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stopping.set())
     rig = None
     if link is not None:
         progress, gateway = link
         rig = RigLink(progress, lambda: process_halted(gateway))
-    rack = ModuleRack.from_spec(spec, handle, rig=rig)
+    if isinstance(bus, socket.socket):
+        pair_end = PairBus(bus, "boards", can_filters=kernel_filters(spec.codec.board_ids()))
+        rack = ModuleRack.from_spec(spec, pair_end, rig=rig)
+    else:
+        rack = module_rack(spec, bus, rig=rig, **kwargs)
+    handle = rack.bus
     rack.start()
     ready.set()
     try:

@@ -222,7 +222,7 @@ def test_an_unknown_cpu_is_said_not_raised() -> None:
 
 def test_realtime_boards_run_in_their_own_process(pumps_data: dict[str, Any]) -> None:
     cfg = _realtime(pumps_data, 0.002)
-    with hil_rig(resolve(cfg, 60), BusSpec.parse("virtual:rt-process")) as r:
+    with hil_rig(resolve(cfg, 60), BusSpec("virtual", "rt-process")) as r:
         assert r.rack is None and r.boards_pid is not None and r.boards_pid != os.getpid()
         traj = r.gateway.run(60)
     assert r.gateway.liveness.alive == [1, 2, 3, 4] and traj.steps == 60
@@ -234,7 +234,7 @@ def test_realtime_boards_run_in_their_own_process(pumps_data: dict[str, Any]) ->
     # told to, they share the gateway's process
     data = cfg.model_dump(mode="json")
     data["gateway"]["realtime"]["boards"] = "thread"
-    with hil_rig(resolve(config.parse(data), 10), BusSpec.parse("virtual:rt-thread")) as r:
+    with hil_rig(resolve(config.parse(data), 10), BusSpec("virtual", "rt-thread")) as r:
         assert r.rack is not None and r.boards_pid is None
 
 

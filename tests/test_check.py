@@ -29,7 +29,7 @@ def _run(example: str, log: Path, steps: int = STEPS, fd: bool = False) -> tuple
     network with ``fd``); returns the frames sent by the gateway and by the boards."""
     cfg = config.load(f"config/{example}.yaml").derive(can={"fd": fd})
     out = trace_output(str(log), force=True)
-    with hil_rig(resolve(cfg, steps), BusSpec.parse(f"virtual:trace-{log.name}"), log=out) as rig:
+    with hil_rig(resolve(cfg, steps), BusSpec("virtual", f"trace-{log.name}"), log=out) as rig:
         rig.gateway.run(steps)
     assert rig.rack is not None
     return rig.gateway.counters.tx_frames, rig.rack.sent

@@ -62,7 +62,7 @@ class StarvedRack(can.BusABC):
 
 def _starved_run(cfg: config.Config, linked: bool, steps: int = 150) -> Any:
     with hil_rig(
-        resolve(cfg, steps), BusSpec.parse(f"virtual:starved-{linked}"), linked=linked
+        resolve(cfg, steps), BusSpec("virtual", f"starved-{linked}"), linked=linked
     ) as rig:
         assert rig.rack is not None
         starved = StarvedRack(rig.rack.bus, rig.codec, at=60, stall=1.5)
@@ -229,7 +229,7 @@ def test_a_halted_boards_process_is_lost_and_rejoins(
     (result,) = run_system(
         config.parse(pumps_data),
         tmp_path,
-        bus=BusSpec.parse("virtual:halted"),
+        bus=BusSpec("virtual", "halted"),
         boards="process",
         steps=400,
         progress=freeze,
@@ -322,7 +322,7 @@ def test_lockstep_waits_for_a_slow_recorder_and_loses_nothing(
     monkeypatch.setattr(RerunRecorder, "on_telemetry", _slow(0.002))
     cfg = config.parse(pumps_data)
     (result,) = run_system(
-        cfg, tmp_path, bus=BusSpec.parse("virtual:slow-recorder"), steps=600
+        cfg, tmp_path, bus=BusSpec("virtual", "slow-recorder"), steps=600
     ).values()
     assert result.failure is None and result.lost_by_recorder == 0
     assert result.counters["telemetry_dropped"] == 0
@@ -342,7 +342,7 @@ def test_a_recorder_that_dies_fails_the_run(
 
     monkeypatch.setattr(RerunRecorder, "on_telemetry", dies)
     (result,) = run_system(
-        config.parse(pumps_data), tmp_path, bus=BusSpec.parse("virtual:dying-recorder"), steps=600
+        config.parse(pumps_data), tmp_path, bus=BusSpec("virtual", "dying-recorder"), steps=600
     ).values()
     assert result.failure is not None and "the recorder stopped: MemoryError" in result.failure
     assert result.stopped  # the loop did not outrun a recorder that was gone

@@ -205,7 +205,7 @@ def test_a_rack_of_c_boards_runs_the_hil_loop_as_the_simulator(example: str, fd:
     data["can"]["fd"] = fd
     cfg = config.parse(data)
     system = resolve(cfg, 400)
-    with hil_rig(system, BusSpec.parse(f"virtual:c-rack-{example}")) as rig:
+    with hil_rig(system, BusSpec("virtual", f"c-rack-{example}")) as rig:
         assert rig.rack is not None and len(rig.rack.boards) == cfg.system.N
         assert all(isinstance(b, CBoard) for b in rig.rack.boards)
         traj = rig.gateway.run(400)

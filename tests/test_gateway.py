@@ -229,7 +229,7 @@ def test_realtime_mode_keeps_the_period(pumps_data: dict[str, Any]) -> None:
     misses all of the run's 100 steps.)"""
     pumps_data["gateway"] = {"mode": "realtime", "period": 0.002, "lost_after": 100}
     cfg = config.parse(pumps_data)
-    with hil_rig(resolve(cfg, 100), BusSpec.parse("virtual:realtime-period")) as r:
+    with hil_rig(resolve(cfg, 100), BusSpec("virtual", "realtime-period")) as r:
         t0 = time.perf_counter()
         r.gateway.run(100)
         elapsed = time.perf_counter() - t0

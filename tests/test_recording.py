@@ -113,7 +113,7 @@ def test_stopping_mid_run_leaves_safe_modules_and_a_complete_recording(
     (result,) = run_system(
         cfg,
         tmp_path / "run",
-        bus=BusSpec.parse("virtual:stop-test"),
+        bus=BusSpec("virtual", "stop-test"),
         progress=progress,
         stop=lambda: holder["k"] >= 120,
     ).values()
@@ -146,7 +146,7 @@ def test_run_with_the_demand_policy_ends_at_the_total_over_n(
     }
     cfg = config.parse(pumps_data)
     (result,) = run_system(
-        cfg, tmp_path / "run", bus=BusSpec.parse("virtual:demand"), steps=1200
+        cfg, tmp_path / "run", bus=BusSpec("virtual", "demand"), steps=1200
     ).values()
     assert result.failure is None
     x_leader = result.trajectory.x_leader
@@ -156,7 +156,7 @@ def test_run_with_the_demand_policy_ends_at_the_total_over_n(
     # in lockstep each period's decision is waited for at its boundary: the same run again
     # is the same, bit for bit (sigma too: it depends on the error the supervisor saw)
     (again,) = run_system(
-        cfg, tmp_path / "again", bus=BusSpec.parse("virtual:demand"), steps=1200
+        cfg, tmp_path / "again", bus=BusSpec("virtual", "demand"), steps=1200
     ).values()
     np.testing.assert_array_equal(again.trajectory.x, result.trajectory.x)
     np.testing.assert_array_equal(again.trajectory.sigma, result.trajectory.sigma)
@@ -186,7 +186,7 @@ def test_a_long_recording_goes_on_in_segments(
     monkeypatch.setattr("thmas_hil.results.rerun_recorder.SEGMENT_CHUNKS", 20)
     cfg = config.parse(pumps_data)
     (result,) = run_system(
-        cfg, tmp_path / "run", bus=BusSpec.parse("virtual:segments"), steps=3500
+        cfg, tmp_path / "run", bus=BusSpec("virtual", "segments"), steps=3500
     ).values()
     assert result.failure is None and result.lost_by_recorder == 0
     names = [p.name for p in result.segments]

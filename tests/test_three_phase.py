@@ -33,7 +33,7 @@ STEPS = 600
 def three_phase(tmp_path_factory: pytest.TempPathFactory) -> dict[str, RunResult]:
     cfg = config.load("config/mmc-3phase.yaml")
     folder = tmp_path_factory.mktemp("mmc3")
-    return run_system(cfg, folder, bus=BusSpec.parse("virtual:three-phase"), steps=STEPS)
+    return run_system(cfg, folder, bus=BusSpec("virtual", "three-phase"), steps=STEPS)
 
 
 def test_every_arm_equals_its_simulation(three_phase: dict[str, RunResult]) -> None:

@@ -69,17 +69,21 @@ def native_boards(
 
 @dataclass
 class Rig:
-    """A gateway and (optionally) the emulated boards on one bus; ``codec``: the system's
-    (the gateway's; the boards make theirs from their own settings, as boards on a bus do)."""
+    """A gateway and (optionally) the emulated boards on one bus."""
 
     system: ResolvedSystem
-    codec: Codec
     gateway: Gateway
     #: the boards when they run in a thread of this process
     rack: ModuleRack | None
     bus: BusSpec
     #: the boards' process when they run in one of their own
     boards_pid: int | None = None
+
+    @property
+    def codec(self) -> Codec:
+        """The system's codec (the gateway's; the boards make theirs from their own settings,
+        as boards on a bus do)."""
+        return self.system.codec
 
 
 #: buses without wire time (nothing to check a real-time period against)
@@ -113,11 +117,11 @@ def hil_rig(
     (:mod:`thmas_hil.apps.clock`, :mod:`firmware_model.rack`); unlinked boards keep time as
     real boards do. Everything is shut down when the block ends."""
     cfg = system.config
-    codec = system.codec
     mode = mode or cfg.gateway.mode
     if boards is None:
         boards = cfg.gateway.realtime.boards if mode == "realtime" else "thread"
-    paired = modules and boards == "process" and bus.interface in UNTIMED
+    untimed = bus.interface in UNTIMED
+    paired = modules and boards == "process" and untimed
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
     priority = rt.priority - 1 if mode == "realtime" and rt.priority and rt.priority > 1 else None
@@ -128,23 +132,21 @@ def hil_rig(
         )
     with ExitStack() as stack:
         handle, rack, pid, evidence = _attach_boards(
-            stack, system, bus, codec, modules=modules and boards, paired=paired, log=log,
+            stack, system, bus, modules=modules and boards, paired=paired, log=log,
             priority=priority, linked=linked, stop=stop, filtered=filtered, bus_kwargs=bus_kwargs,
         )  # fmt: skip
         if wrap is not None:
             handle = wrap(handle)
             stack.callback(handle.shutdown)
-        untimed = bus.interface in UNTIMED
         rates = None if untimed else BitRates.of(bus_kwargs, cfg.can.bitrate, cfg.can.data_bitrate)
         gateway = Gateway(system, handle, source, mode=mode, rates=rates, boards=evidence)
-        yield Rig(system, codec, gateway, rack, bus, pid)
+        yield Rig(system, gateway, rack, bus, pid)
 
 
 def _attach_boards(
     stack: ExitStack,
     system: ResolvedSystem,
     bus: BusSpec,
-    codec: Codec,
     *,
     modules: Literal["thread", "process", False],
     paired: bool,
@@ -158,9 +160,9 @@ def _attach_boards(
     """The gateway's bus handle, the trace (``log``) and the emulated boards (``modules``: in
     a thread, in a process, or none): on a virtual bus a process reaches the gateway through a
     socket pair. Returns the handle, the boards' rack (in a thread), their process and their
-    evidence."""
-    boards = rack_spec(system.config, range(1, system.N + 1), system.plant)
-    bus_kwargs = fd_options(codec.fd, bus_kwargs)
+    evidence. (The boards set their handle up for CAN FD from their own settings.)"""
+    codec = system.codec
+    options = fd_options(codec.fd, bus_kwargs)
     handle: can.BusABC
     reach: socket.socket | BusSpec
     if paired:
@@ -170,12 +172,13 @@ def _attach_boards(
         reach = bus
         # only the gateway's frames wake it (unfiltered: error frames pass too, which
         # python-can otherwise filters out in software)
-        handle = open_bus(bus, filters=codec.gateway_ids() if filtered else None, **bus_kwargs)
+        handle = open_bus(bus, filters=codec.gateway_ids() if filtered else None, **options)
     stack.callback(handle.shutdown)
     if log is not None:  # (a handle of its own: it hears both directions, as candump does)
-        stack.callback(Trace(bus, log, **bus_kwargs).close)
+        stack.callback(Trace(bus, log, **options).close)
     if not modules:
         return handle, None, None, None
+    boards = rack_spec(system.config, range(1, system.N + 1), system.plant)
     racked = stack.enter_context(
         rig_boards(boards, reach, process=modules == "process", priority=priority,
                    linked=linked, stop=stop, **bus_kwargs)
@@ -192,8 +195,8 @@ def arm_buses(bus: BusSpec, systems: dict[str, ResolvedSystem]) -> dict[str, Bus
     out: dict[str, BusSpec] = {}
     for name, system in systems.items():
         arm = system.arm
-        if arm is not None and arm.bus is not None:
-            out[name] = BusSpec.parse(arm.bus)
+        if arm is not None and arm.bus is not None:  # (the arm's system has it as can.*)
+            out[name] = BusSpec(system.config.can.interface, system.config.can.channel)
         elif len(systems) > 1 and bus.interface == "virtual":
             out[name] = BusSpec(bus.interface, f"{bus.channel}-{name}")
         else:

@@ -12,7 +12,6 @@ All return the active set as a sorted array of follower indices; the array may b
 the next call, so a caller that keeps it must copy it.
 """
 
-import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import ClassVar
@@ -90,7 +89,7 @@ class PaperScheduler(Scheduler):
         several times in a period of M steps; a warning for each sigma where it does not once."""
         out = []
         for s in sorted(sigmas):
-            p = math.comb(n, s)
+            p = combinations.count(n, s)
             if p > m_steps:
                 out.append(
                     f"p(m) = C({n}, {s}) = {combinations.readable_count(p)} > M = {m_steps}: "

@@ -86,7 +86,7 @@ def emulated_rig(
     unlinked boards keep time as real ones (their watchdog sees a silent gateway)."""
     with hil_rig(
         resolve(cfg, steps),
-        BusSpec.parse(f"virtual:campaign-{next(_runs)}"),
+        BusSpec("virtual", f"campaign-{next(_runs)}"),
         boards="thread",  # the campaign looks into the boards
         wrap=wrap,
         filtered=filtered,
