@@ -234,13 +234,18 @@ def socketcan_program() -> Path:
                  HEADERS)  # fmt: skip
 
 
-def socketcan_command(cfg: Config, iface: str, ids: list[int]) -> list[str]:
-    """The program and its arguments for boards ``ids`` (a contiguous range) of ``cfg``."""
+def socketcan_command(
+    cfg: Config, ids: list[int], *, iface: str | None = None, socket: int | None = None
+) -> list[str]:
+    """The program and its arguments for boards ``ids`` (a contiguous range) of ``cfg``, on
+    SocketCAN interface ``iface`` or on the inherited ``socket`` (a descriptor of SocketCAN's
+    frame layout, such as one end of a rig's socket pair)."""
     if ids != list(range(ids[0], ids[-1] + 1)):
         raise ThmasError(f"--ids {ids}: the C board program takes a contiguous range, e.g. 1-4")
     p = plant_for(cfg)
     mc = cfg.modules
-    args = [str(socketcan_program()), "--iface", iface, "--n", str(cfg.system.N),
+    where = ["--iface", iface] if socket is None else ["--socket", str(socket)]
+    args = [str(socketcan_program()), *where, "--n", str(cfg.system.N),
             "--ids", f"{ids[0]}-{ids[-1]}", "--x0", ",".join(map(repr, cfg.initial.x)),
             "--w", repr(p.i_dc), "--scale", repr(p.scale), "--i-ac", repr(p.i_ac),
             "--omega", repr(p.omega), "--ts", repr(p.Ts), "--phase", repr(p.phase),

@@ -28,6 +28,7 @@ import multiprocessing
 import os
 import signal
 import socket
+import subprocess
 import threading
 import time
 from collections import Counter, deque
@@ -566,3 +567,34 @@ def rack_process(
         if proc.is_alive():
             proc.kill()
             proc.join(1)
+
+
+@contextmanager
+def native_process(command: list[str], sock: socket.socket, priority: int | None) -> Iterator[int]:
+    """C boards as their own program (``firmware_model/c/host``: the core, nothing of Python
+    between their frames) on ``sock``, one end of a socket pair whose other end is the
+    gateway's, at SCHED_FIFO ``priority`` where permitted; yields the program's process id once
+    the boards are powered on (boot-up sent). They keep real time as boards on a bus do (no
+    evidence: real time charges the wall clock) and end when the gateway's end is closed."""
+    proc = subprocess.Popen(
+        command, pass_fds=(sock.fileno(),), stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    sock.close()  # the program has its own copy
+    assert proc.stderr is not None
+    try:
+        if priority is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(proc.pid, os.SCHED_FIFO, os.sched_param(priority))
+        banner = proc.stderr.readline().strip()  # (said once the boards have booted)
+        if proc.poll() is not None:
+            raise ThmasError(f"the C boards' program ended at start: {banner or proc.returncode}")
+        log.info("%s", banner)
+        yield proc.pid
+    finally:
+        try:
+            _, said = proc.communicate(timeout=5)
+            log.info("%s", said.strip())
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()

@@ -7,6 +7,7 @@ import gc
 import os
 import socket
 import time
+from pathlib import Path
 from typing import Any
 
 import can
@@ -236,6 +237,26 @@ def test_realtime_boards_run_in_their_own_process(pumps_data: dict[str, Any]) ->
     data["gateway"]["realtime"]["boards"] = "thread"
     with hil_rig(resolve(config.parse(data), 10), BusSpec("virtual", "rt-thread")) as r:
         assert r.rack is not None and r.boards_pid is None
+
+
+def test_realtime_c_boards_are_their_own_program_and_end_with_the_rig(
+    pumps_data: dict[str, Any],
+) -> None:
+    """In real time C boards without faults on the socket pair are the C program itself
+    (nothing of Python between their frames): they answer every step, with the gateway's
+    frames in C too, and end when the gateway's end of the pair closes."""
+    pumps_data["modules"] = pumps_data.get("modules", {}) | {"impl": "c"}
+    cfg = _realtime(pumps_data, 0.002)
+    with hil_rig(resolve(cfg, 200), BusSpec("virtual", "rt-native")) as r:
+        assert r.rack is None and r.boards_pid is not None
+        comm = Path(f"/proc/{r.boards_pid}/comm").read_text().strip()
+        assert comm.startswith("thmas_board_soc"), comm
+        assert r.gateway.fast is not None
+        traj = r.gateway.run(200)
+    assert r.gateway.liveness.alive == [1, 2, 3, 4] and traj.steps == 200
+    assert r.gateway.answers >= 4 * 190 and r.gateway.guard.rejected == 0
+    with pytest.raises(ProcessLookupError):  # the program ended (and was reaped) with the rig
+        os.kill(r.boards_pid, 0)
 
 
 def test_lockstep_timing_report_and_telemetry_gauges(pumps_data: dict[str, Any]) -> None:

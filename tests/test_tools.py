@@ -2,6 +2,7 @@
 moved or was renamed fails here, not the first time someone runs it."""
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -45,7 +46,12 @@ def test_the_hil_benchmark_runs_to_its_end() -> None:
         env=os.environ | {"PYTHONPATH": str(ROOT)},
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
-    assert done.stdout.count("gateway: timing: real time") == 2, done.stdout
+    for boards, gateway in (("python", "python"), ("c", "python"), ("c", "c")):
+        row = f"{boards} boards, gateway.impl {gateway}: timing: real time"
+        assert done.stdout.count(row) == 2, done.stdout  # at 1 ms and at 2 ms
+    # lockstep with the C boards in their own process: with either gateway, for N = 4, 12, 48
+    beside = re.findall(r"^\s+(?:4|12|48)\s+process\s+c\s+(?:python|c)\s", done.stdout, re.M)
+    assert len(beside) == 6, done.stdout
     assert "the longest step: leader" in done.stdout
 
 

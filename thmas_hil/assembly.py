@@ -20,6 +20,7 @@ from firmware_model.cboard import socketcan_command
 from firmware_model.rack import (
     ModuleRack,
     module_rack,
+    native_process,
     parse_ids,
     rack_spec,
     rack_thread,
@@ -63,7 +64,7 @@ def native_boards(
     asked for on SocketCAN (``None`` otherwise: the boards run in this process)."""
     if (impl or cfg.modules.impl) != "c" or bus.interface != "socketcan" or not bus.channel:
         return None
-    cmd = socketcan_command(cfg, bus.channel, ids)
+    cmd = socketcan_command(cfg, ids, iface=bus.channel)
     return cmd + (["--duration", repr(duration)] if duration is not None else [])
 
 
@@ -122,6 +123,9 @@ def hil_rig(
         boards = cfg.gateway.realtime.boards if mode == "realtime" else "thread"
     untimed = bus.interface in UNTIMED
     paired = modules and boards == "process" and untimed
+    # real-time C boards without faults on a pair: their own C program (nothing of Python
+    # between their frames), keeping real time as boards on a bus do
+    native = paired and mode == "realtime" and cfg.modules.impl == "c" and not cfg.modules.faults
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
     priority = rt.priority - 1 if mode == "realtime" and rt.priority and rt.priority > 1 else None
@@ -132,8 +136,9 @@ def hil_rig(
         )
     with ExitStack() as stack:
         handle, rack, pid, evidence = _attach_boards(
-            stack, system, bus, modules=modules and boards, paired=paired, log=log,
-            priority=priority, linked=linked, stop=stop, filtered=filtered, bus_kwargs=bus_kwargs,
+            stack, system, bus, modules=modules and boards, paired=paired, native=native,
+            log=log, priority=priority, linked=linked, stop=stop, filtered=filtered,
+            bus_kwargs=bus_kwargs,
         )  # fmt: skip
         if wrap is not None:
             handle = wrap(handle)
@@ -150,6 +155,7 @@ def _attach_boards(
     *,
     modules: Literal["thread", "process", False],
     paired: bool,
+    native: bool,
     log: Output | None,
     priority: int | None,
     linked: bool,
@@ -159,8 +165,9 @@ def _attach_boards(
 ) -> tuple[can.BusABC, ModuleRack | None, int | None, BoardsEvidence | None]:
     """The gateway's bus handle, the trace (``log``) and the emulated boards (``modules``: in
     a thread, in a process, or none): on a virtual bus a process reaches the gateway through a
-    socket pair. Returns the handle, the boards' rack (in a thread), their process and their
-    evidence. (The boards set their handle up for CAN FD from their own settings.)"""
+    socket pair, and ``native`` C boards there are their own program. Returns the handle, the
+    boards' rack (in a thread), their process and their evidence. (The boards set their handle
+    up for CAN FD from their own settings.)"""
     codec = system.codec
     options = fd_options(codec.fd, bus_kwargs)
     handle: can.BusABC
@@ -178,6 +185,13 @@ def _attach_boards(
         stack.callback(Trace(bus, log, **options).close)
     if not modules:
         return handle, None, None, None
+    if native:
+        assert isinstance(reach, socket.socket)
+        command = socketcan_command(system.config, list(range(1, system.N + 1)),
+                                    socket=reach.fileno())  # fmt: skip
+        pid = stack.enter_context(native_process(command, reach, priority))
+        stack.callback(mine.shutdown, socket.SHUT_WR)  # (the boards end with it)
+        return handle, None, pid, None
     boards = rack_spec(system.config, range(1, system.N + 1), system.plant)
     racked = stack.enter_context(
         rig_boards(boards, reach, process=modules == "process", priority=priority,

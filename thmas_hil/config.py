@@ -295,6 +295,11 @@ class GatewayConfig(_Strict):
     #: a frame on the gateway's own IDs (SYNC, NMT, REF, GAIN) that it did not send: always
     #: counted and reported; ``stop`` also ends the run (every module to safe state)
     on_foreign_frame: Literal["count", "stop"] = "count"
+    #: c: on a SocketCAN socket or the socket pair of boards in a process of their own, the
+    #: frames most of a step is in C (thmas_hil/apps/c/thmas_gateway.c: a STATE of the step
+    #: that passes every check taken, SYNC / REF / GAIN sent), every other one as python
+    #: takes and sends them all (the reference)
+    impl: Literal["python", "c"] = "c"
     realtime: RealtimeConfig = RealtimeConfig()
 
 

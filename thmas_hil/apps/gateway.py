@@ -28,6 +28,7 @@ from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.clock import clock_for
 from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
+from thmas_hil.apps.fastpath import FastPath
 from thmas_hil.apps.listen import Listener
 from thmas_hil.apps.pacing import TimingReport
 from thmas_hil.apps.roster import Roster
@@ -105,7 +106,9 @@ class Gateway:
         self.hooks: list[Hook] = []
         self.k = 0
         self.boards = boards
-        sender = Sender(bus, self.codec, gw.send_attempts, self.counters, self.emit)
+        #: the frames most of a step is, in C (gateway.impl: c, on a socket it can use)
+        self.fast = FastPath.on(bus, self.codec, gw.impl == "c")
+        sender = Sender(bus, self.codec, gw.send_attempts, self.counters, self.emit, self.fast)
         self.out = Broadcaster(sender, self.N, self.M, system.topology, cfg.control.quantised)
         self.watch = SupervisorWatch(gw.supervisor_timeout, self.out, self.counters, self.emit)
         self.desk = CommandDesk(
@@ -118,6 +121,7 @@ class Gateway:
         self.listener = Listener(
             bus, self.guard, own, self.roster, self.out, self.counters, self.emit,
             rejoin_grace=gw.rejoin_grace, stop_on_foreign=gw.on_foreign_frame == "stop",
+            fast=self.fast,
         )  # fmt: skip
         self.listener.halting = lambda: self.halted is not None
         self.collector = TrajectoryCollector(

@@ -3,7 +3,9 @@
 Roster`, until every live module sent its STATE of step k or the step's budget is spent
 (:mod:`thmas_hil.apps.clock` says what time counts). Error frames and frames on the gateway's
 own IDs that it did not send are counted and reported; nothing raises out of here but a
-:class:`~thmas_hil.errors.HaltError` that ``gateway.on_foreign_frame: stop`` asks for."""
+:class:`~thmas_hil.errors.HaltError` that ``gateway.on_foreign_frame: stop`` asks for. With
+``gateway.impl: c`` the common case is taken in C (:mod:`thmas_hil.apps.fastpath`), every other
+frame here, in the order they came."""
 
 import time
 from collections.abc import Callable
@@ -12,12 +14,16 @@ import can
 
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.clock import Budget
+from thmas_hil.apps.fastpath import FastPath, Why
 from thmas_hil.apps.roster import Emit, Roster
 from thmas_hil.apps.sender import BusCounters
 from thmas_hil.errors import HaltError
 from thmas_hil.link.messages import Level
 from thmas_hil.protocol.frames import K_MODULO, Emcy, Heartbeat, State
 from thmas_hil.protocol.rx import RxGuard
+
+#: frames a take in C may take before the budget is looked at again (a flood cannot hold it)
+BATCH = 256
 
 
 class Listener:
@@ -35,6 +41,7 @@ class Listener:
         *,
         rejoin_grace: float,
         stop_on_foreign: bool,
+        fast: FastPath | None = None,
     ) -> None:
         self.bus = bus
         self.guard = guard
@@ -45,6 +52,10 @@ class Listener:
         self.emit = emit
         self.rejoin_grace = rejoin_grace
         self.stop_on_foreign = stop_on_foreign
+        #: the common case in C (gateway.impl: c), where the bus has a socket it can read
+        self.fast = fast
+        if fast is not None:
+            fast.bind(guard, roster)
         #: whether a halt was asked for already (the run is ending: it is not asked twice)
         self.halting: Callable[[], bool] = lambda: False
 
@@ -78,12 +89,29 @@ class Listener:
             if now >= refresh:
                 self.counters.keepalives += self.out.keepalive(k)
                 refresh = now + keepalive
-            msg = self.bus.recv(timeout=wait)
-            budget.waited(wait, time.perf_counter() - now)
-            if msg is None:
-                if wait == 0.0 and budget.expired:
-                    break
-                continue
+            if self.fast is not None and not self.fast.closed:
+                expired = budget.expired
+                got = self.fast.take(k % K_MODULO, waiting, waiting | (lost - answered), wait,
+                                     overdue + 1 if expired else BATCH)  # fmt: skip
+                budget.waited(wait, time.perf_counter() - now)
+                self.counters.rx_frames += len(got.answered)
+                answered.update(got.answered)
+                waiting.difference_update(got.answered)
+                if expired:  # (the first frame was counted above)
+                    overdue -= max(got.frames - 1, 0)
+                # (a socket error: python-can's own read of it says what it is)
+                msg = got.back if got.why != Why.ERROR else self.bus.recv(timeout=0.0)
+                if msg is None:
+                    if got.why in (Why.NOTHING, Why.CLOSED) and wait == 0.0 and expired:
+                        break
+                    continue
+            else:
+                msg = self.bus.recv(timeout=wait)
+                budget.waited(wait, time.perf_counter() - now)
+                if msg is None:
+                    if wait == 0.0 and budget.expired:
+                        break
+                    continue
             module = self.take(msg, k)
             if module is not None:
                 answered.add(module)

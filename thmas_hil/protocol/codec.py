@@ -192,6 +192,11 @@ class Codec:
         """The data length (bytes) of ``cls``'s frames."""
         return self._layouts[cls].layout.length
 
+    def limits(self, cls: type[Frame]) -> dict[str, tuple[float, float]]:
+        """The DBC's range of each of ``cls``'s fields (what :meth:`encode` takes)."""
+        lay = self._layouts[cls]
+        return {name: lay.layout.limits[i] for name, i, _ in lay.fields if i >= 0}
+
     def is_fd(self, cls: type[Frame]) -> bool:
         """Whether ``cls``'s frames are CAN FD frames on this network."""
         return self._layouts[cls].fd

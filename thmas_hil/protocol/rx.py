@@ -36,6 +36,8 @@ class RxGuard:
         self.recent: deque[Rejected] = deque(maxlen=history)
         self._alive: dict[tuple[type, int], int] = {}
         self._candidate: dict[tuple[type, int], int] = {}
+        #: changes of STATE's alive-counter tracking made here (a mirror knows when to look)
+        self.version = 0
 
     def accept(self, msg: can.Message, step: int | None = None) -> Frame | None:
         """The frame, or ``None`` when it was rejected (and counted). With ``step`` (the
@@ -77,6 +79,8 @@ class RxGuard:
             )
             return None
         alive = getattr(frame, "alive", None)
+        if isinstance(frame, State):
+            self.version += 1
         if alive is not None:
             key = (type(frame), getattr(frame, "module", 0))
             last = self._alive.get(key)
@@ -109,6 +113,23 @@ class RxGuard:
         """Restart alive tracking of one sender (e.g. after it rebooted)."""
         self._alive.pop((cls, module), None)
         self._candidate.pop((cls, module), None)
+        self.version += 1
+
+    def tracking(self, cls: type) -> tuple[dict[int, int], dict[int, int]]:
+        """The alive counter last taken of each sender of ``cls`` frames, and the counters
+        of those whose resynchronisation is pending."""
+        return (
+            {m: a for (c, m), a in self._alive.items() if c is cls},
+            {m: a for (c, m), a in self._candidate.items() if c is cls},
+        )
+
+    def taken_states(self, modules: list[int], alive: list[int]) -> None:
+        """STATE frames that passed every check elsewhere (:mod:`thmas_hil.apps.fastpath`),
+        each with its alive counter exactly one on and no resynchronisation pending: what
+        :meth:`check` would have done with them."""
+        for m, a in zip(modules, alive, strict=True):
+            self._alive[(State, m)] = a
+        self.accepted += len(modules)
 
     def describe(self) -> str:
         """``accepted A, rejected R (reason n, ...)`` for reports."""

@@ -5,6 +5,8 @@
  *
  *   thmas_board_socketcan --iface vcan0 --n 4 --ids 1-4 --x0 0,4,8,15 --w 200
  *       [--offset 0] [--watchdog 0.5] [--heartbeat 1] [--autostart] [--fd]
+ *   thmas_board_socketcan --socket FD ...   (an inherited socket of SocketCAN's frame layout,
+ *       e.g. one end of a rig's socket pair; the boards end when its other end is closed)
  *       [--i-ac A --omega W --ts T --phase P --scale S]   (MMC: w(k) = (w + A sin(W k T + P)) S)
  *       [--duration S]
  *
@@ -23,6 +25,7 @@
 #include <string.h>
 #include <sys/ioctl.h>
 #include <sys/socket.h>
+#include <sys/stat.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -141,9 +144,42 @@ static void on_signal(int sig)
     stopping = 1;
 }
 
+/* the raw CAN socket on `iface` (CAN FD frames too with fd); -1, said, when it cannot be */
+static int open_iface(const char *iface, bool fd)
+{
+    sock = socket(PF_CAN, SOCK_RAW, CAN_RAW);
+    if (sock < 0) {
+        fprintf(stderr, "thmas_board_socketcan: socket(PF_CAN): %s (no SocketCAN in this kernel?)\n",
+                strerror(errno));
+        return -1;
+    }
+    struct ifreq ifr;
+    memset(&ifr, 0, sizeof ifr);
+    snprintf(ifr.ifr_name, sizeof ifr.ifr_name, "%s", iface);
+    if (ioctl(sock, SIOCGIFINDEX, &ifr) < 0) {
+        fprintf(stderr, "thmas_board_socketcan: no interface %s: %s\n", iface, strerror(errno));
+        return -1;
+    }
+    int on = 1; /* CAN FD frames in and out (classic ones still come as CAN_MTU) */
+    if (fd && setsockopt(sock, SOL_CAN_RAW, CAN_RAW_FD_FRAMES, &on, sizeof on) < 0) {
+        fprintf(stderr, "thmas_board_socketcan: CAN FD on %s: %s\n", iface, strerror(errno));
+        return -1;
+    }
+    struct sockaddr_can addr;
+    memset(&addr, 0, sizeof addr);
+    addr.can_family = AF_CAN;
+    addr.can_ifindex = ifr.ifr_ifindex;
+    if (bind(sock, (struct sockaddr *)&addr, sizeof addr) < 0) {
+        fprintf(stderr, "thmas_board_socketcan: bind %s: %s\n", iface, strerror(errno));
+        return -1;
+    }
+    return 0;
+}
+
 static void usage(void)
 {
-    fprintf(stderr, "usage: thmas_board_socketcan --iface IF --n N --ids A-B --x0 X1,X2,... "
+    fprintf(stderr, "usage: thmas_board_socketcan --iface IF | --socket FD --n N --ids A-B "
+                    "--x0 X1,X2,... "
                     "--w W [--offset O] [--watchdog S] [--heartbeat S] [--autostart] [--fd] "
                     "[--i-ac A --omega W --ts T --phase P --scale S] [--duration S]\n");
 }
@@ -151,6 +187,7 @@ static void usage(void)
 int main(int argc, char **argv)
 {
     const char *iface = NULL;
+    long inherited = -1;
     unsigned long n = 0, lo = 0, hi = 0, offset = 0;
     double watchdog = 0.5, heartbeat = 1.0, duration = -1.0;
     bool autostart = false, fd = false;
@@ -172,6 +209,14 @@ int main(int argc, char **argv)
         }
         i++;
         if (!strcmp(a, "--iface")) iface = v;
+        else if (!strcmp(a, "--socket")) {
+            char *end;
+            inherited = strtol(v, &end, 10);
+            if (*v == '\0' || *end != '\0' || inherited < 0 || inherited > 65535) {
+                fprintf(stderr, "thmas_board_socketcan: --socket %s: not a descriptor\n", v);
+                return 2;
+            }
+        }
         else if (!strcmp(a, "--n")) n = strtoul(v, NULL, 10);
         else if (!strcmp(a, "--ids")) {
             if (sscanf(v, "%lu-%lu", &lo, &hi) == 1) hi = lo;
@@ -192,37 +237,28 @@ int main(int argc, char **argv)
             return 2;
         }
     }
-    if (iface == NULL || n < 1 || n > THMAS_MAX_MODULES || lo < 1 || hi < lo || hi > n ||
+    if ((iface == NULL) == (inherited < 0) || n < 1 || n > THMAS_MAX_MODULES || lo < 1 || hi < lo || hi > n ||
         nx != (int)n || offset + n > THMAS_MAX_MODULES) {
-        fprintf(stderr, "thmas_board_socketcan: need --iface, --n 1..127, --ids within 1..N, "
+        fprintf(stderr, "thmas_board_socketcan: need --iface or --socket, --n 1..127, --ids "
+                        "within 1..N, "
                         "--x0 with N values, --offset with N + offset <= 127 (CANopen "
                         "node-IDs)\n");
         return 2;
     }
-    sock = socket(PF_CAN, SOCK_RAW, CAN_RAW);
-    if (sock < 0) {
-        fprintf(stderr, "thmas_board_socketcan: socket(PF_CAN): %s (no SocketCAN in this kernel?)\n",
-                strerror(errno));
-        return 1;
-    }
-    struct ifreq ifr;
-    memset(&ifr, 0, sizeof ifr);
-    snprintf(ifr.ifr_name, sizeof ifr.ifr_name, "%s", iface);
-    if (ioctl(sock, SIOCGIFINDEX, &ifr) < 0) {
-        fprintf(stderr, "thmas_board_socketcan: no interface %s: %s\n", iface, strerror(errno));
-        return 1;
-    }
-    int on = 1; /* CAN FD frames in and out (classic ones still come as CAN_MTU) */
-    if (fd && setsockopt(sock, SOL_CAN_RAW, CAN_RAW_FD_FRAMES, &on, sizeof on) < 0) {
-        fprintf(stderr, "thmas_board_socketcan: CAN FD on %s: %s\n", iface, strerror(errno));
-        return 1;
-    }
-    struct sockaddr_can addr;
-    memset(&addr, 0, sizeof addr);
-    addr.can_family = AF_CAN;
-    addr.can_ifindex = ifr.ifr_ifindex;
-    if (bind(sock, (struct sockaddr *)&addr, sizeof addr) < 0) {
-        fprintf(stderr, "thmas_board_socketcan: bind %s: %s\n", iface, strerror(errno));
+    if (inherited >= 0) {
+        struct stat st;
+        int type = 0;
+        socklen_t size = sizeof type;
+        if (fstat((int)inherited, &st) != 0 || !S_ISSOCK(st.st_mode) ||
+            getsockopt((int)inherited, SOL_SOCKET, SO_TYPE, &type, &size) != 0 ||
+            (type != SOCK_SEQPACKET && type != SOCK_RAW)) {
+            fprintf(stderr, "thmas_board_socketcan: --socket %ld: no open raw CAN socket or "
+                            "socket pair end\n", inherited);
+            return 2;
+        }
+        sock = (int)inherited;
+        iface = "an inherited socket";
+    } else if (open_iface(iface, fd) != 0) {
         return 1;
     }
     double t0 = now_s();
@@ -254,6 +290,9 @@ int main(int argc, char **argv)
         if (r > 0) {
             struct canfd_frame raw;
             ssize_t got = read(sock, &raw, sizeof raw);
+            if (got == 0 || (got < 0 && errno != EINTR && errno != EAGAIN)) {
+                break; /* the other end of an inherited socket is gone */
+            }
             if (got == (ssize_t)CAN_MTU || got == (ssize_t)CANFD_MTU) {
                 thmas_frame_t f;
                 memset(&f, 0, sizeof f);

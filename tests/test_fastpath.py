@@ -1,0 +1,363 @@
+"""The gateway's receive path in C (``gateway.impl: c``, :mod:`thmas_hil.apps.fastpath`)
+against the Python reference: two listeners fed the same datagrams (valid steps, lost,
+repeated, reordered and stale STATEs, non-operational modules, boot-ups, EMCYs, forged frames on
+the gateway's own IDs, corrupted CRCs, lengths and formats, values out of range, datagrams that
+are no frame), step after step with losses and rejoins; every result equal: who answered, the
+roster, the guard's counts and alive tracking, the counters, the events, the frames sent."""
+
+import math
+import random
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.board_scripts import system
+from thmas_hil import config
+from thmas_hil.apps.broadcast import Broadcaster
+from thmas_hil.apps.fastpath import FastPath
+from thmas_hil.apps.listen import Listener
+from thmas_hil.apps.roster import Roster
+from thmas_hil.apps.sender import BusCounters, Sender
+from thmas_hil.assembly import hil_rig
+from thmas_hil.config import BusSpec
+from thmas_hil.errors import ProtocolError
+from thmas_hil.link.messages import Level
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import (
+    GATEWAY_SENDS,
+    K_MODULO,
+    Emcy,
+    FaultCode,
+    Frame,
+    Gain,
+    Heartbeat,
+    NmtState,
+    Reference,
+    State,
+    Sync,
+)
+from thmas_hil.protocol.rx import RxGuard
+from thmas_hil.simulation.simulator import simulate
+from thmas_hil.system import resolve
+from thmas_hil.transport.canbus import kernel_filters
+from thmas_hil.transport.pairbus import PairBus, pack, pair
+
+
+class SlicedBudget:
+    """Lockstep's budget without the clock's evidence: ``limit`` s of waiting in slices."""
+
+    def __init__(self, limit: float = 0.01) -> None:
+        self.left = limit
+
+    @property
+    def expired(self) -> bool:
+        return self.left <= 0.0
+
+    def next_wait(self, cap: float) -> float:
+        return max(min(self.left, cap, 0.005), 0.0)
+
+    def waited(self, asked: float, elapsed: float) -> None:
+        self.left -= min(asked, elapsed)
+
+    def grace(self, seconds: float) -> None:
+        self.left = min(self.left, seconds)
+
+
+@dataclass
+class Side:
+    """One gateway's receive path on one end of a socket pair; the other end feeds it."""
+
+    codec: Codec
+    n: int
+    fast: bool
+    events: list[tuple[Level, str, str]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        mine, self.feed = pair()
+        self.bus = PairBus(mine, "gw", can_filters=kernel_filters(self.codec.gateway_ids()))
+        self.counters = BusCounters()
+        fast = FastPath.on(self.bus, self.codec, self.fast)
+        sender = Sender(self.bus, self.codec, 1, self.counters, self.emit, fast)
+        topology = resolve(system(self.n, True, "bidirectional-ring", False, [0.0] * self.n))
+        self.out = out = Broadcaster(sender, self.n, 10, topology.topology, True)
+        self.roster = Roster(self.n, 10, 3, 2, out, self.emit)
+        self.guard = RxGuard(
+            self.codec, on_reject=lambda r: self.emit(Level.WARNING, "rej", str(r))
+        )
+        own = frozenset(self.codec.ids(*GATEWAY_SENDS))
+        self.listener = Listener(
+            self.bus, self.guard, own, self.roster, out, self.counters, self.emit,
+            rejoin_grace=0.002, stop_on_foreign=False, fast=fast,
+        )  # fmt: skip
+        assert (self.listener.fast is not None) == self.fast
+
+    def emit(self, level: Level, kind: str, text: str, **data: object) -> None:
+        self.events.append((level, kind, text))
+
+    def step(self, k: int, datagrams: list[bytes]) -> set[int]:
+        for d in datagrams:
+            self.feed.send(d)
+        answered = self.listener.collect(k, SlicedBudget(), keepalive=1e9)
+        _, back = self.roster.update(answered)
+        for i in back:
+            self.guard.forget(State, i)
+        return answered
+
+    def sent(self) -> list[bytes]:
+        out = []
+        self.feed.setblocking(False)
+        while True:
+            try:
+                out.append(self.feed.recv(100))
+            except BlockingIOError:
+                return out
+
+    def seen(self) -> dict[str, Any]:
+        g, r = self.guard, self.roster
+        return {
+            "x": [None if math.isnan(v) else v for v in r.x],
+            "n_prev": r.n_prev.tolist(),
+            "answers": r.answers,
+            "nmt": dict(r.nmt),
+            "faults": dict(r.faults),
+            "alive": sorted(r.liveness.alive),
+            "counts": dict(g.counts),
+            "accepted": g.accepted,
+            "alive_gaps": g.alive_gaps,
+            "tracking": g.tracking(State),
+            "counters": self.counters.as_dict() | {"malformed": self.bus.malformed},
+            "events": list(self.events),
+        }
+
+    def close(self) -> None:
+        self.bus.shutdown()
+        self.feed.close()
+
+
+@dataclass
+class Boards:
+    """Frames of N boards, as they go wrong: the generator of the datagrams."""
+
+    codec: Codec
+    n: int
+    rng: random.Random
+    alive: dict[int, int] = field(default_factory=dict)
+
+    def state(self, module: int, k: int, **change: Any) -> can.Message:
+        a = self.alive.get(module, self.rng.randrange(16))
+        a = (a + change.pop("jump", 1)) % 16
+        self.alive[module] = a
+        values = {"x": self.rng.uniform(-100.0, 100.0), "k": k % K_MODULO,
+                  "n_applied": self.rng.choice([-1, 0, 1]), "operational": True,
+                  "safe": False, "fault": False, "alive": a} | change  # fmt: skip
+        x = values.pop("x")
+        msg = self.codec.encode(State(module=module, x=0.0, **values))
+        data = bytearray(msg.data)
+        data[0:4] = struct.pack("<f", x)
+        msg.data = bytearray(self.codec.seal(msg.arbitration_id, bytes(data)))
+        return msg
+
+    def spoilt(self, msg: can.Message) -> bytes:
+        """``msg`` as a datagram, spoilt one way or another (or not)."""
+        how = self.rng.randrange(9)
+        if how == 0:
+            msg.data[self.rng.randrange(len(msg.data))] ^= 1 << self.rng.randrange(8)
+        elif how == 1:
+            msg.data = msg.data[: self.rng.randrange(len(msg.data))]
+            msg.dlc = len(msg.data)
+        elif how == 2:
+            msg.is_fd = not msg.is_fd
+            msg.bitrate_switch = msg.is_fd
+        elif how == 3:
+            msg.is_extended_id = True
+        elif how == 4:
+            return self.rng.randbytes(self.rng.choice([3, 15, 16, 17, 72]))
+        return pack(msg)
+
+    def step(self, k: int, alive: list[int]) -> list[bytes]:
+        """The datagrams of step k: most boards answer, some do not, some go wrong."""
+        out: list[bytes] = []
+        rng = self.rng
+        for m in rng.sample(range(1, self.n + 1), self.n):
+            roll = rng.random()
+            if roll < 0.08:
+                continue  # lost
+            if roll < 0.14:
+                out.append(pack(self.state(m, k, jump=rng.choice([0, 2, 5, 9, 15]))))
+            elif roll < 0.2:
+                out.append(pack(self.state(m, k + rng.choice([-1, 1, 7]))))
+            elif roll < 0.25:
+                out.append(pack(self.state(m, k, operational=False, safe=rng.random() < 0.5)))
+            elif roll < 0.3:
+                out.append(pack(self.state(m, k, x=rng.choice([math.nan, math.inf, 2e6]))))
+            elif roll < 0.38:
+                out.append(self.spoilt(self.state(m, k)))
+            else:
+                out.append(pack(self.state(m, k)))
+            if rng.random() < 0.1:  # a duplicate, or the board's frame again with the next count
+                out.append(pack(self.state(m, k, jump=rng.choice([0, 1]))))
+        for _ in range(rng.choice([0, 0, 0, 1, 3])):
+            out.append(self.other(k))
+        return out
+
+    def other(self, k: int) -> bytes:
+        """A frame that is no STATE: a boot-up or heartbeat, an EMCY, one on the gateway's
+        own IDs, an unknown ID."""
+        m = self.rng.randrange(1, self.n + 1)
+        kind = self.rng.randrange(4)
+        if kind == 0:
+            state = self.rng.choice([NmtState.BOOT_UP, NmtState.OPERATIONAL, NmtState.STOPPED])
+            if state == NmtState.BOOT_UP:
+                self.alive.pop(m, None)
+            return pack(self.codec.encode(Heartbeat(module=m, state=state)))
+        if kind == 1:
+            emcy = Emcy(module=m, error_code=self.rng.choice(list(FaultCode)), error_register=0,
+                        nmt_state=NmtState.OPERATIONAL, k=k % K_MODULO,
+                        alive=self.rng.randrange(16))  # fmt: skip
+            return pack(self.codec.encode(emcy))
+        ids = self.codec.ids(*GATEWAY_SENDS) if kind == 2 else [0x7F0, 0x181 + 120]
+        return pack(can.Message(arbitration_id=self.rng.choice(ids), data=self.rng.randbytes(8),
+                                is_extended_id=False))  # fmt: skip
+
+
+@settings(max_examples=40)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.sampled_from([1, 3, 12, 41]),
+    fd=st.booleans(),
+    steps=st.integers(1, 12),
+)
+def test_the_c_receive_path_takes_what_the_python_path_takes(
+    seed: int, n: int, fd: bool, steps: int
+) -> None:
+    codec = Codec(n, 0, fd=fd)
+    py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
+    boards = Boards(codec, n, random.Random(seed))
+    try:
+        for k in range(steps):
+            datagrams = boards.step(k, sorted(py.roster.liveness.alive))
+            assert c.step(k, datagrams) == py.step(k, datagrams), f"k = {k}"
+            assert c.seen() == py.seen(), f"k = {k}"
+            assert c.sent() == py.sent(), f"k = {k}"
+    finally:
+        py.close()
+        c.close()
+
+
+def test_the_c_path_takes_the_common_case_itself() -> None:
+    """A clean step goes through C alone (none handed back), and the gateway's view is the
+    Python path's."""
+    n = 12
+    codec = Codec(n, 0)
+    py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
+    boards = Boards(codec, n, random.Random(1))
+    try:
+        for k in range(3):
+            frames = [pack(boards.state(m, k)) for m in range(1, n + 1)]
+            assert c.step(k, frames) == py.step(k, frames) == set(range(1, n + 1))
+        assert c.seen() == py.seen()
+        assert c.guard.accepted == 3 * n
+        assert c.guard.version == n  # the first STATE of each module: the Python path's
+    finally:
+        py.close()
+        c.close()
+
+
+def test_a_closed_pair_goes_back_to_the_python_path() -> None:
+    codec = Codec(2, 0)
+    side = Side(codec, 2, fast=True)
+    side.feed.close()
+    assert side.listener.collect(0, SlicedBudget(), keepalive=1e9) == set()
+    fast = side.listener.fast
+    assert fast is not None and fast.closed and side.bus.peer_gone
+    side.bus.shutdown()
+
+
+@pytest.mark.parametrize("size", [1, 15, 17, 71, 73])
+def test_a_datagram_that_is_no_frame_is_counted_and_dropped(size: int) -> None:
+    codec = Codec(2, 0)
+    py, c = Side(codec, 2, fast=False), Side(codec, 2, fast=True)
+    try:
+        for side in (py, c):
+            side.feed.send(bytes(size))
+        assert c.step(0, []) == py.step(0, []) == set()
+        assert c.seen() == py.seen()
+        assert c.bus.malformed == 1
+    finally:
+        py.close()
+        c.close()
+
+
+@pytest.mark.parametrize(("example", "fd", "impl"), [("mmc", False, "c"), ("pumps", True, "c"),
+                                                     ("pumps", False, "python")])  # fmt: skip
+def test_hil_with_the_c_receive_path_equals_the_simulation(
+    example: str, fd: bool, impl: str, request: pytest.FixtureRequest
+) -> None:
+    """Lockstep, the boards in a process of their own (the socket pair): the trajectory is the
+    simulation's bit for bit, with the receive path in C and with the Python reference."""
+    data = request.getfixturevalue(f"{example}_data")
+    data["gateway"] = {"impl": impl}
+    data["can"] = {"fd": fd}
+    cfg = config.parse(data)
+    system_ = resolve(cfg, 600)
+    sim = simulate(system_, heard="float32")
+    with hil_rig(system_, BusSpec("virtual", f"fast-{example}"), boards="process") as rig:
+        assert (rig.gateway.listener.fast is not None) == (impl == "c")
+        got = rig.gateway.run(600)
+    np.testing.assert_array_equal(got.x.astype(np.float32), sim.x.astype(np.float32))
+    np.testing.assert_array_equal(got.active, sim.active)
+    np.testing.assert_array_equal(got.switches(), sim.switches())
+    assert rig.gateway.guard.rejected == 0
+    assert "module_lost" not in [e.kind for e in rig.gateway.events]
+
+
+_sent = st.one_of(
+    st.builds(Sync, segment=st.integers(0, 4), k=st.integers(0, 4096),
+              active_mask=st.integers(0, 2**41)),
+    st.builds(Reference, x_l=st.floats(width=64), m=st.integers(0, 256),
+              sigma=st.integers(0, 600), alive=st.integers(0, 16)),
+    st.builds(Gain, k_fb=st.floats(width=64), n_followers=st.integers(0, 600),
+              topology=st.integers(0, 3), quantised=st.booleans(), alive=st.integers(0, 16)),
+)  # fmt: skip
+
+
+@settings(max_examples=300)
+@given(frame=_sent, fd=st.booleans(), offset=st.sampled_from([0, 7]))
+def test_the_c_senders_put_on_the_wire_what_the_codec_encodes(
+    frame: Sync | Reference | Gain, fd: bool, offset: int
+) -> None:
+    """SYNC, REF and GAIN, valid or with a value outside the DBC (NaN, infinities, one past
+    the range), sent by the C path and by the Python path: the same datagram, or the same
+    refusal (the Python path's ProtocolError: C sends nothing of a frame the DBC refuses)."""
+    py, c = (
+        Side(Codec(12, offset, fd=fd), 12, fast=False),
+        Side(Codec(12, offset, fd=fd), 12, fast=True),
+    )
+    encoded: list[Frame] = []
+    python_encode = c.codec.encode
+
+    def encode(frame: Frame) -> can.Message:
+        encoded.append(frame)
+        return python_encode(frame)
+
+    c.codec.encode = encode  # type: ignore[method-assign]
+    try:
+        outcomes: list[bool | str] = []
+        for side in (py, c):
+            try:
+                outcomes.append(side.out.sender.send(frame))
+            except ProtocolError as e:
+                outcomes.append(str(e))
+        assert outcomes[0] == outcomes[1]
+        assert c.sent() == py.sent()
+        assert not encoded if outcomes[0] is True else encoded == [frame]  # C took it itself
+        assert c.counters.as_dict() == py.counters.as_dict()
+    finally:
+        py.close()
+        c.close()

@@ -1,0 +1,229 @@
+"""The gateway's frames in C where they are most of its step (``apps/c/thmas_gateway.c``,
+through ctypes; ``gateway.impl: c``). In: a module's STATE of the step, every check of
+:class:`~thmas_hil.protocol.rx.RxGuard` passed, its alive counter one on, from an operational
+module, taken without a Python object per frame; every other frame comes back, in arrival
+order, to :meth:`~thmas_hil.apps.listen.Listener.take`. Out: SYNC, REF and GAIN packed, sealed
+and written in one call; a value outside the DBC or a frame the socket does not take at once
+goes to :class:`~thmas_hil.apps.sender.Sender`'s Python path. The Python path stays the
+reference, and C only ever does what it would have done (the differential tests prove the two
+equal).
+
+It uses the bus's socket itself, so it serves a bus with one in SocketCAN's frame layout:
+python-can's ``socketcan`` (the kernel's filters) and the socket pair of boards in a process of
+their own (:class:`~thmas_hil.transport.pairbus.PairBus`, its filters mirrored).
+"""
+
+import ctypes
+import enum
+import time
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import can
+from can.interfaces.socketcan import SocketcanBus
+
+from firmware_model.cboard import HEADERS as BOARD_HEADERS
+from firmware_model.cboard import SOURCE as BOARD_SOURCE
+from firmware_model.cboard import sanitized
+from thmas_hil.apps.roster import Roster
+from thmas_hil.native import CFLAGS, SANITIZE, build
+from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.frames import Frame, Gain, Reference, State, Sync
+from thmas_hil.protocol.rx import RxGuard
+from thmas_hil.transport.pairbus import PairBus, unpack
+
+SOURCE = Path(__file__).parent / "c"
+MODULES = 128
+QUEUE = 256
+RAW = 72
+NONE = 0xFF
+
+
+class Why(enum.IntEnum):
+    """Why a take returned (thmas_listen_why_t)."""
+
+    DONE = 0
+    ALL_LIVE = 1
+    HAND_BACK = 2
+    NOTHING = 3
+    LIMIT = 4
+    CLOSED = 5
+    ERROR = 6
+
+
+class _Gateway(ctypes.Structure):
+    _fields_ = [
+        ("fd", ctypes.c_int),
+        ("n_modules", ctypes.c_uint16),
+        ("id_offset", ctypes.c_uint16),
+        ("fd_network", ctypes.c_bool),
+        ("filtered", ctypes.c_bool),
+        ("keep", ctypes.c_uint8 * 256),
+        ("x", ctypes.c_void_p),
+        ("n_prev", ctypes.c_void_p),
+        ("sync_limits", (ctypes.c_double * 2) * 3),
+        ("ref_limits", (ctypes.c_double * 2) * 4),
+        ("gain_limits", (ctypes.c_double * 2) * 5),
+        ("last", ctypes.c_uint8 * MODULES),
+        ("candidate", ctypes.c_uint8 * MODULES),
+        ("queue", (ctypes.c_uint8 * RAW) * QUEUE),
+        ("size", ctypes.c_uint8 * QUEUE),
+        ("head", ctypes.c_uint16),
+        ("count", ctypes.c_uint16),
+        ("taken", ctypes.c_uint32),
+        ("malformed", ctypes.c_uint32),
+        ("answered", ctypes.c_uint16 * MODULES),
+        ("n_answered", ctypes.c_uint16),
+        ("back", ctypes.c_uint8 * RAW),
+        ("back_size", ctypes.c_uint8),
+    ]
+
+
+_Set = ctypes.c_uint64 * 2
+
+
+@cache
+def library() -> ctypes.CDLL:
+    """The C listener as a shared library (built on first use, with the board core's packing
+    code and CRC; with ``THMAS_C_SANITIZE=1`` under ASan and UBSan, as ``tools/c_check``
+    runs it)."""
+    sources = [SOURCE / "thmas_gateway.c", BOARD_SOURCE / "thmas_board.c",
+               BOARD_SOURCE / "thmas.c"]  # fmt: skip
+    headers = [SOURCE / "thmas_gateway.h", *BOARD_HEADERS]
+    flags = CFLAGS + (SANITIZE if sanitized() else [])
+    name = "libthmas_gateway-asan.so" if sanitized() else "libthmas_gateway.so"
+    lib = ctypes.CDLL(str(build(SOURCE / "build" / name, flags, sources, headers)))
+    lib.thmas_gateway_sizeof.restype = ctypes.c_uint32
+    gw = ctypes.POINTER(_Gateway)
+    d = ctypes.c_double
+    lib.thmas_gateway_init.restype = ctypes.c_bool
+    lib.thmas_gateway_init.argtypes = [gw, ctypes.c_int, ctypes.c_uint16, ctypes.c_uint16,
+                                       ctypes.c_bool]  # fmt: skip
+    lib.thmas_gateway_take.restype = ctypes.c_int
+    lib.thmas_gateway_take.argtypes = [gw, ctypes.c_uint16, _Set, _Set, d, ctypes.c_uint32]
+    for name, values in (("sync", 3), ("ref", 4), ("gain", 5)):
+        send = getattr(lib, f"thmas_send_{name}")
+        send.restype = ctypes.c_int
+        send.argtypes = [gw, *[d] * values]
+    assert lib.thmas_gateway_sizeof() == ctypes.sizeof(_Gateway), "thmas_gateway_t changed"
+    return lib
+
+
+@dataclass
+class Taken:
+    """What one take did: why it returned, the modules that answered in C, frames it took
+    (those and the one handed back), datagrams that were no frame, the frame handed back."""
+
+    why: Why
+    answered: list[int]
+    frames: int
+    malformed: int
+    back: can.Message | None
+
+
+def _bits(modules: set[int]) -> "ctypes.Array[ctypes.c_uint64]":
+    words = [0, 0]
+    for m in modules:
+        words[m // 64] |= 1 << (m % 64)
+    return _Set(*words)
+
+
+class FastPath:
+    """The gateway's frames in C on one bus (see the module's docstring): :meth:`send` for
+    the broadcaster's SYNC, REF and GAIN, :meth:`take` for the listener once :meth:`bind`
+    gave it the guard and the roster it takes for."""
+
+    def __init__(self, bus: PairBus | SocketcanBus, codec: Codec) -> None:
+        sock = bus.sock if isinstance(bus, PairBus) else bus.socket
+        self.bus = bus
+        self.channel = bus.channel
+        self._gib = library()
+        self._g = _Gateway()
+        self._p = ctypes.pointer(self._g)
+        ok = self._gib.thmas_gateway_init(self._p, sock.fileno(), codec.n_modules,
+                                          codec.id_offset, codec.is_fd(State))  # fmt: skip
+        assert ok, f"N = {codec.n_modules} with id_offset {codec.id_offset}: no CANopen network"
+        for name, cls, order in (("sync_limits", Sync, ("segment", "k", "active_mask")),
+                                 ("ref_limits", Reference, ("x_l", "m", "sigma", "alive")),
+                                 ("gain_limits", Gain, ("k_fb", "n_followers", "topology",
+                                                        "quantised", "alive"))):  # fmt: skip
+            limits = codec.limits(cls)
+            for i, field in enumerate(order):
+                getattr(self._g, name)[i][:] = limits[field]
+        ids = bus._ids if isinstance(bus, PairBus) else None
+        if ids is not None:
+            self._g.filtered = True
+            for i in ids:
+                if i < 2048:
+                    self._g.keep[i // 8] |= 1 << (i % 8)
+        self._seen = -1
+        #: the other end of the socket pair is gone (the Python path takes over: it knows)
+        self.closed = False
+
+    @classmethod
+    def on(cls, bus: can.BusABC, codec: Codec, wanted: bool) -> "FastPath | None":
+        """The fast path on ``bus`` when ``wanted`` (``gateway.impl: c``) and the bus has a
+        socket of SocketCAN's frame layout; else ``None`` (the Python path alone)."""
+        if wanted and isinstance(bus, PairBus | SocketcanBus):
+            return cls(bus, codec)
+        return None
+
+    def bind(self, guard: RxGuard, roster: Roster) -> None:
+        """The receive guard whose checks :meth:`take` makes and the roster it writes."""
+        self.guard = guard
+        self.roster = roster
+        self._g.x = roster.x.ctypes.data
+        self._g.n_prev = roster.n_prev.ctypes.data
+
+    def send(self, frame: Frame) -> bool:
+        """``frame`` encoded and written in C, when it is a SYNC, REF or GAIN whose values
+        the DBC takes and the socket takes it at once; ``False`` otherwise (nothing sent: the
+        Python path sends it, retries, or refuses it with its reason)."""
+        if isinstance(frame, Sync):
+            sent = self._gib.thmas_send_sync(self._p, frame.segment, frame.k, frame.active_mask)
+        elif isinstance(frame, Reference):
+            sent = self._gib.thmas_send_ref(self._p, frame.x_l, frame.m, frame.sigma,
+                                            frame.alive)  # fmt: skip
+        elif isinstance(frame, Gain):
+            sent = self._gib.thmas_send_gain(self._p, frame.k_fb, frame.n_followers,
+                                             frame.topology, frame.quantised,
+                                             frame.alive)  # fmt: skip
+        else:
+            return False
+        return bool(sent == 0)
+
+    def _mirror(self) -> None:
+        """The guard's alive-counter tracking of STATE, where the Python path changed it."""
+        if self._seen == self.guard.version:
+            return
+        alive, cand = self.guard.tracking(State)
+        for m in range(1, self.roster.N + 1):
+            self._g.last[m] = alive.get(m, NONE)
+            self._g.candidate[m] = cand.get(m, NONE)
+        self._seen = self.guard.version
+
+    def take(
+        self, k_wire: int, waiting: set[int], want: set[int], timeout: float, limit: int
+    ) -> Taken:
+        """Frames of step ``k_wire`` until a reason to stop (:class:`Why`): what the Python
+        path would have taken of them, taken; the first it would have to decide handed back."""
+        self._mirror()
+        why = Why(self._gib.thmas_gateway_take(self._p, k_wire, _bits(waiting),
+                                              _bits(want), timeout, limit))  # fmt: skip
+        c = self._g
+        answered = list(c.answered[: c.n_answered])
+        if answered:
+            self.guard.taken_states(answered, [c.last[m] for m in answered])
+            self._seen = self.guard.version
+            self.roster.answers += len(answered)
+        back = None
+        if why == Why.HAND_BACK:
+            back = unpack(bytes(c.back[: c.back_size]), time.time(), self.channel)
+        if why == Why.CLOSED:
+            self.closed = True
+            if isinstance(self.bus, PairBus):
+                self.bus.peer_gone = True
+        if c.malformed and isinstance(self.bus, PairBus):
+            self.bus.malformed += c.malformed
+        return Taken(why, answered, c.taken + (back is not None), c.malformed, back)
