@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from tests.board_scripts import system
 from thmas_hil import config
+from thmas_hil.apps import fastpath
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.fastpath import FastPath
 from thmas_hil.apps.listen import Listener
@@ -26,7 +27,7 @@ from thmas_hil.apps.roster import Roster
 from thmas_hil.apps.sender import BusCounters, Sender
 from thmas_hil.assembly import hil_rig
 from thmas_hil.config import BusSpec
-from thmas_hil.errors import ProtocolError
+from thmas_hil.errors import ProtocolError, ThmasError
 from thmas_hil.link.messages import Level
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
@@ -361,3 +362,20 @@ def test_the_c_senders_put_on_the_wire_what_the_codec_encodes(
     finally:
         py.close()
         c.close()
+
+
+def test_without_a_c_compiler_the_gateway_says_so_and_runs_the_python_path(
+    pumps_data: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def no_compiler() -> None:
+        raise ThmasError("cannot build libthmas_gateway-0.so: gcc: No such file or directory")
+
+    monkeypatch.setattr(fastpath, "library", no_compiler)
+    cfg = config.parse(pumps_data)
+    with hil_rig(resolve(cfg, 30), BusSpec("virtual", "no-cc"), boards="process") as rig:
+        assert rig.gateway.fast is None and rig.gateway.listener.fast is None
+        (said,) = [w for w in rig.gateway.warnings if w.startswith("gateway.impl: c")]
+        assert "gcc" in said and said.endswith("the Python path takes every frame")
+        traj = rig.gateway.run(30)
+    assert traj.steps == 30 and rig.gateway.answers > 0
+    assert [e.text for e in rig.gateway.events if e.kind == "gateway_impl"] == [said]

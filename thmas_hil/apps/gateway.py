@@ -35,7 +35,7 @@ from thmas_hil.apps.roster import Roster
 from thmas_hil.apps.sender import BusCounters, Sender
 from thmas_hil.apps.watch import SupervisorWatch
 from thmas_hil.config import MmcPlant
-from thmas_hil.errors import HaltError
+from thmas_hil.errors import HaltError, ThmasError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.link.presence import RUN_END
 from thmas_hil.protocol.bustime import BitRates
@@ -107,7 +107,14 @@ class Gateway:
         self.k = 0
         self.boards = boards
         #: the frames most of a step is, in C (gateway.impl: c, on a socket it can use)
-        self.fast = FastPath.on(bus, self.codec, gw.impl == "c")
+        self.fast: FastPath | None = None
+        unbuilt = None
+        try:
+            self.fast = FastPath.on(bus, self.codec, gw.impl == "c")
+        except ThmasError as e:  # (no C compiler here): the reference path, said before step 0
+            unbuilt = (
+                f"gateway.impl: c: {str(e).splitlines()[0]}; the Python path takes every frame"
+            )
         sender = Sender(bus, self.codec, gw.send_attempts, self.counters, self.emit, self.fast)
         self.out = Broadcaster(sender, self.N, self.M, system.topology, cfg.control.quantised)
         self.watch = SupervisorWatch(gw.supervisor_timeout, self.out, self.counters, self.emit)
@@ -143,8 +150,15 @@ class Gateway:
         self.running = True
         self._stop: Callable[[], bool] = lambda: False
         self.clock = clock_for(cfg, self.mode, self.codec, rates, boards)
-        #: warnings about this run's timing, said before step 0
-        self.warnings = list(self.clock.warnings)
+        #: what is said before step 0 (event kind, warning): the timing's, the C path's
+        self.said_first = [("timing", w) for w in self.clock.warnings] + (
+            [("gateway_impl", unbuilt)] if unbuilt else []
+        )
+
+    @property
+    def warnings(self) -> list[str]:
+        """Warnings about this run (its timing, its C path), said before step 0."""
+        return [w for _, w in self.said_first]
 
     @property
     def source(self) -> CommandSource:
@@ -328,8 +342,8 @@ class Gateway:
         reason = "end of run"
         self._stop = stop
         try:
-            for w in self.warnings:
-                self.emit(Level.WARNING, "timing", w)
+            for kind, w in self.said_first:
+                self.emit(Level.WARNING, kind, w)
             self.start()
             for note in self.clock.enter():
                 self.emit(Level.INFO, "realtime", note)
