@@ -84,7 +84,8 @@ class Side:
         self.bus = PairBus(mine, "gw", can_filters=kernel_filters(self.codec.gateway_ids()))
         self.counters = BusCounters()
         fast = FastPath.on(self.bus, self.codec, self.fast)
-        sender = Sender(self.bus, self.codec, 1, self.counters, self.emit, fast)
+        sender = Sender(self.bus, self.codec, 1, self.counters, self.emit,
+                        fast.send if fast is not None else None)  # fmt: skip
         topology = resolve(system(self.n, True, "bidirectional-ring", False, [0.0] * self.n))
         self.out = out = Broadcaster(sender, self.n, 10, topology.topology, True)
         self.roster = Roster(self.n, 10, 3, 2, out, self.emit)

@@ -115,7 +115,8 @@ class Gateway:
             unbuilt = (
                 f"gateway.impl: c: {str(e).splitlines()[0]}; the Python path takes every frame"
             )
-        sender = Sender(bus, self.codec, gw.send_attempts, self.counters, self.emit, self.fast)
+        sender = Sender(bus, self.codec, gw.send_attempts, self.counters, self.emit,
+                        self.fast.send if self.fast is not None else None)  # fmt: skip
         self.out = Broadcaster(sender, self.N, self.M, system.topology, cfg.control.quantised)
         self.watch = SupervisorWatch(gw.supervisor_timeout, self.out, self.counters, self.emit)
         self.desk = CommandDesk(

@@ -5,7 +5,6 @@ raising."""
 import errno
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING
 
 import can
 
@@ -13,9 +12,6 @@ from thmas_hil.link.messages import Level
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Frame
 from thmas_hil.transport import canbus
-
-if TYPE_CHECKING:
-    from thmas_hil.apps.fastpath import FastPath
 
 
 @dataclass
@@ -61,20 +57,20 @@ class Sender:
         attempts: int,
         counters: BusCounters,
         emit: Callable[..., None],
-        fast: "FastPath | None" = None,
+        fast: Callable[[Frame], bool] | None = None,
     ) -> None:
         self.bus = bus
         self.codec = codec
         self.attempts = attempts
         self.counters = counters
         self.emit = emit
-        #: SYNC, REF and GAIN encoded and written in C (gateway.impl: c) when the socket
-        #: takes them at once; what it does not take goes this way
+        #: sends a frame in C when it can (:meth:`thmas_hil.apps.fastpath.FastPath.send`,
+        #: gateway.impl: c): what it does not send goes this way
         self.fast = fast
 
     def send(self, frame: Frame) -> bool:
         """Send one frame; ``False`` (counted and reported) when every attempt failed."""
-        if self.fast is not None and self.fast.send(frame):
+        if self.fast is not None and self.fast(frame):
             self.counters.tx_frames += 1
             return True
         retried, last = canbus.send(self.bus, self.codec.encode(frame), self.attempts)
