@@ -19,11 +19,11 @@ from pathlib import Path
 import can
 
 from firmware_model.interface import Board, BoardCounters, BoardSpec, Measure
+from thmas_hil.algorithm.plant import Plant
 from thmas_hil.config import Config
 from thmas_hil.errors import ThmasError
 from thmas_hil.native import CFLAGS, SANITIZE, build
 from thmas_hil.protocol.frames import FaultCode, NmtState
-from thmas_hil.system import plant_for
 
 SOURCE = Path(__file__).parent / "c"
 #: what the core's sources include (a change to any of them rebuilds it)
@@ -235,20 +235,25 @@ def socketcan_program() -> Path:
 
 
 def socketcan_command(
-    cfg: Config, ids: list[int], *, iface: str | None = None, socket: int | None = None
+    cfg: Config,
+    plant: Plant,
+    ids: list[int],
+    *,
+    iface: str | None = None,
+    socket: int | None = None,
 ) -> list[str]:
-    """The program and its arguments for boards ``ids`` (a contiguous range) of ``cfg``, on
-    SocketCAN interface ``iface`` or on the inherited ``socket`` (a descriptor of SocketCAN's
-    frame layout, such as one end of a rig's socket pair)."""
+    """The program and its arguments for boards ``ids`` (a contiguous range) of ``cfg``,
+    driving ``plant`` (the resolved system's), on SocketCAN interface ``iface`` or on the
+    inherited ``socket`` (a descriptor of SocketCAN's frame layout, such as one end of a rig's
+    socket pair)."""
     if ids != list(range(ids[0], ids[-1] + 1)):
         raise ThmasError(f"--ids {ids}: the C board program takes a contiguous range, e.g. 1-4")
-    p = plant_for(cfg)
     mc = cfg.modules
     where = ["--iface", iface] if socket is None else ["--socket", str(socket)]
     args = [str(socketcan_program()), *where, "--n", str(cfg.system.N),
             "--ids", f"{ids[0]}-{ids[-1]}", "--x0", ",".join(map(repr, cfg.initial.x)),
-            "--w", repr(p.i_dc), "--scale", repr(p.scale), "--i-ac", repr(p.i_ac),
-            "--omega", repr(p.omega), "--ts", repr(p.Ts), "--phase", repr(p.phase),
+            "--w", repr(plant.i_dc), "--scale", repr(plant.scale), "--i-ac", repr(plant.i_ac),
+            "--omega", repr(plant.omega), "--ts", repr(plant.Ts), "--phase", repr(plant.phase),
             "--offset", str(cfg.can.id_offset), "--watchdog", repr(mc.watchdog),
             "--heartbeat", repr(mc.heartbeat)]  # fmt: skip
     return args + (["--autostart"] if mc.autostart else []) + (["--fd"] if cfg.can.fd else [])

@@ -40,7 +40,7 @@ from typing import Any, Literal
 import can
 
 from firmware_model.board import ModuleBoard
-from firmware_model.cboard import CBoard
+from firmware_model.cboard import CBoard, socketcan_command
 from firmware_model.faults import FaultInjector
 from firmware_model.interface import Board, BoardSpec
 from thmas_hil.algorithm.plant import Plant
@@ -570,12 +570,17 @@ def rack_process(
 
 
 @contextmanager
-def native_process(command: list[str], sock: socket.socket, priority: int | None) -> Iterator[int]:
-    """C boards as their own program (``firmware_model/c/host``: the core, nothing of Python
-    between their frames) on ``sock``, one end of a socket pair whose other end is the
-    gateway's, at SCHED_FIFO ``priority`` where permitted; yields the program's process id once
-    the boards are powered on (boot-up sent). They keep real time as boards on a bus do (no
-    evidence: real time charges the wall clock) and end when the gateway's end is closed."""
+def native_process(
+    cfg: Config, plant: Plant, sock: socket.socket, priority: int | None
+) -> Iterator[int]:
+    """Every board of ``cfg`` (driving ``plant``) in C as their own program
+    (``firmware_model/c/host``: the core, nothing of Python between their frames) on ``sock``,
+    one end of a socket pair whose other end is the gateway's, at SCHED_FIFO ``priority`` where
+    permitted; yields the program's process id once the boards are powered on (boot-up sent).
+    They keep real time as boards on a bus do (no evidence: real time charges the wall clock)
+    and end when the gateway's end is closed."""
+    ids = list(range(1, cfg.system.N + 1))
+    command = socketcan_command(cfg, plant, ids, socket=sock.fileno())
     proc = subprocess.Popen(
         command, pass_fds=(sock.fileno(),), stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,

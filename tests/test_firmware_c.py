@@ -168,7 +168,7 @@ def test_the_socketcan_program_builds_and_says_what_it_needs() -> None:
     """The standalone board program builds with the strict flags; without a usable interface
     it fails in one line, never silently (this host's kernel may have no SocketCAN at all)."""
     cfg = system(4, True, "ring", False, [100.0, 104.0, 96.0, 101.0])
-    cmd = socketcan_command(cfg, [1, 2, 3, 4], iface="nonexistent0")
+    cmd = socketcan_command(cfg, plant_for(cfg), [1, 2, 3, 4], iface="nonexistent0")
     done = subprocess.run(
         [*cmd, "--duration", "0.1"], capture_output=True, text=True, timeout=30, check=False
     )
@@ -185,7 +185,7 @@ def test_the_socketcan_program_builds_and_says_what_it_needs() -> None:
         )  # fmt: skip
         assert wrong.returncode == 2 and f"--socket {fd}: no" in wrong.stderr, wrong.stderr
     with pytest.raises(ThmasError, match="contiguous range"):
-        socketcan_command(cfg, [1, 3], iface="vcan0")
+        socketcan_command(cfg, plant_for(cfg), [1, 3], iface="vcan0")
 
 
 def test_the_core_fits_a_cortex_m4() -> None:

@@ -26,6 +26,7 @@ from firmware_model.rack import (
     rack_thread,
     rig_boards,
 )
+from thmas_hil.algorithm.plant import Plant
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.config import BusSpec, Config
@@ -58,13 +59,18 @@ __all__ = [
 
 
 def native_boards(
-    cfg: Config, bus: BusSpec, ids: list[int], impl: str | None, duration: float | None
+    cfg: Config,
+    plant: Plant,
+    bus: BusSpec,
+    ids: list[int],
+    impl: str | None,
+    duration: float | None,
 ) -> list[str] | None:
     """The command that runs boards ``ids`` as the standalone C program, when the C core is
     asked for on SocketCAN (``None`` otherwise: the boards run in this process)."""
     if (impl or cfg.modules.impl) != "c" or bus.interface != "socketcan" or not bus.channel:
         return None
-    cmd = socketcan_command(cfg, ids, iface=bus.channel)
+    cmd = socketcan_command(cfg, plant, ids, iface=bus.channel)
     return cmd + (["--duration", repr(duration)] if duration is not None else [])
 
 
@@ -187,9 +193,7 @@ def _attach_boards(
         return handle, None, None, None
     if native:
         assert isinstance(reach, socket.socket)
-        command = socketcan_command(system.config, list(range(1, system.N + 1)),
-                                    socket=reach.fileno())  # fmt: skip
-        pid = stack.enter_context(native_process(command, reach, priority))
+        pid = stack.enter_context(native_process(system.config, system.plant, reach, priority))
         stack.callback(mine.shutdown, socket.SHUT_WR)  # (the boards end with it)
         return handle, None, pid, None
     boards = rack_spec(system.config, range(1, system.N + 1), system.plant)

@@ -46,12 +46,13 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise config.ConfigError(str(e)) from None
     bus_name, kwargs = resolve_bus(args, cfg, "virtual:thmas")
-    native = native_boards(cfg, bus_name, ids, args.impl, args.duration)
+    plant = plant_for(cfg)
+    native = native_boards(cfg, plant, bus_name, ids, args.impl, args.duration)
     if native is not None:  # the C boards on SocketCAN: the standalone program itself
         print(f"modules {ids[0]}..{ids[-1]}: {' '.join(native)}", file=sys.stderr, flush=True)
         os.execv(native[0], native)
     stop = StopFlag().install()
-    rack = module_rack(rack_spec(cfg, ids, plant_for(cfg), args.impl), bus_name, **kwargs)
+    rack = module_rack(rack_spec(cfg, ids, plant, args.impl), bus_name, **kwargs)
     bus = rack.bus
     deadline = None if args.duration is None else time.monotonic() + args.duration
     print(
