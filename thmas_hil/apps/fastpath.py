@@ -71,7 +71,6 @@ class _Gateway(ctypes.Structure):
         ("size", ctypes.c_uint8 * QUEUE),
         ("head", ctypes.c_uint16),
         ("count", ctypes.c_uint16),
-        ("taken", ctypes.c_uint32),
         ("malformed", ctypes.c_uint32),
         ("answered", ctypes.c_uint16 * MODULES),
         ("n_answered", ctypes.c_uint16),
@@ -112,14 +111,17 @@ def library() -> ctypes.CDLL:
 
 @dataclass
 class Taken:
-    """What one take did: why it returned, the modules that answered in C, frames it took
-    (those and the one handed back), datagrams that were no frame, the frame handed back."""
+    """What one take did: why it returned, the modules that answered in C (a frame each), the
+    frame handed back."""
 
     why: Why
     answered: list[int]
-    frames: int
-    malformed: int
     back: can.Message | None
+
+    @property
+    def frames(self) -> int:
+        """Frames the take consumed: those taken in C and the one handed back."""
+        return len(self.answered) + (self.back is not None)
 
 
 def _bits(modules: set[int]) -> "ctypes.Array[ctypes.c_uint64]":
@@ -138,10 +140,10 @@ class FastPath:
         sock = bus.sock if isinstance(bus, PairBus) else bus.socket
         self.bus = bus
         self.channel = bus.channel
-        self._gib = library()
+        self._lib = library()
         self._g = _Gateway()
         self._p = ctypes.pointer(self._g)
-        ok = self._gib.thmas_gateway_init(self._p, sock.fileno(), codec.n_modules,
+        ok = self._lib.thmas_gateway_init(self._p, sock.fileno(), codec.n_modules,
                                           codec.id_offset, codec.is_fd(State))  # fmt: skip
         assert ok, f"N = {codec.n_modules} with id_offset {codec.id_offset}: no CANopen network"
         for name, cls, order in (("sync_limits", Sync, ("segment", "k", "active_mask")),
@@ -181,12 +183,12 @@ class FastPath:
         the DBC takes and the socket takes it at once; ``False`` otherwise (nothing sent: the
         Python path sends it, retries, or refuses it with its reason)."""
         if isinstance(frame, Sync):
-            sent = self._gib.thmas_send_sync(self._p, frame.segment, frame.k, frame.active_mask)
+            sent = self._lib.thmas_send_sync(self._p, frame.segment, frame.k, frame.active_mask)
         elif isinstance(frame, Reference):
-            sent = self._gib.thmas_send_ref(self._p, frame.x_l, frame.m, frame.sigma,
+            sent = self._lib.thmas_send_ref(self._p, frame.x_l, frame.m, frame.sigma,
                                             frame.alive)  # fmt: skip
         elif isinstance(frame, Gain):
-            sent = self._gib.thmas_send_gain(self._p, frame.k_fb, frame.n_followers,
+            sent = self._lib.thmas_send_gain(self._p, frame.k_fb, frame.n_followers,
                                              frame.topology, frame.quantised,
                                              frame.alive)  # fmt: skip
         else:
@@ -209,13 +211,12 @@ class FastPath:
         """Frames of step ``k_wire`` until a reason to stop (:class:`Why`): what the Python
         path would have taken of them, taken; the first it would have to decide handed back."""
         self._mirror()
-        why = Why(self._gib.thmas_gateway_take(self._p, k_wire, _bits(waiting),
+        why = Why(self._lib.thmas_gateway_take(self._p, k_wire, _bits(waiting),
                                               _bits(want), timeout, limit))  # fmt: skip
         c = self._g
         answered = list(c.answered[: c.n_answered])
         if answered:
-            self.guard.taken_states(answered, [c.last[m] for m in answered])
-            self._seen = self.guard.version
+            self.guard.taken_states(answered, [c.last[m] for m in answered])  # (no new version)
             self.roster.answers += len(answered)
         back = None
         if why == Why.HAND_BACK:
@@ -226,4 +227,4 @@ class FastPath:
                 self.bus.peer_gone = True
         if c.malformed and isinstance(self.bus, PairBus):
             self.bus.malformed += c.malformed
-        return Taken(why, answered, c.taken + (back is not None), c.malformed, back)
+        return Taken(why, answered, back)

@@ -153,7 +153,7 @@ static thmas_listen_why_t fill(thmas_gateway_t *l, double timeout)
 thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint64_t *waiting,
                                      uint64_t *want, double timeout, uint32_t limit)
 {
-    l->taken = l->malformed = 0u;
+    l->malformed = 0u;
     l->n_answered = 0u;
     l->back_size = 0u;
     if (empty(want)) {
@@ -187,7 +187,6 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
             l->x[module - 1u] = (double)s.x;
             l->n_prev[module - 1u] = s.n_applied;
             l->answered[l->n_answered++] = module;
-            l->taken++;
             clear(waiting, module);
             clear(want, module);
         }

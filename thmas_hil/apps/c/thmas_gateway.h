@@ -59,9 +59,9 @@ typedef struct {
     uint8_t queue[THMAS_LISTEN_QUEUE][THMAS_LISTEN_RAW];
     uint8_t size[THMAS_LISTEN_QUEUE];
     uint16_t head, count;
-    /* the call's results: frames taken in C (and datagrams that were no frame, dropped), the
-       modules that answered in C (in order), the frame handed back */
-    uint32_t taken, malformed;
+    /* the call's results: datagrams that were no frame (dropped), the modules that answered
+       in C (in order: one frame each), the frame handed back */
+    uint32_t malformed;
     uint16_t answered[THMAS_LISTEN_MODULES];
     uint16_t n_answered;
     uint8_t back[THMAS_LISTEN_RAW];
