@@ -226,8 +226,10 @@ class CBoard(Board):
 
 
 def socketcan_program() -> Path:
-    """The standalone SocketCAN board program (``firmware_model/c/host/``), built on first use."""
+    """The standalone SocketCAN board program (``firmware_model/c/host/``), built on first use
+    (under ASan + UBSan where the core is, ``tools/c_check``)."""
     flags = [f for f in CFLAGS if f not in ("-fPIC", "-shared")] + ["-D_DEFAULT_SOURCE"]
+    flags += SANITIZE if sanitized() else []
     sources = [SOURCE / "host" / "thmas_board_socketcan.c", SOURCE / "thmas_board.c",
                SOURCE / "thmas.c"]  # fmt: skip
     return build(SOURCE / "build" / "thmas_board_socketcan", flags, sources,
@@ -241,11 +243,14 @@ def socketcan_command(
     *,
     iface: str | None = None,
     socket: int | None = None,
+    rig: tuple[int, int] | None = None,
 ) -> list[str]:
     """The program and its arguments for boards ``ids`` (a contiguous range) of ``cfg``,
     driving ``plant`` (the resolved system's), on SocketCAN interface ``iface`` or on the
     inherited ``socket`` (a descriptor of SocketCAN's frame layout, such as one end of a rig's
-    socket pair)."""
+    socket pair); ``rig``: the inherited descriptor of the gateway's
+    :meth:`~thmas_hil.transport.evidence.RackProgress.in_file` and the gateway's process id
+    (the boards keep time as a rig's, :mod:`firmware_model.rack`)."""
     if ids != list(range(ids[0], ids[-1] + 1)):
         raise ThmasError(f"--ids {ids}: the C board program takes a contiguous range, e.g. 1-4")
     mc = cfg.modules
@@ -256,6 +261,8 @@ def socketcan_command(
             "--omega", repr(plant.omega), "--ts", repr(plant.Ts), "--phase", repr(plant.phase),
             "--offset", str(cfg.can.id_offset), "--watchdog", repr(mc.watchdog),
             "--heartbeat", repr(mc.heartbeat)]  # fmt: skip
+    if rig is not None:
+        args += ["--progress", str(rig[0]), "--gateway", str(rig[1])]
     return args + (["--autostart"] if mc.autostart else []) + (["--fd"] if cfg.can.fd else [])
 
 

@@ -16,7 +16,9 @@ silences of a gateway that is still there (starved by a busy host, or holding it
 boards tell them (when their watchdog was last fed: :attr:`Board.fed_at`). Their watchdog then
 trips only when the gateway's thread or process has halted or gone; a SYNC that a
 later one waiting in the same queue supersedes is skipped (the boards were stopped while the
-gateway went on: they resume at the present step instead of replaying the past).
+gateway went on: they resume at the present step instead of replaying the past). C boards
+without faults on a rig's socket pair are their own program instead (:func:`native_process`),
+which keeps a rig's time in the same way (``firmware_model/c/host/thmas_board_socketcan.c``).
 """
 
 import contextlib
@@ -571,21 +573,27 @@ def rack_process(
 
 @contextmanager
 def native_process(
-    cfg: Config, plant: Plant, sock: socket.socket, priority: int | None
-) -> Iterator[int]:
+    cfg: Config, plant: Plant, sock: socket.socket, priority: int | None, *, linked: bool
+) -> Iterator[tuple[int, BoardsEvidence | None]]:
     """Every board of ``cfg`` (driving ``plant``) in C as their own program
     (``firmware_model/c/host``: the core, nothing of Python between their frames) on ``sock``,
     one end of a socket pair whose other end is the gateway's, at SCHED_FIFO ``priority`` where
-    permitted; yields the program's process id once the boards are powered on (boot-up sent).
-    They keep real time as boards on a bus do (no evidence: real time charges the wall clock)
-    and end when the gateway's end is closed."""
+    permitted; yields the program's process id once the boards are powered on (boot-up sent)
+    and, when ``linked`` (a rig whose gateway is this process), the evidence of their progress
+    (they keep time as :class:`ModuleRack` does in a rig; unlinked, as boards on a bus do).
+    They end when the gateway's end is closed."""
     ids = list(range(1, cfg.system.N + 1))
-    command = socketcan_command(cfg, plant, ids, socket=sock.fileno())
+    progress, shared = RackProgress.in_file() if linked else (None, None)
+    rig = None if shared is None else (shared, os.getpid())
+    command = socketcan_command(cfg, plant, ids, socket=sock.fileno(), rig=rig)
+    inherited = (sock.fileno(),) if shared is None else (sock.fileno(), shared)
     proc = subprocess.Popen(
-        command, pass_fds=(sock.fileno(),), stdin=subprocess.DEVNULL,
+        command, pass_fds=inherited, stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    sock.close()  # the program has its own copy
+    sock.close()  # the program has its own copies
+    if shared is not None:
+        os.close(shared)
     assert proc.stderr is not None
     try:
         if priority is not None:
@@ -595,7 +603,11 @@ def native_process(
         if proc.poll() is not None:
             raise ThmasError(f"the C boards' program ended at start: {banner or proc.returncode}")
         log.info("%s", banner)
-        yield proc.pid
+        pid = proc.pid
+        yield (
+            pid,
+            None if progress is None else BoardsEvidence(progress, lambda: process_halted(pid)),
+        )
     finally:
         try:
             _, said = proc.communicate(timeout=5)

@@ -27,7 +27,7 @@ from thmas_hil.protocol.codec import Codec
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing.campaign import emulated_rig
-from thmas_hil.transport.pairbus import PairBus, pair
+from thmas_hil.transport.pairbus import PairBus, pack, pair
 
 #: a classic CAN bus of 1 Mbit/s (its data rate is not used: no frame is CAN FD)
 CLASSIC = BitRates(1_000_000, 5_000_000)
@@ -242,9 +242,10 @@ def test_realtime_boards_run_in_their_own_process(pumps_data: dict[str, Any]) ->
 def test_realtime_c_boards_are_their_own_program_and_end_with_the_rig(
     pumps_data: dict[str, Any],
 ) -> None:
-    """In real time C boards without faults on the socket pair are the C program itself
-    (nothing of Python between their frames): they answer every step, with the gateway's
-    frames in C too, and end when the gateway's end of the pair closes."""
+    """C boards without faults on the socket pair are the C program itself (nothing of Python
+    between their frames; lockstep's: tests/test_evidence.py): in real time they answer every
+    step, with the gateway's frames in C too, and end when the gateway's end of the pair
+    closes."""
     pumps_data["modules"] = pumps_data.get("modules", {}) | {"impl": "c"}
     cfg = _realtime(pumps_data, 0.002)
     with hil_rig(resolve(cfg, 200), BusSpec("virtual", "rt-native")) as r:
@@ -306,6 +307,12 @@ def test_pair_bus_drops_junk_and_sees_its_peer_go() -> None:
         a.send(b"not a frame")
         a.send(b"\x00" * 4 + b"\x09" + b"\x00" * 11)  # length 9 in a classic frame
         assert bus.recv(0.2) is None and bus.malformed == 2
+        # junk ends no receive, not even one that does not wait: the frame queued behind it
+        # is read (as the C receive path reads it)
+        a.send(b"junk")
+        a.send(pack(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False)))
+        got = bus.recv(0.0)
+        assert got is not None and got.arbitration_id == 0x181 and bus.malformed == 3
         a.shutdown(socket.SHUT_WR)
         assert bus.recv(0.2) is None and bus.peer_gone
     finally:
@@ -327,7 +334,9 @@ def test_pair_bus_keeps_to_its_ids() -> None:
     try:
         for ident in (0x402, 0x401):
             left.send(can.Message(arbitration_id=ident, data=b"\x01", is_extended_id=False))
-        got = right.recv(1.0)
+        # (a socket pair queues a datagram as it is sent) what it filters out ends no
+        # receive, not even one that does not wait
+        got = right.recv(0.0)
         assert got is not None and got.arbitration_id == 0x401
         assert right.recv(0.1) is None
     finally:

@@ -11,6 +11,7 @@ import json
 import multiprocessing
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -24,18 +25,28 @@ import can
 import numpy as np
 import pytest
 
-from firmware_model.rack import ModuleRack, RigLink, rack_spec, thread_link
+from firmware_model.cboard import socketcan_command
+from firmware_model.rack import ModuleRack, RigLink, rack_process, rack_spec, thread_link
 from tests.conftest import ROOT
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.config import BusSpec
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import Gain, Reference, Sync, TopologyCode
+from thmas_hil.protocol.frames import (
+    Emcy,
+    FaultCode,
+    Gain,
+    Reference,
+    State,
+    Sync,
+    TopologyCode,
+)
 from thmas_hil.results.rerun_recorder import RerunRecorder, read_recording, recorded_followers
 from thmas_hil.runner import run_system
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import plant_for, resolve
 from thmas_hil.transport.evidence import TRANSIT, BoardsEvidence, RackProgress, process_halted
+from thmas_hil.transport.pairbus import PairBus, pair
 
 
 class StarvedRack(can.BusABC):
@@ -209,22 +220,49 @@ def test_one_deaf_board_is_no_silence_of_the_gateway(pumps_data: dict[str, Any])
         assert rack.excused == 0.0
 
 
+def boards_process() -> int:
+    """The process id of this process's emulated boards: the rack's process (``modules``) or
+    the C boards' own program."""
+    racks = [p.pid for p in multiprocessing.active_children() if p.name == "modules"]
+    programs = [
+        int(d.name)
+        for d in Path("/proc").iterdir()
+        if d.name.isdigit() and _child(d) and b"thmas_board_socketcan" in _read(d / "cmdline")
+    ]
+    (pid,) = [p for p in racks if p is not None] + programs
+    return pid
+
+
+def _read(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError:  # (a process that ended meanwhile)
+        return b""
+
+
+def _child(proc: Path) -> bool:
+    stat = _read(proc / "stat")
+    return stat != b"" and int(stat[stat.rfind(b")") + 2 :].split()[1]) == os.getpid()
+
+
+@pytest.mark.parametrize("impl", ["python", "c"])
 def test_a_halted_boards_process_is_lost_and_rejoins(
-    tmp_path: Path, pumps_data: dict[str, Any]
+    tmp_path: Path, pumps_data: dict[str, Any], impl: str
 ) -> None:
-    """``run`` with the boards in a process of their own, that process alone stopped (SIGSTOP:
-    it halted, which is evidence) for 3 s: every module is lost, and back once it runs again
-    (the boards resume at the present step); the run's summary says so."""
+    """``run`` with the boards in a process of their own (the rack's, or the C boards' own
+    program), that process alone stopped (SIGSTOP: it halted, which is evidence) for 3 s: every
+    module is lost, and back once it runs again (the boards resume at the present step); the
+    run's summary says so."""
     pumps_data["gateway"] = {"step_timeout": 0.2}
+    pumps_data["modules"] = {"impl": impl}
     stopped = threading.Event()
 
     def freeze(t: Any) -> None:
         if t.k == 100 and not stopped.is_set():
-            (boards,) = [p for p in multiprocessing.active_children() if p.name == "modules"]
-            assert boards.pid is not None
-            os.kill(boards.pid, signal.SIGSTOP)
+            boards = boards_process()
+            os.kill(boards, signal.SIGSTOP)
             stopped.set()
-            threading.Timer(3.0, os.kill, (boards.pid, signal.SIGCONT)).start()
+            threading.Timer(3.0, os.kill, (boards, signal.SIGCONT)).start()
 
     (result,) = run_system(
         config.parse(pumps_data),
@@ -348,14 +386,15 @@ def test_a_recorder_that_dies_fails_the_run(
     assert result.stopped  # the loop did not outrun a recorder that was gone
 
 
-def test_a_whole_rig_frozen_twice_loses_nothing(tmp_path: Path) -> None:
-    """``thmas-hil run`` (boards in a process of their own) frozen whole (SIGSTOP of every
-    process of its session) twice while it steps: nothing is lost, the recording is the
-    simulator's bit for bit."""
-    steps = 6000
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_a_whole_rig_frozen_twice_loses_nothing(tmp_path: Path, impl: str) -> None:
+    """``thmas-hil run`` (boards in a process of their own: the rack's, or the C boards' own
+    program) frozen whole (SIGSTOP of every process of its session) twice while it steps:
+    nothing is lost, the recording is the simulator's bit for bit."""
+    steps = 6000 if impl == "python" else 20000  # (C boards step faster: still running)
     proc = subprocess.Popen(
         [sys.executable, "-m", "thmas_hil.cli", "run", "config/pumps.yaml", "--boards",
-         "process", "--steps", str(steps), "--out", str(tmp_path / "run")],
+         "process", "--impl", impl, "--steps", str(steps), "--out", str(tmp_path / "run")],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         start_new_session=True,
     )  # fmt: skip
@@ -374,3 +413,161 @@ def test_a_whole_rig_frozen_twice_loses_nothing(tmp_path: Path) -> None:
     got = recorded_followers(tmp_path / "run" / "recording.rrd", 4)
     sim = simulate(resolve(config.load(ROOT / "config" / "pumps.yaml"), steps), heard="float32")
     np.testing.assert_array_equal(got, sim.followers.astype(np.float32).astype(np.float64))
+
+
+@contextmanager
+def native_rig(
+    pumps_data: dict[str, Any], gateway: int
+) -> Iterator[tuple[PairBus, subprocess.Popen[str], RackProgress, list[str]]]:
+    """The four C boards of ``pumps_data`` as their own program (0.2 s watchdog, autostart) in
+    a rig whose gateway is process ``gateway``, and this end of their socket pair; when the
+    block ends (the pair closed), what the program said of each module, in ``said``."""
+    pumps_data["modules"] = {"watchdog": 0.2, "autostart": True, "impl": "c"}
+    cfg = config.parse(pumps_data)
+    mine, theirs = pair()
+    progress, shared = RackProgress.in_file()
+    cmd = socketcan_command(
+        cfg, plant_for(cfg), [1, 2, 3, 4], socket=theirs.fileno(), rig=(shared, gateway)
+    )
+    proc = subprocess.Popen(
+        cmd, pass_fds=(theirs.fileno(), shared), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    theirs.close()
+    os.close(shared)
+    bus = PairBus(mine, "native-rig")
+    said: list[str] = []
+    assert proc.stderr is not None
+    try:
+        assert "boards 1-4" in proc.stderr.readline()  # (said once booted)
+        yield bus, proc, progress, said
+    finally:
+        mine.shutdown(socket.SHUT_WR)
+        out, _ = proc.communicate(timeout=60)
+        said.extend(out.splitlines())
+        bus.shutdown()
+
+
+def _until(bus: can.BusABC, codec: Codec, want: Callable[[list[Any]], bool]) -> list[Any]:
+    """The frames ``bus`` receives until ``want`` of them all holds (at most 60 s: the
+    evidence decides, the time limit only ends a broken run)."""
+    got: list[Any] = []
+    for _ in range(6000):
+        msg = bus.recv(0.01)
+        if msg is not None:
+            got.append(codec.decode(msg))
+            if want(got):
+                return got
+    raise AssertionError(f"not seen in 60 s; got {got}")
+
+
+def _handled(progress: RackProgress, sent_at: float, syncs: int) -> None:
+    """Wait until the boards have handled all sent by ``sent_at`` (``syncs`` SYNCs in all), as
+    their progress says (at most 60 s)."""
+    for _ in range(6000):
+        if not progress.behind(sent_at, syncs):
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"the boards did not handle {syncs} SYNCs in 60 s")
+
+
+def _states(frames: list[Any], k: int) -> set[int]:
+    return {f.module for f in frames if isinstance(f, State) and f.k == k}
+
+
+def test_c_boards_in_a_rig_report_progress_and_trip_only_when_the_gateway_halts(
+    pumps_data: dict[str, Any],
+) -> None:
+    """The C boards' program in a rig (``--progress``, ``--gateway``) keeps time as the rack
+    does: it says what it handled and sent (RackProgress); while its gateway is there but
+    silent (holding its step, starved) no watchdog trips, even for 5x its time; once the
+    gateway has halted (SIGSTOP), every watchdog does."""
+    stand_in = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    try:
+        with native_rig(pumps_data, stand_in.pid) as (bus, _, progress, said):
+            codec = Codec(4)
+            for frame in HELLO:
+                bus.send(codec.encode(frame))
+            sent_at = time.monotonic()
+            bus.send(codec.encode(Sync(0, 0, 0b1111)))
+            frames = _until(bus, codec, lambda got: _states(got, 0) == {1, 2, 3, 4})
+            _handled(progress, sent_at, 1)
+            booted = [f for f in frames if not isinstance(f, State)]
+            assert progress.frames_sent()[0] >= len(booted) + 4
+            time.sleep(1.0)  # silent, not halted: 5x the watchdog
+            silent = [codec.decode(m) for m in iter(lambda: bus.recv(0.0), None)]
+            assert not [f for f in silent if isinstance(f, Emcy)]
+            stand_in.send_signal(signal.SIGSTOP)
+            tripped = _until(
+                bus, codec,
+                lambda got: {f.module for f in got if isinstance(f, Emcy)
+                             and f.error_code == FaultCode.SYNC_WATCHDOG} == {1, 2, 3, 4},
+            )  # fmt: skip
+            assert not [f for f in frames if isinstance(f, Emcy)] and tripped
+    finally:
+        stand_in.kill()
+        stand_in.wait()
+    assert [line.endswith("watchdog trips 1") for line in said] == [True] * 4, said
+
+
+@contextmanager
+def rack_in_a_rig(
+    pumps_data: dict[str, Any],
+) -> Iterator[tuple[PairBus, int, RackProgress]]:
+    """As :func:`native_rig`, the Python boards' rack in a process of its own in a rig whose
+    gateway is this process; yields the rack's process id instead."""
+    pumps_data["modules"] = {"watchdog": 0.2, "autostart": True}
+    cfg = config.parse(pumps_data)
+    mine, theirs = pair()
+    spec = rack_spec(cfg, range(1, 5), plant_for(cfg))
+    bus = PairBus(mine, "rack-rig")
+    try:
+        with rack_process(spec, theirs, linked=True) as (pid, evidence):
+            assert evidence is not None
+            yield bus, pid, evidence.progress
+            mine.shutdown(socket.SHUT_WR)
+    finally:
+        bus.shutdown()
+
+
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_boards_in_a_rig_that_did_not_run_skip_the_syncs_superseded(
+    pumps_data: dict[str, Any], impl: str
+) -> None:
+    """The boards' process stopped while its gateway went on (three SYNCs queued): they resume
+    at the present step, not replaying the past (the SYNCs superseded are skipped, counted as
+    handled), and their own stall trips no watchdog; the C boards' program does as the Python
+    rack does, frame for frame."""
+    rig: Any = native_rig(pumps_data, os.getpid()) if impl == "c" else rack_in_a_rig(pumps_data)
+    with rig as (bus, proc, progress, *_):
+        pid = proc if isinstance(proc, int) else proc.pid
+        codec = Codec(4)
+        for frame in HELLO:
+            bus.send(codec.encode(frame))
+        bus.send(codec.encode(Sync(0, 0, 0b1111)))
+        frames = _until(bus, codec, lambda got: _states(got, 0) == {1, 2, 3, 4})
+        os.kill(pid, signal.SIGSTOP)
+        for _ in range(6000):
+            if process_halted(pid):
+                break
+            time.sleep(0.01)
+        sent_at = time.monotonic()
+        for k in (1, 2, 3):
+            bus.send(codec.encode(Sync(0, k, 0b1111)))
+        time.sleep(0.5)  # stopped for 2.5x the watchdog
+        os.kill(pid, signal.SIGCONT)
+        _handled(progress, sent_at, 4)  # the three queued (as far as counts go: one taken)
+        for k in (4, 5):  # (one at a time, as a lockstep gateway sends them)
+            sent_at = time.monotonic()
+            bus.send(codec.encode(Sync(0, k, 0b1111)))
+            _handled(progress, sent_at, k + 1)
+        frames += _until(bus, codec, lambda got: _states(got, 5) == {1, 2, 3, 4})
+    answered = sorted({f.k for f in frames if isinstance(f, State)})
+    assert answered == RESUMED
+    assert not [f for f in frames if isinstance(f, Emcy)]
+
+
+#: the steps that boards stopped at step 1 and resumed as step 4 comes answer (the SYNCs of
+#: steps 1 and 2 superseded by 3's; 3 and 4 resynchronise them: a jump is taken on its second
+#: SYNC)
+RESUMED = [0, 4, 5]

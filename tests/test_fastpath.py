@@ -7,8 +7,10 @@ roster, the guard's counts and alive tracking, the counters, the events, the fra
 
 import math
 import random
+import select
 import struct
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import can
@@ -50,24 +52,26 @@ from thmas_hil.transport.canbus import kernel_filters
 from thmas_hil.transport.pairbus import PairBus, pack, pair
 
 
-class SlicedBudget:
-    """Lockstep's budget without the clock's evidence: ``limit`` s of waiting in slices."""
+class DrainedBudget:
+    """Lockstep's budget without a clock: a step's datagrams are all queued before it begins,
+    and its time is up once the gateway's end of the pair has none left, or its peer is gone
+    (so how long a wait took on a busy host changes nothing)."""
 
-    def __init__(self, limit: float = 0.01) -> None:
-        self.left = limit
+    def __init__(self, bus: PairBus) -> None:
+        self.bus = bus
 
     @property
     def expired(self) -> bool:
-        return self.left <= 0.0
+        return self.bus.peer_gone or not select.select([self.bus.sock], [], [], 0.0)[0]
 
     def next_wait(self, cap: float) -> float:
-        return max(min(self.left, cap, 0.005), 0.0)
+        return 0.0
 
     def waited(self, asked: float, elapsed: float) -> None:
-        self.left -= min(asked, elapsed)
+        pass
 
     def grace(self, seconds: float) -> None:
-        self.left = min(self.left, seconds)
+        pass
 
 
 @dataclass
@@ -105,7 +109,7 @@ class Side:
     def step(self, k: int, datagrams: list[bytes]) -> set[int]:
         for d in datagrams:
             self.feed.send(d)
-        answered = self.listener.collect(k, SlicedBudget(), keepalive=1e9)
+        answered = self.listener.collect(k, DrainedBudget(self.bus), keepalive=1e9)
         _, back = self.roster.update(answered)
         for i in back:
             self.guard.forget(State, i)
@@ -275,7 +279,7 @@ def test_a_closed_pair_goes_back_to_the_python_path() -> None:
     codec = Codec(2, 0)
     side = Side(codec, 2, fast=True)
     side.feed.close()
-    assert side.listener.collect(0, SlicedBudget(), keepalive=1e9) == set()
+    assert side.listener.collect(0, DrainedBudget(side.bus), keepalive=1e9) == set()
     fast = side.listener.fast
     assert fast is not None and fast.closed and side.bus.peer_gone
     side.bus.shutdown()
@@ -296,21 +300,30 @@ def test_a_datagram_that_is_no_frame_is_counted_and_dropped(size: int) -> None:
         c.close()
 
 
-@pytest.mark.parametrize(("example", "fd", "impl"), [("mmc", False, "c"), ("pumps", True, "c"),
-                                                     ("pumps", False, "python")])  # fmt: skip
+@pytest.mark.parametrize(
+    ("example", "fd", "impl", "firmware"),
+    [("mmc", False, "c", "python"), ("pumps", True, "c", "python"),
+     ("pumps", False, "python", "python"), ("mmc", False, "c", "c"), ("pumps", True, "c", "c"),
+     ("mmc", False, "python", "c")],
+)  # fmt: skip
 def test_hil_with_the_c_receive_path_equals_the_simulation(
-    example: str, fd: bool, impl: str, request: pytest.FixtureRequest
+    example: str, fd: bool, impl: str, firmware: str, request: pytest.FixtureRequest
 ) -> None:
-    """Lockstep, the boards in a process of their own (the socket pair): the trajectory is the
-    simulation's bit for bit, with the receive path in C and with the Python reference."""
+    """Lockstep, the boards in a process of their own (the socket pair; C boards there are
+    their own program): the trajectory is the simulation's bit for bit, with the receive path
+    in C and with the Python reference."""
     data = request.getfixturevalue(f"{example}_data")
     data["gateway"] = {"impl": impl}
+    data["modules"] = {"impl": firmware}
     data["can"] = {"fd": fd}
     cfg = config.parse(data)
     system_ = resolve(cfg, 600)
     sim = simulate(system_, heard="float32")
     with hil_rig(system_, BusSpec("virtual", f"fast-{example}"), boards="process") as rig:
         assert (rig.gateway.listener.fast is not None) == (impl == "c")
+        assert rig.boards_pid is not None
+        program = Path(f"/proc/{rig.boards_pid}/cmdline").read_bytes()
+        assert (b"thmas_board_socketcan" in program) == (firmware == "c")
         got = rig.gateway.run(600)
     np.testing.assert_array_equal(got.x.astype(np.float32), sim.x.astype(np.float32))
     np.testing.assert_array_equal(got.active, sim.active)

@@ -184,6 +184,19 @@ def test_the_socketcan_program_builds_and_says_what_it_needs() -> None:
             stdin=subprocess.DEVNULL, check=False,
         )  # fmt: skip
         assert wrong.returncode == 2 and f"--socket {fd}: no" in wrong.stderr, wrong.stderr
+    rig = {  # a rig's progress: a memory file of RackProgress's doubles, with the gateway
+        ("--progress", "3"): "--progress and --gateway go together",
+        ("--gateway", "1"): "--progress and --gateway go together",
+        ("--progress", "x", "--gateway", "1"): "--progress x: not a descriptor",
+        ("--progress", "0", "--gateway", "-5"): "--gateway -5: not a process id",
+        ("--progress", "0", "--gateway", "1"): "--progress 0: no memory file of 5 doubles",
+    }
+    for extra, says in rig.items():
+        wrong = subprocess.run(
+            [*cmd, *extra], capture_output=True, text=True, timeout=30,
+            stdin=subprocess.DEVNULL, check=False,
+        )  # fmt: skip
+        assert wrong.returncode == 2 and says in wrong.stderr, (extra, wrong.stderr)
     with pytest.raises(ThmasError, match="contiguous range"):
         socketcan_command(cfg, plant_for(cfg), [1, 3], iface="vcan0")
 

@@ -129,9 +129,9 @@ def hil_rig(
         boards = cfg.gateway.realtime.boards if mode == "realtime" else "thread"
     untimed = bus.interface in UNTIMED
     paired = modules and boards == "process" and untimed
-    # real-time C boards without faults on a pair: their own C program (nothing of Python
-    # between their frames), keeping real time as boards on a bus do
-    native = paired and mode == "realtime" and cfg.modules.impl == "c" and not cfg.modules.faults
+    # C boards without faults on a pair: their own C program (nothing of Python between
+    # their frames)
+    native = paired and cfg.modules.impl == "c" and not cfg.modules.faults
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
     priority = rt.priority - 1 if mode == "realtime" and rt.priority and rt.priority > 1 else None
@@ -193,9 +193,11 @@ def _attach_boards(
         return handle, None, None, None
     if native:
         assert isinstance(reach, socket.socket)
-        pid = stack.enter_context(native_process(system.config, system.plant, reach, priority))
+        pid, evidence = stack.enter_context(
+            native_process(system.config, system.plant, reach, priority, linked=linked)
+        )
         stack.callback(mine.shutdown, socket.SHUT_WR)  # (the boards end with it)
-        return handle, None, pid, None
+        return handle, None, pid, evidence
     boards = rack_spec(system.config, range(1, system.N + 1), system.plant)
     racked = stack.enter_context(
         rig_boards(boards, reach, process=modules == "process", priority=priority,

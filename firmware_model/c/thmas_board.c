@@ -680,6 +680,12 @@ static thmas_rx_t rx_other(thmas_board_t *b, const frame_of_t *fr, const thmas_f
 }
 
 /* NMT and SAFE (the commands) and SYNC */
+/* a SYNC's values within the DBC */
+static bool sync_in_range(const struct thmas_sync_t *s)
+{
+    return s->segment < THMAS_SEGMENTS_MAX && s->active_mask <= 0xFFFFFFFFFFull;
+}
+
 static thmas_rx_t rx_command(thmas_board_t *b, const frame_of_t *fr, const thmas_frame_t *f,
                              double now)
 {
@@ -709,7 +715,7 @@ static thmas_rx_t rx_command(thmas_board_t *b, const frame_of_t *fr, const thmas
     } else {
         struct thmas_sync_t s;
         (void)thmas_sync_unpack(&s, f->data, f->len);
-        if (s.segment >= THMAS_SEGMENTS_MAX || s.active_mask > 0xFFFFFFFFFFull) {
+        if (!sync_in_range(&s)) {
             return reject(b, THMAS_RX_OUT_OF_RANGE);
         }
         b->counters.accepted++;
@@ -789,28 +795,51 @@ static thmas_rx_t rx_state(thmas_board_t *b, const frame_of_t *fr, const thmas_f
     return THMAS_RX_OK;
 }
 
+/* the checks of one frame that need nothing of the protocol's state: format, ID, length, the
+   E2E CRC; which frame it is in *fr */
+static thmas_rx_t checked(const thmas_board_t *b, const thmas_frame_t *f, frame_of_t *fr)
+{
+    if (f->extended || f->remote || f->error) {
+        return THMAS_RX_WRONG_FORMAT;
+    }
+    bool known = frame_of(b, f->id, fr);
+    if (known && f->fd != (b->fd && thmas_network_format(fr->base))) {
+        return THMAS_RX_WRONG_FORMAT; /* CAN FD where classic, or back */
+    }
+    if (f->len <= 8u && fr->module == b->module && fr->base != THMAS_SDO_REQUEST_FRAME_ID) {
+        return THMAS_RX_OWN_ID; /* its STATE, EMCY, heartbeat or SDO answer */
+    }
+    if (!known) {
+        return THMAS_RX_UNKNOWN_ID;
+    }
+    if (f->len != length_of(fr->base)) { /* (over 8 bytes: no frame of the protocol) */
+        return THMAS_RX_WRONG_LENGTH;
+    }
+    if (thmas_protected(fr->base) &&
+        f->data[f->len - 1u] != thmas_frame_crc(f->id, f->data, f->len, (uint8_t)(f->len - 1u))) {
+        return THMAS_RX_BAD_CRC;
+    }
+    return THMAS_RX_OK;
+}
+
+bool thmas_board_sync_step(const thmas_board_t *b, const thmas_frame_t *f, uint16_t *k)
+{
+    frame_of_t fr;
+    struct thmas_sync_t s;
+    if (checked(b, f, &fr) != THMAS_RX_OK || fr.base != THMAS_SYNC_FRAME_ID) {
+        return false;
+    }
+    (void)thmas_sync_unpack(&s, f->data, f->len);
+    *k = s.k;
+    return sync_in_range(&s);
+}
+
 thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now)
 {
     frame_of_t fr;
-    if (f->extended || f->remote || f->error) {
-        return reject(b, THMAS_RX_WRONG_FORMAT);
-    }
-    bool known = frame_of(b, f->id, &fr);
-    if (known && f->fd != (b->fd && thmas_network_format(fr.base))) {
-        return reject(b, THMAS_RX_WRONG_FORMAT); /* CAN FD where classic, or back */
-    }
-    if (f->len <= 8u && fr.module == b->module && fr.base != THMAS_SDO_REQUEST_FRAME_ID) {
-        return reject(b, THMAS_RX_OWN_ID); /* its STATE, EMCY, heartbeat or SDO answer */
-    }
-    if (!known) {
-        return reject(b, THMAS_RX_UNKNOWN_ID);
-    }
-    if (f->len != length_of(fr.base)) { /* (over 8 bytes: no frame of the protocol) */
-        return reject(b, THMAS_RX_WRONG_LENGTH);
-    }
-    if (thmas_protected(fr.base) &&
-        f->data[f->len - 1u] != thmas_frame_crc(f->id, f->data, f->len, (uint8_t)(f->len - 1u))) {
-        return reject(b, THMAS_RX_BAD_CRC);
+    thmas_rx_t why = checked(b, f, &fr);
+    if (why != THMAS_RX_OK) {
+        return reject(b, why);
     }
     switch (fr.base) {
     case THMAS_NMT_FRAME_ID:

@@ -152,6 +152,9 @@ void thmas_board_boot(thmas_board_t *b, double now);
 void thmas_board_tick(thmas_board_t *b, double now);
 /* One received frame: checked, then handled; returns why it was dropped (THMAS_RX_OK: taken). */
 thmas_rx_t thmas_board_rx(thmas_board_t *b, const thmas_frame_t *f, double now);
+/* Whether `f` is a SYNC the board would take as far as the frame goes (format, ID, length, CRC,
+   ranges: not whether it is of the step expected), and of which step (in *k). */
+bool thmas_board_sync_step(const thmas_board_t *b, const thmas_frame_t *f, uint16_t *k);
 /* What a host (tests, the ctypes binding) reads of a board without knowing its layout. */
 uint32_t thmas_board_size(void);
 uint8_t thmas_board_nmt(const thmas_board_t *b);

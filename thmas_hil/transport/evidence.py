@@ -22,7 +22,9 @@ gateway's own stalls (see :mod:`thmas_hil.apps.waiting`).
 import ctypes
 import logging
 import math
+import mmap
 import multiprocessing
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,15 +51,28 @@ def process_halted(pid: int) -> bool:
     return state in HALTED_STATES
 
 
-class RackProgress:
-    """How far emulated boards have got: five doubles in shared memory (a thread rack and a
-    process rack alike), written by the rack, read by the gateway. Single aligned 8-byte
-    stores: no lock needed on the platforms this runs on."""
+#: RackProgress's five doubles at the start (drained, owes, synced, sent, sent at)
+FRESH = (-math.inf, math.inf, 0.0, 0.0, -math.inf)
 
-    def __init__(self) -> None:
-        self._v = multiprocessing.RawArray(
-            ctypes.c_double, [-math.inf, math.inf, 0.0, 0.0, -math.inf]
-        )
+
+class RackProgress:
+    """How far emulated boards have got: five doubles in shared memory (a thread rack, a
+    process rack and the C boards' own program alike), written by the rack, read by the
+    gateway. Single aligned 8-byte stores: no lock needed on the platforms this runs on."""
+
+    def __init__(self, values: "ctypes.Array[ctypes.c_double] | None" = None) -> None:
+        self._v = multiprocessing.RawArray(ctypes.c_double, FRESH) if values is None else values
+
+    @classmethod
+    def in_file(cls) -> tuple["RackProgress", int]:
+        """Progress in a memory file of its own, for a program that inherits its descriptor
+        (returned; the caller closes it) and maps it: the C boards' program (``--progress``)."""
+        fd = os.memfd_create("thmas-rack-progress")
+        size = len(FRESH) * ctypes.sizeof(ctypes.c_double)
+        os.ftruncate(fd, size)
+        values = (ctypes.c_double * len(FRESH)).from_buffer(mmap.mmap(fd, size))
+        values[:] = list(FRESH)
+        return cls(values), fd
 
     # -- the rack's side -------------------------------------------------------------------
     def drained(self, since: float) -> None:

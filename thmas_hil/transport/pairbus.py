@@ -113,25 +113,29 @@ class PairBus(can.BusABC):
             if timeout:
                 time.sleep(timeout)
             return None, False
-        try:
-            ready, _, _ = select.select([self.sock], [], [], timeout)
-            if not ready:
+        wait = timeout
+        while True:
+            try:
+                ready, _, _ = select.select([self.sock], [], [], wait)
+                if not ready:
+                    return None, False
+                raw = self.sock.recv(_FD.size + 1)
+            except (OSError, ValueError):  # closed under us
+                self.peer_gone = True
                 return None, False
-            raw = self.sock.recv(_FD.size + 1)
-        except (OSError, ValueError):  # closed under us
-            self.peer_gone = True
-            return None, False
-        if not raw:
-            self.peer_gone = True
-            return None, False
-        msg = unpack(raw, time.time(), self.channel)
-        if msg is None:
-            self.malformed += 1
-            return None, False
-        if self._ids is not None:
-            keep = not msg.is_extended_id and msg.arbitration_id in self._ids
-            return (msg if keep else None), True
-        return msg, False
+            if not raw:
+                self.peer_gone = True
+                return None, False
+            # a datagram dropped here (no frame, or filtered out) ends no receive: the next one
+            # already queued is read, as the kernel's filters and the C receive path do
+            wait = 0.0
+            msg = unpack(raw, time.time(), self.channel)
+            if msg is None:
+                self.malformed += 1
+            elif self._ids is None:
+                return msg, False
+            elif not msg.is_extended_id and msg.arbitration_id in self._ids:
+                return msg, True
 
     def fileno(self) -> int:
         return self.sock.fileno()

@@ -9,14 +9,23 @@
  *       e.g. one end of a rig's socket pair; the boards end when its other end is closed)
  *       [--i-ac A --omega W --ts T --phase P --scale S]   (MMC: w(k) = (w + A sin(W k T + P)) S)
  *       [--duration S]
+ *       [--progress FD --gateway PID]   (in a rig: see below)
  *
  * The plant is eq. (2): x(k+1) = x(k) + |w(k)| applied, as thmas_hil/algorithm/plant.py.
  * Boards on one socket hear each other as separate nodes would (their frames are handed to
  * the others here; the kernel does not echo them to the sending socket).
+ *
+ * In a rig whose gateway is ours (--progress: an inherited memory file of five doubles, the
+ * gateway's thmas_hil.transport.evidence.RackProgress; --gateway: its process id) the boards
+ * keep time as firmware_model/rack.py's ModuleRack does in a rig: they report their progress
+ * there, and their time leaves out this program's own stalls and the silences of a gateway
+ * that has not halted; a SYNC that a later one of the next step waiting in the same queue
+ * supersedes is skipped.
  */
 #include <errno.h>
 #include <linux/can.h>
 #include <linux/can/raw.h>
+#include <math.h>
 #include <net/if.h>
 #include <poll.h>
 #include <signal.h>
@@ -24,6 +33,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/ioctl.h>
+#include <sys/mman.h>
 #include <sys/socket.h>
 #include <sys/stat.h>
 #include <time.h>
@@ -33,6 +43,10 @@
 #include "thmas_plant.h"
 
 #define MAX_QUEUE 4096u
+#define TICK 0.005 /* s: how often the boards' timers run (rack.TICK) */
+#define STALL 0.05 /* s: a wait this much longer than asked is a stall of our own (rack.STALL) */
+/* RackProgress's doubles */
+enum { DRAINED, OWES, SYNCED, SENT, SENT_AT, PROGRESS_VALUES };
 
 typedef struct {
     double x;
@@ -50,6 +64,12 @@ static uint16_t queue_from[MAX_QUEUE];
 static unsigned q_head, q_tail;
 static unsigned long tx_errors, queue_overflows;
 static volatile sig_atomic_t stopping;
+/* in a rig: the gateway's RackProgress (NULL: none), its process, the time left out of the
+   boards' (ModuleRack.excused), when it was last accounted, and a wait asked for since */
+static volatile double *progress;
+static long gateway = -1;
+static double excused, accounted, asked, max_age;
+static double epoch; /* the boards' time 0 (monotonic s) */
 
 static double now_s(void)
 {
@@ -72,6 +92,10 @@ static void hw_send(void *ctx, uint32_t id, const uint8_t *data, uint8_t len, bo
     if (write(sock, &f, size) != (ssize_t)size) {
         tx_errors++;
         return;
+    }
+    if (progress != NULL) {
+        progress[SENT] += 1.0;
+        progress[SENT_AT] = now_s();
     }
     if ((q_tail + 1u) % MAX_QUEUE == q_head) {
         queue_overflows++;
@@ -121,6 +145,116 @@ static void drain(double now)
         q_head = (q_head + 1u) % MAX_QUEUE;
         deliver(&f, from, now);
     }
+}
+
+/* -- in a rig (ModuleRack's rig mode) ------------------------------------------------------- */
+/* evidence.process_halted: the gateway stopped, ended or gone (its /proc state) */
+static bool gateway_halted(void)
+{
+    char path[64], line[512];
+    snprintf(path, sizeof path, "/proc/%ld/stat", gateway);
+    FILE *f = fopen(path, "r");
+    if (f == NULL) {
+        return true;
+    }
+    size_t n = fread(line, 1, sizeof line - 1u, f);
+    fclose(f);
+    line[n] = '\0';
+    char *close = strrchr(line, ')'); /* the command name, in parentheses, may hold anything */
+    return close == NULL || close[1] == '\0' || strchr("TtZX", close[2]) != NULL;
+}
+
+/* ModuleRack._account: leave out of the boards' time this program's own stalls and, while the
+   gateway has not halted, any time in which no running watchdog would have been fed for over
+   half its time; returns the boards' time so accounted (the clock read once) */
+static double account(void)
+{
+    double t = now_s();
+    double gap = t - accounted, left_out = fmax(gap - asked - STALL, 0.0);
+    accounted = t;
+    asked = 0.0;
+    double fed = INFINITY; /* the latest feed of a running watchdog */
+    bool running = false;
+    for (uint16_t i = 0; i < n_boards; i++) {
+        double at;
+        if (thmas_board_nmt(&boards[i]) == THMAS_OPERATIONAL) {
+            at = thmas_board_fed(&boards[i], &at) ? at : -INFINITY;
+            fed = running ? fmax(fed, at) : at;
+            running = true;
+        }
+    }
+    if (t - excused - epoch - fed > max_age / 2.0 && !gateway_halted()) {
+        left_out = gap;
+    }
+    excused += left_out;
+    return t - excused - epoch;
+}
+
+/* the boards' time now: in a rig as accounted, else the clock's (ModuleRack.now) */
+static double boards_time(void)
+{
+    return progress != NULL ? account() : now_s() - epoch;
+}
+
+/* ModuleRack._current: the frames of a batch but the SYNCs of steps that a later SYNC of the
+   next step supersedes (the gateway went on while the boards did not run); returns how many
+   were skipped */
+static unsigned supersede(thmas_frame_t *batch, unsigned *n, uint16_t n_segments)
+{
+    static bool later[THMAS_K_MODULO];
+    bool skip[4u * THMAS_MAX_MODULES + 64u];
+    uint32_t sync_id = THMAS_SYNC_FRAME_ID + boards[0].id_offset;
+    unsigned syncs = 0, skipped = 0, kept = 0;
+    for (unsigned i = 0; i < *n; i++) {
+        syncs += batch[i].id == sync_id;
+    }
+    if (syncs <= n_segments) {
+        return 0;
+    }
+    memset(later, 0, sizeof later);
+    for (unsigned i = *n; i-- > 0;) {
+        uint16_t k;
+        skip[i] = false;
+        if (thmas_board_sync_step(&boards[0], &batch[i], &k)) { /* (a stray one skips nothing) */
+            skip[i] = later[(k + 1u) % THMAS_K_MODULO];
+            later[k % THMAS_K_MODULO] = true;
+        }
+    }
+    for (unsigned i = 0; i < *n; i++) {
+        if (skip[i]) {
+            skipped++;
+        } else {
+            batch[kept++] = batch[i];
+        }
+    }
+    *n = kept;
+    return skipped;
+}
+
+/* one frame from the socket, without waiting: 1 taken, 2 a datagram that is no frame
+   (ignored), 0 none queued, -1 the other end of an inherited socket is gone */
+static int take_frame(thmas_frame_t *f)
+{
+    struct canfd_frame raw;
+    ssize_t got = recv(sock, &raw, sizeof raw, MSG_DONTWAIT | MSG_TRUNC); /* (its real length) */
+    if (got < 0) {
+        return errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR ? 0 : -1;
+    }
+    if (got == 0) {
+        return -1;
+    }
+    if (got != (ssize_t)CAN_MTU && got != (ssize_t)CANFD_MTU) {
+        return 2;
+    }
+    memset(f, 0, sizeof *f);
+    f->extended = (raw.can_id & CAN_EFF_FLAG) != 0u;
+    f->remote = (raw.can_id & CAN_RTR_FLAG) != 0u;
+    f->error = (raw.can_id & CAN_ERR_FLAG) != 0u;
+    f->fd = got == (ssize_t)CANFD_MTU;
+    f->id = raw.can_id & (f->extended ? CAN_EFF_MASK : CAN_SFF_MASK);
+    f->len = raw.len > 8u ? 9u : raw.len;
+    memcpy(f->data, raw.data, raw.len > 8u ? 8u : raw.len);
+    return 1;
 }
 
 static int parse_list(const char *text, double *out, int max)
@@ -181,13 +315,14 @@ static void usage(void)
     fprintf(stderr, "usage: thmas_board_socketcan --iface IF | --socket FD --n N --ids A-B "
                     "--x0 X1,X2,... "
                     "--w W [--offset O] [--watchdog S] [--heartbeat S] [--autostart] [--fd] "
-                    "[--i-ac A --omega W --ts T --phase P --scale S] [--duration S]\n");
+                    "[--i-ac A --omega W --ts T --phase P --scale S] [--duration S] "
+                    "[--progress FD --gateway PID]\n");
 }
 
 int main(int argc, char **argv)
 {
     const char *iface = NULL;
-    long inherited = -1;
+    long inherited = -1, progress_fd = -1;
     unsigned long n = 0, lo = 0, hi = 0, offset = 0;
     double watchdog = 0.5, heartbeat = 1.0, duration = -1.0;
     bool autostart = false, fd = false;
@@ -217,6 +352,16 @@ int main(int argc, char **argv)
                 return 2;
             }
         }
+        else if (!strcmp(a, "--progress") || !strcmp(a, "--gateway")) {
+            char *end;
+            long value = strtol(v, &end, 10);
+            if (*v == '\0' || *end != '\0' || value < 0 || value > 4194304) {
+                fprintf(stderr, "thmas_board_socketcan: %s %s: not a %s\n", a, v,
+                        a[2] == 'p' ? "descriptor" : "process id");
+                return 2;
+            }
+            *(a[2] == 'p' ? &progress_fd : &gateway) = value;
+        }
         else if (!strcmp(a, "--n")) n = strtoul(v, NULL, 10);
         else if (!strcmp(a, "--ids")) {
             if (sscanf(v, "%lu-%lu", &lo, &hi) == 1) hi = lo;
@@ -245,6 +390,25 @@ int main(int argc, char **argv)
                         "node-IDs)\n");
         return 2;
     }
+    if ((progress_fd < 0) != (gateway < 0)) {
+        fprintf(stderr, "thmas_board_socketcan: --progress and --gateway go together (a rig)\n");
+        return 2;
+    }
+    if (progress_fd >= 0) {
+        struct stat st;
+        void *mem = fstat((int)progress_fd, &st) == 0 && S_ISREG(st.st_mode) &&
+                            st.st_size == (off_t)(PROGRESS_VALUES * sizeof(double))
+                        ? mmap(NULL, PROGRESS_VALUES * sizeof(double), PROT_READ | PROT_WRITE,
+                               MAP_SHARED, (int)progress_fd, 0)
+                        : MAP_FAILED;
+        if (mem == MAP_FAILED) {
+            fprintf(stderr, "thmas_board_socketcan: --progress %ld: no memory file of %u "
+                            "doubles\n", progress_fd, (unsigned)PROGRESS_VALUES);
+            return 2;
+        }
+        progress = mem;
+        close((int)progress_fd);
+    }
     if (inherited >= 0) {
         struct stat st;
         int type = 0;
@@ -261,7 +425,8 @@ int main(int argc, char **argv)
     } else if (open_iface(iface, fd) != 0) {
         return 1;
     }
-    double t0 = now_s();
+    max_age = watchdog;
+    epoch = accounted = now_s();
     n_boards = (uint16_t)(hi - lo + 1u);
     for (uint16_t i = 0; i < n_boards; i++) {
         uint16_t module = (uint16_t)(lo + i);
@@ -276,43 +441,68 @@ int main(int argc, char **argv)
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
     setvbuf(stdout, NULL, _IOLBF, 0);
+    double booted = boards_time();
     for (uint16_t i = 0; i < n_boards; i++) {
-        thmas_board_boot(&boards[i], now_s() - t0);
+        thmas_board_boot(&boards[i], booted);
     }
-    drain(now_s() - t0);
+    drain(booted);
     fprintf(stderr, "thmas_board_socketcan: boards %lu-%lu of N = %lu on %s%s\n", lo, hi, n, iface,
             fd ? " (CAN FD)" : "");
     double next_tick = 0.0;
-    while (!stopping && (duration < 0.0 || now_s() - t0 < duration)) {
+    uint16_t n_segments = (uint16_t)((n + THMAS_MASK_BITS - 1u) / THMAS_MASK_BITS);
+    unsigned most = 4u * (unsigned)n + 64u; /* frames taken in one poll at most (rack._drain) */
+    static thmas_frame_t batch[4u * THMAS_MAX_MODULES + 64u];
+    /* ModuleRack.poll: wait up to TICK for a frame, take what else is queued, handle the batch
+       at the boards' time it came in, run the timers; in a rig, report the progress */
+    while (!stopping && (duration < 0.0 || now_s() - epoch < duration)) {
+        double began = now_s(), drained_at = began;
+        bool drained = true, gone = false;
+        unsigned got = 0;
         struct pollfd pfd = {sock, POLLIN, 0};
-        int r = poll(&pfd, 1, 5);
-        double now = now_s() - t0;
-        if (r > 0) {
-            struct canfd_frame raw;
-            ssize_t got = read(sock, &raw, sizeof raw);
-            if (got == 0 || (got < 0 && errno != EINTR && errno != EAGAIN)) {
-                break; /* the other end of an inherited socket is gone */
-            }
-            if (got == (ssize_t)CAN_MTU || got == (ssize_t)CANFD_MTU) {
-                thmas_frame_t f;
-                memset(&f, 0, sizeof f);
-                f.extended = (raw.can_id & CAN_EFF_FLAG) != 0u;
-                f.remote = (raw.can_id & CAN_RTR_FLAG) != 0u;
-                f.error = (raw.can_id & CAN_ERR_FLAG) != 0u;
-                f.fd = got == (ssize_t)CANFD_MTU;
-                f.id = raw.can_id & (f.extended ? CAN_EFF_MASK : CAN_SFF_MASK);
-                f.len = raw.len > 8u ? 9u : raw.len;
-                memcpy(f.data, raw.data, raw.len > 8u ? 8u : raw.len);
-                deliver(&f, 0, now);
-                drain(now);
+        asked = TICK; /* a wait this long is no stall of our own */
+        if (poll(&pfd, 1, (int)(TICK * 1000.0)) > 0) {
+            drained = false;
+            for (unsigned taken = 0; taken < most; taken++) {
+                double t = now_s();
+                int r = take_frame(&batch[got]);
+                if (r == 0) {
+                    drained_at = t;
+                    drained = true;
+                    break;
+                }
+                if (r < 0) {
+                    gone = true; /* the other end of an inherited socket is gone */
+                    break;
+                }
+                got += r == 1;
             }
         }
+        double at = boards_time();
+        unsigned skipped = progress != NULL ? supersede(batch, &got, n_segments) : 0u;
+        unsigned syncs = 0;
+        for (unsigned i = 0; i < got; i++) {
+            syncs += batch[i].id == THMAS_SYNC_FRAME_ID + offset;
+            deliver(&batch[i], 0, at);
+            drain(at);
+        }
+        double now = now_s();
         if (now >= next_tick) {
-            next_tick = now + 0.005;
+            next_tick = now + TICK;
+            double then = boards_time();
             for (uint16_t i = 0; i < n_boards; i++) {
-                thmas_board_tick(&boards[i], now);
+                thmas_board_tick(&boards[i], then);
             }
-            drain(now);
+        }
+        drain(boards_time());
+        if (progress != NULL) {
+            progress[SYNCED] += (double)(syncs + skipped);
+            progress[OWES] = INFINITY; /* (no faults here: no answer is held back) */
+            if (drained) {
+                progress[DRAINED] = drained_at;
+            }
+        }
+        if (gone) {
+            break;
         }
     }
     static const char *reasons[THMAS_RX_REASONS] = {
