@@ -559,7 +559,7 @@ def rack_process(
         assert pid is not None
         yield (
             pid,
-            None if progress is None else BoardsEvidence(progress, lambda: process_halted(pid)),
+            None if progress is None else BoardsEvidence.of_process(progress, pid),
         )
     finally:
         if not isinstance(bus, socket.socket):
@@ -603,11 +603,7 @@ def native_process(
         if proc.poll() is not None:
             raise ThmasError(f"the C boards' program ended at start: {banner or proc.returncode}")
         log.info("%s", banner)
-        pid = proc.pid
-        yield (
-            pid,
-            None if progress is None else BoardsEvidence(progress, lambda: process_halted(pid)),
-        )
+        yield proc.pid, None if progress is None else BoardsEvidence.of_process(progress, proc.pid)
     finally:
         try:
             _, said = proc.communicate(timeout=5)

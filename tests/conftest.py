@@ -1,8 +1,10 @@
-"""Shared fixtures: example configs and a builder for small random systems; hypothesis
-without its per-example deadline (a wall-clock limit: a busy machine would fail it)."""
+"""Shared fixtures: example configs, a builder for small random systems, a process's children;
+hypothesis without its per-example deadline (a wall-clock limit: a busy machine would fail
+it)."""
 
 import copy
 import os
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,12 @@ def example(name: str) -> dict[str, Any]:
     data = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())
     assert isinstance(data, dict)
     return copy.deepcopy(data)
+
+
+def children(pid: int) -> list[int]:
+    """The process ids of process ``pid``'s children (``pgrep -P``)."""
+    done = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True, check=False)
+    return [int(p) for p in done.stdout.split()]
 
 
 def small_system(

@@ -27,7 +27,7 @@ import pytest
 
 from firmware_model.cboard import socketcan_command
 from firmware_model.rack import ModuleRack, RigLink, rack_process, rack_spec, thread_link
-from tests.conftest import ROOT
+from tests.conftest import ROOT, children
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.config import BusSpec
@@ -224,25 +224,16 @@ def boards_process() -> int:
     """The process id of this process's emulated boards: the rack's process (``modules``) or
     the C boards' own program."""
     racks = [p.pid for p in multiprocessing.active_children() if p.name == "modules"]
-    programs = [
-        int(d.name)
-        for d in Path("/proc").iterdir()
-        if d.name.isdigit() and _child(d) and b"thmas_board_socketcan" in _read(d / "cmdline")
-    ]
+    programs = [pid for pid in children(os.getpid()) if b"thmas_board_socketcan" in _cmdline(pid)]
     (pid,) = [p for p in racks if p is not None] + programs
     return pid
 
 
-def _read(path: Path) -> bytes:
+def _cmdline(pid: int) -> bytes:
     try:
-        return path.read_bytes()
-    except OSError:  # (a process that ended meanwhile)
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:  # (a child that ended meanwhile)
         return b""
-
-
-def _child(proc: Path) -> bool:
-    stat = _read(proc / "stat")
-    return stat != b"" and int(stat[stat.rfind(b")") + 2 :].split()[1]) == os.getpid()
 
 
 @pytest.mark.parametrize("impl", ["python", "c"])
@@ -562,6 +553,7 @@ def test_boards_in_a_rig_that_did_not_run_skip_the_syncs_superseded(
             bus.send(codec.encode(Sync(0, k, 0b1111)))
             _handled(progress, sent_at, k + 1)
         frames += _until(bus, codec, lambda got: _states(got, 5) == {1, 2, 3, 4})
+        assert progress._v[2] == 6  # every SYNC counted as handled, those superseded too
     answered = sorted({f.k for f in frames if isinstance(f, State)})
     assert answered == RESUMED
     assert not [f for f in frames if isinstance(f, Emcy)]

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, children
 
 #: the tools that are Python programs, but test_report (it takes positional files only)
 TOOLS = sorted(
@@ -53,11 +53,6 @@ def test_the_hil_benchmark_runs_to_its_end() -> None:
     beside = re.findall(r"^\s+(?:4|12|48)\s+process\s+c\s+(?:python|c)\s", done.stdout, re.M)
     assert len(beside) == 6, done.stdout
     assert "the longest step: leader" in done.stdout
-
-
-def children(pid: int) -> list[int]:
-    done = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True, check=False)
-    return [int(p) for p in done.stdout.split()]
 
 
 def test_a_terminated_load_stops_its_load_and_its_command() -> None:

@@ -119,6 +119,12 @@ class BoardsEvidence:
     #: sent nothing for TRANSIT s (a frame dropped on the way, or filtered out)
     lost: int = 0
 
+    @classmethod
+    def of_process(cls, progress: RackProgress, pid: int) -> "BoardsEvidence":
+        """The evidence of boards in process ``pid`` (a rack's, or the C boards' program):
+        halted when that process is (:func:`process_halted`)."""
+        return cls(progress, lambda: process_halted(pid))
+
     def behind(self, sent_at: float, syncs: int, heard: int) -> bool:
         """Whether a wait for the boards since ``sent_at`` (``syncs`` SYNC frames sent by
         then; ``heard``: frames of the boards the gateway has received in all) is the host's

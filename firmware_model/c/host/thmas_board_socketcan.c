@@ -196,20 +196,16 @@ static double boards_time(void)
     return progress != NULL ? account() : now_s() - epoch;
 }
 
-/* ModuleRack._current: the frames of a batch but the SYNCs of steps that a later SYNC of the
-   next step supersedes (the gateway went on while the boards did not run); returns how many
-   were skipped */
-static unsigned supersede(thmas_frame_t *batch, unsigned *n, uint16_t n_segments)
+/* ModuleRack._current: the frames of a batch (`syncs` frames on the SYNC's ID among them) but
+   the SYNCs of steps that a later SYNC of the next step supersedes (the gateway went on while
+   the boards did not run) */
+static void supersede(thmas_frame_t *batch, unsigned *n, unsigned syncs, uint16_t n_segments)
 {
     static bool later[THMAS_K_MODULO];
     bool skip[4u * THMAS_MAX_MODULES + 64u];
-    uint32_t sync_id = THMAS_SYNC_FRAME_ID + boards[0].id_offset;
-    unsigned syncs = 0, skipped = 0, kept = 0;
-    for (unsigned i = 0; i < *n; i++) {
-        syncs += batch[i].id == sync_id;
-    }
+    unsigned kept = 0;
     if (syncs <= n_segments) {
-        return 0;
+        return;
     }
     memset(later, 0, sizeof later);
     for (unsigned i = *n; i-- > 0;) {
@@ -221,14 +217,11 @@ static unsigned supersede(thmas_frame_t *batch, unsigned *n, uint16_t n_segments
         }
     }
     for (unsigned i = 0; i < *n; i++) {
-        if (skip[i]) {
-            skipped++;
-        } else {
+        if (!skip[i]) {
             batch[kept++] = batch[i];
         }
     }
     *n = kept;
-    return skipped;
 }
 
 /* one frame from the socket, without waiting: 1 taken, 2 a datagram that is no frame
@@ -407,6 +400,7 @@ int main(int argc, char **argv)
             return 2;
         }
         progress = mem;
+        progress[OWES] = INFINITY; /* (no faults here: no answer is ever held back) */
         close((int)progress_fd);
     }
     if (inherited >= 0) {
@@ -478,10 +472,14 @@ int main(int argc, char **argv)
             }
         }
         double at = boards_time();
-        unsigned skipped = progress != NULL ? supersede(batch, &got, n_segments) : 0u;
-        unsigned syncs = 0;
+        unsigned syncs = 0; /* (those superseded count as handled, as far as the gateway goes) */
+        if (progress != NULL) {
+            for (unsigned i = 0; i < got; i++) {
+                syncs += batch[i].id == THMAS_SYNC_FRAME_ID + offset;
+            }
+            supersede(batch, &got, syncs, n_segments);
+        }
         for (unsigned i = 0; i < got; i++) {
-            syncs += batch[i].id == THMAS_SYNC_FRAME_ID + offset;
             deliver(&batch[i], 0, at);
             drain(at);
         }
@@ -495,8 +493,7 @@ int main(int argc, char **argv)
         }
         drain(boards_time());
         if (progress != NULL) {
-            progress[SYNCED] += (double)(syncs + skipped);
-            progress[OWES] = INFINITY; /* (no faults here: no answer is held back) */
+            progress[SYNCED] += (double)syncs;
             if (drained) {
                 progress[DRAINED] = drained_at;
             }
