@@ -4,7 +4,6 @@ it)."""
 
 import copy
 import os
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +28,15 @@ def example(name: str) -> dict[str, Any]:
 
 
 def children(pid: int) -> list[int]:
-    """The process ids of process ``pid``'s children (``pgrep -P``)."""
-    done = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True, check=False)
-    return [int(p) for p in done.stdout.split()]
+    """The process ids of process ``pid``'s children, from ``/proc`` (no process started: it
+    is called from a running rig's hooks, where a fork beside Zenoh's threads can hang)."""
+    found = []
+    for task in Path(f"/proc/{pid}/task").glob("*/children"):
+        try:
+            found += [int(p) for p in task.read_text().split()]
+        except OSError:  # (a thread that ended meanwhile)
+            continue
+    return found
 
 
 def small_system(
