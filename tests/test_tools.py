@@ -48,7 +48,9 @@ def test_the_hil_benchmark_runs_to_its_end() -> None:
     assert done.returncode == 0, done.stderr[-3000:]
     for boards, gateway in (("python", "python"), ("c", "python"), ("c", "c")):
         row = f"{boards} boards, gateway.impl {gateway}: timing: real time"
-        assert done.stdout.count(row) == 2, done.stdout  # at 1 ms and at 2 ms
+        assert done.stdout.count(row) == 3, done.stdout  # at 1 ms, 2 ms and 250 us
+    floors = re.findall(r"floor of send \+ collect\): round trip p50 [\d.]+ us", done.stdout)
+    assert len(floors) == 3, done.stdout
     # lockstep with the C boards in their own process: with either gateway, for N = 4, 12, 48
     beside = re.findall(r"^\s+(?:4|12|48)\s+process\s+c\s+(?:python|c)\s", done.stdout, re.M)
     assert len(beside) == 6, done.stdout

@@ -1,0 +1,109 @@
+/*
+ * pair_floor: the machine's own floor for one real-time step on a rig's socket pair, as the
+ * gateway's loop makes it with its boards in a process of their own: one frame sent, N frames
+ * back from the other process, nothing else done (no checks, no law, no Python). Both sides
+ * at SCHED_FIFO (the boards one below) where permitted, memory locked, paced by
+ * clock_nanosleep every period: what the gateway's send + collect could cost at best here.
+ *
+ *   pair_floor N STEPS PERIOD_US PRIORITY
+ *
+ * prints one line: "round trip p50 A us, p99 B us, max C us (N frames back, STEPS steps)".
+ */
+#define _GNU_SOURCE
+#include <sched.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/mman.h>
+#include <sys/socket.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
+
+#define FRAME 16 /* a classic struct can_frame */
+
+static int by_value(const void *a, const void *b)
+{
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+static void realtime(int priority)
+{
+    struct sched_param p = {.sched_priority = priority};
+    (void)sched_setscheduler(0, SCHED_FIFO, &p); /* (refused: the figures say so by being worse) */
+    (void)mlockall(MCL_CURRENT | MCL_FUTURE);
+}
+
+static double now_s(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+}
+
+int main(int argc, char **argv)
+{
+    if (argc != 5) {
+        fprintf(stderr, "usage: pair_floor N STEPS PERIOD_US PRIORITY\n");
+        return 2;
+    }
+    int n = atoi(argv[1]), steps = atoi(argv[2]), period_us = atoi(argv[3]);
+    int priority = atoi(argv[4]);
+    if (n < 1 || n > 127 || steps < 1 || period_us < 10 || priority < 2 || priority > 99) {
+        fprintf(stderr, "pair_floor: N 1..127, STEPS >= 1, PERIOD_US >= 10, PRIORITY 2..99\n");
+        return 2;
+    }
+    int sv[2];
+    if (socketpair(AF_UNIX, SOCK_SEQPACKET, 0, sv) != 0) {
+        perror("pair_floor: socketpair");
+        return 1;
+    }
+    unsigned char frame[FRAME] = {0};
+    pid_t boards = fork();
+    if (boards == 0) { /* the boards: each frame in, N frames out, until the pair closes */
+        close(sv[0]);
+        realtime(priority - 1);
+        while (recv(sv[1], frame, sizeof frame, 0) > 0) {
+            for (int i = 0; i < n; i++) {
+                if (send(sv[1], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
+                    return 1;
+                }
+            }
+        }
+        return 0;
+    }
+    close(sv[1]);
+    realtime(priority);
+    double *trip = calloc((size_t)steps, sizeof *trip);
+    if (trip == NULL) {
+        return 1;
+    }
+    struct timespec due;
+    clock_gettime(CLOCK_MONOTONIC, &due);
+    for (int k = 0; k < steps; k++) {
+        due.tv_nsec += (long)period_us * 1000L;
+        while (due.tv_nsec >= 1000000000L) {
+            due.tv_nsec -= 1000000000L;
+            due.tv_sec++;
+        }
+        clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &due, NULL);
+        double t0 = now_s();
+        if (send(sv[0], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
+            return 1;
+        }
+        for (int i = 0; i < n; i++) {
+            if (recv(sv[0], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
+                return 1;
+            }
+        }
+        trip[k] = (now_s() - t0) * 1e6;
+    }
+    close(sv[0]);
+    waitpid(boards, NULL, 0);
+    qsort(trip, (size_t)steps, sizeof *trip, by_value);
+    printf("round trip p50 %.1f us, p99 %.1f us, max %.1f us (%d frames back, %d steps)\n",
+           trip[steps / 2], trip[(int)(0.99 * (steps - 1))], trip[steps - 1], n, steps);
+    free(trip);
+    return 0;
+}
