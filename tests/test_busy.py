@@ -61,7 +61,7 @@ def bus_time_only(monkeypatch: pytest.MonkeyPatch) -> None:
     """The real-time check of the bus time alone: the loop's own floor is measured on this
     machine (encoding and decoding a step's frames), which a busy host makes longer than 1 ms;
     it has its own test (``test_a_period_shorter_than_the_loop_is_refused``)."""
-    monkeypatch.setattr("thmas_hil.apps.clock.loop_floor", lambda codec, frames: 0.0)
+    monkeypatch.setattr("thmas_hil.apps.clock.loop_floor", lambda trip, frames: 0.0)
 
 
 def test_n12_at_1_ms_fits_can_fd_and_not_classic_can(
@@ -90,7 +90,7 @@ def test_n12_at_1_ms_fits_can_fd_and_not_classic_can(
 
 
 def _realtime(data: dict[str, Any], period: float, n: int = 4) -> config.Config:
-    data["gateway"] = {"mode": "realtime", "period": period}
+    data["gateway"] = data.get("gateway", {}) | {"mode": "realtime", "period": period}
     if n != data["system"]["N"]:
         data["system"]["N"] = n
         data["initial"]["x"] = [float(100 + i) for i in range(n)]
@@ -125,6 +125,30 @@ def test_a_period_shorter_than_the_loop_is_refused(capsys: pytest.CaptureFixture
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("thmas-hil gateway: error: system.Ts = 2.5e-06 s")
     assert "the gateway's loop needs at least" in err[0] and "lockstep" in err[0]
+    # (in real time the boards are in their own process on a socket pair: the C path's frames)
+    assert "decoding them in C" in err[0]
+
+
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_the_loop_floor_is_measured_on_the_path_that_carries_the_frames(
+    pumps_data: dict[str, Any], impl: str
+) -> None:
+    """With ``gateway.impl: c`` on a socket pair the step's frames are encoded and decoded in
+    C: the floor under the period is that path's, not the Python reference's."""
+    pumps_data["gateway"] = {"impl": impl}
+    cfg = _realtime(pumps_data, 1e-9, n=12)
+    mine, theirs = pair()
+    bus = PairBus(mine, "floor")
+    try:
+        with pytest.raises(ConfigError, match="needs at least") as e:
+            Gateway(resolve(cfg), bus)
+        where = {"python": "in Python", "c": "in C"}[impl]
+        assert f"for 15 frames on this machine (measured: encoding and decoding them {where})" in (
+            str(e.value)
+        )
+    finally:
+        bus.shutdown()
+        theirs.close()
 
 
 class StallingBus(can.BusABC):

@@ -47,8 +47,11 @@ def test_the_hil_benchmark_runs_to_its_end() -> None:
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     for boards, gateway in (("python", "python"), ("c", "python"), ("c", "c")):
-        row = f"{boards} boards, gateway.impl {gateway}: timing: real time"
-        assert done.stdout.count(row) == 3, done.stdout  # at 1 ms, 2 ms and 250 us
+        # at 1 ms, 2 ms and 250 us, each run or refused (a loop that needs longer here)
+        rows = re.findall(rf"{boards} boards, gateway.impl {gateway}: (timing: real time|refused: "
+                          r"gateway.period = 0.00025 s: the gateway's loop needs at least)",
+                          done.stdout)  # fmt: skip
+        assert len(rows) == 3 and rows[:2] == ["timing: real time"] * 2, done.stdout
     floors = re.findall(r"floor of send \+ collect\): round trip p50 [\d.]+ us", done.stdout)
     assert len(floors) == 3, done.stdout
     # lockstep with the C boards in their own process: with either gateway, for N = 4, 12, 48

@@ -28,7 +28,7 @@ from thmas_hil.apps.pacing import Pacer, StepTimes, TimingReport
 from thmas_hil.apps.realtime import RealtimeThread
 from thmas_hil.config import Config, RealtimeConfig
 from thmas_hil.errors import ConfigError
-from thmas_hil.protocol.bustime import BitRates, loop_floor, step_bus_time
+from thmas_hil.protocol.bustime import BitRates, RoundTrip, loop_floor, step_bus_time
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.transport.evidence import BoardsEvidence
 
@@ -191,11 +191,12 @@ class RealTime:
     @classmethod
     def checked(
         cls, period: float, key: str, realtime: RealtimeConfig, codec: Codec, n_modules: int,
-        rates: BitRates | None, configured: BitRates,
+        rates: BitRates | None, configured: BitRates, trip: RoundTrip,
     ) -> "RealTime":  # fmt: skip
         """The clock of ``period`` s, refused (:class:`ConfigError` naming ``key``) when the bus
         cannot carry a step's frames at ``rates`` (``None``: a bus without wire time; the
-        ``configured`` rates then count the frames) or the loop measurably needs longer here."""
+        ``configured`` rates then count the frames) or the loop measurably needs longer here
+        (``trip``: a frame's encode + decode on the path that carries them)."""
         clock = cls(period, realtime)
         bus = step_bus_time(codec, n_modules, rates or configured)
         if rates is not None:
@@ -204,12 +205,12 @@ class RealTime:
                 raise ConfigError(f"{key} = {period:g} s: {refusal}", key=key)
             if warning is not None:
                 clock.warnings.append(f"{key} = {period:g} s: {warning}")
-        floor = loop_floor(codec, bus.frames)
+        floor = loop_floor(trip, bus.frames)
         if period < floor:
             raise ConfigError(
                 f"{key} = {period:g} s: the gateway's loop needs at least {floor * 1e6:.0f} us "
                 f"a step for {bus.frames} frames on this machine (measured: encoding and "
-                "decoding them); use a longer period or lockstep",
+                f"decoding them {trip.where}); use a longer period or lockstep",
                 key=key,
             )
         return clock
@@ -259,13 +260,14 @@ def clock_for(
     codec: Codec,
     rates: BitRates | None,
     boards: BoardsEvidence | None,
+    trip: RoundTrip,
 ) -> StepClock:
     """The strategy of ``mode`` for ``cfg``'s gateway (real time checked against the bus and
-    the loop's floor: :meth:`RealTime.checked`)."""
+    the loop's floor on the path ``trip`` measures: :meth:`RealTime.checked`)."""
     gw = cfg.gateway
     if mode != "realtime":
         return Lockstep(gw.step_timeout, cfg.modules.watchdog / 4, boards)
     key = "gateway.period" if gw.period else "system.Ts"
     configured = BitRates(cfg.can.bitrate, cfg.can.data_bitrate)
     return RealTime.checked(gw.period or cfg.system.Ts, key, gw.realtime, codec, cfg.system.N,
-                            rates, configured)  # fmt: skip
+                            rates, configured, trip)  # fmt: skip

@@ -28,6 +28,7 @@ from firmware_model.cboard import SOURCE as BOARD_SOURCE
 from firmware_model.cboard import sanitized
 from thmas_hil.apps.roster import Roster
 from thmas_hil.native import CFLAGS, SANITIZE, build
+from thmas_hil.protocol.bustime import RoundTrip
 from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import Frame, Gain, Reference, State, Sync
 from thmas_hil.protocol.rx import RxGuard
@@ -105,6 +106,8 @@ def library() -> ctypes.CDLL:
         send = getattr(lib, f"thmas_send_{name}")
         send.restype = ctypes.c_int
         send.argtypes = [gw, *[d] * values]
+    for name in ("thmas_state_pack", "thmas_state_unpack"):
+        getattr(lib, name).argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t]
     assert lib.thmas_gateway_sizeof() == ctypes.sizeof(_Gateway), "thmas_gateway_t changed"
     return lib
 
@@ -162,6 +165,12 @@ class FastPath:
         self._seen = -1
         #: the other end of the socket pair is gone (the Python path takes over: it knows)
         self.closed = False
+        #: a STATE packed and unpacked by this path's codec (the loop's floor in real time)
+        raw, unpacked = ctypes.create_string_buffer(RAW), ctypes.create_string_buffer(64)
+        self.round_trip = RoundTrip("in C", lambda: (
+            self._lib.thmas_state_pack(raw, unpacked, RAW),
+            self._lib.thmas_state_unpack(unpacked, raw, RAW),
+        ))  # fmt: skip
 
     @classmethod
     def on(cls, bus: can.BusABC, codec: Codec, wanted: bool) -> "FastPath | None":

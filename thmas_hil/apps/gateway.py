@@ -38,7 +38,7 @@ from thmas_hil.config import MmcPlant
 from thmas_hil.errors import HaltError, ThmasError
 from thmas_hil.link.messages import Action, Command, Event, Level, StepTelemetry
 from thmas_hil.link.presence import RUN_END
-from thmas_hil.protocol.bustime import BitRates
+from thmas_hil.protocol.bustime import BitRates, RoundTrip
 from thmas_hil.protocol.codec import Rejected, RejectReason
 from thmas_hil.protocol.frames import (
     GATEWAY_SENDS,
@@ -150,7 +150,8 @@ class Gateway:
         self.halted: str | None = None
         self.running = True
         self._stop: Callable[[], bool] = lambda: False
-        self.clock = clock_for(cfg, self.mode, self.codec, rates, boards)
+        trip = self.fast.round_trip if self.fast is not None else RoundTrip.python(self.codec)
+        self.clock = clock_for(cfg, self.mode, self.codec, rates, boards, trip)
         #: what is said before step 0 (event kind, warning): the timing's, the C path's
         self.said_first = [("timing", w) for w in self.clock.warnings] + (
             [("gateway_impl", unbuilt)] if unbuilt else []

@@ -18,6 +18,7 @@ An 8-byte FD frame at 1/5 Mbit/s is 30 us + 96 bits / 5 Mbit/s = 49.2 us unstuff
 """
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -119,17 +120,30 @@ def step_bus_time(codec: Codec, n_modules: int, rates: BitRates) -> StepBusTime:
     return StepBusTime(len(classes), best, worst, rates.nominal, rates.data if codec.fd else None)
 
 
-def loop_floor(codec: Codec, frames: int, trials: int = 200) -> float:
+@dataclass(frozen=True)
+class RoundTrip:
+    """One frame's encode + decode on the path that carries a step's frames, what
+    :func:`loop_floor` times; ``where`` names the path ("in Python", "in C")."""
+
+    where: str
+    call: Callable[[], object]
+
+    @classmethod
+    def python(cls, codec: Codec) -> "RoundTrip":
+        """One STATE encoded and decoded by ``codec``: the Python path's."""
+        frame = State(1, 0.0, 0, 0, True, False, False, 0)
+        return cls("in Python", lambda: codec.decode(codec.encode(frame)))
+
+
+def loop_floor(trip: RoundTrip, frames: int, trials: int = 200) -> float:
     """A measured lower bound (s) of the loop's time for a step of ``frames`` frames here:
-    the codec's encode + decode of one frame, timed ``trials`` times (best of three) in this
-    thread's CPU time: a busy machine makes the loop wait for the CPU, not need more of it
-    (measured by the wall clock beside two CPU hogs, 15 frames took 1463 us, over a 1 ms
-    period the loop keeps)."""
-    frame = State(1, 0.0, 0, 0, True, False, False, 0)
+    ``trip`` timed ``trials`` times (best of three) in this thread's CPU time: a busy machine
+    makes the loop wait for the CPU, not need more of it (measured by the wall clock beside
+    two CPU hogs, 15 frames took 1463 us, over a 1 ms period the loop keeps)."""
     best = float("inf")
     for _ in range(3):
         t0 = time.thread_time()
         for _ in range(trials):
-            codec.decode(codec.encode(frame))
+            trip.call()
         best = min(best, (time.thread_time() - t0) / trials)
     return best * frames
