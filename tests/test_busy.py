@@ -16,6 +16,7 @@ import pytest
 
 from thmas_hil import config
 from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.pacing import Pacer
 from thmas_hil.apps.realtime import RealtimeThread
 from thmas_hil.apps.supervisor import KEEP, GatewayView
 from thmas_hil.assembly import hil_rig
@@ -204,6 +205,37 @@ def test_lockstep_stall_longer_than_the_step_timeout_changes_nothing(
     sim = simulate(resolve(cfg, steps), heard="float32")
     np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
     np.testing.assert_array_equal(traj.active, sim.active)
+
+
+class FakeTime:
+    """``time`` for :class:`Pacer`: each reading of the clock 1 us on, a sleep as long as
+    asked (the sleeps kept)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.slept: list[float] = []
+
+    def perf_counter(self) -> float:
+        self.t += 1e-6
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.slept.append(seconds)
+        self.t += seconds
+
+
+@pytest.mark.parametrize(("period", "spin"), [(2e-3, 200e-6), (1e-3, 200e-6), (250e-6, 50e-6)])
+def test_the_pacer_spins_the_last_200_us_or_a_fifth_of_a_shorter_period(
+    monkeypatch: pytest.MonkeyPatch, period: float, spin: float
+) -> None:
+    """Sleep, then spin the rest: at most a fifth of the period (a real-time thread that
+    spins its whole slack is throttled by the kernel: 50 ms stalls at 250 us)."""
+    fake = FakeTime()
+    monkeypatch.setattr("thmas_hil.apps.pacing.time", fake)
+    pacer = Pacer(period, t0=0.0, k=1)  # step 1 due at one period
+    late = pacer.wait()
+    assert fake.slept == [pytest.approx(period - spin, abs=2e-6)]
+    assert 0.0 <= late <= 1e-6 and pacer.overruns == 0 and pacer.k == 2
 
 
 def test_realtime_thread_is_set_up_and_put_back() -> None:

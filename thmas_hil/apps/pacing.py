@@ -15,6 +15,10 @@ import numpy as np
 
 #: the last part of each wait is spent spinning, since sleep() wakes up late by up to this
 SPIN = 200e-6
+#: ... but no more than this share of the period: a real-time thread that spins its whole
+#: slack is throttled by the kernel (``sched_rt_runtime_us``: 950 ms a second), a 50 ms
+#: stall (at 250 us, a step of ~120 us and 200 us of spin overran 14 % of the steps)
+SPIN_SHARE = 0.2
 #: housekeeping runs in a wait only when at least this much time is left before the spin
 SLACK = 500e-6
 #: steps whose times are kept for the report (a ring: the last ones)
@@ -151,14 +155,15 @@ class Pacer:
     def wait(self) -> float:
         """Wait for the start of the next step; returns how late it started (s)."""
         target = self.deadline()
+        spin = min(SPIN, SPIN_SHARE * self.period)
         now = time.perf_counter()
         if now > target:  # the last step's work did not fit in its period
             self.overruns += 1
-        if self.housekeeping is not None and target - now > SPIN + SLACK:
+        if self.housekeeping is not None and target - now > spin + SLACK:
             self.housekeeping()
             now = time.perf_counter()
-        if target - now > SPIN:
-            time.sleep(target - now - SPIN)
+        if target - now > spin:
+            time.sleep(target - now - spin)
         while (now := time.perf_counter()) < target:
             pass
         late = now - target
