@@ -28,6 +28,7 @@ from thmas_hil.protocol.codec import Codec
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing.campaign import emulated_rig
+from thmas_hil.transport.canbus import open_bus
 from thmas_hil.transport.pairbus import PairBus, pack, pair
 
 #: a classic CAN bus of 1 Mbit/s (its data rate is not used: no frame is CAN FD)
@@ -354,6 +355,34 @@ def test_pair_bus_carries_socketcan_frames_unchanged(msg: can.Message) -> None:
     finally:
         left.shutdown()
         right.shutdown()
+
+
+def test_a_bus_opened_with_kernel_filters_starts_with_an_empty_queue(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """python-can binds a SocketCAN socket, then filters it: frames the bus carried in between
+    (another arm's heartbeat on a shared bus, read as a rejected frame at k = 0 on a busy host)
+    are dropped as the bus opens, and the first frame read is one that came after."""
+    mine, theirs = pair()
+
+    class Bound(PairBus):
+        """A socket as python-can's SocketcanBus holds it, bound and not yet filtered."""
+
+        socket = mine
+
+    monkeypatch.setattr("thmas_hil.transport.canbus.can.Bus", lambda **kw: Bound(mine, "vcan9"))
+    heartbeat = can.Message(arbitration_id=0x703, data=[0x7F], is_extended_id=False)
+    for _ in range(3):
+        theirs.send(pack(heartbeat))
+    bus = open_bus(BusSpec("socketcan", "vcan9"), filters=[0x181])
+    try:
+        theirs.send(pack(can.Message(arbitration_id=0x181, data=[1], is_extended_id=False)))
+        first = bus.recv(5.0)
+        assert first is not None and first.arbitration_id == 0x181
+        assert bus.recv(0.0) is None
+    finally:
+        bus.shutdown()
+        theirs.close()
 
 
 def test_pair_bus_drops_junk_and_sees_its_peer_go() -> None:

@@ -24,6 +24,8 @@ log = logging.getLogger(__name__)
 FORBIDDEN = {"udp_multicast"}
 #: bytes of a SocketCAN socket's receive queue (the kernel counts ~1 KB a frame)
 RECEIVE_QUEUE = 16 * 1024 * 1024
+#: the largest frame a raw CAN socket hands out (struct canfd_frame)
+CANFD_MTU = 72
 #: bytes of a SocketCAN socket's send queue: a burst of frames waits there, not refused
 SEND_QUEUE = 4 * 1024 * 1024
 #: tries of one frame the bus refuses (ENOBUFS while the kernel is busy, bus-off), and the
@@ -79,10 +81,30 @@ def open_bus(
             hint = " (this kernel has no SocketCAN: modprobe can-raw vcan, or another interface)"
         raise BusError(f"cannot open CAN bus {spec}: {type(e).__name__}: {e}{hint}") from None
     _deep_queues(bus)
+    dropped = _drop_unfiltered(bus) if can_filters is not None else 0
     log.debug(
-        "opened %s (%s kernel filters)", spec, "no" if can_filters is None else len(can_filters)
-    )
+        "opened %s (%s kernel filters; %d frames taken before them dropped)",
+        spec, "no" if can_filters is None else len(can_filters), dropped,
+    )  # fmt: skip
     return bus
+
+
+def _drop_unfiltered(bus: can.BusABC) -> int:
+    """Empty a SocketCAN socket's queue once its kernel filters are in: python-can binds the
+    socket first and filters it after, so what the bus carried in between is queued unfiltered
+    (a busy host widens that window: beside the load, a three-phase arm's gateway read another
+    arm's heartbeat at k = 0). Nothing queued there is this handle's to act on: it has sent
+    nothing yet. Returns how many frames were dropped."""
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return 0
+    dropped = 0
+    while True:
+        try:
+            sock.recv(CANFD_MTU, socket.MSG_DONTWAIT)
+        except OSError:  # (BlockingIOError: empty; any other error is the first receive's)
+            return dropped
+        dropped += 1
 
 
 def fd_options(fd: bool, kwargs: dict[str, Any]) -> dict[str, Any]:
