@@ -341,12 +341,16 @@ def test_stopped_boards_trip_their_watchdog_and_replay_nothing(vcan0: str, tmp_p
     stale = int(re.search(r"not replayed\) (\d+)", log).group(1))  # type: ignore[union-attr]
     assert len(trips) == 4 and min(trips) >= 1, log
     assert stale > 0, log
-    # nothing replayed: no board answered the SYNC of step 100 that waited out the stop in its
-    # socket (the gateway waited for it all along), so every module was lost there. (Late
+    # nothing replayed: each board dropped the SYNCs that waited out the stop in its socket
+    # (``stale`` above) and reported its watchdog's trip instead of answering them. (Late
     # answers after the restart, stale at the gateway, are the guest's speed, not a replay:
     # on a busy host the emulated guest misses the 2 ms rejoin grace for hundreds of steps.)
-    lost = {e.data["module"] for e in gateway.events if e.kind == "module_lost" and e.k >= 100}
-    assert lost == {1, 2, 3, 4}, gateway.events
+    tripped = {
+        e.data["module"]
+        for e in gateway.events
+        if e.kind == "module_fault" and e.data["fault"] == "SYNC_WATCHDOG" and e.k >= 100
+    }
+    assert tripped == {1, 2, 3, 4}, gateway.events
     assert traj.steps == 600 and len(gateway.liveness.alive) == 4
     # brought back by the gateway after the freeze (the restarts at k = 0 are the first start)
     assert any(e.kind == "module_restart" and e.k > 0 for e in gateway.events)
