@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+from can.interfaces.socketcan import constants
 
 from thmas_hil.config import BusSpec
 from thmas_hil.errors import BusError
@@ -24,8 +25,6 @@ log = logging.getLogger(__name__)
 FORBIDDEN = {"udp_multicast"}
 #: bytes of a SocketCAN socket's receive queue (the kernel counts ~1 KB a frame)
 RECEIVE_QUEUE = 16 * 1024 * 1024
-#: the largest frame a raw CAN socket hands out (struct canfd_frame)
-CANFD_MTU = 72
 #: bytes of a SocketCAN socket's send queue: a burst of frames waits there, not refused
 SEND_QUEUE = 4 * 1024 * 1024
 #: tries of one frame the bus refuses (ENOBUFS while the kernel is busy, bus-off), and the
@@ -101,7 +100,7 @@ def _drop_unfiltered(bus: can.BusABC) -> int:
     dropped = 0
     while True:
         try:
-            sock.recv(CANFD_MTU, socket.MSG_DONTWAIT)
+            sock.recv(constants.CANFD_MTU, socket.MSG_DONTWAIT)
         except OSError:  # (BlockingIOError: empty; any other error is the first receive's)
             return dropped
         dropped += 1
