@@ -32,6 +32,7 @@ from thmas_hil.algorithm.topology import topology
 from thmas_hil.apps.bridge import GatewayBridge
 from thmas_hil.apps.commands import Limits
 from thmas_hil.apps.commands import check as check_command
+from thmas_hil.apps.supervisor import BURST
 from thmas_hil.cli.main import main
 from thmas_hil.errors import CommandError, ConfigError, ThmasError, WireError, ZenohError
 from thmas_hil.link.keys import GatewayKeys
@@ -485,8 +486,25 @@ def test_a_flood_of_malformed_commands_leaves_every_process_flat(tmp_path: Path)
         growth = sorted(b[name] - a[name] for a, b in itertools.pairwise(rss[3:]))
         assert growth[(len(growth) - 1) // 2] < 2.5, (name, rss)
     said = (tmp_path / "sup.log").read_text().splitlines()
-    assert len(said) < 1000, f"{len(said)} lines from the supervisor"
-    assert any("more like it" in line for line in said), said[-5:]
+    _assert_summarised(said)
+
+
+def _assert_summarised(said: list[str]) -> None:
+    """The supervisor's refusals are summarised: at most :data:`BURST` lines for each summary
+    ("... (and N more like it in 1 s)"), and the lines and counts together say each refusal
+    it heard exactly once (its last line: "A/T commands applied", so T - A refused). The
+    number of lines itself grows with how long the flood took (a line a second), so it is
+    not what is asserted: a busy host makes the flood slower, not the throttle worse."""
+    refused = [line for line in said if " refused at k = " in line]
+    counts = [int(m[1]) for line in refused if (m := re.search(r"\(and (\d+) more like it", line))]
+    told = len(refused) - len(counts) + sum(n + 1 for n in counts)
+    end = re.search(r"(\d+)/(\d+) commands applied", said[-1])
+    assert end is not None, said[-3:]
+    assert told == int(end[2]) - int(end[1]), (told, said[-1])
+    assert counts and len(refused) - len(counts) <= BURST * (len(counts) + 1), (
+        len(refused),
+        len(counts),
+    )
 
 
 # -- every message from the network, whoever sent it --------------------------------------------

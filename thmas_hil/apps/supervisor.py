@@ -165,12 +165,16 @@ def policy_for(cfg: Config, systems: dict[str, ResolvedSystem]) -> Policy:
     return ProfilePolicy(next(iter(systems.values())).decisions)
 
 
+#: lines of one kind :class:`Throttle` says in each of its periods before it counts the rest
+BURST = 5
+
+
 class Throttle:
     """Says lines through ``report``, at most ``burst`` of one kind each ``period`` s; what it
     holds back is said as a count once the period is over (a flood of refusals, bad samples
     or events becomes a line a second, not a line each)."""
 
-    def __init__(self, report: Report, burst: int = 5, period: float = 1.0) -> None:
+    def __init__(self, report: Report, burst: int = BURST, period: float = 1.0) -> None:
         self.report = report
         self.burst = burst
         self.period = period
