@@ -52,7 +52,8 @@ def test_the_hil_benchmark_runs_to_its_end() -> None:
                           r"gateway.period = 0.00025 s: the gateway's loop needs at least)",
                           done.stdout)  # fmt: skip
         assert len(rows) == 3 and rows[:2] == ["timing: real time"] * 2, done.stdout
-    floors = re.findall(r"floor of send \+ collect\): round trip p50 [\d.]+ us", done.stdout)
+    floors = re.findall(r"floor of send \+ collect\): round trip p50 [\d.]+ us.*; \d+ overruns$",
+                        done.stdout, re.M)  # fmt: skip
     assert len(floors) == 3, done.stdout
     # lockstep with the C boards in their own process: with either gateway, for N = 4, 12, 48
     beside = re.findall(r"^\s+(?:4|12|48)\s+process\s+c\s+(?:python|c)\s", done.stdout, re.M)

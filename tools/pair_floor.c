@@ -7,7 +7,9 @@
  *
  *   pair_floor N STEPS PERIOD_US PRIORITY
  *
- * prints one line: "round trip p50 A us, p99 B us, max C us (N frames back, STEPS steps)".
+ * prints one line: "round trip p50 A us, p99 B us, max C us (N frames back, STEPS steps); O
+ * overruns": an overrun is a step whose wake-up and round trip ended after the next step was due,
+ * as the gateway's pacer counts them (the least a step of send + collect overruns here).
  */
 #define _GNU_SOURCE
 #include <sched.h>
@@ -81,6 +83,7 @@ int main(int argc, char **argv)
     }
     struct timespec due;
     clock_gettime(CLOCK_MONOTONIC, &due);
+    int overruns = 0;
     for (int k = 0; k < steps; k++) {
         due.tv_nsec += (long)period_us * 1000L;
         while (due.tv_nsec >= 1000000000L) {
@@ -89,6 +92,9 @@ int main(int argc, char **argv)
         }
         clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &due, NULL);
         double t0 = now_s();
+        if (t0 - ((double)due.tv_sec + (double)due.tv_nsec * 1e-9) > period_us * 1e-6) {
+            clock_gettime(CLOCK_MONOTONIC, &due); /* as the pacer: start afresh, not rush */
+        }
         if (send(sv[0], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
             return 1;
         }
@@ -97,13 +103,18 @@ int main(int argc, char **argv)
                 return 1;
             }
         }
-        trip[k] = (now_s() - t0) * 1e6;
+        double t1 = now_s();
+        trip[k] = (t1 - t0) * 1e6;
+        if (t1 > (double)due.tv_sec + (double)due.tv_nsec * 1e-9 + period_us * 1e-6) {
+            overruns++;
+        }
     }
     close(sv[0]);
     waitpid(boards, NULL, 0);
     qsort(trip, (size_t)steps, sizeof *trip, by_value);
-    printf("round trip p50 %.1f us, p99 %.1f us, max %.1f us (%d frames back, %d steps)\n",
-           trip[steps / 2], trip[(int)(0.99 * (steps - 1))], trip[steps - 1], n, steps);
+    printf("round trip p50 %.1f us, p99 %.1f us, max %.1f us (%d frames back, %d steps); "
+           "%d overruns\n",
+           trip[steps / 2], trip[(int)(0.99 * (steps - 1))], trip[steps - 1], n, steps, overruns);
     free(trip);
     return 0;
 }

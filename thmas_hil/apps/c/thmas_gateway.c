@@ -4,13 +4,14 @@
  * one is handed back, so the Python path rejects, counts and reports it as it always does. The
  * frames out are codec.encode's: the DBC's ranges, its packing, the CRC in the last byte.
  */
-#define _DEFAULT_SOURCE
+#define _GNU_SOURCE /* ppoll */
 #include "thmas_gateway.h"
 
 #include <errno.h>
 #include <poll.h>
 #include <string.h>
 #include <sys/socket.h>
+#include <time.h>
 
 #include "thmas.h"
 #include "thmas_board.h" /* thmas_frame_crc */
@@ -120,7 +121,12 @@ static thmas_listen_why_t fill(thmas_gateway_t *l, double timeout)
 {
     if (l->count == 0u && timeout > 0.0) {
         struct pollfd p = {.fd = l->fd, .events = POLLIN};
-        if (poll(&p, 1, (int)(timeout * 1e3 + 0.999)) <= 0) {
+        /* (to the microsecond: poll's milliseconds would make a 200 us wait for a silent
+           module one of 1 ms, an overrun at any period under 1 ms) */
+        const double t = timeout < 1e6 ? timeout : 1e6;
+        const struct timespec wait = {.tv_sec = (time_t)t,
+                                      .tv_nsec = (long)((t - (double)(long)t) * 1e9)};
+        if (ppoll(&p, 1, &wait, NULL) <= 0) {
             return THMAS_LISTEN_NOTHING; /* (EINTR too: the caller's signal handlers run) */
         }
     }
