@@ -37,11 +37,16 @@ static void realtime(int priority)
     (void)mlockall(MCL_CURRENT | MCL_FUTURE);
 }
 
+static double seconds(struct timespec t)
+{
+    return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+}
+
 static double now_s(void)
 {
     struct timespec t;
     clock_gettime(CLOCK_MONOTONIC, &t);
-    return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+    return seconds(t);
 }
 
 int main(int argc, char **argv)
@@ -83,6 +88,7 @@ int main(int argc, char **argv)
     }
     struct timespec due;
     clock_gettime(CLOCK_MONOTONIC, &due);
+    const double period = period_us * 1e-6;
     int overruns = 0;
     for (int k = 0; k < steps; k++) {
         due.tv_nsec += (long)period_us * 1000L;
@@ -92,7 +98,7 @@ int main(int argc, char **argv)
         }
         clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &due, NULL);
         double t0 = now_s();
-        if (t0 - ((double)due.tv_sec + (double)due.tv_nsec * 1e-9) > period_us * 1e-6) {
+        if (t0 - seconds(due) > period) {
             clock_gettime(CLOCK_MONOTONIC, &due); /* as the pacer: start afresh, not rush */
         }
         if (send(sv[0], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
@@ -105,7 +111,7 @@ int main(int argc, char **argv)
         }
         double t1 = now_s();
         trip[k] = (t1 - t0) * 1e6;
-        if (t1 > (double)due.tv_sec + (double)due.tv_nsec * 1e-9 + period_us * 1e-6) {
+        if (t1 > seconds(due) + period) {
             overruns++;
         }
     }

@@ -123,9 +123,8 @@ static thmas_listen_why_t fill(thmas_gateway_t *l, double timeout)
         struct pollfd p = {.fd = l->fd, .events = POLLIN};
         /* (to the microsecond: poll's milliseconds would make a 200 us wait for a silent
            module one of 1 ms, an overrun at any period under 1 ms) */
-        const double t = timeout < 1e6 ? timeout : 1e6;
-        const struct timespec wait = {.tv_sec = (time_t)t,
-                                      .tv_nsec = (long)((t - (double)(long)t) * 1e9)};
+        const long ns = (long)((timeout < 1e6 ? timeout : 1e6) * 1e9);
+        const struct timespec wait = {.tv_sec = ns / 1000000000L, .tv_nsec = ns % 1000000000L};
         if (ppoll(&p, 1, &wait, NULL) <= 0) {
             return THMAS_LISTEN_NOTHING; /* (EINTR too: the caller's signal handlers run) */
         }
