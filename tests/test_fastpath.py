@@ -54,14 +54,18 @@ from thmas_hil.transport.pairbus import PairBus, pack, pair
 
 class DrainedBudget:
     """Lockstep's budget without a clock: a step's datagrams are all queued before it begins,
-    and its time is up once the gateway's end of the pair has none left, or its peer is gone
-    (so how long a wait took on a busy host changes nothing)."""
+    and its time is up once the gateway's end of the pair has none left (nor the C path's
+    queue of frames read but not taken), or its peer is gone (so how long a wait took on a
+    busy host changes nothing)."""
 
-    def __init__(self, bus: PairBus) -> None:
+    def __init__(self, bus: PairBus, fast: FastPath | None) -> None:
         self.bus = bus
+        self.fast = fast
 
     @property
     def expired(self) -> bool:
+        if self.fast is not None and self.fast.queued:
+            return False
         return self.bus.peer_gone or not select.select([self.bus.sock], [], [], 0.0)[0]
 
     def next_wait(self, cap: float) -> float:
@@ -109,7 +113,8 @@ class Side:
     def step(self, k: int, datagrams: list[bytes]) -> set[int]:
         for d in datagrams:
             self.feed.send(d)
-        answered = self.listener.collect(k, DrainedBudget(self.bus), keepalive=1e9)
+        budget = DrainedBudget(self.bus, self.listener.fast)
+        answered = self.listener.collect(k, budget, keepalive=1e9)
         _, back = self.roster.update(answered)
         for i in back:
             self.guard.forget(State, i)
@@ -279,10 +284,44 @@ def test_a_closed_pair_goes_back_to_the_python_path() -> None:
     codec = Codec(2, 0)
     side = Side(codec, 2, fast=True)
     side.feed.close()
-    assert side.listener.collect(0, DrainedBudget(side.bus), keepalive=1e9) == set()
+    budget = DrainedBudget(side.bus, side.listener.fast)
+    assert side.listener.collect(0, budget, keepalive=1e9) == set()
     fast = side.listener.fast
     assert fast is not None and fast.closed and side.bus.peer_gone
     side.bus.shutdown()
+
+
+def test_a_flood_of_well_formed_states_from_one_module_is_taken_as_python_takes_it() -> None:
+    """More STATEs of the step than there are modules, each one's alive counter one on (a
+    module, or a node sending as it, repeating itself), while another module has not answered:
+    the C take stops at its table of answers and is called again (it once wrote past it), and
+    takes what the Python path takes."""
+    n = 12
+    codec = Codec(n, 0)
+    py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
+    boards = Boards(codec, n, random.Random(3))
+    try:
+        first = [pack(boards.state(m, 0)) for m in range(1, n + 1)]
+        assert c.step(0, first) == py.step(0, first) == set(range(1, n + 1))
+        flood = [pack(boards.state(1, 1)) for _ in range(3 * fastpath.MODULES // 2)]
+        for side in (py, c):  # (more than the pair holds at once would block: sent as it takes)
+            side.feed.setblocking(False)
+            queued = sum(_queued(side, d) for d in flood)
+            assert queued > fastpath.MODULES
+        assert c.step(1, []) == py.step(1, []) == {1}
+        assert c.seen() == py.seen()
+        assert c.roster.answers == n + queued
+    finally:
+        py.close()
+        c.close()
+
+
+def _queued(side: Side, datagram: bytes) -> bool:
+    try:
+        side.feed.send(datagram)
+    except BlockingIOError:
+        return False
+    return True
 
 
 @pytest.mark.parametrize("size", [1, 15, 17, 71, 73])

@@ -187,6 +187,11 @@ class FastPath:
         self._g.x = roster.x.ctypes.data
         self._g.n_prev = roster.n_prev.ctypes.data
 
+    @property
+    def queued(self) -> int:
+        """Frames read from the socket that no take has had yet."""
+        return int(self._g.count)
+
     def send(self, frame: Frame) -> bool:
         """``frame`` encoded and written in C, when it is a SYNC, REF or GAIN whose values
         the DBC takes and the socket takes it at once; ``False`` otherwise (nothing sent: the

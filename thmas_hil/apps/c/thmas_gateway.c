@@ -177,8 +177,8 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
                 return end;
             }
         }
-        if (handled == limit) {
-            return THMAS_LISTEN_LIMIT;
+        if (handled == limit || l->n_answered == THMAS_LISTEN_MODULES) {
+            return THMAS_LISTEN_LIMIT; /* (a module may answer more than once: its table is full) */
         }
         const uint8_t *raw = l->queue[l->head];
         const uint8_t size = l->size[l->head];

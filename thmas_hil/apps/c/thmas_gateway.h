@@ -35,7 +35,7 @@ typedef enum {
     THMAS_LISTEN_ALL_LIVE,    /* the last of `waiting` answered (the caller's grace begins) */
     THMAS_GATEWAY_HAND_BACK,   /* a frame for the Python path: in `back` */
     THMAS_LISTEN_NOTHING,     /* nothing arrived in the time given */
-    THMAS_LISTEN_LIMIT,       /* `limit` frames taken */
+    THMAS_LISTEN_LIMIT,       /* `limit` frames taken, or THMAS_LISTEN_MODULES answers */
     THMAS_LISTEN_CLOSED,      /* the other end of a socket pair is gone */
     THMAS_LISTEN_ERROR,       /* the socket failed (errno): for the caller's own read to say */
 } thmas_listen_why_t;
