@@ -165,7 +165,8 @@ class ModuleRack:
         self.excused = 0.0
         self._accounted = clock()
         self._asked = 0.0
-        self._delayed: list[tuple[float, int, can.Message, int]] = []
+        #: answers held back: (due, order, frame, sender, sound: not corrupted)
+        self._delayed: list[tuple[float, int, can.Message, int, bool]] = []
         #: frames this rack sent (and by which board), still to be heard by its other boards
         self._loopback: deque[tuple[can.Message, int]] = deque()
         self._by_module = {b.module: b for b in boards}
@@ -277,8 +278,8 @@ class ModuleRack:
             self.handle(msg, at)
         now = self.clock()
         while self._delayed and self._delayed[0][0] <= now:
-            _, _, late, sender = heapq.heappop(self._delayed)
-            self._transmit(late, sender)
+            _, _, late, sender, sound = heapq.heappop(self._delayed)
+            self._transmit(late, sender, sound)
         if now >= self._next_tick:
             self._next_tick = now + TICK
             self.tick(self.now())
@@ -373,11 +374,10 @@ class ModuleRack:
             if out is None:
                 continue
             if delay > 0:
-                heapq.heappush(
-                    self._delayed, (self.clock() + delay, next(self._seq), out, board.module)
-                )
+                due = self.clock() + delay
+                heapq.heappush(self._delayed, (due, next(self._seq), out, board.module, out is msg))
                 continue
-            self._transmit(out, board.module)
+            self._transmit(out, board.module, out is msg)
 
     def describe(self) -> str:
         """``received R, sent S (send errors E); the boards' checks: accepted A, dropped D
@@ -395,13 +395,16 @@ class ModuleRack:
             + (f" ({kinds})" if kinds else "")
         )
 
-    def _transmit(self, msg: can.Message, sender: int) -> None:
+    def _transmit(self, msg: can.Message, sender: int, sound: bool) -> None:
+        """Send ``msg`` of board ``sender`` (``sound``: not corrupted by a fault)."""
+        if self.rig is not None:
+            self.rig.progress.sending(sound)
         if canbus.send(self.bus, msg)[1] is not None:
             self.tx_errors += 1
+            if self.rig is not None:
+                self.rig.progress.refused(sound)
             return
         self.sent += 1
-        if self.rig is not None:
-            self.rig.progress.sent()
         self._loopback.append((msg, sender))
 
 

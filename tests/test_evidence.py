@@ -31,7 +31,7 @@ from tests.conftest import ROOT, children
 from thmas_hil import config
 from thmas_hil.assembly import hil_rig
 from thmas_hil.config import BusSpec
-from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import (
     Emcy,
     FaultCode,
@@ -69,6 +69,63 @@ class StarvedRack(can.BusABC):
                 self.stalled = True
                 time.sleep(self.stall)
         return msg, False
+
+
+class HeldAnswers(can.BusABC):
+    """The boards' bus handle, with their answers to the SYNC of step ``at`` held on the way
+    for ``hold`` s (a busy kernel's soft interrupts wait for the CPU), and in the meantime a
+    frame from another node on each of their STATE IDs, which fails the CRC."""
+
+    def __init__(self, inner: can.BusABC, codec: Codec, at: int, hold: float) -> None:
+        self.inner, self.codec, self.at, self.hold = inner, codec, at, hold
+        self.held: list[can.Message] = []
+        self._timer: threading.Timer | None = None
+        super().__init__(channel=inner.channel_info)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        states = range(self.codec.frame_id(State, 1), self.codec.frame_id(State, 5))
+        frame = self.codec.decode(msg) if msg.arbitration_id in states else None
+        if not (isinstance(frame, State) and frame.k == self.at):
+            self.inner.send(msg, timeout)
+            return
+        self.held.append(msg)
+        junk = bytes([msg.data[0] ^ 1]) + bytes(msg.data[1:])  # x's last bit: the CRC fails
+        self.inner.send(can.Message(arbitration_id=msg.arbitration_id, data=junk,
+                                    is_extended_id=False))  # fmt: skip
+        if self._timer is None:
+            self._timer = threading.Timer(self.hold, self._deliver)
+            self._timer.start()
+
+    def _deliver(self) -> None:
+        for msg in self.held:
+            self.inner.send(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.inner.recv(timeout), False
+
+
+def test_answers_on_their_way_behind_another_nodes_frames_are_not_late(
+    pumps_data: dict[str, Any],
+) -> None:
+    """The boards answered step 40 but their answers take 4x the step timeout to reach the
+    gateway, and another node's frames on their STATE IDs reach it first: what fails the CRC
+    is not heard as the boards', so their answers are still on their way, nobody is late and
+    the trajectory is the simulator's (counting every frame received as heard, the wait was
+    charged to the boards and step 40 ended without them)."""
+    pumps_data["gateway"] = {"step_timeout": 0.3}
+    cfg = config.parse(pumps_data)
+    system = resolve(cfg, 80)
+    with hil_rig(system, BusSpec("virtual", "held-answers"), linked=True) as rig:
+        assert rig.rack is not None
+        held = HeldAnswers(rig.rack.bus, rig.codec, at=40, hold=1.2)
+        rig.rack.bus = held
+        traj = rig.gateway.run(80)
+        gw = rig.gateway
+        held.shutdown()
+    assert len(held.held) == 4 and gw.guard.counts[RejectReason.BAD_CRC] == 4
+    assert gw.counters.late_steps == 0 and gw.counters.stale_states == 0
+    sim = simulate(system, heard="float32")
+    np.testing.assert_array_equal(traj.x.astype(np.float32), sim.x.astype(np.float32))
 
 
 def _starved_run(cfg: config.Config, linked: bool, steps: int = 150) -> Any:
@@ -313,15 +370,23 @@ def test_frames_on_their_way_are_the_hosts_doing_until_written_off() -> None:
     p.synced(1)
     ev = BoardsEvidence(p, lambda: False)
     assert not ev.behind(sent_at=0.0, syncs=1, heard=0)  # nothing sent: nothing owed
-    p.sent()
-    p.sent()
+    p.sending(True)
+    p.sending(True)
+    p.sending(False)  # a frame a fault corrupted: never heard as theirs
     assert ev.behind(0.0, 1, heard=1) and not ev.behind(0.0, 1, heard=2)
-    assert not ev.behind(0.0, 1, heard=5)  # more heard (another node on their IDs): charged
     assert not BoardsEvidence(p, lambda: True).behind(0.0, 1, heard=1)  # halted: charged
+    # heard more than they sent: another node's frames passed the CRC; taken off at once,
+    # so that a frame of theirs on its way after them is still seen
+    ev.settle(heard=5)
+    assert ev.foreign == 3 and not ev.behind(0.0, 1, heard=5)
+    p.sending(True)
+    p.sending(True)
+    p.refused(True)  # the bus refused the second
+    assert ev.behind(0.0, 1, heard=5) and not ev.behind(0.0, 1, heard=6)
     p._v[4] = time.monotonic() - TRANSIT - 1.0  # the last send long ago
-    assert not ev.behind(0.0, 1, heard=1) and ev.lost == 1
-    p.sent()
-    assert ev.behind(0.0, 1, heard=1) and not ev.behind(0.0, 1, heard=2) and ev.lost == 1
+    assert not ev.behind(0.0, 1, heard=5) and ev.lost == 1
+    p.sending(True)
+    assert ev.behind(0.0, 1, heard=5) and not ev.behind(0.0, 1, heard=6) and ev.lost == 1
 
 
 def test_rack_progress_crosses_processes() -> None:

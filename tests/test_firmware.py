@@ -9,7 +9,7 @@ import pytest
 
 from firmware_model.board import ModuleBoard
 from firmware_model.interface import BoardSpec
-from firmware_model.rack import ModuleRack, parse_ids, rack_spec
+from firmware_model.rack import ModuleRack, RigLink, parse_ids, rack_spec, thread_link
 from thmas_hil import config
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.cli.main import main
@@ -48,14 +48,16 @@ class FakeClock:
 class Stub:
     """A scripted gateway: replays a simulated trajectory's schedule over the bus."""
 
-    def __init__(self, cfg: config.Config, ids: list[int] | None = None) -> None:
+    def __init__(
+        self, cfg: config.Config, ids: list[int] | None = None, rig: RigLink | None = None
+    ) -> None:
         channel = f"fw-{next(_channels)}"
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.clock = FakeClock()
         rack_bus = can.Bus(interface="virtual", channel=channel)
         n = cfg.system.N
         spec = rack_spec(cfg, ids or range(1, n + 1), plant_for(cfg))
-        self.rack = ModuleRack.from_spec(spec, rack_bus, clock=self.clock)
+        self.rack = ModuleRack.from_spec(spec, rack_bus, clock=self.clock, rig=rig)
         self.codec = Codec(n, cfg.can.id_offset)
         self.guard = RxGuard(self.codec)
         self.cfg = cfg
@@ -207,12 +209,15 @@ def test_watchdog_puts_every_module_in_safe_state_in_time(mmc_data: dict[str, An
 
 
 def run_with_faults(
-    data: dict[str, Any], faults: list[dict[str, Any]], steps: int = 40
+    data: dict[str, Any],
+    faults: list[dict[str, Any]],
+    steps: int = 40,
+    rig: RigLink | None = None,
 ) -> tuple[Stub, list[can.Message]]:
     data["modules"] = {"faults": faults}
     cfg = config.parse(data)
     traj = simulate(resolve(cfg, steps), heard="float32")
-    stub = Stub(cfg)
+    stub = Stub(cfg, rig=rig)
     stub.rack.start()
     stub.send(
         Nmt(NmtCommand.START, 0),
@@ -279,8 +284,11 @@ def test_fault_late_frames_arrive_after_the_step(pumps_data: dict[str, Any]) -> 
 
 
 def test_fault_corrupt_frames_are_rejected_by_receivers(pumps_data: dict[str, Any]) -> None:
+    """...and a rack in a rig does not count them as sent (the gateway never hears them as
+    the boards' frames: they would seem to be on their way for good)."""
+    rig = thread_link()
     stub, msgs = run_with_faults(
-        pumps_data, [{"module": 4, "kind": "corrupt", "probability": 0.5, "seed": 7}]
+        pumps_data, [{"module": 4, "kind": "corrupt", "probability": 0.5, "seed": 7}], rig=rig
     )
     guard = RxGuard(stub.codec)
     for m in msgs:
@@ -288,6 +296,7 @@ def test_fault_corrupt_frames_are_rejected_by_receivers(pumps_data: dict[str, An
     corrupted = stub.rack.injectors[4].counters.corrupted
     assert corrupted > 5
     assert guard.rejected == corrupted
+    assert rig.progress.frames_sent()[0] == len(msgs) - corrupted
     assert set(guard.counts) <= {
         RejectReason.BAD_CRC,
         RejectReason.WRONG_LENGTH,

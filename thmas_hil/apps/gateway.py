@@ -53,6 +53,14 @@ from thmas_hil.transport.evidence import BoardsEvidence
 from thmas_hil.transport.memory import room_for
 
 log = logging.getLogger(__name__)
+
+#: why the guard drops a frame that a board's sound frame can be dropped for: only the
+#: receiver's own checks of step and alive counter (a late answer); a frame dropped for any
+#: other reason (its ID, length, CRC, ranges) is not counted as heard from the boards
+#: (:class:`~thmas_hil.transport.evidence.BoardsEvidence`)
+THE_BOARDS_DROPPED = frozenset(
+    {RejectReason.STALE_STEP, RejectReason.STALE_ALIVE, RejectReason.REPEATED_ALIVE}
+)
 EventHook = Callable[[Event], None]
 __all__ = ["BusCounters", "CommandSource", "Gateway", "ProfileSource"]
 
@@ -303,12 +311,15 @@ class Gateway:
         budget = self.clock.budget(self.out.sync_sent_at, self.out.syncs, self._heard)
         answered = self.listener.collect(k, budget, self.clock.keepalive)
         if self.boards is not None:
+            self.boards.settle(self._heard())
             self.counters.lost_in_transit = self.boards.lost
         return answered
 
     def _heard(self) -> int:
+        """Frames received that can be the boards' (see :data:`THE_BOARDS_DROPPED`)."""
         c = self.counters
-        return c.rx_frames - c.foreign_frames - c.error_frames
+        dropped = sum(n for r, n in self.guard.counts.items() if r not in THE_BOARDS_DROPPED)
+        return c.rx_frames - c.foreign_frames - c.error_frames - dropped
 
     # -- the run --------------------------------------------------------------------------------
     def finish(self) -> Trajectory:

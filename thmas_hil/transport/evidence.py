@@ -88,10 +88,16 @@ class RackProgress:
         """``count`` more SYNC frames handled."""
         self._v[2] += count
 
-    def sent(self) -> None:
-        """One more frame sent (handed to the bus)."""
-        self._v[3] += 1
+    def sending(self, sound: bool) -> None:
+        """One more frame about to be handed to the bus, counted when ``sound`` (it passes a
+        receiver's checks as the board's: a frame a fault corrupted does not). Counted before
+        it is sent, so that the gateway never hears a frame not yet counted."""
+        self._v[3] += sound
         self._v[4] = time.monotonic()
+
+    def refused(self, sound: bool) -> None:
+        """The bus refused the frame just counted by :meth:`sending`."""
+        self._v[3] -= sound
 
     # -- the gateway's side -----------------------------------------------------------------
     def behind(self, sent_at: float, syncs: int) -> bool:
@@ -118,6 +124,10 @@ class BoardsEvidence:
     #: frames the rack sent that never reached the gateway: written off once the rack has
     #: sent nothing for TRANSIT s (a frame dropped on the way, or filtered out)
     lost: int = 0
+    #: frames heard as the boards' that they never sent: another node on their IDs whose
+    #: frames pass the CRC (1 random frame in 256); taken off as soon as they show (more
+    #: heard than sent), so that they hide no frame on its way for long
+    foreign: int = 0
 
     @classmethod
     def of_process(cls, progress: RackProgress, pid: int) -> "BoardsEvidence":
@@ -133,11 +143,23 @@ class BoardsEvidence:
         busy = self.progress.behind(sent_at, syncs) or self._in_transit(heard)
         return busy and not self.halted()
 
+    def settle(self, heard: int) -> None:
+        """``heard`` frames of the boards received in all, at the end of a step: what was
+        heard beyond what they sent was another node's (see :attr:`foreign`)."""
+        self._missing(heard)
+
+    def _missing(self, heard: int) -> int:
+        missing = self.progress.frames_sent()[0] - self.lost - heard + self.foreign
+        if missing < 0:
+            self.foreign -= missing
+            return 0
+        return missing
+
     def _in_transit(self, heard: int) -> bool:
-        sent, last = self.progress.frames_sent()
-        missing = sent - self.lost - heard
-        if missing <= 0:
+        missing = self._missing(heard)
+        if missing == 0:
             return False
+        last = self.progress.frames_sent()[1]
         if time.monotonic() - last < TRANSIT:
             return True
         self.lost += missing

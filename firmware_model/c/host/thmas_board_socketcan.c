@@ -89,13 +89,16 @@ static void hw_send(void *ctx, uint32_t id, const uint8_t *data, uint8_t len, bo
     f.len = len;
     f.flags = fd ? CANFD_BRS : 0u;
     memcpy(f.data, data, len);
-    if (write(sock, &f, size) != (ssize_t)size) {
-        tx_errors++;
-        return;
-    }
-    if (progress != NULL) {
+    if (progress != NULL) { /* counted before it is sent: the gateway never hears it first */
         progress[SENT] += 1.0;
         progress[SENT_AT] = now_s();
+    }
+    if (write(sock, &f, size) != (ssize_t)size) {
+        tx_errors++;
+        if (progress != NULL) {
+            progress[SENT] -= 1.0;
+        }
+        return;
     }
     if ((q_tail + 1u) % MAX_QUEUE == q_head) {
         queue_overflows++;
