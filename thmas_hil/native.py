@@ -17,6 +17,11 @@ CFLAGS = [
     "-Werror",
     "-O2",
     "-ffp-contract=off",  # rounding as numpy's: no fused multiply-add
+    # GCC 12.2's basic-block vectorizer drops the float32 rounding (double)(float)v of two
+    # adjacent doubles that are also stored unrounded (o->a = l->a; o->b = l->b; then
+    # o->ha = (double)(float)l->a; o->hb = likewise: ha, hb come out unrounded at -O2): the C
+    # leader heard x_L and k_fb unrounded (tests/test_cleader.py caught it)
+    "-fno-tree-slp-vectorize",
     "-fPIC",
     "-shared",
 ]

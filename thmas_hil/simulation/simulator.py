@@ -19,6 +19,7 @@ from typing import Literal
 
 import numpy as np
 
+from thmas_hil.algorithm.cleader import SOURCE as LEADER_C
 from thmas_hil.algorithm.follower import follower_input
 from thmas_hil.native import CFLAGS, build
 from thmas_hil.protocol.frames import topology_code
@@ -155,9 +156,10 @@ BOARD_C = Path(__file__).resolve().parents[2] / "firmware_model" / "c"
 @cache
 def _library() -> ctypes.CDLL:
     here = Path(__file__).parent
-    headers = [BOARD_C / "thmas_topology.h", BOARD_C / "thmas.h"]
-    lib = ctypes.CDLL(str(build(here / "build" / "libthmas_kernel.so", CFLAGS,
-                                [here / "kernel.c"], headers)))  # fmt: skip
+    headers = [BOARD_C / "thmas_topology.h", BOARD_C / "thmas.h", LEADER_C / "thmas_leader.h"]
+    sources = [here / "kernel.c", LEADER_C / "thmas_leader.c"]
+    lib = ctypes.CDLL(str(build(here / "build" / "libthmas_kernel.so", CFLAGS, sources,
+                                headers)))  # fmt: skip
     lib.thmas_simulate.restype = ctypes.c_int
     return lib
 
