@@ -2,13 +2,17 @@
 the ways a bus spoils it (losses, reorderings, stale and repeated frames, junk, NMT, SDO, EMCY),
 played into anything that takes frames (:class:`Driven`): the Python and C boards side by side
 (tests/test_firmware_c.py) or a script file for the Cortex-M4F binary under QEMU
-(tests/test_firmware_target.py)."""
+(tests/test_firmware_target.py); and the frames of N boards as a gateway hears them, going
+wrong (:class:`Boards`: the gateway's C paths against its Python path, tests/test_fastpath.py
+and tests/test_cloop.py)."""
 
 import contextlib
+import math
 import random
 import struct
 import subprocess
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import can
@@ -20,10 +24,12 @@ from thmas_hil.protocol.codec import Codec
 from thmas_hil.protocol.frames import (
     ALIVE_MODULO,
     FRAME_TYPES,
+    GATEWAY_SENDS,
     K_MODULO,
     Emcy,
     FaultCode,
     Gain,
+    Heartbeat,
     Nmt,
     NmtCommand,
     NmtState,
@@ -35,6 +41,7 @@ from thmas_hil.protocol.frames import (
     topology_code,
 )
 from thmas_hil.system import plant_for
+from thmas_hil.transport.pairbus import pack
 
 
 def make(target: str, needs: str, timeout: float = 600) -> str:
@@ -247,3 +254,89 @@ class ScriptFile:
 
     def text(self) -> str:
         return "\n".join(self.lines) + "\n"
+
+
+@dataclass
+class Boards:
+    """Frames of N boards, as they go wrong: the generator of the datagrams."""
+
+    codec: Codec
+    n: int
+    rng: random.Random
+    alive: dict[int, int] = field(default_factory=dict)
+
+    def state(self, module: int, k: int, **change: Any) -> can.Message:
+        a = self.alive.get(module, self.rng.randrange(16))
+        a = (a + change.pop("jump", 1)) % 16
+        self.alive[module] = a
+        values = {"x": self.rng.uniform(-100.0, 100.0), "k": k % K_MODULO,
+                  "n_applied": self.rng.choice([-1, 0, 1]), "operational": True,
+                  "safe": False, "fault": False, "alive": a} | change  # fmt: skip
+        x = values.pop("x")
+        msg = self.codec.encode(State(module=module, x=0.0, **values))
+        data = bytearray(msg.data)
+        data[0:4] = struct.pack("<f", x)
+        msg.data = bytearray(self.codec.seal(msg.arbitration_id, bytes(data)))
+        return msg
+
+    def spoilt(self, msg: can.Message) -> bytes:
+        """``msg`` as a datagram, spoilt one way or another (or not)."""
+        how = self.rng.randrange(9)
+        if how == 0:
+            msg.data[self.rng.randrange(len(msg.data))] ^= 1 << self.rng.randrange(8)
+        elif how == 1:
+            msg.data = msg.data[: self.rng.randrange(len(msg.data))]
+            msg.dlc = len(msg.data)
+        elif how == 2:
+            msg.is_fd = not msg.is_fd
+            msg.bitrate_switch = msg.is_fd
+        elif how == 3:
+            msg.is_extended_id = True
+        elif how == 4:
+            return self.rng.randbytes(self.rng.choice([3, 15, 16, 17, 72]))
+        return pack(msg)
+
+    def step(self, k: int, alive: list[int]) -> list[bytes]:
+        """The datagrams of step k: most boards answer, some do not, some go wrong."""
+        out: list[bytes] = []
+        rng = self.rng
+        for m in rng.sample(range(1, self.n + 1), self.n):
+            roll = rng.random()
+            if roll < 0.08:
+                continue  # lost
+            if roll < 0.14:
+                out.append(pack(self.state(m, k, jump=rng.choice([0, 2, 5, 9, 15]))))
+            elif roll < 0.2:
+                out.append(pack(self.state(m, k + rng.choice([-1, 1, 7]))))
+            elif roll < 0.25:
+                out.append(pack(self.state(m, k, operational=False, safe=rng.random() < 0.5)))
+            elif roll < 0.3:
+                out.append(pack(self.state(m, k, x=rng.choice([math.nan, math.inf, 2e6]))))
+            elif roll < 0.38:
+                out.append(self.spoilt(self.state(m, k)))
+            else:
+                out.append(pack(self.state(m, k)))
+            if rng.random() < 0.1:  # a duplicate, or the board's frame again with the next count
+                out.append(pack(self.state(m, k, jump=rng.choice([0, 1]))))
+        for _ in range(rng.choice([0, 0, 0, 1, 3])):
+            out.append(self.other(k))
+        return out
+
+    def other(self, k: int) -> bytes:
+        """A frame that is no STATE: a boot-up or heartbeat, an EMCY, one on the gateway's
+        own IDs, an unknown ID."""
+        m = self.rng.randrange(1, self.n + 1)
+        kind = self.rng.randrange(4)
+        if kind == 0:
+            state = self.rng.choice([NmtState.BOOT_UP, NmtState.OPERATIONAL, NmtState.STOPPED])
+            if state == NmtState.BOOT_UP:
+                self.alive.pop(m, None)
+            return pack(self.codec.encode(Heartbeat(module=m, state=state)))
+        if kind == 1:
+            emcy = Emcy(module=m, error_code=self.rng.choice(list(FaultCode)), error_register=0,
+                        nmt_state=NmtState.OPERATIONAL, k=k % K_MODULO,
+                        alive=self.rng.randrange(16))  # fmt: skip
+            return pack(self.codec.encode(emcy))
+        ids = self.codec.ids(*GATEWAY_SENDS) if kind == 2 else [0x7F0, 0x181 + 120]
+        return pack(can.Message(arbitration_id=self.rng.choice(ids), data=self.rng.randbytes(8),
+                                is_extended_id=False))  # fmt: skip

@@ -298,7 +298,8 @@ class GatewayConfig(_Strict):
     #: c: on a SocketCAN socket or the socket pair of boards in a process of their own, the
     #: frames most of a step is in C (thmas_hil/apps/c/thmas_gateway.c: a STATE of the step
     #: that passes every check taken, SYNC / REF / GAIN sent), every other one as python
-    #: takes and sends them all (the reference)
+    #: takes and sends them all (the reference); in real time, the step off a period boundary
+    #: in C too (thmas_hil/apps/c/thmas_loop.c: the leader, the pace, the frames, the answers)
     impl: Literal["python", "c"] = "c"
     realtime: RealtimeConfig = RealtimeConfig()
 

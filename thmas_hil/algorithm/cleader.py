@@ -32,7 +32,9 @@ class _Sched(ctypes.Structure):
                 ("err", ctypes.POINTER(_f64))]  # fmt: skip
 
 
-class _Leader(ctypes.Structure):
+class LeaderStruct(ctypes.Structure):
+    """thmas_leader_t."""
+
     _fields_ = [("m_steps", _i32), ("n", _i32), ("round", _i32), ("sigma", _i32),
                 ("x_leader", _f64), ("k_fb", _f64), ("next_x_leader", _f64),
                 ("pending", ctypes.c_bool), ("n_av", _i32), ("av", _i32 * MAX),
@@ -46,7 +48,9 @@ class _Decision(ctypes.Structure):
                 ("k_fb", _f64)]  # fmt: skip
 
 
-class _Step(ctypes.Structure):
+class StepStruct(ctypes.Structure):
+    """thmas_leader_step_t."""
+
     _fields_ = [("ctx_sigma", _i32), ("sigma", _i32), ("n_active", _i32),
                 ("x_leader", _f64), ("k_fb", _f64), ("x_leader_heard", _f64),
                 ("k_fb_heard", _f64), ("active", _i32 * MAX)]  # fmt: skip
@@ -59,23 +63,23 @@ def library() -> ctypes.CDLL:
     lib = ctypes.CDLL(str(build(SOURCE / "build" / "libthmas_leader.so", CFLAGS, sources, headers)))
     lib.thmas_leader_sizeof.restype = ctypes.c_uint32
     lib.thmas_leader_init.restype = ctypes.c_bool
-    lib.thmas_leader_init.argtypes = [ctypes.POINTER(_Leader), _i32, _i32, _i32, ctypes.c_bool,
+    lib.thmas_leader_init.argtypes = [ctypes.POINTER(LeaderStruct), _i32, _i32, _i32, ctypes.c_bool,
                                       _i32, _f64, _f64]  # fmt: skip
     lib.thmas_leader_available.restype = ctypes.c_bool
-    lib.thmas_leader_available.argtypes = [ctypes.POINTER(_Leader), ctypes.c_void_p, _i32]
-    lib.thmas_leader_begin.argtypes = [ctypes.POINTER(_Leader), ctypes.c_int64,
+    lib.thmas_leader_available.argtypes = [ctypes.POINTER(LeaderStruct), ctypes.c_void_p, _i32]
+    lib.thmas_leader_begin.argtypes = [ctypes.POINTER(LeaderStruct), ctypes.c_int64,
                                        ctypes.POINTER(_Decision)]  # fmt: skip
-    lib.thmas_leader_step.argtypes = [ctypes.POINTER(_Leader), ctypes.c_int64,
+    lib.thmas_leader_step.argtypes = [ctypes.POINTER(LeaderStruct), ctypes.c_int64,
                                       ctypes.POINTER(_Decision), ctypes.c_void_p,
-                                      ctypes.POINTER(_Step)]  # fmt: skip
-    assert lib.thmas_leader_sizeof() == ctypes.sizeof(_Leader), "thmas_leader_t changed"
+                                      ctypes.POINTER(StepStruct)]  # fmt: skip
+    assert lib.thmas_leader_sizeof() == ctypes.sizeof(LeaderStruct), "thmas_leader_t changed"
     return lib
 
 
 class _Layer:
     """What :class:`~thmas_hil.algorithm.leader.LeaderLayer` says of the C leader's layer."""
 
-    def __init__(self, c: _Leader) -> None:
+    def __init__(self, c: LeaderStruct) -> None:
         self._c = c
 
     @property
@@ -100,19 +104,21 @@ class CLeader:
         if not 1 <= n <= MAX:
             raise ConfigError(f"N = {n}: the C leader takes 1..{MAX} followers")
         self._lib = library()
-        self._c = _Leader()
+        self._c = LeaderStruct()
         self._p = ctypes.pointer(self._c)
         ok = self._lib.thmas_leader_init(self._p, M, n, KINDS[scheduler], float32, first.sigma,
                                          first.x_leader, k_fb)  # fmt: skip
         assert ok, f"M = {M}, N = {n}, sigma = {first.sigma}: no leader"
         self.M = M
         self._n = n
+        #: the C struct (a loop in C steps it too)
+        self.struct = self._c
         self.layer = _Layer(self._c)
         self._d = _Decision()
         self._pd = ctypes.pointer(self._d)
-        self._out = _Step()
+        self._out = StepStruct()
         self._po = ctypes.pointer(self._out)
-        self._active = np.ctypeslib.as_array(self._out.active).view(np.int32)
+        self._actives: dict[int, NDArray[np.int32]] = {}
         self._available: tuple[int, ...] = tuple(range(n))
         self._ctx: StepContext | None = None
 
@@ -158,10 +164,17 @@ class CLeader:
         x = np.ascontiguousarray(heard, dtype=np.float64)
         self._lib.thmas_leader_step(self._p, k, self._decision(decision), x.ctypes.data,
                                     self._po)  # fmt: skip
-        o = self._out
+        return self.result(self._out, k)
+
+    def result(self, o: StepStruct, k: int) -> LeaderStep:
+        """Step k as ``o`` holds it (this leader's, or a loop's that steps it in C); the
+        active set is a view of ``o``, reused by the next step."""
         ctx = self._context(o.ctx_sigma, o.x_leader, o.k_fb)
-        active = self._active[: o.n_active]
-        return LeaderStep(k, ctx, o.sigma, active, o.x_leader_heard, o.k_fb_heard)  # type: ignore[arg-type]
+        active = self._actives.get(ctypes.addressof(o))
+        if active is None:
+            active = np.ctypeslib.as_array(o.active).view(np.int32)
+            self._actives[ctypes.addressof(o)] = active
+        return LeaderStep(k, ctx, o.sigma, active[: o.n_active], o.x_leader_heard, o.k_fb_heard)  # type: ignore[arg-type]
 
     def final(self, k: int) -> StepContext:
         """The context after the last step (x_L(K) for the trajectory's last row)."""

@@ -53,6 +53,19 @@ class Broadcaster:
             self.sender.send(Gain(k_fb, self.N, self.topology, self.quantised, self._gain_alive))
             self._last_gain = k_fb
 
+    def state(self) -> tuple[tuple[float, int] | None, float | None, int, int]:
+        """What decides the next REF and GAIN: the last REF's (x_L, sigma) and GAIN's k_fb
+        (``None``: none yet) and their alive counters (a loop in C takes it on, gives it back
+        with :meth:`restore`)."""
+        return self._last_ref, self._last_gain, self._ref_alive, self._gain_alive
+
+    def restore(
+        self, ref: tuple[float, int] | None, gain: float | None, ref_alive: int, gain_alive: int
+    ) -> None:
+        """The state of :meth:`state`, as a loop in C left it."""
+        self._last_ref, self._last_gain = ref, gain
+        self._ref_alive, self._gain_alive = ref_alive, gain_alive
+
     def keepalive(self, k: int) -> bool:
         """REF again (same values, the next alive counter) while a step waits: the boards see
         a live gateway. False before the first REF."""

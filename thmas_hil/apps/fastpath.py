@@ -26,6 +26,7 @@ from can.interfaces.socketcan import SocketcanBus
 from firmware_model.cboard import HEADERS as BOARD_HEADERS
 from firmware_model.cboard import SOURCE as BOARD_SOURCE
 from firmware_model.cboard import sanitized
+from thmas_hil.algorithm.cleader import SOURCE as LEADER_SOURCE
 from thmas_hil.apps.roster import Roster
 from thmas_hil.native import CFLAGS, SANITIZE, build
 from thmas_hil.protocol.bustime import RoundTrip
@@ -85,12 +86,15 @@ _Set = ctypes.c_uint64 * 2
 
 @cache
 def library() -> ctypes.CDLL:
-    """The C listener as a shared library (built on first use, with the board core's packing
-    code and CRC; with ``THMAS_C_SANITIZE=1`` under ASan and UBSan, as ``tools/c_check``
+    """The gateway's C (its frames, its real-time step: :mod:`thmas_hil.apps.cloop`) as a
+    shared library (built on first use, with the C leader, the board core's packing code and
+    CRC; with ``THMAS_C_SANITIZE=1`` under ASan and UBSan, as ``tools/c_check``
     runs it)."""
-    sources = [SOURCE / "thmas_gateway.c", BOARD_SOURCE / "thmas_board.c",
+    sources = [SOURCE / "thmas_gateway.c", SOURCE / "thmas_loop.c",
+               LEADER_SOURCE / "thmas_leader.c", BOARD_SOURCE / "thmas_board.c",
                BOARD_SOURCE / "thmas.c"]  # fmt: skip
-    headers = [SOURCE / "thmas_gateway.h", *BOARD_HEADERS]
+    headers = [SOURCE / "thmas_gateway.h", SOURCE / "thmas_loop.h",
+               LEADER_SOURCE / "thmas_leader.h", *BOARD_HEADERS]  # fmt: skip
     flags = CFLAGS + (SANITIZE if sanitized() else [])
     name = "libthmas_gateway-asan.so" if sanitized() else "libthmas_gateway.so"
     lib = ctypes.CDLL(str(build(SOURCE / "build" / name, flags, sources, headers)))
@@ -209,7 +213,22 @@ class FastPath:
             return False
         return bool(sent == 0)
 
-    def _mirror(self) -> None:
+    def take(
+        self, k_wire: int, waiting: set[int], want: set[int], timeout: float, limit: int
+    ) -> Taken:
+        """Frames of step ``k_wire`` until a reason to stop (:class:`Why`): what the Python
+        path would have taken of them, taken; the first it would have to decide handed back."""
+        self.mirror()
+        why = Why(self._lib.thmas_gateway_take(self._p, k_wire, _bits(waiting),
+                                              _bits(want), timeout, limit))  # fmt: skip
+        c = self._g
+        answered = list(c.answered[: c.n_answered])
+        self.taken(answered)
+        self.ended(why, c.malformed)
+        back = self.back() if why == Why.HAND_BACK else None
+        return Taken(why, answered, back)
+
+    def mirror(self) -> None:
         """The guard's alive-counter tracking of STATE, where the Python path changed it."""
         if self._seen == self.guard.version:
             return
@@ -219,26 +238,22 @@ class FastPath:
             self._g.candidate[m] = cand.get(m, NONE)
         self._seen = self.guard.version
 
-    def take(
-        self, k_wire: int, waiting: set[int], want: set[int], timeout: float, limit: int
-    ) -> Taken:
-        """Frames of step ``k_wire`` until a reason to stop (:class:`Why`): what the Python
-        path would have taken of them, taken; the first it would have to decide handed back."""
-        self._mirror()
-        why = Why(self._lib.thmas_gateway_take(self._p, k_wire, _bits(waiting),
-                                              _bits(want), timeout, limit))  # fmt: skip
-        c = self._g
-        answered = list(c.answered[: c.n_answered])
-        if answered:
-            self.guard.taken_states(answered, [c.last[m] for m in answered])  # (no new version)
-            self.roster.answers += len(answered)
-        back = None
-        if why == Why.HAND_BACK:
-            back = unpack(bytes(c.back[: c.back_size]), time.time(), self.channel)
+    def taken(self, modules: list[int]) -> None:
+        """STATEs of these modules taken in C: into the guard's tracking and the answers."""
+        if modules:
+            self.guard.taken_states(modules, [self._g.last[m] for m in modules])  # (no new version)
+            self.roster.answers += len(modules)
+
+    def ended(self, why: int, malformed: int) -> None:
+        """How a read in C ended: the other end gone, datagrams that were no frame."""
         if why == Why.CLOSED:
             self.closed = True
             if isinstance(self.bus, PairBus):
                 self.bus.peer_gone = True
-        if c.malformed and isinstance(self.bus, PairBus):
-            self.bus.malformed += c.malformed
-        return Taken(why, answered, back)
+        if malformed and isinstance(self.bus, PairBus):
+            self.bus.malformed += malformed
+
+    def back(self) -> can.Message | None:
+        """The frame the last take handed back."""
+        c = self._g
+        return unpack(bytes(c.back[: c.back_size]), time.time(), self.channel)

@@ -23,10 +23,13 @@ from typing import Literal
 import can
 import numpy as np
 
-from thmas_hil.algorithm.leader import Decision
+from thmas_hil.algorithm.cleader import MAX as CLEADER_MAX
+from thmas_hil.algorithm.cleader import CLeader
+from thmas_hil.algorithm.leader import Decision, Leader
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.apps.broadcast import Broadcaster
-from thmas_hil.apps.clock import clock_for
+from thmas_hil.apps.clock import RealTime, clock_for
+from thmas_hil.apps.cloop import CLoop, Ran
 from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
 from thmas_hil.apps.fastpath import FastPath
 from thmas_hil.apps.listen import Listener
@@ -151,7 +154,7 @@ class Gateway:
                 "gateway.keep_trajectory: false (telemetry and the recorder still see every step)",
             )
             self.hooks.append(self.collector)
-        self.leader = system.leader(float32=True, nan_heard=True)
+        self.leader: Leader | CLeader = system.leader(float32=True, nan_heard=True)
         #: an operator's stop / safe command holds until a start command: no automatic START
         self.held: Action | None = None
         #: why the run could not go on (see :class:`HaltError`), or None
@@ -160,6 +163,13 @@ class Gateway:
         self._stop: Callable[[], bool] = lambda: False
         trip = self.fast.round_trip if self.fast is not None else RoundTrip.python(self.codec)
         self.clock = clock_for(cfg, self.mode, self.codec, rates, boards, trip)
+        #: the real-time step in C (gateway.impl: c, in real time, on a socket it can use)
+        self.loop: CLoop | None = None
+        if self.fast is not None and isinstance(self.clock, RealTime) and self.N <= CLEADER_MAX:
+            self.leader = CLeader(self.M, system.decisions[0], cfg.control.k_fb,
+                                  cfg.control.scheduler, self.N, float32=True)  # fmt: skip
+            self.loop = CLoop(self.fast, self.leader, self.clock, self.out, self.roster,
+                              self.listener, self.counters, gw.rejoin_grace)  # fmt: skip
         #: what is said before step 0 (event kind, warning): the timing's, the C path's
         self.said_first = [("timing", w) for w in self.clock.warnings] + (
             [("gateway_impl", unbuilt)] if unbuilt else []
@@ -218,6 +228,24 @@ class Gateway:
         self.watch.before_step(k, self.source.silent_for, self.clock.holds, self._stop,
                                self._resume)  # fmt: skip
         self.clock.admit(k, self._stop)
+        ran = self.loop.step(k) if self.loop is not None else None
+        if ran is None:
+            ran = self._step(k)
+        st, (leader, began, sent, heard) = ran.st, ran.times
+        if not ran.alive_updated:
+            self._alive(ran.answered)
+        active = tuple(int(i) + 1 for i in st.active)
+        rec = self._telemetry(k, st.sigma, st.x_leader_heard, ran.answered, active)
+        for hook in self.hooks:
+            hook(rec)
+        end = time.perf_counter()
+        self._timed(ran.late, end - began, (leader, sent - began, heard - sent, end - heard))
+        self.k += 1
+        return rec
+
+    def _step(self, k: int) -> Ran:
+        """Step k up to its hand-off, the Python path: the boundary's decisions, the leader's
+        step, the period, the frames out, the answers."""
         t0 = time.perf_counter()
         decision = self._boundary(k) if k % self.M == 0 else None
         st = self.leader.step(k, decision, self.roster.x)
@@ -230,15 +258,7 @@ class Gateway:
         self.out.sync(k, active)
         sent = time.perf_counter()
         answered = self._answers(k)
-        heard = time.perf_counter()
-        self._alive(answered)
-        rec = self._telemetry(k, st.sigma, st.x_leader_heard, answered, active)
-        for hook in self.hooks:
-            hook(rec)
-        end = time.perf_counter()
-        self._timed(late, end - began, (leader, sent - began, heard - sent, end - heard))
-        self.k += 1
-        return rec
+        return Ran(st, late, (leader, began, sent, time.perf_counter()), answered, False)
 
     def _boundary(self, k: int) -> Decision | None:
         """At k = mM: the commands for period m, checked (an operator's action sent)."""

@@ -155,12 +155,11 @@ class Pacer:
     def wait(self) -> float:
         """Wait for the start of the next step; returns how late it started (s)."""
         target = self.deadline()
-        spin = min(SPIN, SPIN_SHARE * self.period)
+        spin = self.spin
         now = time.perf_counter()
         if now > target:  # the last step's work did not fit in its period
             self.overruns += 1
-        if self.housekeeping is not None and target - now > spin + SLACK:
-            self.housekeeping()
+        if self.tidy(now):
             now = time.perf_counter()
         if target - now > spin:
             time.sleep(target - now - spin)
@@ -172,6 +171,19 @@ class Pacer:
             self.t0 = now - self.k * self.period
         self.k += 1
         return late
+
+    @property
+    def spin(self) -> float:
+        """How much of each wait is spent spinning (s)."""
+        return min(SPIN, SPIN_SHARE * self.period)
+
+    def tidy(self, now: float) -> bool:
+        """The housekeeping, if there is time for it before the next step (``now``: the
+        time); whether it ran."""
+        if self.housekeeping is None or self.deadline() - now <= self.spin + SLACK:
+            return False
+        self.housekeeping()
+        return True
 
     def remaining(self) -> float:
         """Time left until the next step should start."""

@@ -1,0 +1,218 @@
+"""The gateway's real-time step in C (:mod:`thmas_hil.apps.cloop`) against the Python gateway:
+two gateways in real time, each on a socket pair, fed the same datagrams step after step (valid
+steps, lost, repeated, stale and reordered STATEs, non-operational modules, boot-ups, EMCYs,
+forged frames on the gateway's own IDs, corrupted frames; decisions at period boundaries), so
+that losses and rejoins come too; every result equal: the frames sent byte for byte, the
+trajectory bit for bit, the events and the counters. A step's datagrams are queued before it
+begins, and both paths take the frames already received even once the period is over, so how
+fast the host is changes nothing but the timing figures."""
+
+import math
+import random
+import socket
+from typing import Any
+from unittest import mock
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.board_scripts import Boards
+from thmas_hil import config
+from thmas_hil.apps.cloop import CLoop
+from thmas_hil.apps.gateway import Gateway
+from thmas_hil.errors import HaltError
+from thmas_hil.protocol.frames import State
+from thmas_hil.results.trajectory import Trajectory
+from thmas_hil.system import resolve
+from thmas_hil.transport.canbus import kernel_filters
+from thmas_hil.transport.pairbus import PairBus, pack, pair
+
+#: timing figures: how late a step began and how long it took is the host's
+TIMING = ("overruns", "loop_us", "start_error_us", "late_steps")
+
+
+def _config(
+    n: int, fd: bool, impl: str, seed: int, steps: int, stop: bool = False
+) -> config.Config:
+    rng = np.random.default_rng(seed)
+    m = 4
+    profile: list[dict[str, Any]] = [{"m": 0, "sigma": int(rng.integers(1, n + 1)), "x_L": 1.0}]
+    for period in range(1, steps // m + 1):
+        if rng.random() < 0.6:
+            profile.append({"m": period, "sigma": int(rng.integers(1, n + 1)),
+                            "x_L": float(rng.uniform(-50, 50)),
+                            "k_fb": float(rng.uniform(0.01, 0.2))})  # fmt: skip
+    return config.parse({
+        "system": {"name": "cloop", "N": n, "Ts": 2e-3, "M": m, "steps": steps},
+        "plant": {"kind": "integrator", "w": 0.5},
+        "control": {"k_fb": 0.1, "quantised": True,
+                    "scheduler": str(rng.choice(["paper", "rotating", "sorted"])),
+                    "allow_unstable_gain": True},
+        "initial": {"x": [0.0] * n},
+        "supervisor": {"profile": profile},
+        "can": {"fd": fd},
+        "gateway": {"mode": "realtime", "impl": impl, "lost_after": 3, "rejoin_after": 2,
+                    "on_foreign_frame": "stop" if stop else "count",
+                    "realtime": {"priority": None, "lock_memory": False, "gc_in_slack": False}},
+    })  # fmt: skip
+
+
+class Side:
+    """One gateway in real time on one end of a socket pair; the other end feeds it."""
+
+    def __init__(self, cfg: config.Config) -> None:
+        system = resolve(cfg)
+        mine, self.feed = pair()
+        self.bus = PairBus(mine, "gw", can_filters=kernel_filters(system.codec.gateway_ids()))
+        # (the period is only how long a silent module is waited for here: the check that the
+        # host's loop fits in it would make the test depend on how fast the host is)
+        with mock.patch("thmas_hil.apps.clock.loop_floor", return_value=0.0):
+            self.gw = Gateway(system, self.bus)
+        self.gw.start()
+        self.gw.clock.enter()
+
+    def step(self, datagrams: list[bytes]) -> str | None:
+        """The step, its datagrams queued first; why it halted the run, if it did."""
+        for d in datagrams:
+            self.feed.send(d)
+        try:
+            self.gw.step()
+        except HaltError as e:  # (as Gateway.run has it: the run ends, the final states read)
+            self.gw.halted = str(e)
+            return self.gw.halted
+        return None
+
+    def finish(self) -> Trajectory | str:
+        """The run's trajectory, read with one more SYNC; why it halted instead, if it did (a
+        forged frame among the final answers)."""
+        try:
+            return self.gw.finish()
+        except HaltError as e:
+            return str(e)
+        finally:
+            self.gw.clock.leave()
+
+    def sent(self) -> list[bytes]:
+        out = []
+        self.feed.setblocking(False)
+        while True:
+            try:
+                out.append(self.feed.recv(100))
+            except BlockingIOError:
+                return out
+
+    def seen(self) -> dict[str, Any]:
+        g = self.gw
+        return {
+            "x": [None if math.isnan(v) else v for v in g.roster.x],
+            "alive": g.liveness.alive,
+            "answers": g.answers,
+            "counts": dict(g.guard.counts),
+            "tracking": g.guard.tracking(State),
+            "counters": {k: v for k, v in g.counters.as_dict().items() if k not in TIMING},
+            "events": [(e.k, e.kind, e.text) for e in g.events if e.kind != "realtime"],
+        }
+
+    def close(self) -> None:
+        self.bus.shutdown()
+        self.feed.close()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.sampled_from([1, 3, 12, 41]),
+    fd=st.booleans(),
+    steps=st.integers(1, 14),
+    stop=st.booleans(),
+)
+def test_the_c_step_runs_the_python_gateway_s_step(
+    seed: int, n: int, fd: bool, steps: int, stop: bool
+) -> None:
+    py = Side(_config(n, fd, "python", seed, steps, stop))
+    c = Side(_config(n, fd, "c", seed, steps, stop))
+    assert py.gw.loop is None and isinstance(c.gw.loop, CLoop)
+    boards = Boards(c.gw.codec, n, random.Random(seed))
+    try:
+        for k in range(steps):
+            datagrams = boards.step(k, py.gw.liveness.alive)
+            halted = py.step(datagrams)
+            assert c.step(datagrams) == halted, f"k = {k}"
+            assert c.sent() == py.sent(), f"k = {k}"
+            assert c.seen() == py.seen(), f"k = {k}"
+            if halted:  # (gateway.on_foreign_frame: stop, on a forged frame)
+                break
+        a, b = c.finish(), py.finish()
+        assert c.sent() == py.sent()
+        if isinstance(a, str) or isinstance(b, str):
+            assert a == b
+            return
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.active, b.active)
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.sigma, b.sigma)
+    finally:
+        py.close()
+        c.close()
+
+
+def test_a_clean_step_is_c_s_alone() -> None:
+    """Off a boundary, with every module answering in order, the step goes through C with
+    nothing handed back (the liveness in C's hands too)."""
+    n = 12
+    side = Side(_config(n, False, "c", 1, 8))
+    boards = Boards(side.gw.codec, n, random.Random(1))
+    try:
+        for k in range(8):
+            side.step([pack(boards.state(m, k)) for m in range(1, n + 1)])
+        assert side.gw.liveness.alive == list(range(1, n + 1))
+        assert side.gw.guard.version == n  # only each module's first STATE was the Python path's
+        assert side.gw.answers == 8 * n
+        loop = side.gw.loop
+        assert loop is not None and (loop.began, loop.whole) == (6, 6)  # (k = 0, 4: boundaries)
+    finally:
+        side.finish()
+        side.close()
+
+
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_the_c_step_is_only_real_time_s(impl: str) -> None:
+    data = _config(2, False, impl, 0, 4).model_dump()
+    data["gateway"]["mode"] = "lockstep"
+    side = Side(config.parse(data))
+    try:
+        assert side.gw.loop is None
+    finally:
+        side.finish()
+        side.close()
+
+
+def test_a_frame_the_socket_refuses_goes_the_python_sender_s_way() -> None:
+    """When the bus stops taking frames (nobody reads the other end), C's send gives the frame
+    to the Python path's sender, which retries and fails it with its report, as the Python
+    gateway does: the same frames got out, and the same ones failed."""
+    n = 3
+    sides = []
+    for impl in ("python", "c"):
+        data = _config(n, False, impl, 2, 40).model_dump()
+        data["gateway"]["send_attempts"] = 1
+        side = Side(config.parse(data))
+        side.bus.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+        side.bus.sock.setblocking(False)  # (refusing a frame, as SocketCAN's ENOBUFS does)
+        sides.append(side)
+    py, c = sides
+    boards = Boards(c.gw.codec, n, random.Random(2))
+    try:
+        for k in range(40):
+            datagrams = [pack(boards.state(m, k)) for m in range(1, n + 1)]
+            py.step(datagrams)
+            c.step(datagrams)
+            assert c.seen() == py.seen(), f"k = {k}"
+        assert py.gw.counters.tx_failed > 0
+        assert c.sent() == py.sent()
+    finally:
+        for side in sides:
+            side.finish()
+            side.close()

@@ -1,0 +1,249 @@
+/*
+ * thmas_loop: see thmas_loop.h. Each part names the Python it mirrors, in that Python's order.
+ */
+#define _GNU_SOURCE /* clock_nanosleep */
+#include "thmas_loop.h"
+
+#include <string.h>
+#include <time.h>
+
+#define MASK_BITS 40u   /* frames.MASK_BITS: modules per SYNC segment */
+#define K_MODULO 4096   /* frames.K_MODULO */
+#define M_MODULO 256    /* frames.M_MODULO */
+#define ALIVE_MODULO 16 /* frames.ALIVE_MODULO */
+#define BATCH 256u      /* listen.BATCH */
+#define LIVENESS_CAP (1 << 30) /* liveness.CAP */
+
+uint32_t thmas_loop_sizeof(void)
+{
+    return (uint32_t)sizeof(thmas_loop_t);
+}
+
+double thmas_loop_now(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+}
+
+static bool has(const uint64_t *set, int32_t i)
+{
+    return (set[i / 64] >> (i % 64)) & 1u;
+}
+
+static void put(uint64_t *set, int32_t i)
+{
+    set[i / 64] |= 1ull << (i % 64);
+}
+
+static bool none(const uint64_t *set)
+{
+    return set[0] == 0u && set[1] == 0u;
+}
+
+/* Pacer.wait: sleep, then spin, to t0 + k * period; an overrun when the last step's work did
+   not fit; a step later than a period starts the pace afresh. How late it began (s). */
+static double pace(thmas_loop_t *loop)
+{
+    const double target = loop->t0 + (double)loop->k * loop->period;
+    double now = thmas_loop_now();
+    if (now > target) {
+        loop->overruns++;
+    }
+    if (target - now > loop->spin) {
+        const double until = target - loop->spin;
+        struct timespec t = {.tv_sec = (time_t)until};
+        t.tv_nsec = (long)((until - (double)t.tv_sec) * 1e9);
+        while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &t, NULL) != 0) {
+        }
+    }
+    while ((now = thmas_loop_now()) < target) {
+    }
+    const double late = now - target;
+    if (late > loop->period) {
+        loop->t0 = now - (double)loop->k * loop->period;
+    }
+    return late;
+}
+
+/* Broadcaster.parameters and .sync: REF when x_L or sigma changed, GAIN when k_fb did (both
+   every M steps), then the SYNC segments of the active set; the alive counters on as they go */
+static void plan(thmas_loop_t *loop, double x_leader, int32_t sigma, double k_fb)
+{
+    const int64_t k = loop->k;
+    const bool periodic = k % loop->m_steps == 0;
+    loop->n_plan = 0;
+    if (periodic || !loop->have_ref || loop->ref_x != x_leader || loop->ref_sigma != sigma) {
+        loop->ref_alive = (loop->ref_alive + 1) % ALIVE_MODULO;
+        loop->plan[loop->n_plan++] = (thmas_plan_t){
+            THMAS_PLAN_REF,
+            {x_leader, (double)((k / loop->m_steps) % M_MODULO), sigma, loop->ref_alive}};
+        loop->have_ref = true, loop->ref_x = x_leader, loop->ref_sigma = sigma;
+    }
+    if (periodic || !loop->have_gain || loop->gain_k_fb != k_fb) {
+        loop->gain_alive = (loop->gain_alive + 1) % ALIVE_MODULO;
+        loop->plan[loop->n_plan++] = (thmas_plan_t){
+            THMAS_PLAN_GAIN,
+            {k_fb, loop->n_followers, loop->topology, loop->quantised, loop->gain_alive}};
+        loop->have_gain = true, loop->gain_k_fb = k_fb;
+    }
+    const uint32_t segments = ((uint32_t)loop->n + MASK_BITS - 1u) / MASK_BITS;
+    uint64_t masks[(THMAS_LISTEN_MODULES + MASK_BITS - 1u) / MASK_BITS] = {0};
+    for (int32_t j = 0; j < loop->st.n_active; j++) {
+        const uint32_t module = (uint32_t)loop->st.active[j]; /* (0-based: module - 1) */
+        masks[module / MASK_BITS] |= 1ull << (module % MASK_BITS);
+    }
+    for (uint32_t s = 0; s < segments; s++) {
+        loop->plan[loop->n_plan++] = (thmas_plan_t){
+            THMAS_PLAN_SYNC, {(double)s, (double)(k % K_MODULO), (double)masks[s]}};
+    }
+}
+
+/* the plan from loop->sent on, in C's senders; false at the first the socket did not take */
+static bool send_plan(thmas_loop_t *loop)
+{
+    for (; loop->sent < loop->n_plan; loop->sent++) {
+        const thmas_plan_t *p = &loop->plan[loop->sent];
+        const double *v = p->v;
+        thmas_sent_t r;
+        if (p->kind == THMAS_PLAN_REF) {
+            r = thmas_send_ref(loop->io, v[0], v[1], v[2], v[3]);
+        } else if (p->kind == THMAS_PLAN_GAIN) {
+            r = thmas_send_gain(loop->io, v[0], v[1], v[2], v[3], v[4]);
+        } else {
+            r = thmas_send_sync(loop->io, v[0], v[1], v[2]);
+        }
+        if (r != THMAS_SENT) {
+            return false;
+        }
+        if (p->kind == THMAS_PLAN_SYNC) {
+            loop->syncs++;
+        }
+    }
+    return true;
+}
+
+/* Listener.collect with the real-time clock's DeadlineBudget (keepalive: none): takes in C
+   until every live module answered (then a grace for the lost), or the deadline; once it
+   passed, the frames already received are still taken (2N + 16 of them at most) */
+static thmas_step_why_t answers(thmas_loop_t *loop)
+{
+    thmas_gateway_t *io = loop->io;
+    const uint16_t k_wire = (uint16_t)(loop->k % K_MODULO);
+    for (;;) {
+        uint64_t left[2] = {loop->lost[0] & ~loop->answered[0],
+                            loop->lost[1] & ~loop->answered[1]};
+        if (none(loop->waiting)) {
+            if (none(left)) {
+                break;
+            }
+            if (!loop->grace) {
+                const double until = thmas_loop_now() + loop->rejoin_grace;
+                loop->deadline = until < loop->deadline ? until : loop->deadline;
+                loop->grace = true;
+            }
+        }
+        double wait = 0.0;
+        if (thmas_loop_now() >= loop->deadline) {
+            if (loop->overdue == 0) {
+                break;
+            }
+            loop->overdue--;
+        } else {
+            const double w = loop->deadline - thmas_loop_now();
+            wait = w > 0.0 ? w : 0.0;
+        }
+        const bool expired = thmas_loop_now() >= loop->deadline;
+        uint64_t waiting[2] = {loop->waiting[0], loop->waiting[1]};
+        uint64_t want[2] = {waiting[0] | left[0], waiting[1] | left[1]};
+        const thmas_listen_why_t why = thmas_gateway_take(
+            io, k_wire, waiting, want, wait, expired ? (uint32_t)loop->overdue + 1u : BATCH);
+        loop->io_end = why;
+        loop->rx_frames += io->n_answered;
+        loop->malformed += io->malformed;
+        for (uint16_t j = 0; j < io->n_answered; j++) {
+            put(loop->answered, io->answered[j]);
+            loop->taken[loop->n_taken++] = io->answered[j];
+        }
+        loop->waiting[0] = waiting[0], loop->waiting[1] = waiting[1];
+        const uint32_t frames = io->n_answered + (why == THMAS_GATEWAY_HAND_BACK ? 1u : 0u);
+        if (expired) {
+            loop->overdue -= frames > 1u ? (int32_t)(frames - 1u) : 0;
+        }
+        if (why == THMAS_GATEWAY_HAND_BACK || why == THMAS_LISTEN_ERROR) {
+            return THMAS_STEP_BACK; /* (an error: python-can's own read says what it is) */
+        }
+        if (why == THMAS_LISTEN_CLOSED) {
+            break; /* (the other end is gone: nothing more can come this step) */
+        }
+        if (why == THMAS_LISTEN_NOTHING && wait == 0.0 && expired) {
+            break;
+        }
+    }
+    loop->heard = thmas_loop_now();
+    /* Liveness.update: the step's answers into the streaks, unless one is lost or back */
+    for (int32_t i = 1; i <= loop->n; i++) {
+        const bool answered = has(loop->answered, i);
+        if (answered ? !loop->alive[i] && loop->streak[i] + 1 >= loop->rejoin_after
+                     : loop->alive[i] && loop->misses[i] + 1 >= loop->lost_after) {
+            return THMAS_STEP_ALIVE;
+        }
+    }
+    for (int32_t i = 1; i <= loop->n; i++) {
+        if (has(loop->answered, i)) {
+            loop->misses[i] = 0;
+            loop->streak[i] += loop->streak[i] < LIVENESS_CAP;
+        } else {
+            loop->streak[i] = 0;
+            loop->misses[i] += loop->misses[i] < LIVENESS_CAP;
+        }
+    }
+    return THMAS_STEP_DONE;
+}
+
+thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
+{
+    if (loop->k % loop->m_steps == 0) {
+        return THMAS_STEP_PYTHON;
+    }
+    /* Gateway.step: the leader's step, the period, the frames out, the answers */
+    const double t0 = thmas_loop_now();
+    thmas_leader_step(loop->leader, loop->k, NULL, loop->io->x, &loop->st);
+    loop->t_leader = thmas_loop_now() - t0;
+    loop->late = pace(loop);
+    loop->began = thmas_loop_now();
+    /* (DeadlineBudget: until the next step is due) */
+    const double due = loop->t0 + (double)(loop->k + 1) * loop->period;
+    loop->deadline = due > loop->began ? due : loop->began;
+    const int32_t sigma = loop->st.sigma ? loop->st.sigma : loop->st.ctx_sigma;
+    plan(loop, loop->st.x_leader, sigma, loop->st.k_fb);
+    loop->sent = 0, loop->syncs = 0, loop->rx_frames = 0, loop->malformed = 0, loop->n_taken = 0;
+    memset(loop->answered, 0, sizeof loop->answered);
+    memset(loop->waiting, 0, sizeof loop->waiting);
+    memset(loop->lost, 0, sizeof loop->lost);
+    for (int32_t i = 1; i <= loop->n; i++) {
+        put(loop->alive[i] ? loop->waiting : loop->lost, i);
+    }
+    loop->grace = false;
+    loop->overdue = 2 * loop->n + 16;
+    if (!send_plan(loop)) {
+        return THMAS_STEP_SEND;
+    }
+    loop->sent_at = thmas_loop_now();
+    return answers(loop);
+}
+
+thmas_step_why_t thmas_loop_collect(thmas_loop_t *loop)
+{
+    if (loop->sent < loop->n_plan) {
+        loop->sent = loop->n_plan; /* (Python sent the rest) */
+        loop->sent_at = thmas_loop_now();
+    }
+    return answers(loop);
+}
+
+void thmas_loop_answer(thmas_loop_t *loop, uint16_t module)
+{
+    put(loop->answered, module);
+    loop->waiting[module / 64u] &= ~(1ull << (module % 64u));
+}

@@ -1,0 +1,95 @@
+/*
+ * thmas_loop: a real-time step of the gateway in C (thmas_hil/apps/gateway.py's Gateway.step
+ * with the RealTime clock, in its order): the leader's step (thmas_leader), the wait for the
+ * period (apps/pacing.py's Pacer), REF and GAIN when they change (apps/broadcast.py), SYNC,
+ * the answers (apps/listen.py's collect with a DeadlineBudget, the common frames taken by
+ * thmas_gateway_take) and who is alive (algorithm/liveness.py).
+ *
+ * The Python step stays the reference, and does whatever is not the common case, at the point
+ * of the step where it arises: a step C does not begin (a period boundary k = mM, the higher
+ * layer's decisions) is Python's whole; a frame the socket does not take at once is sent by
+ * Python's sender, then thmas_loop_collect goes on; a frame the C take hands back is taken by
+ * Python's listener (thmas_loop_answer if it answered), then thmas_loop_collect goes on; when
+ * a module is lost or back, Python's roster updates the liveness. The liveness streaks are the
+ * roster's own arrays; the pacer's and the broadcaster's state is mirrored in and out around
+ * C's steps (apps/cloop.py).
+ *
+ * POSIX (clock_gettime, clock_nanosleep); no heap.
+ */
+#ifndef THMAS_LOOP_H
+#define THMAS_LOOP_H
+
+#include <stdbool.h>
+#include <stdint.h>
+
+#include "thmas_gateway.h"
+#include "thmas_leader.h"
+
+typedef enum {
+    THMAS_STEP_DONE = 0, /* the step is done (the liveness updated, k on) */
+    THMAS_STEP_PYTHON,   /* not begun (k = mM: the higher layer's decisions): Python's step */
+    THMAS_STEP_SEND,     /* plan[sent] was not taken at once: Python sends plan[sent ..] */
+    THMAS_STEP_BACK,     /* a frame for the Python path, in io->back (the answers go on) */
+    THMAS_STEP_ALIVE,    /* the answers are in, and a module is lost or back: Python's */
+} thmas_step_why_t;
+
+typedef enum { THMAS_PLAN_REF = 1, THMAS_PLAN_GAIN, THMAS_PLAN_SYNC } thmas_plan_kind_t;
+
+/* a frame of the step's plan, its values as the broadcaster's Reference / Gain / Sync */
+typedef struct {
+    int32_t kind;
+    double v[5];
+} thmas_plan_t;
+
+typedef struct {
+    /* configuration */
+    thmas_gateway_t *io;
+    thmas_leader_t *leader;
+    int32_t n, m_steps;
+    double period, spin;          /* the pacer's period and spin (s) */
+    double n_followers, topology; /* GAIN's fixed values */
+    double quantised;
+    int32_t lost_after, rejoin_after;
+    double rejoin_grace;
+    /* mirrored state: the pacer (Pacer: t0 on CLOCK_MONOTONIC, Python's perf_counter) */
+    double t0;
+    int64_t k;
+    uint32_t overruns;
+    /* ... the broadcaster (its last REF's x_L and sigma and last GAIN's k_fb, if any) */
+    bool have_ref, have_gain;
+    double ref_x, gain_k_fb;
+    int32_t ref_sigma;
+    int32_t ref_alive, gain_alive;
+    /* ... the liveness streaks (the roster's arrays, by module id 1..n) */
+    uint8_t *alive;
+    int32_t *misses, *streak;
+    /* the step: the leader's, how late it began and its times (s: began, sent, heard), the
+       frames planned and sent, SYNCs sent, frames taken in C (and datagrams that were none),
+       and the answers (Listener.collect's
+       state: who answered, who is waited for, the lost, the deadline, the grace, the overdue
+       frames left) */
+    thmas_leader_step_t st;
+    double late, t_leader, began, sent_at, heard;
+    thmas_plan_t plan[2 + (THMAS_LISTEN_MODULES + 39) / 40];
+    uint16_t n_plan, sent;
+    uint32_t syncs, rx_frames, malformed;
+    uint16_t taken[THMAS_LISTEN_MODULES]; /* the modules whose STATE C took, in order */
+    uint16_t n_taken;
+    uint64_t answered[2], waiting[2], lost[2];
+    double deadline;
+    bool grace;
+    int32_t overdue;
+    thmas_listen_why_t io_end; /* why the last take returned */
+} thmas_loop_t;
+
+uint32_t thmas_loop_sizeof(void);
+/* The current time on the pacer's clock (s: CLOCK_MONOTONIC, as Python's perf_counter). */
+double thmas_loop_now(void);
+/* Step loop->k, as far as C takes it (see above). */
+thmas_step_why_t thmas_loop_step(thmas_loop_t *loop);
+/* Go on with the answers (after Python sent the rest of the plan, or took a frame). */
+thmas_step_why_t thmas_loop_collect(thmas_loop_t *loop);
+/* Module `module` answered in Python (a frame handed back that it took as one). */
+void thmas_loop_answer(thmas_loop_t *loop, uint16_t module);
+
+#endif
