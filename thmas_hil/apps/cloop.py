@@ -80,11 +80,14 @@ def _modules(words: "ctypes.Array[ctypes.c_uint64]") -> set[int]:
 
 @dataclass
 class Ran:
-    """How far a step got before its hand-off: the leader's step, how late it began, its times
-    (the leader's step (s), then when its frames began, had gone and its answers were in, on
-    ``perf_counter``'s clock), who answered, and whether the liveness took the answers."""
+    """How far a step got before its hand-off: the leader's step and its active set, how late
+    it began, its times (the leader's step (s), then when its frames began, had gone and its
+    answers were in, on ``perf_counter``'s clock), who answered, and whether the liveness took
+    the answers."""
 
     st: LeaderStep
+    #: the active set q(k), module ids
+    active: tuple[int, ...]
     late: float
     times: tuple[float, float, float, float]
     answered: set[int]
@@ -173,7 +176,9 @@ class CLoop:
             self.counters.late_steps += 1
         self.whole += whole and why == DONE
         answered = _modules(c.answered)
-        return Ran(st, c.late, (c.t_leader, c.began, c.sent_at, c.heard), answered, why == DONE)
+        active = tuple(i + 1 for i in st.active.tolist())
+        times = (c.t_leader, c.began, c.sent_at, c.heard)
+        return Ran(st, active, c.late, times, answered, why == DONE)
 
     def _send_rest(self) -> None:
         """The frames of the plan C's send did not get out, by the Python path's sender."""

@@ -234,8 +234,7 @@ class Gateway:
         st, (leader, began, sent, heard) = ran.st, ran.times
         if not ran.alive_updated:
             self._alive(ran.answered)
-        active = tuple(int(i) + 1 for i in st.active)
-        rec = self._telemetry(k, st.sigma, st.x_leader_heard, ran.answered, active)
+        rec = self._telemetry(k, st.sigma, st.x_leader_heard, ran.answered, ran.active)
         for hook in self.hooks:
             hook(rec)
         end = time.perf_counter()
@@ -258,7 +257,7 @@ class Gateway:
         self.out.sync(k, active)
         sent = time.perf_counter()
         answered = self._answers(k)
-        return Ran(st, late, (leader, began, sent, time.perf_counter()), answered, False)
+        return Ran(st, active, late, (leader, began, sent, time.perf_counter()), answered, False)
 
     def _boundary(self, k: int) -> Decision | None:
         """At k = mM: the commands for period m, checked (an operator's action sent)."""
