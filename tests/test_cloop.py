@@ -216,3 +216,31 @@ def test_a_frame_the_socket_refuses_goes_the_python_sender_s_way() -> None:
         for side in sides:
             side.finish()
             side.close()
+
+
+def test_a_flood_of_well_formed_states_is_accounted_for() -> None:
+    """More STATEs of a step than there are modules, each one's alive counter one on, while
+    another module is silent: C hands what it took to Python before its table of them is full,
+    and every STATE taken is counted once. (How many of a flood a step takes before its period
+    is over is the host's speed: the Python path takes fewer, so this is C's alone.)"""
+    n = 12
+    side = Side(_config(n, False, "c", 4, 3))
+    boards = Boards(side.gw.codec, n, random.Random(4))
+    try:
+        side.step([pack(boards.state(m, 0)) for m in range(1, n + 1)])
+        side.feed.setblocking(False)
+        fed = 0
+        for d in (pack(boards.state(1, 1)) for _ in range(400)):
+            try:
+                side.feed.send(d)
+            except BlockingIOError:
+                break
+            fed += 1
+        assert fed > 2 * 128
+        side.step([])
+        g = side.gw
+        assert g.answers == g.guard.accepted > n + 2 * 128
+        assert g.loop is not None and g.loop.began == 1
+    finally:
+        side.finish()
+        side.close()

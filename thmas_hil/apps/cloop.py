@@ -42,7 +42,7 @@ class _Loop(ctypes.Structure):
         ("st", StepStruct), ("late", _f64), ("t_leader", _f64), ("began", _f64),
         ("sent_at", _f64), ("heard", _f64), ("plan", _Plan * (2 + (_MODULES + 39) // 40)),
         ("n_plan", _u16), ("sent", _u16), ("syncs", _u32), ("rx_frames", _u32),
-        ("malformed", _u32), ("taken", _u16 * _MODULES), ("n_taken", _u16),
+        ("malformed", _u32), ("taken", _u16 * (2 * _MODULES)), ("n_taken", _u16),
         ("answered", ctypes.c_uint64 * 2), ("waiting", ctypes.c_uint64 * 2),
         ("lost", ctypes.c_uint64 * 2), ("deadline", _f64), ("grace", ctypes.c_bool),
         ("overdue", _i32), ("io_end", ctypes.c_int),
@@ -140,7 +140,6 @@ class CLoop:
         if gain is not None:
             c.gain_k_fb = gain
         self.fast.mirror()
-        synced = 0
         self._c_sent = None
         whole = True
         self.began += 1
@@ -150,9 +149,7 @@ class CLoop:
             # (said where the Python path says it: before anything of the step is taken)
             self.roster.say_schedule(not self.leader.available, st.clipped, st.ctx.sigma, st.sigma)
             while True:
-                taken = list(c.taken[synced : c.n_taken])
-                synced = c.n_taken
-                self.fast.taken(taken)
+                self.fast.taken(list(c.taken[: c.n_taken]))
                 if why == SEND:
                     self._send_rest()
                 elif why == BACK:
@@ -198,8 +195,10 @@ class CLoop:
                 out.syncs += ok
 
     def _take_back(self, k: int) -> None:
-        """The frame the C take handed back, taken by the Python path's listener."""
+        """The frame the C take handed back (if any), taken by the Python path's listener."""
         c = self._c
+        if c.io_end == Why.LIMIT:  # (only STATEs taken to account for)
+            return
         msg = self.fast.back() if c.io_end != Why.ERROR else self.listener.bus.recv(timeout=0.0)
         if msg is None:
             return

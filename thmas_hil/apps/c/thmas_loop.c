@@ -153,6 +153,10 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
             const double w = loop->deadline - thmas_loop_now();
             wait = w > 0.0 ? w : 0.0;
         }
+        if (loop->n_taken > THMAS_LISTEN_MODULES) { /* (a module answering again and again) */
+            loop->io_end = THMAS_LISTEN_LIMIT;
+            return THMAS_STEP_BACK;
+        }
         const bool expired = thmas_loop_now() >= loop->deadline;
         uint64_t waiting[2] = {loop->waiting[0], loop->waiting[1]};
         uint64_t want[2] = {waiting[0] | left[0], waiting[1] | left[1]};
@@ -235,6 +239,7 @@ thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
 
 thmas_step_why_t thmas_loop_collect(thmas_loop_t *loop)
 {
+    loop->n_taken = 0; /* (Python accounted for them) */
     if (loop->sent < loop->n_plan) {
         loop->sent = loop->n_plan; /* (Python sent the rest) */
         loop->sent_at = thmas_loop_now();

@@ -29,7 +29,8 @@ typedef enum {
     THMAS_STEP_DONE = 0, /* the step is done (the liveness updated, k on) */
     THMAS_STEP_PYTHON,   /* not begun (k = mM: the higher layer's decisions): Python's step */
     THMAS_STEP_SEND,     /* plan[sent] was not taken at once: Python sends plan[sent ..] */
-    THMAS_STEP_BACK,     /* a frame for the Python path, in io->back (the answers go on) */
+    THMAS_STEP_BACK,     /* a frame for the Python path in io->back (io_end HAND_BACK), a
+                            socket error (ERROR) or STATEs taken to account for (LIMIT) */
     THMAS_STEP_ALIVE,    /* the answers are in, and a module is lost or back: Python's */
 } thmas_step_why_t;
 
@@ -73,7 +74,9 @@ typedef struct {
     thmas_plan_t plan[2 + (THMAS_LISTEN_MODULES + 39) / 40];
     uint16_t n_plan, sent;
     uint32_t syncs, rx_frames, malformed;
-    uint16_t taken[THMAS_LISTEN_MODULES]; /* the modules whose STATE C took, in order */
+    /* the modules whose STATE C took since Python last looked, in order (a take adds at most
+       THMAS_LISTEN_MODULES: past that many, Python looks first) */
+    uint16_t taken[2 * THMAS_LISTEN_MODULES];
     uint16_t n_taken;
     uint64_t answered[2], waiting[2], lost[2];
     double deadline;
