@@ -7,9 +7,12 @@ trajectory bit for bit, the events and the counters. A step's datagrams are queu
 begins, and both paths take the frames already received even once the period is over, so how
 fast the host is changes nothing but the timing figures."""
 
+import dataclasses
+import functools
 import math
 import random
 import socket
+import threading
 from typing import Any
 from unittest import mock
 
@@ -23,6 +26,7 @@ from thmas_hil import config
 from thmas_hil.apps.cloop import CLoop
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.errors import HaltError
+from thmas_hil.link.messages import StepTelemetry
 from thmas_hil.protocol.frames import State
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import resolve
@@ -34,7 +38,7 @@ TIMING = ("overruns", "loop_us", "start_error_us", "late_steps")
 
 
 def _config(
-    n: int, fd: bool, impl: str, seed: int, steps: int, stop: bool = False
+    n: int, fd: bool, impl: str, seed: int, steps: int, stop: bool = False, ts: float = 2e-3
 ) -> config.Config:
     rng = np.random.default_rng(seed)
     m = 4
@@ -45,7 +49,7 @@ def _config(
                             "x_L": float(rng.uniform(-50, 50)),
                             "k_fb": float(rng.uniform(0.01, 0.2))})  # fmt: skip
     return config.parse({
-        "system": {"name": "cloop", "N": n, "Ts": 2e-3, "M": m, "steps": steps},
+        "system": {"name": "cloop", "N": n, "Ts": ts, "M": m, "steps": steps},
         "plant": {"kind": "integrator", "w": 0.5},
         "control": {"k_fb": 0.1, "quantised": True,
                     "scheduler": str(rng.choice(["paper", "rotating", "sorted"])),
@@ -159,7 +163,7 @@ def test_the_c_step_runs_the_python_gateway_s_step(
 
 
 def test_a_clean_step_is_c_s_alone() -> None:
-    """Off a boundary, with every module answering in order, the step goes through C with
+    """With every module answering in order, each step goes through C with
     nothing handed back (the liveness in C's hands too)."""
     n = 12
     side = Side(_config(n, False, "c", 1, 8))
@@ -171,7 +175,8 @@ def test_a_clean_step_is_c_s_alone() -> None:
         assert side.gw.guard.version == n  # only each module's first STATE was the Python path's
         assert side.gw.answers == 8 * n
         loop = side.gw.loop
-        assert loop is not None and (loop.began, loop.whole) == (6, 6)  # (k = 0, 4: boundaries)
+        # (boundaries too; at k = 0 each first STATE came back: the alive counter is learnt)
+        assert loop is not None and (loop.began, loop.whole) == (8, 7)
     finally:
         side.finish()
         side.close()
@@ -219,12 +224,13 @@ def test_a_frame_the_socket_refuses_goes_the_python_sender_s_way() -> None:
 
 
 def test_a_flood_of_well_formed_states_is_accounted_for() -> None:
-    """More STATEs of a step than there are modules, each one's alive counter one on, while
-    another module is silent: C hands what it took to Python before its table of them is full,
-    and every STATE taken is counted once. (How many of a flood a step takes before its period
-    is over is the host's speed: the Python path takes fewer, so this is C's alone.)"""
+    """More STATEs of a step than there are modules, each one's alive counter one on, before
+    the other modules' answers: C hands what it took to Python before its table of them is
+    full, and every STATE taken is counted once. (The step ends when every module answered,
+    behind the flood; its period is long, so the host's speed does not decide how much of the
+    flood is read before it is over. The Python path takes the same, far more slowly: C's.)"""
     n = 12
-    side = Side(_config(n, False, "c", 4, 3))
+    side = Side(_config(n, False, "c", 4, 3, ts=1.0))
     boards = Boards(side.gw.codec, n, random.Random(4))
     try:
         side.step([pack(boards.state(m, 0)) for m in range(1, n + 1)])
@@ -237,10 +243,89 @@ def test_a_flood_of_well_formed_states_is_accounted_for() -> None:
                 break
             fed += 1
         assert fed > 2 * 128
+        side.feed.setblocking(True)
+        # (the others' answers, behind the flood: sent as the step reads it)
+        answers = [pack(boards.state(m, 1)) for m in range(2, n + 1)]
+        feeder = threading.Thread(target=lambda: [side.feed.send(d) for d in answers])
+        feeder.start()
         side.step([])
+        feeder.join()
         g = side.gw
-        assert g.answers == g.guard.accepted > n + 2 * 128
-        assert g.loop is not None and g.loop.began == 1
+        assert g.answers == g.guard.accepted == 2 * n + fed - 1
+        assert g.liveness.alive == list(range(1, n + 1))
+        assert g.loop is not None and g.loop.began == 2
     finally:
         side.finish()
         side.close()
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int) -> None:
+    """A whole run (Gateway.run): the C loop's stretches, up to each period boundary, their
+    steps handed off to the reader's thread, against the Python gateway's run, both fed the
+    same answers of every module for every step ahead (each step ends at its last answer, so
+    none reads another's): the same frames byte for byte, the same trajectory, counters and
+    events, and every step's telemetry, in order and equal but for its timing figures."""
+    n, steps = 5, 30
+    sides, seen = [], []
+    for impl in ("python", "c"):
+        system = resolve(_config(n, False, impl, seed, steps))
+        mine, feed = pair()
+        bus = PairBus(mine, "gw", can_filters=kernel_filters(system.codec.gateway_ids()))
+        with mock.patch("thmas_hil.apps.clock.loop_floor", return_value=0.0):
+            gw = Gateway(system, bus)
+        telemetry: list[dict[str, Any]] = []
+        gw.hooks.append(functools.partial(_keep, telemetry))
+        boards = Boards(gw.codec, n, random.Random(seed))
+        for k in range(steps):
+            for m in range(1, n + 1):
+                feed.send(pack(boards.state(m, k)))
+        traj = gw.run(steps)
+        sides.append((gw, bus, feed))
+        seen.append((traj, telemetry))
+    try:
+        (py, _, py_feed), (c, _, c_feed) = sides
+        assert c.loop is not None and c.loop.whole >= steps - 1 and py.loop is None
+        (a, ta), (b, tb) = seen[1], seen[0]
+        assert len(ta) == len(tb) == steps + 1  # (and the final states, read by finish)
+        assert ta == tb
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.active, b.active)
+        np.testing.assert_array_equal(a.sigma, b.sigma)
+        drop = {*TIMING, "handoff_dropped"}
+        assert {k: v for k, v in c.counters.as_dict().items() if k not in drop} == {
+            k: v for k, v in py.counters.as_dict().items() if k not in drop
+        }
+        assert c.counters.handoff_dropped == 0
+        assert [(e.k, e.kind, e.text) for e in c.events if e.kind != "realtime"] == [
+            (e.k, e.kind, e.text) for e in py.events if e.kind != "realtime"
+        ]
+        for feed in (py_feed, c_feed):
+            feed.setblocking(False)
+        assert _drained(c_feed) == _drained(py_feed)
+    finally:
+        for _, bus, feed in sides:
+            bus.shutdown()
+            feed.close()
+
+
+def _keep(out: list[dict[str, Any]], t: StepTelemetry) -> None:
+    out.append(_comparable(t))
+
+
+def _comparable(t: StepTelemetry) -> dict[str, Any]:
+    d = dataclasses.asdict(t)
+    d["x"] = [None if math.isnan(v) else v for v in t.x]
+    d["n_prev"] = t.n_prev.tolist()
+    d.pop("wall")
+    d["counters"] = {k: v for k, v in t.counters.items() if k not in TIMING}
+    return d
+
+
+def _drained(feed: socket.socket) -> list[bytes]:
+    out = []
+    while True:
+        try:
+            out.append(feed.recv(100))
+        except BlockingIOError:
+            return out

@@ -298,8 +298,9 @@ class GatewayConfig(_Strict):
     #: c: on a SocketCAN socket or the socket pair of boards in a process of their own, the
     #: frames most of a step is in C (thmas_hil/apps/c/thmas_gateway.c: a STATE of the step
     #: that passes every check taken, SYNC / REF / GAIN sent), every other one as python
-    #: takes and sends them all (the reference); in real time, the step off a period boundary
-    #: in C too (thmas_hil/apps/c/thmas_loop.c: the leader, the pace, the frames, the answers)
+    #: takes and sends them all (the reference); in real time, the steps in C too, a stretch
+    #: up to each period boundary (thmas_hil/apps/c/thmas_loop.c: the leader, the pace, the
+    #: frames, the answers; telemetry from their records on a thread of its own)
     impl: Literal["python", "c"] = "c"
     realtime: RealtimeConfig = RealtimeConfig()
 

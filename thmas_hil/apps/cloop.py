@@ -1,25 +1,34 @@
-"""The gateway's real-time step in C (``apps/c/thmas_loop.c``, through ctypes): with
-``gateway.impl: c`` in real time, a step that is not a period boundary runs the leader's step,
-the wait for the period, REF / GAIN / SYNC and the answers in one call, the Python objects'
-state mirrored in and out around it. Whatever is not the common case comes back to the Python
-path at the point of the step where it arises (a frame to send with retries, a frame to
-decide, a module lost or back; a boundary step is Python's whole), so the step is the one the
-Python path would have run: tests/test_cloop.py proves them equal frame for frame.
+"""The gateway's real-time steps in C (``apps/c/thmas_loop.c``, through ctypes): with
+``gateway.impl: c`` in real time, one call runs a stretch of steps up to the next period
+boundary (whose decision the Python path takes first): for each the leader's step, the wait for
+the period, REF / GAIN / SYNC and the answers, and its record into a ring (the hand-off) that
+:class:`Handed` turns into telemetry, on a thread of its own in a run, while C goes on. The
+Python objects' state is mirrored in and out around the stretch. Whatever is not the common
+case comes back to the Python path at the point of the step where it arises (a frame to send
+with retries, a frame to decide, a module lost or back), so each step is the one the Python
+path would have run: tests/test_cloop.py proves them equal frame for frame.
 """
 
 import ctypes
+import os
+import queue
+import threading
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from functools import cache
 
+import numpy as np
+
 from thmas_hil.algorithm.cleader import CLeader, StepStruct
-from thmas_hil.algorithm.leader import LeaderStep
+from thmas_hil.algorithm.leader import Decision, LeaderStep
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.clock import RealTime
 from thmas_hil.apps.fastpath import FastPath, Why, library
 from thmas_hil.apps.listen import Listener
 from thmas_hil.apps.roster import Roster
 from thmas_hil.apps.sender import BusCounters
+from thmas_hil.link.messages import StepTelemetry
 from thmas_hil.protocol.frames import Frame, Gain, Reference, Sync
 
 _i32, _f64, _u16, _u32 = ctypes.c_int32, ctypes.c_double, ctypes.c_uint16, ctypes.c_uint32
@@ -30,6 +39,32 @@ class _Plan(ctypes.Structure):
     _fields_ = [("kind", _i32), ("v", _f64 * 5)]
 
 
+class _Decision(ctypes.Structure):
+    _fields_ = [("has_sigma", ctypes.c_bool), ("has_x_leader", ctypes.c_bool),
+                ("has_k_fb", ctypes.c_bool), ("sigma", _i32), ("x_leader", _f64),
+                ("k_fb", _f64)]  # fmt: skip
+
+
+class _Record(ctypes.Structure):
+    _fields_ = [
+        ("k", ctypes.c_int64), ("late", _f64), ("t_leader", _f64), ("began", _f64),
+        ("sent_at", _f64), ("heard", _f64), ("handed", _f64), ("wall", _f64),
+        ("x_leader_heard", _f64), ("sigma", _i32), ("ctx_sigma", _i32), ("rx_frames", _u32),
+        ("tx_frames", _u32), ("syncs", _u32), ("malformed", _u32), ("overruns", _u32),
+        ("clipped", ctypes.c_uint8), ("late_step", ctypes.c_uint8), ("n_active", _u16),
+        ("active", ctypes.c_uint8 * _MODULES), ("answered", ctypes.c_uint64 * 2),
+        ("x", _f64 * _MODULES), ("n_prev", ctypes.c_int8 * _MODULES),
+    ]  # fmt: skip
+
+
+#: records the hand-off holds (THMAS_RING_RECORDS)
+RECORDS = 4096
+
+
+class _Ring(ctypes.Structure):
+    _fields_ = [("head", _u32), ("tail", _u32), ("dropped", _u32), ("records", _Record * RECORDS)]
+
+
 class _Loop(ctypes.Structure):
     _fields_ = [
         ("io", ctypes.c_void_p), ("leader", ctypes.c_void_p), ("n", _i32), ("m_steps", _i32),
@@ -38,6 +73,7 @@ class _Loop(ctypes.Structure):
         ("rejoin_grace", _f64), ("t0", _f64), ("k", ctypes.c_int64), ("overruns", _u32),
         ("have_ref", ctypes.c_bool), ("have_gain", ctypes.c_bool), ("ref_x", _f64),
         ("gain_k_fb", _f64), ("ref_sigma", _i32), ("ref_alive", _i32), ("gain_alive", _i32),
+        ("decision", _Decision), ("has_decision", ctypes.c_bool),
         ("alive", ctypes.c_void_p), ("misses", ctypes.c_void_p), ("streak", ctypes.c_void_p),
         ("st", StepStruct), ("late", _f64), ("t_leader", _f64), ("began", _f64),
         ("sent_at", _f64), ("heard", _f64), ("plan", _Plan * (2 + (_MODULES + 39) // 40)),
@@ -45,12 +81,17 @@ class _Loop(ctypes.Structure):
         ("malformed", _u32), ("taken", _u16 * (2 * _MODULES)), ("n_taken", _u16),
         ("answered", ctypes.c_uint64 * 2), ("waiting", ctypes.c_uint64 * 2),
         ("lost", ctypes.c_uint64 * 2), ("deadline", _f64), ("grace", ctypes.c_bool),
-        ("overdue", _i32), ("io_end", ctypes.c_int),
+        ("overdue", _i32), ("io_end", ctypes.c_int), ("done", _u32), ("accepted", _u32),
+        ("rx", _u32), ("tx", _u32), ("syncs_done", _u32), ("malformed_done", _u32),
+        ("late_steps", _u32), ("late_starts", _u32), ("touched", ctypes.c_uint64 * 2),
+        ("first_k", ctypes.c_int64), ("first_ctx_sigma", _i32), ("first_sigma", _i32),
+        ("first_clipped", ctypes.c_bool), ("last_clipped", ctypes.c_bool),
+        ("clipping_changes", _u32),
     ]  # fmt: skip
 
 
 #: thmas_step_why_t
-DONE, PYTHON, SEND, BACK, ALIVE = range(5)
+DONE, SEND, BACK, ALIVE, PAUSE = range(5)
 _PLAN_REF, _PLAN_GAIN = 1, 2
 
 
@@ -62,6 +103,9 @@ def _lib() -> ctypes.CDLL:
     for name in ("thmas_loop_step", "thmas_loop_collect"):
         getattr(lib, name).restype = ctypes.c_int
         getattr(lib, name).argtypes = [ctypes.POINTER(_Loop)]
+    lib.thmas_loop_run.restype = ctypes.c_int
+    lib.thmas_loop_run.argtypes = [ctypes.POINTER(_Loop), ctypes.POINTER(_Ring), _u32]
+    lib.thmas_ring_release.argtypes = [ctypes.POINTER(_Ring), _u32]
     lib.thmas_loop_answer.argtypes = [ctypes.POINTER(_Loop), _u16]
     assert lib.thmas_loop_sizeof() == ctypes.sizeof(_Loop), "thmas_loop_t changed"
     return lib
@@ -94,8 +138,140 @@ class Ran:
     alive_updated: bool
 
 
+#: a step handed off: its telemetry, how late it began, its loop time and phases (s)
+Delivered = tuple[StepTelemetry, float, float, tuple[float, ...]]
+
+
+class Handed:
+    """Steps done in C, as their records in the hand-off hold them (``count`` from ``start``),
+    with what their telemetry takes that stayed as it was while they ran: the modules alive,
+    the counters before the first (and the guard's rejections) and the period."""
+
+    def __init__(
+        self, loop: "CLoop", start: int, count: int, alive: tuple[int, ...],
+        counters: dict[str, int], period: float,
+    ) -> None:  # fmt: skip
+        self.loop, self.start, self.count = loop, start, count
+        self.alive, self.counters, self.period = alive, counters, period
+
+    def __iter__(self) -> Iterator["Delivered"]:
+        """Each step's telemetry (Gateway._telemetry's), how late it began, its loop time and
+        phases (leader, send, collect, hand-off). The records are copied out and given back to
+        the ring first; the telemetry is made for all of them at once."""
+        loop, n, M = self.loop, self.loop.N, self.loop.M
+        r = loop.records[(self.start + np.arange(self.count)) % RECORDS]  # (a copy)
+        loop.release(self.count)
+        answered = np.unpackbits(r["answered"].view(np.uint8), bitorder="little", axis=1)
+        x = np.where(answered.reshape(self.count, -1)[:, 1 : n + 1] == 1, r["x"][:, :n], np.nan)
+        n_prev = r["n_prev"][:, :n]
+        began, late, handed = r["began"], r["late"], r["handed"]
+        loop_s = handed - began
+        phases = np.stack([r["t_leader"], r["sent_at"] - began, r["heard"] - r["sent_at"],
+                           handed - r["heard"]], axis=1).tolist()  # fmt: skip
+        # the counters each step's telemetry has: its frames and wait taken, then (as
+        # Gateway._timed, after its telemetry) how late it began, its timing gauges
+        c0 = self.counters
+        rx = (c0["rx_frames"] + np.cumsum(r["rx_frames"], dtype=np.int64)).tolist()
+        tx = (c0["tx_frames"] + np.cumsum(r["tx_frames"], dtype=np.int64)).tolist()
+        starts = np.concatenate([[0], np.cumsum(late > self.period)[:-1]])
+        lates = (c0["late_steps"] + np.cumsum(r["late_step"], dtype=np.int64) + starts).tolist()
+        before = np.arange(self.count) - 1  # (the gauges are the step before's)
+        over = np.where(before < 0, c0["overruns"], r["overruns"][before]).tolist()
+        loop_us = np.where(before < 0, c0["loop_us"], np.round(loop_s * 1e6)[before]).tolist()
+        start_us = np.where(before < 0, c0["start_error_us"], np.round(late * 1e6)[before])
+        ks, sigmas = r["k"].tolist(), r["sigma"].tolist()
+        for j, (k, xj, wall) in enumerate(zip(ks, x, r["wall"].tolist(), strict=True)):
+            active = r["active"][j, : r["n_active"][j]] + 1
+            counters = c0 | {"rx_frames": rx[j], "tx_frames": tx[j], "late_steps": lates[j],
+                             "overruns": over[j], "loop_us": int(loop_us[j]),
+                             "start_error_us": int(start_us[j])}  # fmt: skip
+            yield StepTelemetry(
+                k=k, m=k // M, sigma=sigmas[j], x_leader=float(r["x_leader_heard"][j]), x=xj,
+                n_prev=n_prev[j], active=tuple(active.tolist()), alive=self.alive,
+                wall=wall, counters=counters,
+            ), float(late[j]), float(loop_s[j]), tuple(phases[j])  # fmt: skip
+
+
+@dataclass
+class Stretch:
+    """What one call of the C loop ran: the steps it did whole (``None``: none), the step that
+    came back to the Python path (``None``: none did) and the step that is next."""
+
+    handed: Handed | None
+    ran: Ran | None
+    k: int
+
+
+Say = Callable[[int, bool, int, int], None]
+
+
+class Reader:
+    """The hand-off's reader in a run: a thread of its own that delivers the steps handed off
+    (``deliver``: telemetry to the hooks, the timing report) in their order while the loop
+    goes on. It gives the GIL back after each step, so the loop's thread never waits long
+    for it; what ``deliver`` raises ends the run (:meth:`check`, on the loop's thread). With
+    a ``priority``, its thread is SCHED_FIFO at it (when permitted; :attr:`note` says), so
+    that the host's ordinary load does not make it fall behind the loop. ``tidy`` runs after
+    each stretch delivered (the collection the loop's thread no longer has slack for:
+    RealtimeThread.housekeeping)."""
+
+    def __init__(
+        self, deliver: Callable[[Iterable[Delivered]], object], priority: int | None = None,
+        tidy: Callable[[], None] = lambda: None,
+    ) -> None:  # fmt: skip
+        self._deliver = deliver
+        self._tidy = tidy
+        self._queue: queue.SimpleQueue[Iterable[Delivered] | None] = queue.SimpleQueue()
+        self.error: BaseException | None = None
+        #: what became of the priority, one line (None: none asked for)
+        self.note: str | None = None
+        self._priority = priority
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._main, name="thmas-handoff", daemon=True)
+        self._thread.start()
+        self._ready.wait()
+
+    def put(self, steps: list[Iterable[Delivered]]) -> None:
+        for s in steps:
+            self._queue.put(s)
+
+    def check(self) -> None:
+        """Raise what the reader's thread raised, if it did."""
+        if self.error is not None:
+            raise self.error
+
+    def close(self) -> None:
+        """Every step put delivered (unless the reader failed), the thread ended."""
+        self._queue.put(None)
+        self._thread.join()
+
+    def _main(self) -> None:
+        if self._priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._priority))
+                self.note = f"hand-off reader thread at SCHED_FIFO priority {self._priority}"
+            except OSError as e:
+                self.note = (f"hand-off reader: SCHED_FIFO priority {self._priority} not "
+                             f"permitted ({e.strerror}): it runs at normal priority")  # fmt: skip
+        self._ready.set()
+        while (steps := self._queue.get()) is not None:
+            if self.error is not None:
+                continue
+            try:
+                self._deliver(_yielding(steps))
+                self._tidy()
+            except BaseException as e:  # (raised on the loop's thread by check)
+                self.error = e
+
+
+def _yielding(steps: Iterable[Delivered]) -> Iterator[Delivered]:
+    for s in steps:
+        yield s
+        time.sleep(0)  # (the GIL back to the loop's thread, if it waits)
+
+
 class CLoop:
-    """The real-time step in C for one gateway (see the module's docstring)."""
+    """The real-time steps in C for one gateway (see the module's docstring)."""
 
     def __init__(
         self, fast: FastPath, leader: CLeader, clock: RealTime, out: Broadcaster, roster: Roster,
@@ -104,6 +280,7 @@ class CLoop:
         self._lib = _lib()
         self.fast, self.leader, self.clock, self.out = fast, leader, clock, out
         self.roster, self.listener, self.counters = roster, listener, counters
+        self.N, self.M = roster.N, roster.M
         live = roster.liveness
         c = self._c = _Loop()
         self._p = ctypes.pointer(c)
@@ -118,22 +295,49 @@ class CLoop:
         c.misses = live.misses.buffer_info()[0]
         c.streak = live.streak.buffer_info()[0]
         self._liveness = live  # (its arrays are C's: kept alive here)
+        self._ring = _Ring()
+        self._pr = ctypes.pointer(self._ring)
+        #: the hand-off's records, as numpy sees them (read by :class:`Handed`)
+        self.records = np.ctypeslib.as_array(self._ring.records)
+        self._k, self._clipped = self.records["k"], self.records["clipped"]
+        self._sigma, self._ctx_sigma = self.records["sigma"], self.records["ctx_sigma"]
         #: steps C began, and those it ran whole (nothing came back to the Python path)
         self.began = 0
         self.whole = 0
         self._c_sent: int | None = None  # (this step's frames C sent, when Python sent some)
 
-    def step(self, k: int) -> Ran | None:
-        """Step k in C as far as the common case goes, the rest the Python path's; ``None``
-        when it is not C's to begin (a period boundary, or the socket pair is gone)."""
-        c = self._c
-        if k % c.m_steps == 0 or self.fast.closed:
-            return None
+    @property
+    def dropped(self) -> int:
+        """Steps whose record found no room in the hand-off (its reader fell behind)."""
+        return int(self._ring.dropped)
+
+    def release(self, n: int) -> None:
+        """The reader is done with the oldest ``n`` records."""
+        self._lib.thmas_ring_release(self._pr, n)
+
+    def _decide(self, decision: Decision | None) -> None:
+        d, c = self._c.decision, self._c
+        c.has_decision = decision is not None
+        if decision is not None:
+            d.has_sigma, d.has_x_leader, d.has_k_fb = (
+                decision.sigma is not None, decision.x_leader is not None,
+                decision.k_fb is not None,
+            )  # fmt: skip
+            d.sigma = decision.sigma or 0
+            d.x_leader = decision.x_leader or 0.0
+            d.k_fb = decision.k_fb or 0.0
+
+    def run(self, k: int, decision: Decision | None, steps: int, say: Say) -> Stretch:
+        """Steps from k on in C, at most ``steps`` and not past the next period boundary,
+        ``decision`` the higher layer's at k = mM; ``say(k, clipped, sigma, scheduled)``
+        (Roster.say_schedule) for each step C began, where the Python path says it."""
+        c, out = self._c, self.out
         pacer = self.clock.pacer
         assert pacer.k == k, f"the pacer is at {pacer.k}, the step at {k}"
         pacer.tidy(time.perf_counter())
         c.k, c.t0, c.overruns = k, pacer.t0, pacer.overruns
-        ref, gain, c.ref_alive, c.gain_alive = self.out.state()
+        self._decide(decision)
+        ref, gain, c.ref_alive, c.gain_alive = out.state()
         c.have_ref, c.have_gain = ref is not None, gain is not None
         if ref is not None:
             c.ref_x, c.ref_sigma = ref
@@ -141,37 +345,77 @@ class CLoop:
             c.gain_k_fb = gain
         self.fast.mirror()
         self._c_sent = None
-        whole = True
-        self.began += 1
+        alive = tuple(i + 1 for i in self.leader.available)
+        base = self.counters.as_dict() | {"rejected": self.listener.guard.rejected}
+        start, c.done = self._ring.head, 0
+        why, ran = PAUSE, None
         try:
-            why = self._lib.thmas_loop_step(self._p)
-            st = self.leader.result(c.st, k)
-            # (said where the Python path says it: before anything of the step is taken)
-            self.roster.say_schedule(not self.leader.available, st.clipped, st.ctx.sigma, st.sigma)
-            while True:
-                self.fast.taken(list(c.taken[: c.n_taken]))
-                if why == SEND:
-                    self._send_rest()
-                elif why == BACK:
-                    self._take_back(k)
-                else:
-                    break
-                whole = False
-                self.fast.mirror()
-                why = self._lib.thmas_loop_collect(self._p)
+            why = self._lib.thmas_loop_run(self._p, self._pr, steps)
+            done = int(c.done)
+            self.began += done + (why != PAUSE)
+            self.whole += done
+            count = (self._ring.head - start) & 0xFFFFFFFF
+            if done and not c.clipping_changes:  # (the common case: one schedule said)
+                say(c.first_k, c.first_clipped, c.first_ctx_sigma, c.first_sigma)
+            elif done:
+                self._say(start, count, say)
+            if done:  # (Gateway._timed's counters of the steps C did)
+                self.counters.late_steps += c.late_steps + c.late_starts
+                last = self.records[(start + count - 1) % RECORDS] if count else None
+                if last is not None:
+                    self.counters.loop_us = round((last["handed"] - last["began"]) * 1e6)
+                    self.counters.start_error_us = round(float(last["late"]) * 1e6)
+            if why != PAUSE:
+                ran = self._finish(k + done, why, say)
         finally:  # (a halt on a frame taken in Python ends the step: what C did is counted)
-            pacer.t0, pacer.overruns, pacer.k = c.t0, c.overruns, k + 1
-            self.out.restore((c.ref_x, c.ref_sigma) if c.have_ref else None,
-                             c.gain_k_fb if c.have_gain else None, c.ref_alive,
-                             c.gain_alive)  # fmt: skip
-            self.counters.rx_frames += c.rx_frames
-            self.counters.tx_frames += c.n_plan if self._c_sent is None else self._c_sent
-            self.out.syncs += c.syncs
-            self.out.sync_sent_at = c.sent_at
-            self.fast.ended(c.io_end, c.malformed)
+            done = int(c.done)
+            now = why != PAUSE  # (the step in progress: its own counts)
+            pacer.t0, pacer.overruns, pacer.k = c.t0, c.overruns, k + done + now
+            out.restore((c.ref_x, c.ref_sigma) if c.have_ref else None,
+                        c.gain_k_fb if c.have_gain else None, c.ref_alive,
+                        c.gain_alive)  # fmt: skip
+            self.counters.rx_frames += c.rx + (c.rx_frames if now else 0)
+            self.counters.tx_frames += c.tx + (
+                (c.n_plan if self._c_sent is None else self._c_sent) if now else 0
+            )
+            out.syncs += c.syncs_done + (c.syncs if now else 0)
+            out.sync_sent_at = c.sent_at
+            self.fast.took(_modules(c.touched), int(c.accepted))
+            self.fast.ended(c.io_end, c.malformed_done + (c.malformed if now else 0))
+        count = (self._ring.head - start) & 0xFFFFFFFF
+        if count < done:  # (the reader fell behind: said in the verdict)
+            self.counters.handoff_dropped = self.dropped
+        return Stretch(Handed(self, start, count, alive, base, c.period) if count else None,
+                       ran, k + done)  # fmt: skip
+
+    def _say(self, start: int, count: int, say: Say) -> None:
+        """Roster.say_schedule for the steps handed off: for the first, then where sigma's
+        clipping changed (the only change it says; the followers available stayed), from
+        their records."""
+        idx = (start + np.arange(count)) % RECORDS
+        clipped = self._clipped[idx]
+        for j in (0, *(np.flatnonzero(clipped[1:] != clipped[:-1]) + 1).tolist()):
+            i = int(idx[j])
+            say(int(self._k[i]), bool(clipped[j]), int(self._ctx_sigma[i]), int(self._sigma[i]))
+
+    def _finish(self, k: int, why: int, say: Say) -> Ran:
+        """Step k, which came back from C (``why``), on the Python path to its hand-off."""
+        c = self._c
+        st = self.leader.result(c.st, k)
+        # (said where the Python path says it: before anything of the step is taken)
+        say(k, st.clipped, st.ctx.sigma, st.sigma)
+        while True:
+            self.fast.taken(list(c.taken[: c.n_taken]))
+            if why == SEND:
+                self._send_rest()
+            elif why == BACK:
+                self._take_back(k)
+            else:
+                break
+            self.fast.mirror()
+            why = self._lib.thmas_loop_collect(self._p)
         if c.waiting[0] or c.waiting[1]:
             self.counters.late_steps += 1
-        self.whole += whole and why == DONE
         answered = _modules(c.answered)
         active = tuple(i + 1 for i in st.active.tolist())
         times = (c.t_leader, c.began, c.sent_at, c.heard)

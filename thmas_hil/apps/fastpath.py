@@ -240,9 +240,14 @@ class FastPath:
 
     def taken(self, modules: list[int]) -> None:
         """STATEs of these modules taken in C: into the guard's tracking and the answers."""
-        if modules:
-            self.guard.taken_states(modules, [self._g.last[m] for m in modules])  # (no new version)
-            self.roster.answers += len(modules)
+        self.took(set(modules), len(modules))
+
+    def took(self, modules: set[int], count: int) -> None:
+        """``count`` STATEs taken in C, of these modules: into the guard's tracking (each
+        one's last alive counter) and the answers."""
+        if count:
+            self.guard.taken_states({m: self._g.last[m] for m in modules}, count)
+            self.roster.answers += count
 
     def ended(self, why: int, malformed: int) -> None:
         """How a read in C ended: the other end gone, datagrams that were no frame."""

@@ -17,7 +17,7 @@ and with ``gateway.on_foreign_frame: stop`` it ends the run.
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Literal
 
 import can
@@ -29,7 +29,7 @@ from thmas_hil.algorithm.leader import Decision, Leader
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.clock import RealTime, clock_for
-from thmas_hil.apps.cloop import CLoop, Ran
+from thmas_hil.apps.cloop import CLoop, Delivered, Ran, Reader
 from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
 from thmas_hil.apps.fastpath import FastPath
 from thmas_hil.apps.listen import Listener
@@ -224,23 +224,50 @@ class Gateway:
     # -- the step -------------------------------------------------------------------------------
     def step(self) -> StepTelemetry:
         """Run step k (see the module's docstring); returns its telemetry."""
+        return [rec for steps in self._steps(1) for rec in self._deliver(steps)][-1]
+
+    def _steps(self, most: int) -> list[Iterable[Delivered]]:
+        """Up to ``most`` steps from k on, each to its hand-off (more than one in C alone, up
+        to the next period boundary); what each handed off, to :meth:`_deliver`."""
         k = self.k
         self.watch.before_step(k, self.source.silent_for, self.clock.holds, self._stop,
                                self._resume)  # fmt: skip
         self.clock.admit(k, self._stop)
-        ran = self.loop.step(k) if self.loop is not None else None
-        if ran is None:
-            ran = self._step(k)
+        if self.loop is None or self.loop.fast.closed:
+            return [self._handoff(self._step(k))]
+        decision = self._boundary(k) if k % self.M == 0 else None
+        stretch = self.loop.run(k, decision, most, self._say)
+        self.k = stretch.k
+        out: list[Iterable[Delivered]] = [] if stretch.handed is None else [stretch.handed]
+        if stretch.ran is not None:
+            out.append(self._handoff(stretch.ran))
+        return out
+
+    def _say(self, k: int, clipped: bool, sigma: int, scheduled: int) -> None:
+        """Roster.say_schedule for step k (C's)."""
+        self.k = k
+        self.roster.say_schedule(not self.leader.available, clipped, sigma, scheduled)
+
+    def _handoff(self, ran: Ran) -> list[Delivered]:
+        """Step k from its answers on: who is alive, its telemetry, its timing."""
         st, (leader, began, sent, heard) = ran.st, ran.times
         if not ran.alive_updated:
             self._alive(ran.answered)
-        rec = self._telemetry(k, st.sigma, st.x_leader_heard, ran.answered, ran.active)
-        for hook in self.hooks:
-            hook(rec)
+        rec = self._telemetry(self.k, st.sigma, st.x_leader_heard, ran.answered, ran.active)
         end = time.perf_counter()
-        self._timed(ran.late, end - began, (leader, sent - began, heard - sent, end - heard))
+        self._timed(ran.late, end - began)
         self.k += 1
-        return rec
+        return [(rec, ran.late, end - began, (leader, sent - began, heard - sent, end - heard))]
+
+    def _deliver(self, steps: Iterable[Delivered]) -> list[StepTelemetry]:
+        """Handed-off steps to whoever listens (the hooks) and to the timing report."""
+        out = []
+        for rec, late, loop, phases in steps:
+            for hook in self.hooks:
+                hook(rec)
+            self.clock.times.record(late, loop, phases)
+            out.append(rec)
+        return out
 
     def _step(self, k: int) -> Ran:
         """Step k up to its hand-off, the Python path: the boundary's decisions, the leader's
@@ -292,8 +319,7 @@ class Gateway:
         for i in back:
             self.guard.forget(State, i)
 
-    def _timed(self, late: float, loop: float, phases: tuple[float, ...]) -> None:
-        self.clock.times.record(late, loop, phases)
+    def _timed(self, late: float, loop: float) -> None:
         self.counters.overruns = self.clock.overruns
         if self.clock.period is not None and late > self.clock.period:
             self.counters.late_steps += 1
@@ -357,9 +383,13 @@ class Gateway:
 
     def verdict(self) -> str | None:
         """Why the run cannot be called a success (``None`` when it can): it was halted, no
-        module ever answered, none was alive at the end, or real time overran."""
+        module ever answered, none was alive at the end, steps' telemetry was lost, or real
+        time overran."""
         if self.halted is not None:
             return self.halted
+        if self.counters.handoff_dropped:
+            return (f"{self.counters.handoff_dropped} steps' telemetry lost: the thread that "
+                    "reads the C loop's hand-off fell behind it")  # fmt: skip
         if self.k == 0:  # stopped before step 0: nothing to judge
             return None
         if self.answers == 0:
@@ -377,14 +407,29 @@ class Gateway:
             for kind, w in self.said_first:
                 self.emit(Level.WARNING, kind, w)
             self.start()
-            for note in self.clock.enter():
+            # (the reader's thread begins before the loop's is made real time, below it and
+            # below the emulated boards, whose priority is one below the loop's)
+            reader = None
+            if self.loop is not None:
+                loop_priority = self.cfg.gateway.realtime.priority
+                reader = Reader(self._deliver, loop_priority - 2 if loop_priority and
+                                loop_priority > 2 else None,
+                                self.loop.clock.thread.housekeeping)  # fmt: skip
+            for note in self.clock.enter() + ([reader.note] if reader and reader.note else []):
                 self.emit(Level.INFO, "realtime", note)
             try:
                 while self.k < steps and not stop():
-                    self.step()
+                    if reader is None:
+                        self.step()
+                        continue
+                    reader.put(self._steps(steps - self.k))
+                    reader.check()
             except HaltError as e:  # ends the run (safe state, the final states read), said
                 self.halted = str(e)
                 self.emit(Level.ERROR, "run_halted", f"the run cannot go on: {e}")
+            finally:
+                if reader is not None:  # (every step delivered before the last one's read)
+                    reader.close()
             if stop() or self.halted is not None:
                 reason = "stopped" if self.halted is None else f"halted: {self.halted}"
             return self.finish()

@@ -39,6 +39,9 @@ class BusCounters:
     #: frames the emulated boards sent that never reached the gateway (lockstep's evidence,
     #: :class:`thmas_hil.transport.evidence.BoardsEvidence`)
     lost_in_transit: int = 0
+    #: steps of the real-time loop in C whose record found the hand-off full (their telemetry
+    #: lost: the thread that reads it fell behind; :mod:`thmas_hil.apps.cloop`)
+    handoff_dropped: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in _COUNTER_NAMES}

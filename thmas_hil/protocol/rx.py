@@ -123,13 +123,14 @@ class RxGuard:
             {m: a for (c, m), a in self._candidate.items() if c is cls},
         )
 
-    def taken_states(self, modules: list[int], alive: list[int]) -> None:
-        """STATE frames that passed every check elsewhere (:mod:`thmas_hil.apps.fastpath`),
-        each with its alive counter exactly one on and no resynchronisation pending: what
+    def taken_states(self, alive: dict[int, int], count: int) -> None:
+        """``count`` STATE frames that passed every check elsewhere
+        (:mod:`thmas_hil.apps.fastpath`), each with its alive counter exactly one on and no
+        resynchronisation pending, the last of each module with ``alive[module]``: what
         :meth:`check` would have done with them."""
-        for m, a in zip(modules, alive, strict=True):
+        for m, a in alive.items():
             self._alive[(State, m)] = a
-        self.accepted += len(modules)
+        self.accepted += count
 
     def describe(self) -> str:
         """``accepted A, rejected R (reason n, ...)`` for reports."""

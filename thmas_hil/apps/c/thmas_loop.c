@@ -207,12 +207,11 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
 
 thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
 {
-    if (loop->k % loop->m_steps == 0) {
-        return THMAS_STEP_PYTHON;
-    }
     /* Gateway.step: the leader's step, the period, the frames out, the answers */
     const double t0 = thmas_loop_now();
-    thmas_leader_step(loop->leader, loop->k, NULL, loop->io->x, &loop->st);
+    const bool boundary = loop->k % loop->m_steps == 0 && loop->has_decision;
+    thmas_leader_step(loop->leader, loop->k, boundary ? &loop->decision : NULL, loop->io->x,
+                      &loop->st);
     loop->t_leader = thmas_loop_now() - t0;
     loop->late = pace(loop);
     loop->began = thmas_loop_now();
@@ -245,6 +244,83 @@ thmas_step_why_t thmas_loop_collect(thmas_loop_t *loop)
         loop->sent_at = thmas_loop_now();
     }
     return answers(loop);
+}
+
+/* the step just done, into the ring (Gateway._telemetry's values, the step's times) */
+static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
+{
+    for (uint16_t j = 0; j < loop->n_taken; j++) {
+        put(loop->touched, loop->taken[j]);
+    }
+    loop->accepted += loop->n_taken;
+    loop->rx += loop->rx_frames, loop->tx += loop->n_plan, loop->syncs_done += loop->syncs;
+    loop->malformed_done += loop->malformed;
+    loop->late_steps += !none(loop->waiting), loop->late_starts += loop->late > loop->period;
+    const bool clipped = loop->st.sigma < loop->st.ctx_sigma;
+    if (loop->done == 0) {
+        loop->first_k = loop->k, loop->first_clipped = clipped;
+        loop->first_ctx_sigma = loop->st.ctx_sigma, loop->first_sigma = loop->st.sigma;
+    } else {
+        loop->clipping_changes += clipped != loop->last_clipped;
+    }
+    loop->last_clipped = clipped;
+    const uint32_t tail = __atomic_load_n(&ring->tail, __ATOMIC_ACQUIRE);
+    if (ring->head - tail >= THMAS_RING_RECORDS) {
+        ring->dropped++;
+        return;
+    }
+    thmas_record_t *r = &ring->records[ring->head % THMAS_RING_RECORDS];
+    const thmas_leader_step_t *st = &loop->st;
+    r->k = loop->k;
+    r->late = loop->late, r->t_leader = loop->t_leader, r->began = loop->began;
+    r->sent_at = loop->sent_at, r->heard = loop->heard;
+    r->x_leader_heard = st->x_leader_heard;
+    r->sigma = st->sigma, r->ctx_sigma = st->ctx_sigma;
+    r->rx_frames = loop->rx_frames, r->tx_frames = loop->n_plan, r->syncs = loop->syncs;
+    r->malformed = loop->malformed, r->overruns = loop->overruns;
+    r->clipped = st->sigma < st->ctx_sigma;
+    r->late_step = !none(loop->waiting);
+    r->n_active = (uint16_t)st->n_active;
+    for (int32_t j = 0; j < st->n_active; j++) {
+        r->active[j] = (uint8_t)st->active[j];
+    }
+    r->answered[0] = loop->answered[0], r->answered[1] = loop->answered[1];
+    memcpy(r->x, loop->io->x, (size_t)loop->n * sizeof r->x[0]);
+    memcpy(r->n_prev, loop->io->n_prev, (size_t)loop->n * sizeof r->n_prev[0]);
+    struct timespec wall;
+    clock_gettime(CLOCK_REALTIME, &wall);
+    r->wall = (double)wall.tv_sec + (double)wall.tv_nsec * 1e-9;
+    r->handed = thmas_loop_now();
+    __atomic_store_n(&ring->head, ring->head + 1u, __ATOMIC_RELEASE);
+}
+
+thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t steps)
+{
+    loop->done = 0, loop->accepted = 0, loop->rx = 0, loop->tx = 0, loop->syncs_done = 0;
+    loop->malformed_done = 0, loop->late_steps = 0, loop->late_starts = 0;
+    loop->clipping_changes = 0;
+    memset(loop->touched, 0, sizeof loop->touched);
+    for (uint32_t s = 0; s < steps; s++) {
+        if (s > 0 && loop->k % loop->m_steps == 0) {
+            break;
+        }
+        const thmas_step_why_t why = thmas_loop_step(loop);
+        if (why != THMAS_STEP_DONE) {
+            return why;
+        }
+        hand_off(loop, ring);
+        loop->done++;
+        loop->k++;
+        if (loop->io_end == THMAS_LISTEN_CLOSED) {
+            break; /* (the other end is gone: the Python path knows what that is) */
+        }
+    }
+    return THMAS_STEP_PAUSE;
+}
+
+void thmas_ring_release(thmas_ring_t *ring, uint32_t n)
+{
+    __atomic_store_n(&ring->tail, ring->tail + n, __ATOMIC_RELEASE);
 }
 
 void thmas_loop_answer(thmas_loop_t *loop, uint16_t module)

@@ -5,9 +5,14 @@
  * the answers (apps/listen.py's collect with a DeadlineBudget, the common frames taken by
  * thmas_gateway_take) and who is alive (algorithm/liveness.py).
  *
+ * thmas_loop_run runs a stretch of such steps in one call, up to the next period boundary
+ * (whose decision is Python's: the higher layer's, checked), each handed off to a ring of
+ * records (thmas_ring_t: the step's telemetry and times) that a Python thread turns into
+ * telemetry while C goes on; the Python objects' state is mirrored in before the stretch and out
+ * after it.
+ *
  * The Python step stays the reference, and does whatever is not the common case, at the point
- * of the step where it arises: a step C does not begin (a period boundary k = mM, the higher
- * layer's decisions) is Python's whole; a frame the socket does not take at once is sent by
+ * of the step where it arises: a frame the socket does not take at once is sent by
  * Python's sender, then thmas_loop_collect goes on; a frame the C take hands back is taken by
  * Python's listener (thmas_loop_answer if it answered), then thmas_loop_collect goes on; when
  * a module is lost or back, Python's roster updates the liveness. The liveness streaks are the
@@ -26,12 +31,13 @@
 #include "thmas_leader.h"
 
 typedef enum {
-    THMAS_STEP_DONE = 0, /* the step is done (the liveness updated, k on) */
-    THMAS_STEP_PYTHON,   /* not begun (k = mM: the higher layer's decisions): Python's step */
+    THMAS_STEP_DONE = 0, /* the step is done (the liveness updated) */
     THMAS_STEP_SEND,     /* plan[sent] was not taken at once: Python sends plan[sent ..] */
     THMAS_STEP_BACK,     /* a frame for the Python path in io->back (io_end HAND_BACK), a
                             socket error (ERROR) or STATEs taken to account for (LIMIT) */
     THMAS_STEP_ALIVE,    /* the answers are in, and a module is lost or back: Python's */
+    THMAS_STEP_PAUSE,    /* (thmas_loop_run) the stretch is over: the next step is Python's
+                            to begin (a period boundary, or the steps asked for are done) */
 } thmas_step_why_t;
 
 typedef enum { THMAS_PLAN_REF = 1, THMAS_PLAN_GAIN, THMAS_PLAN_SYNC } thmas_plan_kind_t;
@@ -41,6 +47,33 @@ typedef struct {
     int32_t kind;
     double v[5];
 } thmas_plan_t;
+
+/* One step done in C, as the gateway's telemetry has it (StepTelemetry; the active set and the
+   answers as module ids - 1), with its times (s, perf_counter's clock; wall: time.time's). */
+typedef struct {
+    int64_t k;
+    double late, t_leader, began, sent_at, heard, handed, wall;
+    double x_leader_heard;
+    int32_t sigma, ctx_sigma;
+    uint32_t rx_frames, tx_frames, syncs, malformed, overruns; /* (overruns: the pacer's) */
+    uint8_t clipped, late_step; /* sigma clipped to the followers available; a module waited
+                                   for until the deadline */
+    uint16_t n_active;
+    uint8_t active[THMAS_LISTEN_MODULES];
+    uint64_t answered[2];
+    double x[THMAS_LISTEN_MODULES];  /* x_i as last heard (i = module - 1) */
+    int8_t n_prev[THMAS_LISTEN_MODULES];
+} thmas_record_t;
+
+#define THMAS_RING_RECORDS 4096u
+
+/* The hand-off, one writer (the loop) and one reader: records [tail, head) are the reader's;
+   it gives them back with thmas_ring_release. A step that finds no room is counted (dropped)
+   and not recorded; the loop never waits for the reader. */
+typedef struct {
+    uint32_t head, tail, dropped;
+    thmas_record_t records[THMAS_RING_RECORDS];
+} thmas_ring_t;
 
 typedef struct {
     /* configuration */
@@ -61,6 +94,9 @@ typedef struct {
     double ref_x, gain_k_fb;
     int32_t ref_sigma;
     int32_t ref_alive, gain_alive;
+    /* the decision for a stretch's first step when it is a period boundary (Python's) */
+    thmas_decision_t decision;
+    bool has_decision;
     /* ... the liveness streaks (the roster's arrays, by module id 1..n) */
     uint8_t *alive;
     int32_t *misses, *streak;
@@ -83,13 +119,30 @@ typedef struct {
     bool grace;
     int32_t overdue;
     thmas_listen_why_t io_end; /* why the last take returned */
+    /* the stretch: its steps done in C, the modules whose STATEs they took and how many,
+       their frames in and out, SYNCs, datagrams that were none, and late steps (a module
+       waited for until the deadline; begun later than a period: counted apart) */
+    uint32_t done, accepted, rx, tx, syncs_done, malformed_done, late_steps, late_starts;
+    uint64_t touched[2];
+    /* ... and what Roster.say_schedule is told of them: the first one's schedule (k, sigma
+       clipped, sigma, as scheduled), and how often the clipping changed after it */
+    int64_t first_k;
+    int32_t first_ctx_sigma, first_sigma;
+    bool first_clipped, last_clipped;
+    uint32_t clipping_changes;
 } thmas_loop_t;
 
 uint32_t thmas_loop_sizeof(void);
 /* The current time on the pacer's clock (s: CLOCK_MONOTONIC, as Python's perf_counter). */
 double thmas_loop_now(void);
-/* Step loop->k, as far as C takes it (see above). */
+/* Step loop->k, as far as C takes it (see above); at a boundary with loop->decision. */
 thmas_step_why_t thmas_loop_step(thmas_loop_t *loop);
+/* A stretch from loop->k on, at most `steps` steps (see above): each step done in C is
+   handed off to `ring`, k on; PAUSE before the next period boundary or once `steps` are
+   done, else the step in progress comes back as thmas_loop_step's would. */
+thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t steps);
+/* The reader is done with the `n` records from the ring's tail on. */
+void thmas_ring_release(thmas_ring_t *ring, uint32_t n);
 /* Go on with the answers (after Python sent the rest of the plan, or took a frame). */
 thmas_step_why_t thmas_loop_collect(thmas_loop_t *loop);
 /* Module `module` answered in Python (a frame handed back that it took as one). */
