@@ -16,6 +16,7 @@ import threading
 from typing import Any
 from unittest import mock
 
+import can
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -27,7 +28,7 @@ from thmas_hil.apps.cloop import CLoop
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.errors import HaltError
 from thmas_hil.link.messages import StepTelemetry
-from thmas_hil.protocol.frames import State
+from thmas_hil.protocol.frames import GATEWAY_SENDS, State
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import kernel_filters
@@ -259,17 +260,22 @@ def test_a_flood_of_well_formed_states_is_accounted_for() -> None:
         side.close()
 
 
-@pytest.mark.parametrize("seed", [5, 6])
-def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int) -> None:
+@pytest.mark.parametrize(("seed", "halt_at"), [(5, None), (6, None), (7, 13)])
+def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int, halt_at: int | None) -> None:
     """A whole run (Gateway.run): the C loop's stretches, up to each period boundary, their
     steps handed off to the reader's thread, against the Python gateway's run, both fed the
     same answers of every module for every step ahead (each step ends at its last answer, so
     none reads another's): the same frames byte for byte, the same trajectory, counters and
-    events, and every step's telemetry, in order and equal but for its timing figures."""
+    events, and every step's telemetry, in order and equal but for its timing figures. With
+    ``halt_at``, a frame on the gateway's own ID in that step's answers halts the run there
+    (``on_foreign_frame: stop``), in the middle of a stretch: the steps before it are all
+    delivered."""
     n, steps = 5, 30
     sides, seen = [], []
     for impl in ("python", "c"):
-        system = resolve(_config(n, False, impl, seed, steps))
+        system = resolve(_config(n, False, impl, seed, steps, stop=halt_at is not None))
+        forged = pack(can.Message(arbitration_id=min(system.codec.ids(*GATEWAY_SENDS)),
+                                  data=bytes(8), is_extended_id=False))  # fmt: skip
         mine, feed = pair()
         bus = PairBus(mine, "gw", can_filters=kernel_filters(system.codec.gateway_ids()))
         with mock.patch("thmas_hil.apps.clock.loop_floor", return_value=0.0):
@@ -278,16 +284,20 @@ def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int) -> None:
         gw.hooks.append(functools.partial(_keep, telemetry))
         boards = Boards(gw.codec, n, random.Random(seed))
         for k in range(steps):
+            if k == halt_at:
+                feed.send(forged)
             for m in range(1, n + 1):
                 feed.send(pack(boards.state(m, k)))
         traj = gw.run(steps)
+        assert (gw.halted is not None) == (halt_at is not None) and gw.k == (halt_at or steps)
         sides.append((gw, bus, feed))
         seen.append((traj, telemetry))
     try:
         (py, _, py_feed), (c, _, c_feed) = sides
-        assert c.loop is not None and c.loop.whole >= steps - 1 and py.loop is None
+        assert c.loop is not None and c.loop.whole >= (halt_at or steps) - 1 and py.loop is None
         (a, ta), (b, tb) = seen[1], seen[0]
-        assert len(ta) == len(tb) == steps + 1  # (and the final states, read by finish)
+        # (and the final states, read by finish)
+        assert len(ta) == len(tb) == (halt_at or steps) + 1
         assert ta == tb
         np.testing.assert_array_equal(a.x, b.x)
         np.testing.assert_array_equal(a.active, b.active)

@@ -194,15 +194,15 @@ class Handed:
 
 @dataclass
 class Stretch:
-    """What one call of the C loop ran: the steps it did whole (``None``: none), the step that
-    came back to the Python path (``None``: none did) and the step that is next."""
+    """What one call of the C loop left to the Python path: the step that came back to it
+    (``None``: none did), and the step that is next."""
 
-    handed: Handed | None
     ran: Ran | None
     k: int
 
 
 Say = Callable[[int, bool, int, int], None]
+Hand = Callable[[Iterable[Delivered]], None]
 
 
 class Reader:
@@ -231,9 +231,8 @@ class Reader:
         self._thread.start()
         self._ready.wait()
 
-    def put(self, steps: list[Iterable[Delivered]]) -> None:
-        for s in steps:
-            self._queue.put(s)
+    def put(self, steps: Iterable[Delivered]) -> None:
+        self._queue.put(steps)
 
     def check(self) -> None:
         """Raise what the reader's thread raised, if it did."""
@@ -327,10 +326,12 @@ class CLoop:
             d.x_leader = decision.x_leader or 0.0
             d.k_fb = decision.k_fb or 0.0
 
-    def run(self, k: int, decision: Decision | None, steps: int, say: Say) -> Stretch:
+    def run(self, k: int, decision: Decision | None, steps: int, say: Say, hand: Hand) -> Stretch:
         """Steps from k on in C, at most ``steps`` and not past the next period boundary,
         ``decision`` the higher layer's at k = mM; ``say(k, clipped, sigma, scheduled)``
-        (Roster.say_schedule) for each step C began, where the Python path says it."""
+        (Roster.say_schedule) for each step C began, where the Python path says it; the
+        steps done in C to ``hand`` (one :class:`Handed`, if any), before the step that came
+        back is finished."""
         c, out = self._c, self.out
         pacer = self.clock.pacer
         assert pacer.k == k, f"the pacer is at {pacer.k}, the step at {k}"
@@ -355,6 +356,8 @@ class CLoop:
             self.began += done + (why != PAUSE)
             self.whole += done
             count = (self._ring.head - start) & 0xFFFFFFFF
+            if count < done:  # (the reader fell behind: said in the verdict)
+                self.counters.handoff_dropped = self.dropped
             if done and not c.clipping_changes:  # (the common case: one schedule said)
                 say(c.first_k, c.first_clipped, c.first_ctx_sigma, c.first_sigma)
             elif done:
@@ -365,6 +368,8 @@ class CLoop:
                 if last is not None:
                     self.counters.loop_us = round((last["handed"] - last["began"]) * 1e6)
                     self.counters.start_error_us = round(float(last["late"]) * 1e6)
+            if count:  # (before the step in progress: delivered even when it halts the run)
+                hand(Handed(self, start, count, alive, base, c.period))
             if why != PAUSE:
                 ran = self._finish(k + done, why, say)
         finally:  # (a halt on a frame taken in Python ends the step: what C did is counted)
@@ -382,11 +387,7 @@ class CLoop:
             out.sync_sent_at = c.sent_at
             self.fast.took(_modules(c.touched), int(c.accepted))
             self.fast.ended(c.io_end, c.malformed_done + (c.malformed if now else 0))
-        count = (self._ring.head - start) & 0xFFFFFFFF
-        if count < done:  # (the reader fell behind: said in the verdict)
-            self.counters.handoff_dropped = self.dropped
-        return Stretch(Handed(self, start, count, alive, base, c.period) if count else None,
-                       ran, k + done)  # fmt: skip
+        return Stretch(ran, k + done)
 
     def _say(self, start: int, count: int, say: Say) -> None:
         """Roster.say_schedule for the steps handed off: for the first, then where sigma's

@@ -29,7 +29,7 @@ from thmas_hil.algorithm.leader import Decision, Leader
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.clock import RealTime, clock_for
-from thmas_hil.apps.cloop import CLoop, Delivered, Ran, Reader
+from thmas_hil.apps.cloop import CLoop, Delivered, Hand, Ran, Reader
 from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
 from thmas_hil.apps.fastpath import FastPath
 from thmas_hil.apps.listen import Listener
@@ -224,24 +224,25 @@ class Gateway:
     # -- the step -------------------------------------------------------------------------------
     def step(self) -> StepTelemetry:
         """Run step k (see the module's docstring); returns its telemetry."""
-        return [rec for steps in self._steps(1) for rec in self._deliver(steps)][-1]
+        handed: list[Iterable[Delivered]] = []
+        self._steps(1, handed.append)
+        return [rec for steps in handed for rec in self._deliver(steps)][-1]
 
-    def _steps(self, most: int) -> list[Iterable[Delivered]]:
+    def _steps(self, most: int, hand: Hand) -> None:
         """Up to ``most`` steps from k on, each to its hand-off (more than one in C alone, up
-        to the next period boundary); what each handed off, to :meth:`_deliver`."""
+        to the next period boundary); what they handed off to ``hand``, in their order."""
         k = self.k
         self.watch.before_step(k, self.source.silent_for, self.clock.holds, self._stop,
                                self._resume)  # fmt: skip
         self.clock.admit(k, self._stop)
         if self.loop is None or self.loop.fast.closed:
-            return [self._handoff(self._step(k))]
+            hand(self._handoff(self._step(k)))
+            return
         decision = self._boundary(k) if k % self.M == 0 else None
-        stretch = self.loop.run(k, decision, most, self._say)
+        stretch = self.loop.run(k, decision, most, self._say, hand)
         self.k = stretch.k
-        out: list[Iterable[Delivered]] = [] if stretch.handed is None else [stretch.handed]
         if stretch.ran is not None:
-            out.append(self._handoff(stretch.ran))
-        return out
+            hand(self._handoff(stretch.ran))
 
     def _say(self, k: int, clipped: bool, sigma: int, scheduled: int) -> None:
         """Roster.say_schedule for step k (C's)."""
@@ -422,7 +423,7 @@ class Gateway:
                     if reader is None:
                         self.step()
                         continue
-                    reader.put(self._steps(steps - self.k))
+                    self._steps(steps - self.k, reader.put)
                     reader.check()
             except HaltError as e:  # ends the run (safe state, the final states read), said
                 self.halted = str(e)
