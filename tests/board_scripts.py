@@ -9,6 +9,7 @@ and tests/test_cloop.py)."""
 import contextlib
 import math
 import random
+import socket
 import struct
 import subprocess
 from collections.abc import Iterator
@@ -340,3 +341,26 @@ class Boards:
         ids = self.codec.ids(*GATEWAY_SENDS) if kind == 2 else [0x7F0, 0x181 + 120]
         return pack(can.Message(arbitration_id=self.rng.choice(ids), data=self.rng.randbytes(8),
                                 is_extended_id=False))  # fmt: skip
+
+
+def drained(sock: socket.socket) -> list[bytes]:
+    """Every datagram waiting at ``sock`` (made non-blocking)."""
+    sock.setblocking(False)
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(100))
+        except BlockingIOError:
+            return out
+
+
+def filled(sock: socket.socket, datagrams: list[bytes]) -> int:
+    """``datagrams`` sent from ``sock`` (made non-blocking) until its peer's queue is full: how
+    many went."""
+    sock.setblocking(False)
+    for sent, d in enumerate(datagrams):
+        try:
+            sock.send(d)
+        except BlockingIOError:
+            return sent
+    return len(datagrams)

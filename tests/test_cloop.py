@@ -22,7 +22,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tests.board_scripts import Boards
+from tests.board_scripts import Boards, drained, filled
 from thmas_hil import config
 from thmas_hil.apps.cloop import CLoop
 from thmas_hil.apps.gateway import Gateway
@@ -100,13 +100,7 @@ class Side:
             self.gw.clock.leave()
 
     def sent(self) -> list[bytes]:
-        out = []
-        self.feed.setblocking(False)
-        while True:
-            try:
-                out.append(self.feed.recv(100))
-            except BlockingIOError:
-                return out
+        return drained(self.feed)
 
     def seen(self) -> dict[str, Any]:
         g = self.gw
@@ -235,14 +229,7 @@ def test_a_flood_of_well_formed_states_is_accounted_for() -> None:
     boards = Boards(side.gw.codec, n, random.Random(4))
     try:
         side.step([pack(boards.state(m, 0)) for m in range(1, n + 1)])
-        side.feed.setblocking(False)
-        fed = 0
-        for d in (pack(boards.state(1, 1)) for _ in range(400)):
-            try:
-                side.feed.send(d)
-            except BlockingIOError:
-                break
-            fed += 1
+        fed = filled(side.feed, [pack(boards.state(1, 1)) for _ in range(400)])
         assert fed > 2 * 128
         side.feed.setblocking(True)
         # (the others' answers, behind the flood: sent as the step reads it)
@@ -310,9 +297,7 @@ def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int, halt_at: 
         assert [(e.k, e.kind, e.text) for e in c.events if e.kind != "realtime"] == [
             (e.k, e.kind, e.text) for e in py.events if e.kind != "realtime"
         ]
-        for feed in (py_feed, c_feed):
-            feed.setblocking(False)
-        assert _drained(c_feed) == _drained(py_feed)
+        assert drained(c_feed) == drained(py_feed)
     finally:
         for _, bus, feed in sides:
             bus.shutdown()
@@ -330,12 +315,3 @@ def _comparable(t: StepTelemetry) -> dict[str, Any]:
     d.pop("wall")
     d["counters"] = {k: v for k, v in t.counters.items() if k not in TIMING}
     return d
-
-
-def _drained(feed: socket.socket) -> list[bytes]:
-    out = []
-    while True:
-        try:
-            out.append(feed.recv(100))
-        except BlockingIOError:
-            return out

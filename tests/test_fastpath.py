@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tests.board_scripts import Boards, system
+from tests.board_scripts import Boards, drained, filled, system
 from thmas_hil import config
 from thmas_hil.apps import fastpath
 from thmas_hil.apps.broadcast import Broadcaster
@@ -115,13 +115,7 @@ class Side:
         return answered
 
     def sent(self) -> list[bytes]:
-        out = []
-        self.feed.setblocking(False)
-        while True:
-            try:
-                out.append(self.feed.recv(100))
-            except BlockingIOError:
-                return out
+        return drained(self.feed)
 
     def seen(self) -> dict[str, Any]:
         g, r = self.guard, self.roster
@@ -213,8 +207,7 @@ def test_a_flood_of_well_formed_states_from_one_module_is_taken_as_python_takes_
         assert c.step(0, first) == py.step(0, first) == set(range(1, n + 1))
         flood = [pack(boards.state(1, 1)) for _ in range(3 * fastpath.MODULES // 2)]
         for side in (py, c):  # (more than the pair holds at once would block: sent as it takes)
-            side.feed.setblocking(False)
-            queued = sum(_queued(side, d) for d in flood)
+            queued = filled(side.feed, flood)
             assert queued > fastpath.MODULES
         assert c.step(1, []) == py.step(1, []) == {1}
         assert c.seen() == py.seen()
@@ -222,14 +215,6 @@ def test_a_flood_of_well_formed_states_from_one_module_is_taken_as_python_takes_
     finally:
         py.close()
         c.close()
-
-
-def _queued(side: Side, datagram: bytes) -> bool:
-    try:
-        side.feed.send(datagram)
-    except BlockingIOError:
-        return False
-    return True
 
 
 @pytest.mark.parametrize("size", [1, 15, 17, 71, 73])

@@ -29,6 +29,7 @@ from firmware_model.rack import (
 from thmas_hil.algorithm.plant import Plant
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.realtime import below
 from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import BusError, ConfigError
 from thmas_hil.protocol.bustime import BitRates
@@ -134,7 +135,7 @@ def hil_rig(
     native = paired and cfg.modules.impl == "c" and not cfg.modules.faults
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
-    priority = rt.priority - 1 if mode == "realtime" and rt.priority and rt.priority > 1 else None
+    priority = below(rt.priority, 1) if mode == "realtime" else None
     if log is not None and paired:
         raise BusError(
             "--log with the boards in a process of their own on a virtual bus: the trace "

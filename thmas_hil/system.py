@@ -3,11 +3,13 @@
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Literal, overload
 
 import numpy as np
 from numpy.typing import NDArray
 
 from thmas_hil import config
+from thmas_hil.algorithm.cleader import CLeader
 from thmas_hil.algorithm.combinations import readable_count
 from thmas_hil.algorithm.consensus import GainCheck, check_gain, require_gain
 from thmas_hil.algorithm.leader import Decision, Leader, leader_reference
@@ -152,15 +154,34 @@ class ResolvedSystem:
         """max_k |w(k)|: Theorem 1's w and the size of one quantised step."""
         return self.plant.max_abs_gain(self.steps)
 
+    @overload
     def leader(
-        self, scheduler_name: str | None = None, *, float32: bool, nan_heard: bool = False
-    ) -> Leader:
-        """The leader of this system (the simulator's and the gateway's)."""
+        self, scheduler_name: str | None = None, *, float32: bool, nan_heard: bool = False,
+        impl: Literal["python"] = "python",
+    ) -> Leader: ...  # fmt: skip
+
+    @overload
+    def leader(
+        self, scheduler_name: str | None = None, *, float32: bool, nan_heard: bool = False,
+        impl: Literal["python", "c"],
+    ) -> Leader | CLeader: ...  # fmt: skip
+
+    def leader(
+        self, scheduler_name: str | None = None, *, float32: bool, nan_heard: bool = False,
+        impl: Literal["python", "c"] = "python",
+    ) -> Leader | CLeader:  # fmt: skip
+        """The leader of this system (the simulator's and the gateway's); ``impl: c`` the
+        same leader in C (a loop in C steps it; NaN heard counts as at x_L there)."""
         cfg = self.config
-        sched = scheduler(scheduler_name or cfg.control.scheduler, self.N)
+        name = scheduler_name or cfg.control.scheduler
+        if impl == "c":
+            assert nan_heard, "the C leader hears NaN as x_L"
+            return CLeader(self.M, self.decisions[0], cfg.control.k_fb, name, self.N,
+                           float32=float32)  # fmt: skip
         return Leader(
-            self.M, self.decisions[0], cfg.control.k_fb, sched, float32=float32, nan_heard=nan_heard
-        )
+            self.M, self.decisions[0], cfg.control.k_fb, scheduler(name, self.N),
+            float32=float32, nan_heard=nan_heard,
+        )  # fmt: skip
 
 
 def resolve(cfg: Config, steps: int | None = None, arm: ArmConfig | None = None) -> ResolvedSystem:

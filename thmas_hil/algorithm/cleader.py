@@ -42,7 +42,9 @@ class LeaderStruct(ctypes.Structure):
                 ("order", _i32 * MAX), ("scratch", _i32 * MAX), ("err", _f64 * MAX)]  # fmt: skip
 
 
-class _Decision(ctypes.Structure):
+class DecisionStruct(ctypes.Structure):
+    """thmas_decision_t."""
+
     _fields_ = [("has_sigma", ctypes.c_bool), ("has_x_leader", ctypes.c_bool),
                 ("has_k_fb", ctypes.c_bool), ("sigma", _i32), ("x_leader", _f64),
                 ("k_fb", _f64)]  # fmt: skip
@@ -54,6 +56,16 @@ class StepStruct(ctypes.Structure):
     _fields_ = [("ctx_sigma", _i32), ("sigma", _i32), ("n_active", _i32),
                 ("x_leader", _f64), ("k_fb", _f64), ("x_leader_heard", _f64),
                 ("k_fb_heard", _f64), ("active", _i32 * MAX)]  # fmt: skip
+
+
+def fill_decision(d: DecisionStruct, decision: Decision) -> None:
+    """``decision`` as thmas_decision_t has it (a value not given keeps the one in force)."""
+    d.has_sigma, d.has_x_leader, d.has_k_fb = (
+        decision.sigma is not None, decision.x_leader is not None, decision.k_fb is not None
+    )  # fmt: skip
+    d.sigma = decision.sigma or 0
+    d.x_leader = decision.x_leader or 0.0
+    d.k_fb = decision.k_fb or 0.0
 
 
 @cache
@@ -68,9 +80,9 @@ def library() -> ctypes.CDLL:
     lib.thmas_leader_available.restype = ctypes.c_bool
     lib.thmas_leader_available.argtypes = [ctypes.POINTER(LeaderStruct), ctypes.c_void_p, _i32]
     lib.thmas_leader_begin.argtypes = [ctypes.POINTER(LeaderStruct), ctypes.c_int64,
-                                       ctypes.POINTER(_Decision)]  # fmt: skip
+                                       ctypes.POINTER(DecisionStruct)]  # fmt: skip
     lib.thmas_leader_step.argtypes = [ctypes.POINTER(LeaderStruct), ctypes.c_int64,
-                                      ctypes.POINTER(_Decision), ctypes.c_void_p,
+                                      ctypes.POINTER(DecisionStruct), ctypes.c_void_p,
                                       ctypes.POINTER(StepStruct)]  # fmt: skip
     assert lib.thmas_leader_sizeof() == ctypes.sizeof(LeaderStruct), "thmas_leader_t changed"
     return lib
@@ -114,7 +126,7 @@ class CLeader:
         #: the C struct (a loop in C steps it too)
         self.struct = self._c
         self.layer = _Layer(self._c)
-        self._d = _Decision()
+        self._d = DecisionStruct()
         self._pd = ctypes.pointer(self._d)
         self._out = StepStruct()
         self._po = ctypes.pointer(self._out)
@@ -140,16 +152,10 @@ class CLeader:
             raise SchedulerError(f"followers {list(available)}: not all of 0..{self._n - 1}")
         self._available = available
 
-    def _decision(self, decision: Decision | None) -> "ctypes._Pointer[_Decision] | None":
+    def _decision(self, decision: Decision | None) -> "ctypes._Pointer[DecisionStruct] | None":
         if decision is None:
             return None
-        d = self._d
-        d.has_sigma, d.has_x_leader, d.has_k_fb = (
-            decision.sigma is not None, decision.x_leader is not None, decision.k_fb is not None
-        )  # fmt: skip
-        d.sigma = decision.sigma or 0
-        d.x_leader = decision.x_leader or 0.0
-        d.k_fb = decision.k_fb or 0.0
+        fill_decision(self._d, decision)
         return self._pd
 
     def _context(self, sigma: int, x_leader: float, k_fb: float) -> StepContext:

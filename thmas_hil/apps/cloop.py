@@ -20,7 +20,7 @@ from functools import cache
 
 import numpy as np
 
-from thmas_hil.algorithm.cleader import CLeader, StepStruct
+from thmas_hil.algorithm.cleader import CLeader, DecisionStruct, StepStruct, fill_decision
 from thmas_hil.algorithm.leader import Decision, LeaderStep
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.clock import RealTime
@@ -37,12 +37,6 @@ _MODULES = 128
 
 class _Plan(ctypes.Structure):
     _fields_ = [("kind", _i32), ("v", _f64 * 5)]
-
-
-class _Decision(ctypes.Structure):
-    _fields_ = [("has_sigma", ctypes.c_bool), ("has_x_leader", ctypes.c_bool),
-                ("has_k_fb", ctypes.c_bool), ("sigma", _i32), ("x_leader", _f64),
-                ("k_fb", _f64)]  # fmt: skip
 
 
 class _Record(ctypes.Structure):
@@ -73,7 +67,7 @@ class _Loop(ctypes.Structure):
         ("rejoin_grace", _f64), ("t0", _f64), ("k", ctypes.c_int64), ("overruns", _u32),
         ("have_ref", ctypes.c_bool), ("have_gain", ctypes.c_bool), ("ref_x", _f64),
         ("gain_k_fb", _f64), ("ref_sigma", _i32), ("ref_alive", _i32), ("gain_alive", _i32),
-        ("decision", _Decision), ("has_decision", ctypes.c_bool),
+        ("decision", DecisionStruct), ("has_decision", ctypes.c_bool),
         ("alive", ctypes.c_void_p), ("misses", ctypes.c_void_p), ("streak", ctypes.c_void_p),
         ("st", StepStruct), ("late", _f64), ("t_leader", _f64), ("began", _f64),
         ("sent_at", _f64), ("heard", _f64), ("plan", _Plan * (2 + (_MODULES + 39) // 40)),
@@ -83,7 +77,7 @@ class _Loop(ctypes.Structure):
         ("lost", ctypes.c_uint64 * 2), ("deadline", _f64), ("grace", ctypes.c_bool),
         ("overdue", _i32), ("io_end", ctypes.c_int), ("done", _u32), ("accepted", _u32),
         ("rx", _u32), ("tx", _u32), ("syncs_done", _u32), ("malformed_done", _u32),
-        ("late_steps", _u32), ("late_starts", _u32), ("touched", ctypes.c_uint64 * 2),
+        ("late_steps", _u32), ("touched", ctypes.c_uint64 * 2),
         ("first_k", ctypes.c_int64), ("first_ctx_sigma", _i32), ("first_sigma", _i32),
         ("first_clipped", ctypes.c_bool), ("last_clipped", ctypes.c_bool),
         ("clipping_changes", _u32),
@@ -162,7 +156,7 @@ class Handed:
         r = loop.records[(self.start + np.arange(self.count)) % RECORDS]  # (a copy)
         loop.release(self.count)
         answered = np.unpackbits(r["answered"].view(np.uint8), bitorder="little", axis=1)
-        x = np.where(answered.reshape(self.count, -1)[:, 1 : n + 1] == 1, r["x"][:, :n], np.nan)
+        x = np.where(answered[:, 1 : n + 1] == 1, r["x"][:, :n], np.nan)
         n_prev = r["n_prev"][:, :n]
         began, late, handed = r["began"], r["late"], r["handed"]
         loop_s = handed - began
@@ -202,7 +196,7 @@ class Stretch:
 
 
 Say = Callable[[int, bool, int, int], None]
-Hand = Callable[[Iterable[Delivered]], None]
+Hand = Callable[[Iterable[Delivered]], object]
 
 
 class Reader:
@@ -315,16 +309,9 @@ class CLoop:
         self._lib.thmas_ring_release(self._pr, n)
 
     def _decide(self, decision: Decision | None) -> None:
-        d, c = self._c.decision, self._c
-        c.has_decision = decision is not None
+        self._c.has_decision = decision is not None
         if decision is not None:
-            d.has_sigma, d.has_x_leader, d.has_k_fb = (
-                decision.sigma is not None, decision.x_leader is not None,
-                decision.k_fb is not None,
-            )  # fmt: skip
-            d.sigma = decision.sigma or 0
-            d.x_leader = decision.x_leader or 0.0
-            d.k_fb = decision.k_fb or 0.0
+            fill_decision(self._c.decision, decision)
 
     def run(self, k: int, decision: Decision | None, steps: int, say: Say, hand: Hand) -> Stretch:
         """Steps from k on in C, at most ``steps`` and not past the next period boundary,
@@ -362,12 +349,11 @@ class CLoop:
                 say(c.first_k, c.first_clipped, c.first_ctx_sigma, c.first_sigma)
             elif done:
                 self._say(start, count, say)
-            if done:  # (Gateway._timed's counters of the steps C did)
-                self.counters.late_steps += c.late_steps + c.late_starts
-                last = self.records[(start + count - 1) % RECORDS] if count else None
-                if last is not None:
-                    self.counters.loop_us = round((last["handed"] - last["began"]) * 1e6)
-                    self.counters.start_error_us = round(float(last["late"]) * 1e6)
+            self.counters.late_steps += c.late_steps  # (Gateway._timed's, of the steps C did)
+            if count:
+                last = self.records[(start + count - 1) % RECORDS]
+                self.counters.loop_us = round((last["handed"] - last["began"]) * 1e6)
+                self.counters.start_error_us = round(float(last["late"]) * 1e6)
             if count:  # (before the step in progress: delivered even when it halts the run)
                 hand(Handed(self, start, count, alive, base, c.period))
             if why != PAUSE:
@@ -406,7 +392,8 @@ class CLoop:
         # (said where the Python path says it: before anything of the step is taken)
         say(k, st.clipped, st.ctx.sigma, st.sigma)
         while True:
-            self.fast.taken(list(c.taken[: c.n_taken]))
+            taken = c.taken[: c.n_taken]
+            self.fast.took(taken, len(taken))
             if why == SEND:
                 self._send_rest()
             elif why == BACK:

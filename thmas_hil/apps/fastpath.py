@@ -16,6 +16,7 @@ their own (:class:`~thmas_hil.transport.pairbus.PairBus`, its filters mirrored).
 import ctypes
 import enum
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -223,7 +224,7 @@ class FastPath:
                                               _bits(want), timeout, limit))  # fmt: skip
         c = self._g
         answered = list(c.answered[: c.n_answered])
-        self.taken(answered)
+        self.took(answered, len(answered))
         self.ended(why, c.malformed)
         back = self.back() if why == Why.HAND_BACK else None
         return Taken(why, answered, back)
@@ -238,13 +239,9 @@ class FastPath:
             self._g.candidate[m] = cand.get(m, NONE)
         self._seen = self.guard.version
 
-    def taken(self, modules: list[int]) -> None:
-        """STATEs of these modules taken in C: into the guard's tracking and the answers."""
-        self.took(set(modules), len(modules))
-
-    def took(self, modules: set[int], count: int) -> None:
-        """``count`` STATEs taken in C, of these modules: into the guard's tracking (each
-        one's last alive counter) and the answers."""
+    def took(self, modules: Iterable[int], count: int) -> None:
+        """``count`` STATEs taken in C, of these modules (each at least once): into the
+        guard's tracking (each one's last alive counter) and the answers."""
         if count:
             self.guard.taken_states({m: self._g.last[m] for m in modules}, count)
             self.roster.answers += count

@@ -25,7 +25,7 @@ import numpy as np
 
 from thmas_hil.algorithm.cleader import MAX as CLEADER_MAX
 from thmas_hil.algorithm.cleader import CLeader
-from thmas_hil.algorithm.leader import Decision, Leader
+from thmas_hil.algorithm.leader import Decision
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.clock import RealTime, clock_for
@@ -34,6 +34,7 @@ from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileS
 from thmas_hil.apps.fastpath import FastPath
 from thmas_hil.apps.listen import Listener
 from thmas_hil.apps.pacing import TimingReport
+from thmas_hil.apps.realtime import below
 from thmas_hil.apps.roster import Roster
 from thmas_hil.apps.sender import BusCounters, Sender
 from thmas_hil.apps.watch import SupervisorWatch
@@ -154,7 +155,6 @@ class Gateway:
                 "gateway.keep_trajectory: false (telemetry and the recorder still see every step)",
             )
             self.hooks.append(self.collector)
-        self.leader: Leader | CLeader = system.leader(float32=True, nan_heard=True)
         #: an operator's stop / safe command holds until a start command: no automatic START
         self.held: Action | None = None
         #: why the run could not go on (see :class:`HaltError`), or None
@@ -163,11 +163,14 @@ class Gateway:
         self._stop: Callable[[], bool] = lambda: False
         trip = self.fast.round_trip if self.fast is not None else RoundTrip.python(self.codec)
         self.clock = clock_for(cfg, self.mode, self.codec, rates, boards, trip)
-        #: the real-time step in C (gateway.impl: c, in real time, on a socket it can use)
+        #: the real-time steps in C (gateway.impl: c, in real time, on a socket it can use),
+        #: with the leader in C
+        in_c = self.fast is not None and isinstance(self.clock, RealTime) and self.N <= CLEADER_MAX
+        self.leader = system.leader(float32=True, nan_heard=True, impl="c" if in_c else "python")
         self.loop: CLoop | None = None
-        if self.fast is not None and isinstance(self.clock, RealTime) and self.N <= CLEADER_MAX:
-            self.leader = CLeader(self.M, system.decisions[0], cfg.control.k_fb,
-                                  cfg.control.scheduler, self.N, float32=True)  # fmt: skip
+        if in_c:
+            assert self.fast is not None and isinstance(self.clock, RealTime)
+            assert isinstance(self.leader, CLeader)
             self.loop = CLoop(self.fast, self.leader, self.clock, self.out, self.roster,
                               self.listener, self.counters, gw.rejoin_grace)  # fmt: skip
         #: what is said before step 0 (event kind, warning): the timing's, the C path's
@@ -412,19 +415,17 @@ class Gateway:
             # below the emulated boards, whose priority is one below the loop's)
             reader = None
             if self.loop is not None:
-                loop_priority = self.cfg.gateway.realtime.priority
-                reader = Reader(self._deliver, loop_priority - 2 if loop_priority and
-                                loop_priority > 2 else None,
+                reader = Reader(self._deliver, below(self.cfg.gateway.realtime.priority, 2),
                                 self.loop.clock.thread.housekeeping)  # fmt: skip
             for note in self.clock.enter() + ([reader.note] if reader and reader.note else []):
                 self.emit(Level.INFO, "realtime", note)
             try:
                 while self.k < steps and not stop():
-                    if reader is None:
-                        self.step()
-                        continue
-                    self._steps(steps - self.k, reader.put)
-                    reader.check()
+                    if reader is None:  # (a step at a time, delivered at once)
+                        self._steps(1, self._deliver)
+                    else:
+                        self._steps(steps - self.k, reader.put)
+                        reader.check()
             except HaltError as e:  # ends the run (safe state, the final states read), said
                 self.halted = str(e)
                 self.emit(Level.ERROR, "run_halted", f"the run cannot go on: {e}")

@@ -21,6 +21,13 @@ from thmas_hil.config import RealtimeConfig
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
 
+def below(priority: int | None, levels: int) -> int | None:
+    """The SCHED_FIFO priority ``levels`` below ``priority`` (the threads that serve the loop:
+    emulated boards one below, the hand-off's reader two); ``None`` without a priority or
+    room below it."""
+    return priority - levels if priority is not None and priority > levels else None
+
+
 @dataclass
 class RealtimeThread:
     """The calling thread made real time by :meth:`enter`, put back by :meth:`leave`."""

@@ -207,7 +207,7 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
 
 thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
 {
-    /* Gateway.step: the leader's step, the period, the frames out, the answers */
+    /* Gateway._step: the leader's step, the period, the frames out, the answers */
     const double t0 = thmas_loop_now();
     const bool boundary = loop->k % loop->m_steps == 0 && loop->has_decision;
     thmas_leader_step(loop->leader, loop->k, boundary ? &loop->decision : NULL, loop->io->x,
@@ -255,7 +255,8 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
     loop->accepted += loop->n_taken;
     loop->rx += loop->rx_frames, loop->tx += loop->n_plan, loop->syncs_done += loop->syncs;
     loop->malformed_done += loop->malformed;
-    loop->late_steps += !none(loop->waiting), loop->late_starts += loop->late > loop->period;
+    const bool late_step = !none(loop->waiting);
+    loop->late_steps += (uint32_t)late_step + (uint32_t)(loop->late > loop->period);
     const bool clipped = loop->st.sigma < loop->st.ctx_sigma;
     if (loop->done == 0) {
         loop->first_k = loop->k, loop->first_clipped = clipped;
@@ -278,8 +279,7 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
     r->sigma = st->sigma, r->ctx_sigma = st->ctx_sigma;
     r->rx_frames = loop->rx_frames, r->tx_frames = loop->n_plan, r->syncs = loop->syncs;
     r->malformed = loop->malformed, r->overruns = loop->overruns;
-    r->clipped = st->sigma < st->ctx_sigma;
-    r->late_step = !none(loop->waiting);
+    r->clipped = clipped, r->late_step = late_step;
     r->n_active = (uint16_t)st->n_active;
     for (int32_t j = 0; j < st->n_active; j++) {
         r->active[j] = (uint8_t)st->active[j];
@@ -297,7 +297,7 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
 thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t steps)
 {
     loop->done = 0, loop->accepted = 0, loop->rx = 0, loop->tx = 0, loop->syncs_done = 0;
-    loop->malformed_done = 0, loop->late_steps = 0, loop->late_starts = 0;
+    loop->malformed_done = 0, loop->late_steps = 0;
     loop->clipping_changes = 0;
     memset(loop->touched, 0, sizeof loop->touched);
     for (uint32_t s = 0; s < steps; s++) {

@@ -121,8 +121,8 @@ typedef struct {
     thmas_listen_why_t io_end; /* why the last take returned */
     /* the stretch: its steps done in C, the modules whose STATEs they took and how many,
        their frames in and out, SYNCs, datagrams that were none, and late steps (a module
-       waited for until the deadline; begun later than a period: counted apart) */
-    uint32_t done, accepted, rx, tx, syncs_done, malformed_done, late_steps, late_starts;
+       waited for until the deadline, and begun later than a period: one each) */
+    uint32_t done, accepted, rx, tx, syncs_done, malformed_done, late_steps;
     uint64_t touched[2];
     /* ... and what Roster.say_schedule is told of them: the first one's schedule (k, sigma
        clipped, sigma, as scheduled), and how often the clipping changed after it */
