@@ -10,7 +10,9 @@ fast the host is changes nothing but the timing figures."""
 import dataclasses
 import functools
 import math
+import os
 import random
+import signal
 import socket
 import threading
 from typing import Any
@@ -26,6 +28,7 @@ from tests.board_scripts import Boards, drained, filled
 from thmas_hil import config
 from thmas_hil.apps.cloop import CLoop
 from thmas_hil.apps.gateway import Gateway
+from thmas_hil.cli.stopping import StopFlag
 from thmas_hil.errors import HaltError
 from thmas_hil.link.messages import StepTelemetry
 from thmas_hil.protocol.frames import GATEWAY_SENDS, State
@@ -294,9 +297,11 @@ def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int, halt_at: 
             k: v for k, v in py.counters.as_dict().items() if k not in drop
         }
         assert c.counters.handoff_dropped == 0
-        assert [(e.k, e.kind, e.text) for e in c.events if e.kind != "realtime"] == [
-            (e.k, e.kind, e.text) for e in py.events if e.kind != "realtime"
-        ]
+        # (in the order of their steps: the reader's thread says the decisions it takes ahead
+        # while the loop's goes on)
+        assert sorted(
+            [(e.k, e.kind, e.text) for e in c.events if e.kind != "realtime"], key=lambda e: e[0]
+        ) == [(e.k, e.kind, e.text) for e in py.events if e.kind != "realtime"]
         assert drained(c_feed) == drained(py_feed)
     finally:
         for _, bus, feed in sides:
@@ -315,3 +320,95 @@ def _comparable(t: StepTelemetry) -> dict[str, Any]:
     d.pop("wall")
     d["counters"] = {k: v for k, v in t.counters.items() if k not in TIMING}
     return d
+
+
+def test_a_stretch_runs_past_a_boundary_decided_ahead() -> None:
+    """In real time a boundary b is decided once step b - ahead is delivered, and offered to
+    the C loop: a stretch then goes on past b with it, and stops before the next boundary not
+    decided yet. Its steps equal the Python gateway's, which applies the same decision at b:
+    the frames byte for byte, the states and events (fails when C pauses at every boundary,
+    or applies an offered decision at the wrong step or not at all)."""
+    n, steps = 4, 12
+    sides = [Side(_config(n, False, impl, 11, steps)) for impl in ("python", "c")]
+    py, c = sides
+    assert c.gw.ahead == py.gw.ahead == 3 and c.gw.M == 4
+    boards = Boards(c.gw.codec, n, random.Random(11))
+    answers = [[pack(boards.state(m, k)) for m in range(1, n + 1)] for k in range(steps)]
+    try:
+        for k in range(steps):
+            py.step(answers[k])
+        for k in range(2):  # (the delivery of step 1 decides boundary 4: offered to C)
+            c.step(answers[k])
+        for k in range(2, 8):
+            for d in answers[k]:
+                c.feed.send(d)
+        loop = c.gw.loop
+        assert loop is not None
+        handed: list[Any] = []
+        c.gw._steps(steps, handed.append)  # (one stretch: from k = 2 past 4, up to 8)
+        # (k = 0 came back: its STATEs learnt; steps 0, 1, then one stretch)
+        assert c.gw.k == 8 and loop.whole == 1 + 6 and loop.stretches == 3
+        for steps_handed in handed:
+            c.gw._deliver(steps_handed)  # (which decides boundary 8)
+        for k in range(8, steps):
+            c.step(answers[k])
+        assert c.sent() == py.sent()
+        assert c.seen() == py.seen()
+    finally:
+        for side in sides:
+            side.finish()
+            side.close()
+
+
+@pytest.mark.parametrize("how", ["stop", "signal"])
+def test_a_run_in_c_comes_back_for_a_stop_or_a_signal(how: str) -> None:
+    """A run in C with nothing to come back for (the modules silent, lost at once: each step
+    ends at its deadline, in C; one period M, so no boundary to stop at). A stop, or a signal
+    whose handler sets it (SIGINT, as the CLI's StopFlag), reaches the loop through the
+    reader, which calls it back (CPython runs the handler on the main thread, the loop's,
+    only once it is back in Python: the signal's byte on the wake-up pipe says it came).
+    Both come once 50 steps are delivered (the reader follows a stretch as it goes); the run
+    ends there instead of after its 100,000 steps (100 s), every step delivered."""
+    cfg = _config(2, False, "c", 3, 100_000, ts=1e-3)
+    # (one period: no boundary after k = 0 that the loop could come back at)
+    data = cfg.model_dump()
+    data["system"]["M"] = 100_000
+    data["supervisor"]["profile"] = data["supervisor"]["profile"][:1]
+    data["gateway"]["keep_trajectory"] = False
+    system = resolve(config.parse(data))
+    mine, feed = pair()
+    bus = PairBus(mine, "gw", can_filters=kernel_filters(system.codec.gateway_ids()))
+    with mock.patch("thmas_hil.apps.clock.loop_floor", return_value=0.0):
+        gw = Gateway(system, bus)
+    stop = StopFlag()
+    seen: list[int] = []
+
+    def hook(t: StepTelemetry) -> None:
+        seen.append(t.k)
+        if len(seen) == 50:
+            stop.set() if how == "stop" else os.kill(os.getpid(), signal.SIGINT)
+
+    gw.hooks.append(hook)
+    old = signal.getsignal(signal.SIGINT)
+    stop.install()
+    drain = threading.Thread(target=_read_all, args=(feed,), daemon=True)
+    try:
+        drain.start()
+        gw.run(100_000, stop=lambda: bool(stop))
+    finally:
+        signal.signal(signal.SIGINT, old)
+        bus.shutdown()
+        feed.close()
+    assert stop.signal == (signal.SIGINT if how == "signal" else None)
+    assert 50 <= gw.k < 100_000 and gw.halted is None
+    assert seen == list(range(gw.k + 1))  # (and the final states, read by finish)
+    assert gw.loop is not None and gw.loop.whole > 40
+
+
+def _read_all(sock: socket.socket) -> None:
+    """Read what the gateway sends until the socket is closed (so that no send waits)."""
+    try:
+        while sock.recv(100):
+            pass
+    except OSError:
+        pass

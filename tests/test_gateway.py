@@ -18,7 +18,7 @@ from thmas_hil.apps.pacing import PHASES
 from thmas_hil.assembly import hil_rig
 from thmas_hil.cli.main import main
 from thmas_hil.config import BusSpec
-from thmas_hil.link.messages import Command
+from thmas_hil.link.messages import Command, Level
 from thmas_hil.protocol.frames import NmtState, State
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
@@ -274,15 +274,19 @@ def test_commands_for_the_past_beyond_the_horizon_or_too_many_are_refused() -> N
         *[Command(sigma=3, m=5, id=10 + i) for i in range(MAX_PENDING + 1)],
     ]
     source = ListSource({2: incoming})
-    desk = CommandDesk(source, lambda level, kind, text, **d: events.append((kind, d["id"])))
+    desk = CommandDesk(source)
+
+    def emit(level: Level, kind: str, text: str, **d: Any) -> None:
+        events.append((kind, d["id"]))
+
     lim = Limits(4, 4, 4, 0.001, 1.0, topology("ring"), False)
-    assert desk.boundary(200, 2, lim) == (None, [])
+    assert desk.boundary(200, 2, lim, emit) == (None, [])
     refused = [i for kind, i in events if kind == "command_refused"]
     assert refused == [2, 3, 10 + MAX_PENDING - 1, 10 + MAX_PENDING]  # id 1 waits too
-    decision, _ = desk.boundary(300, 3, lim)
+    decision, _ = desk.boundary(300, 3, lim, emit)
     assert decision is not None and decision.sigma == 2
     assert events[-1] == ("command_applied", 1)
-    desk.boundary(500, 5, lim)
+    desk.boundary(500, 5, lim, emit)
     answered = [i for _, i in events]
     assert sorted(answered) == sorted(c.id for c in incoming)
 

@@ -37,6 +37,10 @@ from thmas_hil.transport.evidence import BoardsEvidence
 SLICE = 0.05
 #: a real-time run with more overruns than this share of its steps did not keep its period
 OVERRUN_SHARE = 0.01
+#: real time decides a period boundary this long (s) before it: a command for period m counts
+#: if it is there by then (the decision is taken off the loop's path, by the thread that
+#: delivers the steps' telemetry)
+AHEAD = 0.005
 
 
 class Budget(Protocol):
@@ -158,6 +162,11 @@ class Lockstep:
     def pace(self, k: int, stop: Callable[[], bool]) -> float:
         return 0.0
 
+    def ahead(self, M: int) -> int:
+        """Lockstep decides a boundary at it: the supervisor may decide from the steps just
+        before (and is waited for, see :class:`Pace`)."""
+        return 0
+
     def budget(self, sent_at: float, syncs: int, heard: Callable[[], int]) -> Budget:
         """A step's wait, for the answers to what was sent by ``sent_at`` (``syncs`` SYNCs in
         all; ``heard``: how many frames of the boards the gateway has received)."""
@@ -233,6 +242,11 @@ class RealTime:
 
     def pace(self, k: int, stop: Callable[[], bool]) -> float:
         return self.pacer.wait()
+
+    def ahead(self, M: int) -> int:
+        """How many steps before a boundary its decision is taken (once the step that many
+        before it is done): :data:`AHEAD` of time, at least 1, at most the period's M."""
+        return min(M, max(1, math.ceil(AHEAD / self.pacer.period - 1e-9)))
 
     def budget(self, sent_at: float, syncs: int, heard: Callable[[], int]) -> Budget:
         return DeadlineBudget(time.perf_counter() + max(self.pacer.remaining(), 0.0))

@@ -1,8 +1,9 @@
 """The gateway's real-time steps in C (``apps/c/thmas_loop.c``, through ctypes): with
-``gateway.impl: c`` in real time, one call runs a stretch of steps up to the next period
-boundary (whose decision the Python path takes first): for each the leader's step, the wait for
-the period, REF / GAIN / SYNC and the answers, and its record into a ring (the hand-off) that
-:class:`Handed` turns into telemetry, on a thread of its own in a run, while C goes on. The
+``gateway.impl: c`` in real time, one call runs a stretch of steps, past each period
+boundary whose decision was taken ahead (by the reader, the thread that delivers the steps: in
+real time a boundary is decided a few steps before it, on both paths): for each the leader's
+step, the wait for the period, REF / GAIN / SYNC and the answers, and its record into a ring
+(the hand-off) that :class:`Handed` turns into telemetry, on that thread, while C goes on. The
 Python objects' state is mirrored in and out around the stretch. Whatever is not the common
 case comes back to the Python path at the point of the step where it arises (a frame to send
 with retries, a frame to decide, a module lost or back), so each step is the one the Python
@@ -12,6 +13,7 @@ path would have run: tests/test_cloop.py proves them equal frame for frame.
 import ctypes
 import os
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -55,6 +57,15 @@ class _Record(ctypes.Structure):
 RECORDS = 4096
 
 
+class _Said(ctypes.Structure):
+    _fields_ = [("k", ctypes.c_int64), ("ctx_sigma", _i32), ("sigma", _i32),
+                ("clipped", ctypes.c_bool)]  # fmt: skip
+
+
+#: what a stretch says to Roster.say_schedule at most (THMAS_SAID)
+SAID = 64
+
+
 class _Ring(ctypes.Structure):
     _fields_ = [("head", _u32), ("tail", _u32), ("dropped", _u32), ("records", _Record * RECORDS)]
 
@@ -68,6 +79,8 @@ class _Loop(ctypes.Structure):
         ("have_ref", ctypes.c_bool), ("have_gain", ctypes.c_bool), ("ref_x", _f64),
         ("gain_k_fb", _f64), ("ref_sigma", _i32), ("ref_alive", _i32), ("gain_alive", _i32),
         ("decision", DecisionStruct), ("has_decision", ctypes.c_bool),
+        ("ahead", DecisionStruct), ("ahead_has", ctypes.c_bool), ("ahead_k", ctypes.c_int64),
+        ("back", _i32),
         ("alive", ctypes.c_void_p), ("misses", ctypes.c_void_p), ("streak", ctypes.c_void_p),
         ("st", StepStruct), ("late", _f64), ("t_leader", _f64), ("began", _f64),
         ("sent_at", _f64), ("heard", _f64), ("plan", _Plan * (2 + (_MODULES + 39) // 40)),
@@ -77,10 +90,8 @@ class _Loop(ctypes.Structure):
         ("lost", ctypes.c_uint64 * 2), ("deadline", _f64), ("grace", ctypes.c_bool),
         ("overdue", _i32), ("io_end", ctypes.c_int), ("done", _u32), ("accepted", _u32),
         ("rx", _u32), ("tx", _u32), ("syncs_done", _u32), ("malformed_done", _u32),
-        ("late_steps", _u32), ("touched", ctypes.c_uint64 * 2),
-        ("first_k", ctypes.c_int64), ("first_ctx_sigma", _i32), ("first_sigma", _i32),
-        ("first_clipped", ctypes.c_bool), ("last_clipped", ctypes.c_bool),
-        ("clipping_changes", _u32),
+        ("late_steps", _u32), ("touched", ctypes.c_uint64 * 2), ("said", _Said * SAID),
+        ("n_said", _u32), ("last_clipped", ctypes.c_bool),
     ]  # fmt: skip
 
 
@@ -100,6 +111,11 @@ def _lib() -> ctypes.CDLL:
     lib.thmas_loop_run.restype = ctypes.c_int
     lib.thmas_loop_run.argtypes = [ctypes.POINTER(_Loop), ctypes.POINTER(_Ring), _u32]
     lib.thmas_ring_release.argtypes = [ctypes.POINTER(_Ring), _u32]
+    lib.thmas_ring_head.restype = _u32
+    lib.thmas_ring_head.argtypes = [ctypes.POINTER(_Ring)]
+    lib.thmas_loop_offer.argtypes = [ctypes.POINTER(_Loop), ctypes.c_int64,
+                                     ctypes.POINTER(DecisionStruct)]  # fmt: skip
+    lib.thmas_loop_back.argtypes = [ctypes.POINTER(_Loop)]
     lib.thmas_loop_answer.argtypes = [ctypes.POINTER(_Loop), _u16]
     assert lib.thmas_loop_sizeof() == ctypes.sizeof(_Loop), "thmas_loop_t changed"
     return lib
@@ -147,6 +163,13 @@ class Handed:
     ) -> None:  # fmt: skip
         self.loop, self.start, self.count = loop, start, count
         self.alive, self.counters, self.period = alive, counters, period
+        #: the counters before the step after these (once they are delivered)
+        self.after = counters
+
+    def then(self, count: int) -> "Handed":
+        """The ``count`` steps handed off after these (delivered first), in the same stretch."""
+        start = (self.start + self.count) & 0xFFFFFFFF
+        return Handed(self.loop, start, count, self.alive, self.after, self.period)
 
     def __iter__(self) -> Iterator["Delivered"]:
         """Each step's telemetry (Gateway._telemetry's), how late it began, its loop time and
@@ -174,6 +197,14 @@ class Handed:
         loop_us = np.where(before < 0, c0["loop_us"], np.round(loop_s * 1e6)[before]).tolist()
         start_us = np.where(before < 0, c0["start_error_us"], np.round(late * 1e6)[before])
         ks, sigmas = r["k"].tolist(), r["sigma"].tolist()
+        if self.count:
+            self.after = c0 | {
+                "rx_frames": rx[-1], "tx_frames": tx[-1],
+                "late_steps": lates[-1] + int(late[-1] > self.period),
+                "overruns": int(r["overruns"][-1]),
+                "loop_us": int(np.round(loop_s[-1] * 1e6)),
+                "start_error_us": int(np.round(late[-1] * 1e6)),
+            }  # fmt: skip
         for j, (k, xj, wall) in enumerate(zip(ks, x, r["wall"].tolist(), strict=True)):
             active = r["active"][j, : r["n_active"][j]] + 1
             counters = c0 | {"rx_frames": rx[j], "tx_frames": tx[j], "late_steps": lates[j],
@@ -199,23 +230,34 @@ Say = Callable[[int, bool, int, int], None]
 Hand = Callable[[Iterable[Delivered]], object]
 
 
+#: the reader looks at what may call the loop back (``look``) at least this often (s)
+LOOK = 0.05
+#: the reader looks at the ring of a stretch in progress at least this often (s)
+FOLLOW = 1e-3
+
+
 class Reader:
     """The hand-off's reader in a run: a thread of its own that delivers the steps handed off
-    (``deliver``: telemetry to the hooks, the timing report) in their order while the loop
-    goes on. It gives the GIL back after each step, so the loop's thread never waits long
-    for it; what ``deliver`` raises ends the run (:meth:`check`, on the loop's thread). With
-    a ``priority``, its thread is SCHED_FIFO at it (when permitted; :attr:`note` says), so
-    that the host's ordinary load does not make it fall behind the loop. ``tidy`` runs after
-    each stretch delivered (the collection the loop's thread no longer has slack for:
+    (``deliver``: telemetry to the hooks, the timing report, the decisions taken ahead) in
+    their order while the loop goes on, and calls ``look`` after each stretch delivered and
+    every :data:`LOOK` s (whether the loop must come back: a stop, the supervisor's watch).
+    It gives the GIL back after each step, so the loop's thread never waits long for it; what
+    ``deliver`` or ``look`` raises ends the run (:meth:`check`, on the loop's thread). With a
+    ``priority``, its thread is SCHED_FIFO at it (when permitted; :attr:`note` says), so that
+    the host's ordinary load does not make it fall behind the loop. ``tidy`` runs after each
+    stretch delivered (the collection the loop's thread no longer has slack for:
     RealtimeThread.housekeeping)."""
 
     def __init__(
         self, deliver: Callable[[Iterable[Delivered]], object], priority: int | None = None,
-        tidy: Callable[[], None] = lambda: None,
+        tidy: Callable[[], None] = lambda: None, look: Callable[[], None] = lambda: None,
     ) -> None:  # fmt: skip
         self._deliver = deliver
         self._tidy = tidy
-        self._queue: queue.SimpleQueue[Iterable[Delivered] | None] = queue.SimpleQueue()
+        self._look = look
+        self._queue: queue.SimpleQueue[Iterable[Delivered] | Handed | int | None] = (
+            queue.SimpleQueue()
+        )
         self.error: BaseException | None = None
         #: what became of the priority, one line (None: none asked for)
         self.note: str | None = None
@@ -226,7 +268,17 @@ class Reader:
         self._ready.wait()
 
     def put(self, steps: Iterable[Delivered]) -> None:
+        """Steps to deliver, after those put before."""
         self._queue.put(steps)
+
+    def follow(self, stretch: Handed) -> None:
+        """A stretch in C begins (``stretch``: none of its steps yet): its steps are
+        delivered as they are handed off, until :meth:`ended`."""
+        self._queue.put(stretch)
+
+    def ended(self, head: int) -> None:
+        """The stretch followed is over: its steps are those handed off before ``head``."""
+        self._queue.put(head)
 
     def check(self) -> None:
         """Raise what the reader's thread raised, if it did."""
@@ -247,14 +299,88 @@ class Reader:
                 self.note = (f"hand-off reader: SCHED_FIFO priority {self._priority} not "
                              f"permitted ({e.strerror}): it runs at normal priority")  # fmt: skip
         self._ready.set()
-        while (steps := self._queue.get()) is not None:
-            if self.error is not None:
+        while True:
+            try:
+                item = self._queue.get(timeout=LOOK)
+            except queue.Empty:
+                item = ()
+            if item is None:
+                break
+            if self.error is not None or isinstance(item, int):
                 continue
             try:
-                self._deliver(_yielding(steps))
+                if not isinstance(item, Handed):
+                    self._deliver(_yielding(item))
+                elif not self._follow(item):
+                    break
                 self._tidy()
+                self._look()
             except BaseException as e:  # (raised on the loop's thread by check)
                 self.error = e
+                if isinstance(item, Handed):  # (the stretch followed: its loop comes back)
+                    item.loop.call_back()
+
+    def _follow(self, stretch: Handed) -> bool:
+        """The steps of a stretch, delivered as C hands them off (the ring looked at every
+        period, at most every :data:`FOLLOW` s), until the stretch has ended and all of its
+        are (False: the reader was closed instead)."""
+        loop, period = stretch.loop, stretch.period
+        done, end, looked = stretch, None, time.monotonic()
+        while True:
+            head = loop.head if end is None else end  # (the next stretch may have begun)
+            if head != (done.start + done.count) & 0xFFFFFFFF:
+                done = done.then((head - done.start - done.count) & 0xFFFFFFFF)
+                self._deliver(_yielding(done))
+            elif end is not None:
+                return True
+            if end is None:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    pass
+                else:  # (a stretch's end comes before anything else, or the close)
+                    if item is None:
+                        return False
+                    assert isinstance(item, int), item
+                    end = item
+                    continue  # (what was handed off before it, first)
+            if time.monotonic() - looked > LOOK:
+                self._look()
+                looked = time.monotonic()
+            time.sleep(min(period, FOLLOW))
+
+
+class Wakeup:
+    """Signals (Ctrl-C, SIGTERM) while the loop's thread is in C: CPython runs their handlers
+    on the main thread only, once it is back in Python, so each signal also writes a byte to a
+    pipe (:func:`signal.set_wakeup_fd`) that :meth:`rang` reads for the reader, which calls
+    the loop back. Only on the main thread (elsewhere the main thread takes the signals and
+    the run's ``stop()`` says so), and only ``needed`` (a loop in C)."""
+
+    def __init__(self, needed: bool) -> None:
+        self.needed = needed
+
+    def __enter__(self) -> "Wakeup":
+        self._fds: tuple[int, int] | None = None
+        if self.needed and threading.current_thread() is threading.main_thread():
+            self._fds = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+            self._old = signal.set_wakeup_fd(self._fds[1], warn_on_full_buffer=False)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._fds is not None:
+            signal.set_wakeup_fd(self._old)
+            for fd in self._fds:
+                os.close(fd)
+
+    def rang(self) -> bool:
+        """Whether a signal came since the last look."""
+        if self._fds is None:
+            return False
+        try:
+            return bool(os.read(self._fds[0], 512))
+        except BlockingIOError:
+            return False
 
 
 def _yielding(steps: Iterable[Delivered]) -> Iterator[Delivered]:
@@ -288,15 +414,17 @@ class CLoop:
         c.misses = live.misses.buffer_info()[0]
         c.streak = live.streak.buffer_info()[0]
         self._liveness = live  # (its arrays are C's: kept alive here)
+        c.ahead_k = -1
+        self._offered = DecisionStruct()
         self._ring = _Ring()
         self._pr = ctypes.pointer(self._ring)
         #: the hand-off's records, as numpy sees them (read by :class:`Handed`)
         self.records = np.ctypeslib.as_array(self._ring.records)
-        self._k, self._clipped = self.records["k"], self.records["clipped"]
-        self._sigma, self._ctx_sigma = self.records["sigma"], self.records["ctx_sigma"]
-        #: steps C began, and those it ran whole (nothing came back to the Python path)
+        #: steps C began, those it ran whole (nothing came back to the Python path), and the
+        #: calls into C (each a stretch; a run that never comes back to Python makes one)
         self.began = 0
         self.whole = 0
+        self.stretches = 0
         self._c_sent: int | None = None  # (this step's frames C sent, when Python sent some)
 
     @property
@@ -304,21 +432,46 @@ class CLoop:
         """Steps whose record found no room in the hand-off (its reader fell behind)."""
         return int(self._ring.dropped)
 
+    @property
+    def head(self) -> int:
+        """How many records the loop has handed off (modulo 2**32; read with acquire order,
+        so that the records before it are whole)."""
+        return int(self._lib.thmas_ring_head(self._pr))
+
     def release(self, n: int) -> None:
         """The reader is done with the oldest ``n`` records."""
         self._lib.thmas_ring_release(self._pr, n)
+
+    def offer(self, k: int, decision: Decision | None) -> None:
+        """The decision of boundary k, taken ahead on a thread other than the loop's (the
+        reader's): the stretch in progress runs on past k with it."""
+        d = None
+        if decision is not None:
+            fill_decision(self._offered, decision)
+            d = ctypes.pointer(self._offered)
+        self._lib.thmas_loop_offer(self._p, k, d)
+
+    def call_back(self) -> None:
+        """From a thread other than the loop's: the stretch comes back before its next step
+        (to stop, or for the supervisor's watch)."""
+        self._lib.thmas_loop_back(self._p)
 
     def _decide(self, decision: Decision | None) -> None:
         self._c.has_decision = decision is not None
         if decision is not None:
             fill_decision(self._c.decision, decision)
 
-    def run(self, k: int, decision: Decision | None, steps: int, say: Say, hand: Hand) -> Stretch:
-        """Steps from k on in C, at most ``steps`` and not past the next period boundary,
-        ``decision`` the higher layer's at k = mM; ``say(k, clipped, sigma, scheduled)``
+    def run(
+        self, k: int, decision: Decision | None, steps: int, say: Say, hand: Hand,
+        reader: "Reader | None" = None,
+    ) -> Stretch:  # fmt: skip
+        """Steps from k on in C, at most ``steps`` and not past a period boundary whose
+        decision was not offered (:meth:`offer`) nor once called back (:meth:`call_back`),
+        ``decision`` the higher layer's when k = mM; ``say(k, clipped, sigma, scheduled)``
         (Roster.say_schedule) for each step C began, where the Python path says it; the
         steps done in C to ``hand`` (one :class:`Handed`, if any), before the step that came
-        back is finished."""
+        back is finished; or, with a ``reader``, to it as they are handed off
+        (:meth:`Reader.follow`: a stretch may be longer than the ring)."""
         c, out = self._c, self.out
         pacer = self.clock.pacer
         assert pacer.k == k, f"the pacer is at {pacer.k}, the step at {k}"
@@ -337,28 +490,35 @@ class CLoop:
         base = self.counters.as_dict() | {"rejected": self.listener.guard.rejected}
         start, c.done = self._ring.head, 0
         why, ran = PAUSE, None
+        following = reader is not None  # (until the reader is told where the stretch ended)
+        if reader is not None:
+            reader.follow(Handed(self, start, 0, alive, base, c.period))
         try:
             why = self._lib.thmas_loop_run(self._p, self._pr, steps)
+            if reader is not None:  # (before the step in progress: delivered even if it halts)
+                reader.ended(self.head)
+                following = False
             done = int(c.done)
             self.began += done + (why != PAUSE)
+            self.stretches += 1
             self.whole += done
             count = (self._ring.head - start) & 0xFFFFFFFF
             if count < done:  # (the reader fell behind: said in the verdict)
                 self.counters.handoff_dropped = self.dropped
-            if done and not c.clipping_changes:  # (the common case: one schedule said)
-                say(c.first_k, c.first_clipped, c.first_ctx_sigma, c.first_sigma)
-            elif done:
-                self._say(start, count, say)
+            for e in c.said[: c.n_said]:  # (the first step's schedule, and its changes)
+                say(e.k, e.clipped, e.ctx_sigma, e.sigma)
             self.counters.late_steps += c.late_steps  # (Gateway._timed's, of the steps C did)
             if count:
                 last = self.records[(start + count - 1) % RECORDS]
                 self.counters.loop_us = round((last["handed"] - last["began"]) * 1e6)
                 self.counters.start_error_us = round(float(last["late"]) * 1e6)
-            if count:  # (before the step in progress: delivered even when it halts the run)
+            if count and reader is None:  # (likewise)
                 hand(Handed(self, start, count, alive, base, c.period))
             if why != PAUSE:
                 ran = self._finish(k + done, why, say)
         finally:  # (a halt on a frame taken in Python ends the step: what C did is counted)
+            if following and reader is not None:
+                reader.ended(self.head)
             done = int(c.done)
             now = why != PAUSE  # (the step in progress: its own counts)
             pacer.t0, pacer.overruns, pacer.k = c.t0, c.overruns, k + done + now
@@ -374,16 +534,6 @@ class CLoop:
             self.fast.took(_modules(c.touched), int(c.accepted))
             self.fast.ended(c.io_end, c.malformed_done + (c.malformed if now else 0))
         return Stretch(ran, k + done)
-
-    def _say(self, start: int, count: int, say: Say) -> None:
-        """Roster.say_schedule for the steps handed off: for the first, then where sigma's
-        clipping changed (the only change it says; the followers available stayed), from
-        their records."""
-        idx = (start + np.arange(count)) % RECORDS
-        clipped = self._clipped[idx]
-        for j in (0, *(np.flatnonzero(clipped[1:] != clipped[:-1]) + 1).tolist()):
-            i = int(idx[j])
-            say(int(self._k[i]), bool(clipped[j]), int(self._ctx_sigma[i]), int(self._sigma[i]))
 
     def _finish(self, k: int, why: int, say: Say) -> Ran:
         """Step k, which came back from C (``why``), on the Python path to its hand-off."""

@@ -125,27 +125,29 @@ class CommandDesk:
     ``command_applied`` or ``command_refused`` event (its ack).
     """
 
-    def __init__(self, source: CommandSource, emit: Emit) -> None:
+    def __init__(self, source: CommandSource) -> None:
         self.source = source
-        self.emit = emit
         self._queued: list[Command] = []
 
-    def _refuse(self, cmd: Command, why: str) -> None:
-        self.emit(Level.WARNING, "command_refused", why, id=cmd.id, source=cmd.source)
-
-    def boundary(self, k: int, m: int, lim: Limits) -> tuple[Decision | None, list[Command]]:
+    def boundary(
+        self, k: int, m: int, lim: Limits, emit: Emit
+    ) -> tuple[Decision | None, list[Command]]:
+        """The commands for boundary k = mM (those of the source's that are due, and those
+        queued for m), checked against ``lim``; each acknowledged through ``emit``."""
         due: list[Command] = []
+
+        def refuse(cmd: Command, why: str) -> None:
+            emit(Level.WARNING, "command_refused", why, id=cmd.id, source=cmd.source)
+
         for cmd in self.source.take(m):
             if cmd.m is None or cmd.m == m:
                 due.append(cmd)
             elif cmd.m < m:
-                self._refuse(cmd, f"command {cmd.id} is for period m = {cmd.m}, already past")
+                refuse(cmd, f"command {cmd.id} is for period m = {cmd.m}, already past")
             elif cmd.m > m + HORIZON:
-                self._refuse(
-                    cmd, f"command {cmd.id} is for m = {cmd.m}, beyond m + {HORIZON} periods"
-                )
+                refuse(cmd, f"command {cmd.id} is for m = {cmd.m}, beyond m + {HORIZON} periods")
             elif len(self._queued) >= MAX_PENDING:
-                self._refuse(cmd, f"command {cmd.id}: {MAX_PENDING} commands already wait")
+                refuse(cmd, f"command {cmd.id}: {MAX_PENDING} commands already wait")
             else:
                 self._queued.append(cmd)
         later = [c for c in self._queued if c.m is not None and c.m > m]
@@ -159,7 +161,7 @@ class CommandDesk:
         for cmd in due:
             if cmd.action is not None:
                 if (cmd.sigma, cmd.x_leader, cmd.v_c_sum_ref, cmd.k_fb) != (None,) * 4:
-                    self._refuse(
+                    refuse(
                         cmd,
                         f"command {cmd.id}: an action ({cmd.action.value}) carries no sigma, "
                         "x_L, v_C_sum_ref or k_fb; send them as a command of their own",
@@ -170,15 +172,15 @@ class CommandDesk:
             try:
                 ok = check(cmd, replace(lim, sigma=sigma, k_fb=k_fb))
             except CommandError as e:
-                self.emit(Level.WARNING, "command_refused", str(e), id=cmd.id, source=cmd.source)
+                refuse(cmd, str(e))
                 continue
             d = ok.decision
             decision = d if decision is None else decision.then(d)
             sigma = d.sigma if d.sigma is not None else sigma
             k_fb = d.k_fb if d.k_fb is not None else k_fb
             if ok.warning is not None:
-                self.emit(Level.WARNING, "unstable_gain", ok.warning, id=cmd.id)
-            self.emit(
+                emit(Level.WARNING, "unstable_gain", ok.warning, id=cmd.id)
+            emit(
                 Level.INFO,
                 "command_applied",
                 f"command {cmd.id} from {cmd.source} applied at k = {k}",

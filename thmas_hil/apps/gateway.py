@@ -1,7 +1,8 @@
 """The gateway: the paper's leader agent running against a CAN bus.
 
 Each step k, in the paper's order: is the higher layer there (:mod:`~thmas_hil.apps.watch`);
-its decisions at k = mM, checked (:mod:`~thmas_hil.apps.commands`, eq. 1); the leader's step
+its decisions at k = mM, checked (:mod:`~thmas_hil.apps.commands`, eq. 1: in lockstep there,
+in real time a few steps before, see :meth:`RealTime.ahead`); the leader's step
 over the modules that are alive: sigma(m), x_L and the active set q(k) (eqs. 3-6, 15-22); the
 step's start (:mod:`~thmas_hil.apps.clock`); REF / GAIN when they change and every M steps,
 then SYNC with q(k) (:mod:`~thmas_hil.apps.broadcast`); every live module's STATE of step k
@@ -15,6 +16,7 @@ and with ``gateway.on_foreign_frame: stop`` it ends the run.
 """
 
 import logging
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -29,7 +31,7 @@ from thmas_hil.algorithm.leader import Decision
 from thmas_hil.algorithm.liveness import Liveness
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.clock import RealTime, clock_for
-from thmas_hil.apps.cloop import CLoop, Delivered, Hand, Ran, Reader
+from thmas_hil.apps.cloop import LOOK, CLoop, Delivered, Hand, Ran, Reader, Wakeup
 from thmas_hil.apps.commands import CommandDesk, CommandSource, Limits, ProfileSource
 from thmas_hil.apps.fastpath import FastPath
 from thmas_hil.apps.listen import Listener
@@ -114,6 +116,7 @@ class Gateway:
         self.codec = system.codec
         self.counters = BusCounters()
         self.events: deque[Event] = deque(maxlen=1000)
+        self._emitting = threading.RLock()  # (events come from the reader's thread too)
         self.event_hooks: list[EventHook] = []
         self.hooks: list[Hook] = []
         self.k = 0
@@ -131,9 +134,7 @@ class Gateway:
                         self.fast.send if self.fast is not None else None)  # fmt: skip
         self.out = Broadcaster(sender, self.N, self.M, system.topology, cfg.control.quantised)
         self.watch = SupervisorWatch(gw.supervisor_timeout, self.out, self.counters, self.emit)
-        self.desk = CommandDesk(
-            source if source is not None else ProfileSource(system.decisions), self.emit
-        )
+        self.desk = CommandDesk(source if source is not None else ProfileSource(system.decisions))
         self.roster = Roster(self.N, self.M, gw.lost_after, gw.rejoin_after, self.out, self.emit)
         self.roster.paused = lambda: not self.running or self.held is not None or self.watch.lost
         self.guard = RxGuard(self.codec, on_reject=self._on_reject)
@@ -163,6 +164,13 @@ class Gateway:
         self._stop: Callable[[], bool] = lambda: False
         trip = self.fast.round_trip if self.fast is not None else RoundTrip.python(self.codec)
         self.clock = clock_for(cfg, self.mode, self.codec, rates, boards, trip)
+        #: a boundary b is decided once step b - ahead is done (0: at b; see RealTime.ahead),
+        #: by the thread that delivers that step; the decisions taken, until their boundary
+        self.ahead = self.clock.ahead(self.M)
+        self._decided: dict[int, tuple[Decision | None, list[Command]]] = {}
+        self._next_ahead = self.M  # (the next boundary to decide ahead: b = 0 is at 0)
+        self._deciding = threading.Condition()
+        self._reader: Reader | None = None
         #: the real-time steps in C (gateway.impl: c, in real time, on a socket it can use),
         #: with the leader in C
         in_c = self.fast is not None and isinstance(self.clock, RealTime) and self.N <= CLEADER_MAX
@@ -198,14 +206,20 @@ class Gateway:
         return self.roster.liveness
 
     # -- events -------------------------------------------------------------------------------
-    def emit(self, level: Level, kind: str, text: str, **data: object) -> None:
-        """An event: the run's record (``events``, the hooks), and a line of this module's
-        logger (``thmas-hil -v``)."""
-        ev = Event(self.k, level, kind, text, dict(data))
-        log.info("k=%d %s %s: %s", self.k, level.name.lower(), kind, text)
-        self.events.append(ev)
-        for hook in self.event_hooks:
-            hook(ev)
+    def emit(self, level: Level, kind: str, text: str, /, **data: object) -> None:
+        """An event of step k (see :meth:`emit_at`)."""
+        self.emit_at(self.k, level, kind, text, **data)
+
+    def emit_at(self, k: int, level: Level, kind: str, text: str, /, **data: object) -> None:
+        """An event of step ``k``: the run's record (``events``, the hooks, in the order they
+        came: the reader's thread says the decisions it takes ahead), and a line of this
+        module's logger (``thmas-hil -v``)."""
+        ev = Event(k, level, kind, text, dict(data))
+        with self._emitting:
+            log.info("k=%d %s %s: %s", k, level.name.lower(), kind, text)
+            self.events.append(ev)
+            for hook in self.event_hooks:
+                hook(ev)
 
     def _on_reject(self, r: Rejected) -> None:
         if r.reason == RejectReason.STALE_STEP:
@@ -241,9 +255,12 @@ class Gateway:
         if self.loop is None or self.loop.fast.closed:
             hand(self._handoff(self._step(k)))
             return
-        decision = self._boundary(k) if k % self.M == 0 else None
-        stretch = self.loop.run(k, decision, most, self._say, hand)
+        decision = self._due(k) if k % self.M == 0 else None
+        stretch = self.loop.run(k, decision, most, self._say, hand, self._reader)
         self.k = stretch.k
+        with self._deciding:  # (the boundaries C went past with the decisions offered it)
+            for b in [b for b in self._decided if b <= stretch.k - (stretch.ran is None)]:
+                del self._decided[b]
         if stretch.ran is not None:
             hand(self._handoff(stretch.ran))
 
@@ -264,20 +281,36 @@ class Gateway:
         return [(rec, ran.late, end - began, (leader, sent - began, heard - sent, end - heard))]
 
     def _deliver(self, steps: Iterable[Delivered]) -> list[StepTelemetry]:
-        """Handed-off steps to whoever listens (the hooks) and to the timing report."""
+        """Handed-off steps to whoever listens (the hooks) and to the timing report; after
+        step b - ahead, boundary b is decided (:meth:`_decide_ahead`)."""
         out = []
         for rec, late, loop, phases in steps:
             for hook in self.hooks:
                 hook(rec)
             self.clock.times.record(late, loop, phases)
+            if self.ahead and (rec.k + self.ahead) % self.M == 0:
+                self._decide_ahead(rec.k + self.ahead, len(rec.alive), rec.k)
             out.append(rec)
         return out
+
+    def _decide_ahead(self, b: int, n_alive: int, at: int) -> None:
+        """Boundary b decided once step ``at`` is done (``n_alive`` modules alive then), on
+        whichever thread gets there first (the reader's, or the loop's when the reader cannot
+        any more); offered to the C loop unless it carries actions for the Python path."""
+        with self._deciding:
+            if b != self._next_ahead:
+                return  # (decided already)
+            self._next_ahead += self.M
+            self._decided[b] = decided = self._decide(b, n_alive, at)
+            self._deciding.notify_all()
+        if self.loop is not None and not decided[1]:
+            self.loop.offer(b, decided[0])
 
     def _step(self, k: int) -> Ran:
         """Step k up to its hand-off, the Python path: the boundary's decisions, the leader's
         step, the period, the frames out, the answers."""
         t0 = time.perf_counter()
-        decision = self._boundary(k) if k % self.M == 0 else None
+        decision = self._due(k) if k % self.M == 0 else None
         st = self.leader.step(k, decision, self.roster.x)
         leader = time.perf_counter() - t0
         self.roster.say_schedule(not self.leader.available, st.clipped, st.ctx.sigma, st.sigma)
@@ -290,17 +323,44 @@ class Gateway:
         answered = self._answers(k)
         return Ran(st, active, late, (leader, began, sent, time.perf_counter()), answered, False)
 
-    def _boundary(self, k: int) -> Decision | None:
-        """At k = mM: the commands for period m, checked (an operator's action sent)."""
-        lim = Limits(
-            self.N, len(self.leader.available), self.leader.layer.sigma, self.leader.layer.k_fb,
-            self.system.w_max, self.system.topology, isinstance(self.cfg.plant, MmcPlant),
-            self.cfg.control.allow_unstable_gain,
-        )  # fmt: skip
-        decision, actions = self.desk.boundary(k, k // self.M, lim)
+    def _due(self, k: int) -> Decision | None:
+        """At k = mM: the decision of period m, its actions sent. Decided here in lockstep
+        and at k = 0; in real time taken ahead (waited for while the reader is on its way
+        to it)."""
+        if self.ahead == 0 or k == 0:
+            decision, actions = self._decide(k, len(self.leader.available), self.k)
+        else:
+            with self._deciding:
+                while k not in self._decided and self._reader_on_its_way():
+                    self._deciding.wait(LOOK)
+            self._decide_ahead(k, len(self.leader.available), self.k)  # (if it could not)
+            with self._deciding:
+                decision, actions = self._decided.pop(k)
         for cmd in actions:
             self._act(cmd, k)
         return decision
+
+    def _reader_on_its_way(self) -> bool:
+        """Whether the reader will deliver the step a boundary is decided after (it has not
+        failed, and no step's record was dropped)."""
+        if self._reader is None:
+            return False
+        self._reader.check()
+        return not self.counters.handoff_dropped
+
+    def _decide(self, b: int, n_alive: int, at: int) -> tuple[Decision | None, list[Command]]:
+        """The commands for boundary b = mM, checked (``n_alive`` modules alive), said as
+        events of step ``at``: the decision and the actions to send at b."""
+        lim = Limits(
+            self.N, n_alive, self.leader.layer.sigma, self.leader.layer.k_fb,
+            self.system.w_max, self.system.topology, isinstance(self.cfg.plant, MmcPlant),
+            self.cfg.control.allow_unstable_gain,
+        )  # fmt: skip
+
+        def emit(level: Level, kind: str, text: str, /, **data: object) -> None:
+            self.emit_at(at, level, kind, text, **data)
+
+        return self.desk.boundary(b, b // self.M, lim, emit)
 
     def _act(self, cmd: Command, k: int) -> None:
         assert cmd.action is not None
@@ -402,6 +462,40 @@ class Gateway:
             return f"every module was lost by the end (k = {self.k}); see the events"
         return self.clock.verdict(self.k)
 
+    def _run(self, steps: int, stop: Callable[[], bool], signals: Wakeup) -> None:
+        """The steps of :meth:`run`; in C, in stretches that the reader's thread delivers
+        and calls back to stop or for the supervisor's watch (or on a signal)."""
+        # (the reader's thread begins before the loop's is made real time, below it and
+        # below the emulated boards, whose priority is one below the loop's)
+        reader = None
+        if self.loop is not None:
+            loop = self.loop
+
+            def look() -> None:
+                silent_for = self.source.silent_for
+                if stop() or self.watch.due(silent_for) or signals.rang():
+                    loop.call_back()
+
+            reader = Reader(self._deliver, below(self.cfg.gateway.realtime.priority, 2),
+                            loop.clock.thread.housekeeping, look)  # fmt: skip
+        self._reader = reader
+        for note in self.clock.enter() + ([reader.note] if reader and reader.note else []):
+            self.emit(Level.INFO, "realtime", note)
+        try:
+            while self.k < steps and not stop():
+                if reader is None:  # (a step at a time, delivered at once)
+                    self._steps(1, self._deliver)
+                else:
+                    self._steps(steps - self.k, reader.put)
+                    reader.check()
+        except HaltError as e:  # ends the run (safe state, the final states read), said
+            self.halted = str(e)
+            self.emit(Level.ERROR, "run_halted", f"the run cannot go on: {e}")
+        finally:
+            if reader is not None:  # (every step delivered before the last one's read)
+                reader.close()
+            self._reader = None
+
     def run(self, steps: int, stop: Callable[[], bool] = lambda: False) -> Trajectory:
         """start, ``steps`` steps (or until ``stop()``), finish, safe state; never leaves the
         modules running."""
@@ -411,27 +505,8 @@ class Gateway:
             for kind, w in self.said_first:
                 self.emit(Level.WARNING, kind, w)
             self.start()
-            # (the reader's thread begins before the loop's is made real time, below it and
-            # below the emulated boards, whose priority is one below the loop's)
-            reader = None
-            if self.loop is not None:
-                reader = Reader(self._deliver, below(self.cfg.gateway.realtime.priority, 2),
-                                self.loop.clock.thread.housekeeping)  # fmt: skip
-            for note in self.clock.enter() + ([reader.note] if reader and reader.note else []):
-                self.emit(Level.INFO, "realtime", note)
-            try:
-                while self.k < steps and not stop():
-                    if reader is None:  # (a step at a time, delivered at once)
-                        self._steps(1, self._deliver)
-                    else:
-                        self._steps(steps - self.k, reader.put)
-                        reader.check()
-            except HaltError as e:  # ends the run (safe state, the final states read), said
-                self.halted = str(e)
-                self.emit(Level.ERROR, "run_halted", f"the run cannot go on: {e}")
-            finally:
-                if reader is not None:  # (every step delivered before the last one's read)
-                    reader.close()
+            with Wakeup(self.loop is not None) as signals:
+                self._run(steps, stop, signals)
             if stop() or self.halted is not None:
                 reason = "stopped" if self.halted is None else f"halted: {self.halted}"
             return self.finish()

@@ -31,6 +31,14 @@ class SupervisorWatch:
         self.lost = False
         self._lost_at = 0.0
 
+    def due(self, silent_for: Callable[[], float | None]) -> bool:
+        """Whether :meth:`before_step` has something to do: the supervisor gone past the
+        timeout, or back."""
+        if self.timeout is None:
+            return False
+        silence = silent_for()
+        return silence is None if self.lost else silence is not None and silence > self.timeout
+
     def before_step(
         self,
         k: int,
@@ -42,7 +50,7 @@ class SupervisorWatch:
         """Step k is about to start: ``silent_for()`` is how long the supervisor has been
         gone (None: there); with ``holds`` the step waits for it (or for ``stop()``);
         ``start`` brings the modules back when it is."""
-        if self.timeout is None:
+        if self.timeout is None or not self.due(silent_for):
             return
         silence = silent_for()
         if not self.lost and silence is not None and silence > self.timeout:

@@ -258,11 +258,9 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
     const bool late_step = !none(loop->waiting);
     loop->late_steps += (uint32_t)late_step + (uint32_t)(loop->late > loop->period);
     const bool clipped = loop->st.sigma < loop->st.ctx_sigma;
-    if (loop->done == 0) {
-        loop->first_k = loop->k, loop->first_clipped = clipped;
-        loop->first_ctx_sigma = loop->st.ctx_sigma, loop->first_sigma = loop->st.sigma;
-    } else {
-        loop->clipping_changes += clipped != loop->last_clipped;
+    if ((loop->done == 0 || clipped != loop->last_clipped) && loop->n_said < THMAS_SAID) {
+        loop->said[loop->n_said++] =
+            (thmas_said_t){loop->k, loop->st.ctx_sigma, loop->st.sigma, clipped};
     }
     loop->last_clipped = clipped;
     const uint32_t tail = __atomic_load_n(&ring->tail, __ATOMIC_ACQUIRE);
@@ -298,11 +296,18 @@ thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t
 {
     loop->done = 0, loop->accepted = 0, loop->rx = 0, loop->tx = 0, loop->syncs_done = 0;
     loop->malformed_done = 0, loop->late_steps = 0;
-    loop->clipping_changes = 0;
+    loop->n_said = 0;
     memset(loop->touched, 0, sizeof loop->touched);
     for (uint32_t s = 0; s < steps; s++) {
-        if (s > 0 && loop->k % loop->m_steps == 0) {
+        if (s > 0 && __atomic_exchange_n(&loop->back, 0, __ATOMIC_ACQ_REL)) {
             break;
+        }
+        if (s > 0 && loop->k % loop->m_steps == 0) {
+            if (__atomic_load_n(&loop->ahead_k, __ATOMIC_ACQUIRE) != loop->k ||
+                loop->n_said == THMAS_SAID) {
+                break; /* (not decided yet, or with actions for Python to send) */
+            }
+            loop->decision = loop->ahead, loop->has_decision = loop->ahead_has;
         }
         const thmas_step_why_t why = thmas_loop_step(loop);
         if (why != THMAS_STEP_DONE) {
@@ -316,6 +321,25 @@ thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t
         }
     }
     return THMAS_STEP_PAUSE;
+}
+
+void thmas_loop_offer(thmas_loop_t *loop, int64_t k, const thmas_decision_t *decision)
+{
+    loop->ahead_has = decision != NULL;
+    if (decision != NULL) {
+        loop->ahead = *decision;
+    }
+    __atomic_store_n(&loop->ahead_k, k, __ATOMIC_RELEASE);
+}
+
+void thmas_loop_back(thmas_loop_t *loop)
+{
+    __atomic_store_n(&loop->back, 1, __ATOMIC_RELEASE);
+}
+
+uint32_t thmas_ring_head(const thmas_ring_t *ring)
+{
+    return __atomic_load_n(&ring->head, __ATOMIC_ACQUIRE);
 }
 
 void thmas_ring_release(thmas_ring_t *ring, uint32_t n)

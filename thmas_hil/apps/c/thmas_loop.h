@@ -5,8 +5,9 @@
  * the answers (apps/listen.py's collect with a DeadlineBudget, the common frames taken by
  * thmas_gateway_take) and who is alive (algorithm/liveness.py).
  *
- * thmas_loop_run runs a stretch of such steps in one call, up to the next period boundary
- * (whose decision is Python's: the higher layer's, checked), each handed off to a ring of
+ * thmas_loop_run runs a stretch of such steps in one call, past the period boundaries whose
+ * decision (the higher layer's, checked by Python) another thread offered ahead (and up to
+ * the first it did not), each handed off to a ring of
  * records (thmas_ring_t: the step's telemetry and times) that a Python thread turns into
  * telemetry while C goes on; the Python objects' state is mirrored in before the stretch and out
  * after it.
@@ -75,6 +76,16 @@ typedef struct {
     thmas_record_t records[THMAS_RING_RECORDS];
 } thmas_ring_t;
 
+/* a step's schedule, as Roster.say_schedule is told it: sigma as scheduled (ctx_sigma),
+   sigma clipped to the followers available, and whether it was */
+typedef struct {
+    int64_t k;
+    int32_t ctx_sigma, sigma;
+    bool clipped;
+} thmas_said_t;
+
+#define THMAS_SAID 64u
+
 typedef struct {
     /* configuration */
     thmas_gateway_t *io;
@@ -97,6 +108,13 @@ typedef struct {
     /* the decision for a stretch's first step when it is a period boundary (Python's) */
     thmas_decision_t decision;
     bool has_decision;
+    /* the next boundary's decision, offered ahead by another thread (thmas_loop_offer): a
+       stretch goes on past boundary ahead_k with it (-1: none offered), and comes back before
+       the next step once `back` is set (thmas_loop_back) */
+    thmas_decision_t ahead;
+    bool ahead_has;
+    int64_t ahead_k;
+    int32_t back;
     /* ... the liveness streaks (the roster's arrays, by module id 1..n) */
     uint8_t *alive;
     int32_t *misses, *streak;
@@ -124,12 +142,12 @@ typedef struct {
        waited for until the deadline, and begun later than a period: one each) */
     uint32_t done, accepted, rx, tx, syncs_done, malformed_done, late_steps;
     uint64_t touched[2];
-    /* ... and what Roster.say_schedule is told of them: the first one's schedule (k, sigma
-       clipped, sigma, as scheduled), and how often the clipping changed after it */
-    int64_t first_k;
-    int32_t first_ctx_sigma, first_sigma;
-    bool first_clipped, last_clipped;
-    uint32_t clipping_changes;
+    /* ... and what Roster.say_schedule is told of them: the first one's schedule, then each
+       where sigma's clipping changed (at a boundary; a stretch whose list is full ends at
+       the next) */
+    thmas_said_t said[THMAS_SAID];
+    uint32_t n_said;
+    bool last_clipped;
 } thmas_loop_t;
 
 uint32_t thmas_loop_sizeof(void);
@@ -138,11 +156,19 @@ double thmas_loop_now(void);
 /* Step loop->k, as far as C takes it (see above); at a boundary with loop->decision. */
 thmas_step_why_t thmas_loop_step(thmas_loop_t *loop);
 /* A stretch from loop->k on, at most `steps` steps (see above): each step done in C is
-   handed off to `ring`, k on; PAUSE before the next period boundary or once `steps` are
-   done, else the step in progress comes back as thmas_loop_step's would. */
+   handed off to `ring`, k on; PAUSE before a period boundary whose decision was not offered,
+   once `steps` are done or when called back, else the step in progress comes back as
+   thmas_loop_step's would. */
 thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t steps);
+/* The decision of boundary k (NULL: it decides nothing), from a thread other than the loop's,
+   ahead of it: a stretch runs on past k with it. */
+void thmas_loop_offer(thmas_loop_t *loop, int64_t k, const thmas_decision_t *decision);
+/* From a thread other than the loop's: the stretch comes back before its next step. */
+void thmas_loop_back(thmas_loop_t *loop);
 /* The reader is done with the `n` records from the ring's tail on. */
 void thmas_ring_release(thmas_ring_t *ring, uint32_t n);
+/* The records handed off, for the reader (the records before it are whole). */
+uint32_t thmas_ring_head(const thmas_ring_t *ring);
 /* Go on with the answers (after Python sent the rest of the plan, or took a frame). */
 thmas_step_why_t thmas_loop_collect(thmas_loop_t *loop);
 /* Module `module` answered in Python (a frame handed back that it took as one). */
