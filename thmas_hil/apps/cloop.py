@@ -50,6 +50,7 @@ class _Record(ctypes.Structure):
         ("clipped", ctypes.c_uint8), ("late_step", ctypes.c_uint8), ("n_active", _u16),
         ("active", ctypes.c_uint8 * _MODULES), ("answered", ctypes.c_uint64 * 2),
         ("x", _f64 * _MODULES), ("n_prev", ctypes.c_int8 * _MODULES),
+        ("stretch", ctypes.c_uint64),
     ]  # fmt: skip
 
 
@@ -80,7 +81,7 @@ class _Loop(ctypes.Structure):
         ("gain_k_fb", _f64), ("ref_sigma", _i32), ("ref_alive", _i32), ("gain_alive", _i32),
         ("decision", DecisionStruct), ("has_decision", ctypes.c_bool),
         ("ahead", DecisionStruct), ("ahead_has", ctypes.c_bool), ("ahead_k", ctypes.c_int64),
-        ("back", _i32),
+        ("back", _i32), ("stretch", _u32),
         ("alive", ctypes.c_void_p), ("misses", ctypes.c_void_p), ("streak", ctypes.c_void_p),
         ("st", StepStruct), ("late", _f64), ("t_leader", _f64), ("began", _f64),
         ("sent_at", _f64), ("heard", _f64), ("plan", _Plan * (2 + (_MODULES + 39) // 40)),
@@ -159,17 +160,19 @@ class Handed:
 
     def __init__(
         self, loop: "CLoop", start: int, count: int, alive: tuple[int, ...],
-        counters: dict[str, int], period: float,
+        counters: dict[str, int], period: float, stretch: int = 0,
     ) -> None:  # fmt: skip
         self.loop, self.start, self.count = loop, start, count
         self.alive, self.counters, self.period = alive, counters, period
+        #: the stretch they are of (the C loop's count of its calls)
+        self.stretch = stretch
         #: the counters before the step after these (once they are delivered)
         self.after = counters
 
     def then(self, count: int) -> "Handed":
         """The ``count`` steps handed off after these (delivered first), in the same stretch."""
         start = (self.start + self.count) & 0xFFFFFFFF
-        return Handed(self.loop, start, count, self.alive, self.after, self.period)
+        return Handed(self.loop, start, count, self.alive, self.after, self.period, self.stretch)
 
     def __iter__(self) -> Iterator["Delivered"]:
         """Each step's telemetry (Gateway._telemetry's), how late it began, its loop time and
@@ -327,9 +330,13 @@ class Reader:
         loop, period = stretch.loop, stretch.period
         done, end, looked = stretch, None, time.monotonic()
         while True:
-            head = loop.head if end is None else end  # (the next stretch may have begun)
-            if head != (done.start + done.count) & 0xFFFFFFFF:
-                done = done.then((head - done.start - done.count) & 0xFFFFFFFF)
+            pos = (done.start + done.count) & 0xFFFFFFFF
+            n = ((loop.head if end is None else end) - pos) & 0xFFFFFFFF
+            if n and end is None:  # (not into the next stretch, which may have begun)
+                other = loop.records["stretch"][(pos + np.arange(n)) % RECORDS] != done.stretch
+                n = int(np.argmax(other)) if other.any() else n
+            if n:
+                done = done.then(n)
                 self._deliver(_yielding(done))
             elif end is not None:
                 return True
@@ -492,7 +499,8 @@ class CLoop:
         why, ran = PAUSE, None
         following = reader is not None  # (until the reader is told where the stretch ended)
         if reader is not None:
-            reader.follow(Handed(self, start, 0, alive, base, c.period))
+            stretch = (c.stretch + 1) & 0xFFFFFFFF  # (the one it begins)
+            reader.follow(Handed(self, start, 0, alive, base, c.period, stretch))
         try:
             why = self._lib.thmas_loop_run(self._p, self._pr, steps)
             if reader is not None:  # (before the step in progress: delivered even if it halts)

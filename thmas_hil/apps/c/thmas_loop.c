@@ -288,6 +288,7 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
     struct timespec wall;
     clock_gettime(CLOCK_REALTIME, &wall);
     r->wall = (double)wall.tv_sec + (double)wall.tv_nsec * 1e-9;
+    r->stretch = loop->stretch;
     r->handed = thmas_loop_now();
     __atomic_store_n(&ring->head, ring->head + 1u, __ATOMIC_RELEASE);
 }
@@ -297,6 +298,7 @@ thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t
     loop->done = 0, loop->accepted = 0, loop->rx = 0, loop->tx = 0, loop->syncs_done = 0;
     loop->malformed_done = 0, loop->late_steps = 0;
     loop->n_said = 0;
+    loop->stretch++;
     memset(loop->touched, 0, sizeof loop->touched);
     for (uint32_t s = 0; s < steps; s++) {
         if (s > 0 && __atomic_exchange_n(&loop->back, 0, __ATOMIC_ACQ_REL)) {

@@ -64,6 +64,7 @@ typedef struct {
     uint64_t answered[2];
     double x[THMAS_LISTEN_MODULES];  /* x_i as last heard (i = module - 1) */
     int8_t n_prev[THMAS_LISTEN_MODULES];
+    uint64_t stretch; /* the stretch it is of (loop->stretch; 64 bits: no padding) */
 } thmas_record_t;
 
 #define THMAS_RING_RECORDS 4096u
@@ -115,6 +116,7 @@ typedef struct {
     bool ahead_has;
     int64_t ahead_k;
     int32_t back;
+    uint32_t stretch; /* thmas_loop_run's calls */
     /* ... the liveness streaks (the roster's arrays, by module id 1..n) */
     uint8_t *alive;
     int32_t *misses, *streak;
