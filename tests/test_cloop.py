@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 from tests.board_scripts import Boards, drained, filled
 from thmas_hil import config
-from thmas_hil.apps.cloop import CLoop
+from thmas_hil.apps.cloop import RECORDS, CLoop, Handed, Reader, _Record
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.cli.stopping import StopFlag
 from thmas_hil.errors import HaltError
@@ -412,3 +412,41 @@ def _read_all(sock: socket.socket) -> None:
             pass
     except OSError:
         pass
+
+
+class _RingOfTwoStretches:
+    """A stand-in for CLoop as the hand-off's reader sees it: stretch 1's ten steps, then
+    the first five of stretch 2, already handed off before the reader looks."""
+
+    N, M = 4, 10
+
+    def __init__(self) -> None:
+        self.records = np.zeros(RECORDS, dtype=np.ctypeslib.as_array(_Record()).dtype)
+        self.records["k"][:15] = np.arange(15)
+        self.records["stretch"][:15] = [1] * 10 + [2] * 5
+        self.head = 15
+        self.released = 0
+
+    def release(self, n: int) -> None:
+        self.released += n
+
+    def call_back(self) -> None:
+        raise AssertionError("the reader failed")
+
+
+def test_the_reader_delivers_a_stretch_s_steps_alone() -> None:
+    """The loop's thread ends a stretch and begins the next before its reader has read the
+    first: the reader delivers the ten steps of the stretch it follows, none of the next
+    one's, and stops at its end (without the records' stretch it delivered all fifteen, and
+    then, told the end at 10, read 2**32 - 5 records)."""
+    ring = _RingOfTwoStretches()
+    delivered: list[int] = []
+    reader = Reader(lambda steps: delivered.extend(t.k for t, *_ in steps))
+    counters = dict.fromkeys(
+        ("rx_frames", "tx_frames", "late_steps", "overruns", "loop_us", "start_error_us"), 0
+    )
+    reader.follow(Handed(ring, 0, 0, (1, 2, 3, 4), counters, 1e-3, stretch=1))  # type: ignore[arg-type]
+    reader.ended(10)
+    reader.close()
+    reader.check()
+    assert delivered == list(range(10)) and ring.released == 10
