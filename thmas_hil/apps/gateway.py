@@ -60,13 +60,6 @@ from thmas_hil.transport.memory import room_for
 
 log = logging.getLogger(__name__)
 
-#: why the guard drops a frame that a board's sound frame can be dropped for: only the
-#: receiver's own checks of step and alive counter (a late answer); a frame dropped for any
-#: other reason (its ID, length, CRC, ranges) is not counted as heard from the boards
-#: (:class:`~thmas_hil.transport.evidence.BoardsEvidence`)
-THE_BOARDS_DROPPED = frozenset(
-    {RejectReason.STALE_STEP, RejectReason.STALE_ALIVE, RejectReason.REPEATED_ALIVE}
-)
 EventHook = Callable[[Event], None]
 __all__ = ["BusCounters", "CommandSource", "Gateway", "ProfileSource"]
 
@@ -425,10 +418,10 @@ class Gateway:
         return answered
 
     def _heard(self) -> int:
-        """Frames received that can be the boards' (see :data:`THE_BOARDS_DROPPED`)."""
+        """Frames received that can be the boards': not what the guard drops for what the
+        frame is alone (ID, length, CRC, ranges), which a board's sound frame never is."""
         c = self.counters
-        dropped = sum(n for r, n in self.guard.counts.items() if r not in THE_BOARDS_DROPPED)
-        return c.rx_frames - c.foreign_frames - c.error_frames - dropped
+        return c.rx_frames - c.foreign_frames - c.error_frames - self.guard.undecoded
 
     # -- the run --------------------------------------------------------------------------------
     def finish(self) -> Trajectory:

@@ -32,6 +32,9 @@ class RxGuard:
         self.on_reject = on_reject
         self.counts: Counter[RejectReason] = Counter()
         self.accepted = 0
+        #: frames dropped for what they are alone (:meth:`decode`: ID, length, CRC, ranges),
+        #: not by this receiver's step and alive checks
+        self.undecoded = 0
         self.alive_gaps = 0
         self.recent: deque[Rejected] = deque(maxlen=history)
         self._alive: dict[tuple[type, int], int] = {}
@@ -64,6 +67,7 @@ class RxGuard:
         """This receiver's checks of a decoded frame (step, alive counters): see
         :meth:`accept`."""
         if isinstance(decoded, Rejected):
+            self.undecoded += 1
             self.reject(decoded)
             return None
         frame = decoded

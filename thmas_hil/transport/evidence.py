@@ -146,20 +146,20 @@ class BoardsEvidence:
     def settle(self, heard: int) -> None:
         """``heard`` frames of the boards received in all, at the end of a step: what was
         heard beyond what they sent was another node's (see :attr:`foreign`)."""
-        self._missing(heard)
+        self._missing(heard, self.progress.frames_sent()[0])
 
-    def _missing(self, heard: int) -> int:
-        missing = self.progress.frames_sent()[0] - self.lost - heard + self.foreign
+    def _missing(self, heard: int, sent: int) -> int:
+        missing = sent - self.lost - heard + self.foreign
         if missing < 0:
             self.foreign -= missing
             return 0
         return missing
 
     def _in_transit(self, heard: int) -> bool:
-        missing = self._missing(heard)
+        sent, last = self.progress.frames_sent()
+        missing = self._missing(heard, sent)
         if missing == 0:
             return False
-        last = self.progress.frames_sent()[1]
         if time.monotonic() - last < TRANSIT:
             return True
         self.lost += missing
