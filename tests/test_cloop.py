@@ -348,6 +348,11 @@ def test_a_stretch_runs_past_a_boundary_decided_ahead() -> None:
         c.gw._steps(steps, handed.append)  # (one stretch: from k = 2 past 4, up to 8)
         # (k = 0 came back: its STATEs learnt; steps 0, 1, then one stretch)
         assert c.gw.k == 8 and loop.whole == 1 + 6 and loop.stretches == 3
+        # why each stretch ended: k = 0 for its STATEs, the first of each module's (the Python
+        # path learns their alive counters), k = 1 when its one step was done, then boundary 8
+        assert loop.ended == {"a frame or error for Python": 1, "paused": 1, "boundary": 1} | {
+            f"frame 0x{0x180 + m:03X} handed back": 1 for m in range(1, n + 1)
+        }
         for steps_handed in handed:
             c.gw._deliver(steps_handed)  # (which decides boundary 8)
         for k in range(8, steps):

@@ -16,6 +16,7 @@ import queue
 import signal
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from functools import cache
@@ -98,6 +99,9 @@ class _Loop(ctypes.Structure):
 
 #: thmas_step_why_t
 DONE, SEND, BACK, ALIVE, PAUSE = range(5)
+#: what a step that came back part-way was back for (:attr:`CLoop.ended`)
+_CAME_BACK = {SEND: "a frame the socket did not take", BACK: "a frame or error for Python",
+              ALIVE: "a module lost or back"}  # fmt: skip
 _PLAN_REF, _PLAN_GAIN = 1, 2
 
 
@@ -432,6 +436,9 @@ class CLoop:
         self.began = 0
         self.whole = 0
         self.stretches = 0
+        #: why each stretch ended: at a boundary (not decided in time, or with NMT actions),
+        #: called back, or a step that came back part-way (why, and the frame handed back)
+        self.ended: Counter[str] = Counter()
         self._c_sent: int | None = None  # (this step's frames C sent, when Python sent some)
 
     @property
@@ -523,7 +530,10 @@ class CLoop:
             if count and reader is None:  # (likewise)
                 hand(Handed(self, start, count, alive, base, c.period))
             if why != PAUSE:
+                self.ended[_CAME_BACK[why]] += 1
                 ran = self._finish(k + done, why, say)
+            else:
+                self.ended["boundary" if (k + done) % self.M == 0 else "paused"] += 1
         finally:  # (a halt on a frame taken in Python ends the step: what C did is counted)
             if following and reader is not None:
                 reader.ended(self.head)
@@ -592,6 +602,7 @@ class CLoop:
         msg = self.fast.back() if c.io_end != Why.ERROR else self.listener.bus.recv(timeout=0.0)
         if msg is None:
             return
+        self.ended[f"frame 0x{msg.arbitration_id:03X} handed back"] += 1
         module = self.listener.take(msg, k)
         if module is not None:
             self._lib.thmas_loop_answer(self._p, module)
