@@ -282,7 +282,7 @@ class Boards:
 
     def spoilt(self, msg: can.Message) -> bytes:
         """``msg`` as a datagram, spoilt one way or another (or not)."""
-        how = self.rng.randrange(9)
+        how = self.rng.randrange(10)
         if how == 0:
             msg.data[self.rng.randrange(len(msg.data))] ^= 1 << self.rng.randrange(8)
         elif how == 1:
@@ -295,6 +295,8 @@ class Boards:
             msg.is_extended_id = True
         elif how == 4:
             return self.rng.randbytes(self.rng.choice([3, 15, 16, 17, 72]))
+        elif how == 5:  # (as a CANopen master's node guarding asks for a heartbeat)
+            msg.is_remote_frame = True
         return pack(msg)
 
     def step(self, k: int, alive: list[int]) -> list[bytes]:
@@ -329,10 +331,13 @@ class Boards:
         m = self.rng.randrange(1, self.n + 1)
         kind = self.rng.randrange(4)
         if kind == 0:
-            state = self.rng.choice([NmtState.BOOT_UP, NmtState.OPERATIONAL, NmtState.STOPPED])
+            state = self.rng.choice([NmtState.BOOT_UP, NmtState.OPERATIONAL,
+                                     NmtState.OPERATIONAL, NmtState.STOPPED,
+                                     NmtState.PRE_OPERATIONAL])  # fmt: skip
             if state == NmtState.BOOT_UP:
                 self.alive.pop(m, None)
-            return pack(self.codec.encode(Heartbeat(module=m, state=state)))
+            beat = self.codec.encode(Heartbeat(module=m, state=state))
+            return self.spoilt(beat) if self.rng.random() < 0.3 else pack(beat)
         if kind == 1:
             emcy = Emcy(module=m, error_code=self.rng.choice(list(FaultCode)), error_register=0,
                         nmt_state=NmtState.OPERATIONAL, k=k % K_MODULO,

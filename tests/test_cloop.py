@@ -31,7 +31,7 @@ from thmas_hil.apps.gateway import Gateway
 from thmas_hil.cli.stopping import StopFlag
 from thmas_hil.errors import HaltError
 from thmas_hil.link.messages import StepTelemetry
-from thmas_hil.protocol.frames import GATEWAY_SENDS, State
+from thmas_hil.protocol.frames import GATEWAY_SENDS, Heartbeat, NmtState, State
 from thmas_hil.results.trajectory import Trajectory
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import kernel_filters
@@ -161,20 +161,27 @@ def test_the_c_step_runs_the_python_gateway_s_step(
 
 
 def test_a_clean_step_is_c_s_alone() -> None:
-    """With every module answering in order, each step goes through C with
-    nothing handed back (the liveness in C's hands too)."""
+    """With every module answering in order, and its heartbeat saying operational among its
+    answers (CiA 301's, each heartbeat time), each step goes through C with nothing handed
+    back (the liveness in C's hands too)."""
     n = 12
     side = Side(_config(n, False, "c", 1, 8))
     boards = Boards(side.gw.codec, n, random.Random(1))
+    beats = [pack(side.gw.codec.encode(Heartbeat(m, NmtState.OPERATIONAL)))
+             for m in range(1, n + 1)]  # fmt: skip
     try:
         for k in range(8):
-            side.step([pack(boards.state(m, k)) for m in range(1, n + 1)])
+            side.step(beats + [pack(boards.state(m, k)) for m in range(1, n + 1)])
         assert side.gw.liveness.alive == list(range(1, n + 1))
         assert side.gw.guard.version == n  # only each module's first STATE was the Python path's
         assert side.gw.answers == 8 * n
+        assert side.gw.guard.accepted == 2 * 8 * n and side.gw.counters.rx_frames == 2 * 8 * n
         loop = side.gw.loop
-        # (boundaries too; at k = 0 each first STATE came back: the alive counter is learnt)
+        # (boundaries too; at k = 0 each first STATE came back: the alive counter is learnt,
+        # and each first heartbeat: the module's NMT state is)
         assert loop is not None and (loop.began, loop.whole) == (8, 7)
+        assert loop.ended["a frame or error for Python"] == 1
+        assert {loop.ended[f"frame 0x{0x700 + m:03X} handed back"] for m in range(1, n + 1)} == {1}
     finally:
         side.finish()
         side.close()

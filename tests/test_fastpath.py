@@ -35,6 +35,8 @@ from thmas_hil.protocol.frames import (
     GATEWAY_SENDS,
     Frame,
     Gain,
+    Heartbeat,
+    NmtState,
     Reference,
     State,
     Sync,
@@ -182,6 +184,51 @@ def test_the_c_path_takes_the_common_case_itself() -> None:
         c.close()
 
 
+def test_heartbeats_that_change_nothing_are_taken_in_c() -> None:
+    """CiA 301 heartbeats come from every module each heartbeat time: one saying operational
+    from a module the roster has operational is taken in C (counted, as the Python path
+    counts it), every other one comes back to the Python path, which takes it as it does."""
+    n = 4
+    codec = Codec(n, 0)
+    py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
+    boards = Boards(codec, n, random.Random(2))
+    in_python: list[int] = []
+    take = c.listener.take
+
+    def counted(msg: can.Message, k: int) -> int | None:
+        in_python.append(msg.arbitration_id)
+        return take(msg, k)
+
+    c.listener.take = counted  # type: ignore[method-assign]
+
+    def beat(m: int, state: NmtState) -> bytes:
+        return pack(codec.encode(Heartbeat(module=m, state=state)))
+
+    operational = [beat(m, NmtState.OPERATIONAL) for m in range(1, n + 1)]
+    steps = [
+        operational,  # (the first of each: the roster's NMT state is new)
+        operational,
+        [*operational[:1], beat(2, NmtState.PRE_OPERATIONAL), *operational[2:]],
+        operational,  # (module 2 operational again: a change)
+        operational,
+    ]
+    try:
+        for k, beats in enumerate(steps):
+            frames = [pack(boards.state(m, k)) for m in range(1, n + 1)]
+            in_python.clear()
+            assert c.step(k, beats + frames) == py.step(k, beats + frames) == set(range(1, 5))
+            assert c.seen() == py.seen(), f"k = {k}"
+            assert c.sent() == py.sent(), f"k = {k}"  # (k = 2: NMT START to module 2)
+            # (k = 0: the first STATE of each module too: its alive tracking begins)
+            first = [0x701, 0x702, 0x703, 0x704, 0x181, 0x182, 0x183, 0x184]
+            assert in_python == {0: first, 2: [0x702], 3: [0x702]}.get(k, []), f"k = {k}"
+        assert c.guard.accepted == 5 * n + 5 * n
+        assert c.counters.rx_frames == 10 * n
+    finally:
+        py.close()
+        c.close()
+
+
 def test_a_closed_pair_goes_back_to_the_python_path() -> None:
     codec = Codec(2, 0)
     side = Side(codec, 2, fast=True)
@@ -227,6 +274,24 @@ def test_a_datagram_that_is_no_frame_is_counted_and_dropped(size: int) -> None:
         assert c.step(0, []) == py.step(0, []) == set()
         assert c.seen() == py.seen()
         assert c.bus.malformed == 1
+    finally:
+        py.close()
+        c.close()
+
+
+def test_a_datagram_that_is_no_frame_is_counted_when_the_take_reaches_it() -> None:
+    """Behind the step's last answer, a datagram that is no frame is not read by the Python
+    path in that step: C, which reads the socket ahead into its queue, counts it when its take
+    reaches it too (it counted it on reading, a step early)."""
+    codec = Codec(1, 0)
+    py, c = Side(codec, 1, fast=False), Side(codec, 1, fast=True)
+    boards = Boards(codec, 1, random.Random(4))
+    try:
+        for k in range(2):
+            datagrams = [pack(boards.state(1, k)), bytes(17)]
+            assert c.step(k, datagrams) == py.step(k, datagrams) == {1}
+            assert c.seen() == py.seen(), f"k = {k}"
+            assert c.bus.malformed == k  # (step 1 read step 0's)
     finally:
         py.close()
         c.close()

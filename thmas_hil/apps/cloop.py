@@ -88,12 +88,13 @@ class _Loop(ctypes.Structure):
         ("sent_at", _f64), ("heard", _f64), ("plan", _Plan * (2 + (_MODULES + 39) // 40)),
         ("n_plan", _u16), ("sent", _u16), ("syncs", _u32), ("rx_frames", _u32),
         ("malformed", _u32), ("taken", _u16 * (2 * _MODULES)), ("n_taken", _u16),
+        ("n_heartbeats", _u32),
         ("answered", ctypes.c_uint64 * 2), ("waiting", ctypes.c_uint64 * 2),
         ("lost", ctypes.c_uint64 * 2), ("deadline", _f64), ("grace", ctypes.c_bool),
         ("overdue", _i32), ("io_end", ctypes.c_int), ("done", _u32), ("accepted", _u32),
-        ("rx", _u32), ("tx", _u32), ("syncs_done", _u32), ("malformed_done", _u32),
-        ("late_steps", _u32), ("touched", ctypes.c_uint64 * 2), ("said", _Said * SAID),
-        ("n_said", _u32), ("last_clipped", ctypes.c_bool),
+        ("heartbeats", _u32), ("rx", _u32), ("tx", _u32), ("syncs_done", _u32),
+        ("malformed_done", _u32), ("late_steps", _u32), ("touched", ctypes.c_uint64 * 2),
+        ("said", _Said * SAID), ("n_said", _u32), ("last_clipped", ctypes.c_bool),
     ]  # fmt: skip
 
 
@@ -549,7 +550,7 @@ class CLoop:
             )
             out.syncs += c.syncs_done + (c.syncs if now else 0)
             out.sync_sent_at = c.sent_at
-            self.fast.took(_modules(c.touched), int(c.accepted))
+            self.fast.took(_modules(c.touched), int(c.accepted), int(c.heartbeats))
             self.fast.ended(c.io_end, c.malformed_done + (c.malformed if now else 0))
         return Stretch(ran, k + done)
 
@@ -561,7 +562,7 @@ class CLoop:
         say(k, st.clipped, st.ctx.sigma, st.sigma)
         while True:
             taken = c.taken[: c.n_taken]
-            self.fast.took(taken, len(taken))
+            self.fast.took(taken, len(taken), int(c.n_heartbeats))
             if why == SEND:
                 self._send_rest()
             elif why == BACK:

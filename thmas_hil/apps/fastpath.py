@@ -1,8 +1,9 @@
 """The gateway's frames in C where they are most of its step (``apps/c/thmas_gateway.c``,
 through ctypes; ``gateway.impl: c``). In: a module's STATE of the step, every check of
 :class:`~thmas_hil.protocol.rx.RxGuard` passed, its alive counter one on, from an operational
-module, taken without a Python object per frame; every other frame comes back, in arrival
-order, to :meth:`~thmas_hil.apps.listen.Listener.take`. Out: SYNC, REF and GAIN packed, sealed
+module, and a heartbeat saying operational from a module the roster has operational, taken
+without a Python object per frame; every other frame comes back, in arrival order, to
+:meth:`~thmas_hil.apps.listen.Listener.take`. Out: SYNC, REF and GAIN packed, sealed
 and written in one call; a value outside the DBC or a frame the socket does not take at once
 goes to :class:`~thmas_hil.apps.sender.Sender`'s Python path. The Python path stays the
 reference, and C only ever does what it would have done (the differential tests prove the two
@@ -32,7 +33,7 @@ from thmas_hil.apps.roster import Roster
 from thmas_hil.native import CFLAGS, SANITIZE, build
 from thmas_hil.protocol.bustime import RoundTrip
 from thmas_hil.protocol.codec import Codec
-from thmas_hil.protocol.frames import Frame, Gain, Reference, State, Sync
+from thmas_hil.protocol.frames import Frame, Gain, NmtState, Reference, State, Sync
 from thmas_hil.protocol.rx import RxGuard
 from thmas_hil.transport.pairbus import PairBus, unpack
 
@@ -70,6 +71,7 @@ class _Gateway(ctypes.Structure):
         ("gain_limits", (ctypes.c_double * 2) * 5),
         ("last", ctypes.c_uint8 * MODULES),
         ("candidate", ctypes.c_uint8 * MODULES),
+        ("operational", ctypes.c_bool * MODULES),
         ("queue", (ctypes.c_uint8 * RAW) * QUEUE),
         ("size", ctypes.c_uint8 * QUEUE),
         ("head", ctypes.c_uint16),
@@ -77,6 +79,7 @@ class _Gateway(ctypes.Structure):
         ("malformed", ctypes.c_uint32),
         ("answered", ctypes.c_uint16 * MODULES),
         ("n_answered", ctypes.c_uint16),
+        ("n_heartbeats", ctypes.c_uint16),
         ("back", ctypes.c_uint8 * RAW),
         ("back_size", ctypes.c_uint8),
     ]
@@ -120,16 +123,17 @@ def library() -> ctypes.CDLL:
 @dataclass
 class Taken:
     """What one take did: why it returned, the modules that answered in C (a frame each), the
-    frame handed back."""
+    heartbeats it took, the frame handed back."""
 
     why: Why
     answered: list[int]
+    heartbeats: int
     back: can.Message | None
 
     @property
     def frames(self) -> int:
         """Frames the take consumed: those taken in C and the one handed back."""
-        return len(self.answered) + (self.back is not None)
+        return len(self.answered) + self.heartbeats + (self.back is not None)
 
 
 def _bits(modules: set[int]) -> "ctypes.Array[ctypes.c_uint64]":
@@ -167,7 +171,7 @@ class FastPath:
             for i in ids:
                 if i < 2048:
                     self._g.keep[i // 8] |= 1 << (i % 8)
-        self._seen = -1
+        self._seen = self._nmt_seen = -1
         #: the other end of the socket pair is gone (the Python path takes over: it knows)
         self.closed = False
         #: a STATE packed and unpacked by this path's codec (the loop's floor in real time)
@@ -224,27 +228,33 @@ class FastPath:
                                               _bits(want), timeout, limit))  # fmt: skip
         c = self._g
         answered = list(c.answered[: c.n_answered])
-        self.took(answered, len(answered))
+        self.took(answered, len(answered), c.n_heartbeats)
         self.ended(why, c.malformed)
         back = self.back() if why == Why.HAND_BACK else None
-        return Taken(why, answered, back)
+        return Taken(why, answered, c.n_heartbeats, back)
 
     def mirror(self) -> None:
-        """The guard's alive-counter tracking of STATE, where the Python path changed it."""
-        if self._seen == self.guard.version:
-            return
-        alive, cand = self.guard.tracking(State)
-        for m in range(1, self.roster.N + 1):
-            self._g.last[m] = alive.get(m, NONE)
-            self._g.candidate[m] = cand.get(m, NONE)
-        self._seen = self.guard.version
+        """The guard's alive-counter tracking of STATE and the roster's NMT states, where the
+        Python path changed them."""
+        if self._seen != self.guard.version:
+            alive, cand = self.guard.tracking(State)
+            for m in range(1, self.roster.N + 1):
+                self._g.last[m] = alive.get(m, NONE)
+                self._g.candidate[m] = cand.get(m, NONE)
+            self._seen = self.guard.version
+        if self._nmt_seen != self.roster.nmt_version:
+            for m in range(1, self.roster.N + 1):
+                self._g.operational[m] = self.roster.nmt.get(m) == NmtState.OPERATIONAL
+            self._nmt_seen = self.roster.nmt_version
 
-    def took(self, modules: Iterable[int], count: int) -> None:
-        """``count`` STATEs taken in C, of these modules (each at least once): into the
-        guard's tracking (each one's last alive counter) and the answers."""
+    def took(self, modules: Iterable[int], count: int, heartbeats: int) -> None:
+        """``count`` STATEs taken in C, of these modules (each at least once), and
+        ``heartbeats``: into the guard's tracking (each one's last alive counter), what it
+        accepted and the answers."""
         if count:
             self.guard.taken_states({m: self._g.last[m] for m in modules}, count)
             self.roster.answers += count
+        self.guard.accepted += heartbeats
 
     def ended(self, why: int, malformed: int) -> None:
         """How a read in C ended: the other end gone, datagrams that were no frame."""

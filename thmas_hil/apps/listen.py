@@ -94,7 +94,7 @@ class Listener:
                 got = self.fast.take(k % K_MODULO, waiting, waiting | (lost - answered), wait,
                                      overdue + 1 if expired else BATCH)  # fmt: skip
                 budget.waited(wait, time.perf_counter() - now)
-                self.counters.rx_frames += len(got.answered)
+                self.counters.rx_frames += len(got.answered) + got.heartbeats
                 answered.update(got.answered)
                 waiting.difference_update(got.answered)
                 if expired:  # (the first frame was counted above)

@@ -32,6 +32,8 @@ class Roster:
         self.x = np.full(n_modules, np.nan)
         self.n_prev = np.zeros(n_modules, dtype=np.int8)
         self.nmt: dict[int, NmtState] = {}
+        #: changes of :attr:`nmt` (a mirror knows when to look)
+        self.nmt_version = 0
         self.faults: dict[int, FaultCode] = {}
         #: STATE frames of operational modules taken, over the run
         self.answers = 0
@@ -72,7 +74,9 @@ class Roster:
     def on_heartbeat(self, hb: Heartbeat, k: int) -> bool:
         """A boot-up or heartbeat; whether the module booted (its alive counter tracking
         starts again)."""
-        self.nmt[hb.module] = hb.state
+        if self.nmt.get(hb.module) != hb.state:
+            self.nmt[hb.module] = hb.state
+            self.nmt_version += 1
         booted = hb.state == NmtState.BOOT_UP
         if booted:
             self.emit(Level.INFO, "module_boot", f"module {hb.module} booted", module=hb.module)

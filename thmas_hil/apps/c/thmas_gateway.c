@@ -98,6 +98,19 @@ static uint16_t state_taken(thmas_gateway_t *l, const uint8_t *raw, uint8_t size
     return module;
 }
 
+/* whether this frame is a module's heartbeat saying operational (codec.decode's checks: a
+   classic data frame, the ID, one byte) while the roster has the module operational: then
+   Listener.take would only count it accepted (Roster.on_heartbeat changes nothing) */
+static bool heartbeat_taken(const thmas_gateway_t *l, const uint8_t *raw, uint8_t size)
+{
+    const uint32_t can_id = le32(raw);
+    const uint32_t rel = can_id - l->id_offset - THMAS_HEARTBEAT_FRAME_ID;
+    return !(can_id & (EFF_FLAG | RTR_FLAG | ERR_FLAG)) &&
+           can_id >= (uint32_t)l->id_offset + THMAS_HEARTBEAT_FRAME_ID + 1u &&
+           rel <= l->n_modules && size == CLASSIC_SIZE && raw[4] == THMAS_HEARTBEAT_LENGTH &&
+           raw[8] == THMAS_HEARTBEAT_STATE_OPERATIONAL_CHOICE && l->operational[rel];
+}
+
 /* whether a datagram is a frame as SocketCAN gives it (pairbus.unpack) */
 static bool a_frame(const uint8_t *raw, ssize_t size)
 {
@@ -140,16 +153,17 @@ static thmas_listen_why_t fill(thmas_gateway_t *l, double timeout)
         if (got == 0) {
             return THMAS_LISTEN_CLOSED;
         }
-        if (!a_frame(buf, got)) {
-            l->malformed++;
+        const bool frame = a_frame(buf, got);
+        if (frame && !kept(l, buf)) {
             continue;
         }
-        if (!kept(l, buf)) {
-            continue;
-        }
+        /* (a datagram that is no frame waits in its place, size 0: it is counted when the
+           take reaches it, as PairBus.recv counts it when the Python path reads that far) */
         uint16_t slot = (uint16_t)((l->head + l->count) % THMAS_LISTEN_QUEUE);
-        memcpy(l->queue[slot], buf, (size_t)got);
-        l->size[slot] = (uint8_t)got;
+        if (frame) {
+            memcpy(l->queue[slot], buf, (size_t)got);
+        }
+        l->size[slot] = frame ? (uint8_t)got : 0u;
         l->count++;
     }
     return THMAS_LISTEN_NOTHING;
@@ -160,6 +174,7 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
 {
     l->malformed = 0u;
     l->n_answered = 0u;
+    l->n_heartbeats = 0u;
     l->back_size = 0u;
     if (empty(want)) {
         return THMAS_LISTEN_DONE;
@@ -182,6 +197,15 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
         }
         const uint8_t *raw = l->queue[l->head];
         const uint8_t size = l->size[l->head];
+        const bool beat = size != 0u && heartbeat_taken(l, raw, size);
+        if (size == 0u || beat) {
+            l->malformed += size == 0u;
+            l->n_heartbeats += beat;
+            l->head = (uint16_t)((l->head + 1u) % THMAS_LISTEN_QUEUE);
+            l->count--;
+            handled += beat;
+            continue;
+        }
         struct thmas_state_t s;
         const uint16_t module = state_taken(l, raw, size, k_wire, &s);
         if (module == 0u) {

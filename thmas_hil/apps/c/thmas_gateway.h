@@ -7,10 +7,12 @@
  * CRC, DBC ranges, finite x, the step) and whose alive counter follows its last one by
  * exactly one (no gap, no pending resynchronisation), from an operational module. Its effect is
  * the Python path's: x_i and the input applied written into the roster's arrays, the module
- * answered. Every other frame (another kind, a rejected or unusual STATE, a frame of a module
- * whose counter tracking starts again) is handed back, unread, in arrival order, for the Python
- * path to take as it takes every frame: the reference stays one, and C only ever does what it
- * would have done.
+ * answered. So is a module's heartbeat saying operational when the roster has it operational
+ * (CiA 301's, every heartbeat time: the Python path's only effect is to count it accepted).
+ * Every other frame (another kind, a rejected or unusual STATE, a heartbeat that changes the
+ * module's NMT state, a frame of a module whose counter tracking starts again) is handed back,
+ * unread, in arrival order, for the Python path to take as it takes every frame: the
+ * reference stays one, and C only ever does what it would have done.
  *
  * Out: SYNC, REF and GAIN packed (the DBC's generated code), sealed with the E2E CRC and
  * written in one call each, the values as the broadcaster decided them; a frame the socket
@@ -55,15 +57,18 @@ typedef struct {
        pending (THMAS_LISTEN_NONE: none / no tracking): the receive guard's, mirrored */
     uint8_t last[THMAS_LISTEN_MODULES];
     uint8_t candidate[THMAS_LISTEN_MODULES];
+    /* whether the roster has each module operational (its NMT state as last heard), mirrored */
+    bool operational[THMAS_LISTEN_MODULES];
     /* frames read but not taken, in arrival order */
     uint8_t queue[THMAS_LISTEN_QUEUE][THMAS_LISTEN_RAW];
     uint8_t size[THMAS_LISTEN_QUEUE];
     uint16_t head, count;
     /* the call's results: datagrams that were no frame (dropped), the modules that answered
-       in C (in order: one frame each), the frame handed back */
+       in C (in order: one frame each), the heartbeats taken, the frame handed back */
     uint32_t malformed;
     uint16_t answered[THMAS_LISTEN_MODULES];
     uint16_t n_answered;
+    uint16_t n_heartbeats;
     uint8_t back[THMAS_LISTEN_RAW];
     uint8_t back_size;
 } thmas_gateway_t;

@@ -163,14 +163,16 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
         const thmas_listen_why_t why = thmas_gateway_take(
             io, k_wire, waiting, want, wait, expired ? (uint32_t)loop->overdue + 1u : BATCH);
         loop->io_end = why;
-        loop->rx_frames += io->n_answered;
+        loop->rx_frames += io->n_answered + io->n_heartbeats;
+        loop->n_heartbeats += io->n_heartbeats;
         loop->malformed += io->malformed;
         for (uint16_t j = 0; j < io->n_answered; j++) {
             put(loop->answered, io->answered[j]);
             loop->taken[loop->n_taken++] = io->answered[j];
         }
         loop->waiting[0] = waiting[0], loop->waiting[1] = waiting[1];
-        const uint32_t frames = io->n_answered + (why == THMAS_GATEWAY_HAND_BACK ? 1u : 0u);
+        const uint32_t frames =
+            io->n_answered + io->n_heartbeats + (why == THMAS_GATEWAY_HAND_BACK ? 1u : 0u);
         if (expired) {
             loop->overdue -= frames > 1u ? (int32_t)(frames - 1u) : 0;
         }
@@ -221,6 +223,7 @@ thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
     const int32_t sigma = loop->st.sigma ? loop->st.sigma : loop->st.ctx_sigma;
     plan(loop, loop->st.x_leader, sigma, loop->st.k_fb);
     loop->sent = 0, loop->syncs = 0, loop->rx_frames = 0, loop->malformed = 0, loop->n_taken = 0;
+    loop->n_heartbeats = 0;
     memset(loop->answered, 0, sizeof loop->answered);
     memset(loop->waiting, 0, sizeof loop->waiting);
     memset(loop->lost, 0, sizeof loop->lost);
@@ -238,7 +241,7 @@ thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
 
 thmas_step_why_t thmas_loop_collect(thmas_loop_t *loop)
 {
-    loop->n_taken = 0; /* (Python accounted for them) */
+    loop->n_taken = 0, loop->n_heartbeats = 0; /* (Python accounted for them) */
     if (loop->sent < loop->n_plan) {
         loop->sent = loop->n_plan; /* (Python sent the rest) */
         loop->sent_at = thmas_loop_now();
@@ -252,7 +255,7 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
     for (uint16_t j = 0; j < loop->n_taken; j++) {
         put(loop->touched, loop->taken[j]);
     }
-    loop->accepted += loop->n_taken;
+    loop->accepted += loop->n_taken, loop->heartbeats += loop->n_heartbeats;
     loop->rx += loop->rx_frames, loop->tx += loop->n_plan, loop->syncs_done += loop->syncs;
     loop->malformed_done += loop->malformed;
     const bool late_step = !none(loop->waiting);
@@ -295,7 +298,8 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
 
 thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t steps)
 {
-    loop->done = 0, loop->accepted = 0, loop->rx = 0, loop->tx = 0, loop->syncs_done = 0;
+    loop->done = 0, loop->accepted = 0, loop->heartbeats = 0, loop->rx = 0, loop->tx = 0;
+    loop->syncs_done = 0;
     loop->malformed_done = 0, loop->late_steps = 0;
     loop->n_said = 0;
     loop->stretch++;

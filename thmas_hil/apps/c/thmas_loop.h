@@ -134,15 +134,17 @@ typedef struct {
        THMAS_LISTEN_MODULES: past that many, Python looks first) */
     uint16_t taken[2 * THMAS_LISTEN_MODULES];
     uint16_t n_taken;
+    uint32_t n_heartbeats; /* heartbeats C took since Python last looked */
     uint64_t answered[2], waiting[2], lost[2];
     double deadline;
     bool grace;
     int32_t overdue;
     thmas_listen_why_t io_end; /* why the last take returned */
     /* the stretch: its steps done in C, the modules whose STATEs they took and how many,
-       their frames in and out, SYNCs, datagrams that were none, and late steps (a module
-       waited for until the deadline, and begun later than a period: one each) */
-    uint32_t done, accepted, rx, tx, syncs_done, malformed_done, late_steps;
+       the heartbeats they took, their frames in and out, SYNCs, datagrams that were none,
+       and late steps (a module waited for until the deadline, and begun later than a
+       period: one each) */
+    uint32_t done, accepted, heartbeats, rx, tx, syncs_done, malformed_done, late_steps;
     uint64_t touched[2];
     /* ... and what Roster.say_schedule is told of them: the first one's schedule, then each
        where sigma's clipping changed (at a boundary; a stretch whose list is full ends at
