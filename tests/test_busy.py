@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from thmas_hil import config
+from thmas_hil.apps.clock import RealTime
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.apps.pacing import Pacer
 from thmas_hil.apps.realtime import RealtimeThread
@@ -237,6 +238,20 @@ def test_the_pacer_spins_the_last_200_us_or_a_fifth_of_a_shorter_period(
     late = pacer.wait()
     assert fake.slept == [pytest.approx(period - spin, abs=2e-6)]
     assert 0.0 <= late <= 1e-6 and pacer.overruns == 0 and pacer.k == 2
+
+
+@pytest.mark.parametrize("period", [2e-3, 1e-3, 250e-6])
+def test_a_real_time_step_waits_for_its_answers_until_a_fifth_of_the_period_is_left(
+    period: float,
+) -> None:
+    """The answers' deadline leaves the step's own work after them (who is alive, its
+    hand-off, the next step's leader) a fifth of the period, so that a module that does not
+    answer costs no overrun (waiting to the next step's start, each such step overran)."""
+    clock = RealTime(period, RealtimeConfig(priority=None, lock_memory=False))
+    clock.pacer.t0, clock.pacer.k = 100.0, 8  # (after step 7's wait: step 8 due at t0 + 8 P)
+    budget = clock.budget(0.0, 0, lambda: 0)
+    assert clock.guard == 0.2 * period
+    assert getattr(budget, "deadline", None) == 100.0 + 8 * period - 0.2 * period
 
 
 def test_realtime_thread_is_set_up_and_put_back() -> None:

@@ -26,6 +26,7 @@ from hypothesis import strategies as st
 
 from tests.board_scripts import Boards, drained, filled
 from thmas_hil import config
+from thmas_hil.apps.clock import RealTime
 from thmas_hil.apps.cloop import RECORDS, CLoop, Handed, Reader, _Record
 from thmas_hil.apps.gateway import Gateway
 from thmas_hil.cli.stopping import StopFlag
@@ -182,6 +183,26 @@ def test_a_clean_step_is_c_s_alone() -> None:
         assert loop is not None and (loop.began, loop.whole) == (8, 7)
         assert loop.ended["a frame or error for Python"] == 1
         assert {loop.ended[f"frame 0x{0x700 + m:03X} handed back"] for m in range(1, n + 1)} == {1}
+    finally:
+        side.finish()
+        side.close()
+
+
+def test_the_c_step_waits_for_the_answers_as_the_python_step_does() -> None:
+    """Until a fifth of the period is left before the next step (RealTime.budget): a module
+    that does not answer holds the step that long, no longer (the C step waited to the next
+    step's start)."""
+    n = 3
+    side = Side(_config(n, False, "c", 1, 4))
+    boards = Boards(side.gw.codec, n, random.Random(1))
+    try:
+        side.step([pack(boards.state(m, 0)) for m in range(1, n + 1)])
+        side.step([pack(boards.state(m, 1)) for m in (1, 3)])  # (module 2 silent: waited for)
+        loop, clock = side.gw.loop, side.gw.clock
+        assert loop is not None and isinstance(clock, RealTime) and loop.whole == 1
+        c = loop._c
+        assert c.k == 2 and c.guard == clock.guard == 0.2 * clock.pacer.period
+        assert c.deadline == max(c.t0 + c.k * c.period - c.guard, c.began)
     finally:
         side.finish()
         side.close()

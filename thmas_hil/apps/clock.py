@@ -41,6 +41,10 @@ OVERRUN_SHARE = 0.01
 #: if it is there by then (the decision is taken off the loop's path, by the thread that
 #: delivers the steps' telemetry)
 AHEAD = 0.005
+#: real time waits for a step's answers until this share of the period is left: what the
+#: step does after them (who is alive, its hand-off, the next step's leader) then fits before
+#: the next one is due, and a module that does not answer costs no overrun
+GUARD_SHARE = 0.2
 
 
 class Budget(Protocol):
@@ -100,7 +104,7 @@ class ChargedBudget:
 
 
 class DeadlineBudget:
-    """Real time's budget: until the next step is due, by the wall clock."""
+    """Real time's budget: until a deadline (:meth:`RealTime.budget`), by the wall clock."""
 
     def __init__(self, deadline: float) -> None:
         self.deadline = deadline
@@ -193,6 +197,8 @@ class RealTime:
         self.thread = RealtimeThread(realtime)
         self.pacer = Pacer(period, self.thread.housekeeping)
         self.period: float | None = period
+        #: how long before the next step is due a step's answers stop being waited for (s)
+        self.guard = GUARD_SHARE * period
         self.times = StepTimes()
         #: said before step 0 (a period that only worst-case bit stuffing overflows)
         self.warnings: list[str] = []
@@ -249,7 +255,8 @@ class RealTime:
         return min(M, max(1, math.ceil(AHEAD / self.pacer.period - 1e-9)))
 
     def budget(self, sent_at: float, syncs: int, heard: Callable[[], int]) -> Budget:
-        return DeadlineBudget(time.perf_counter() + max(self.pacer.remaining(), 0.0))
+        """Until :attr:`guard` before the next step is due (now, if that has passed)."""
+        return DeadlineBudget(self.pacer.deadline() - self.guard)
 
     def report(self) -> TimingReport:
         """Start error, loop time per step and overruns."""

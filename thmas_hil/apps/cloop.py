@@ -75,8 +75,8 @@ class _Ring(ctypes.Structure):
 class _Loop(ctypes.Structure):
     _fields_ = [
         ("io", ctypes.c_void_p), ("leader", ctypes.c_void_p), ("n", _i32), ("m_steps", _i32),
-        ("period", _f64), ("spin", _f64), ("n_followers", _f64), ("topology", _f64),
-        ("quantised", _f64), ("lost_after", _i32), ("rejoin_after", _i32),
+        ("period", _f64), ("spin", _f64), ("guard", _f64), ("n_followers", _f64),
+        ("topology", _f64), ("quantised", _f64), ("lost_after", _i32), ("rejoin_after", _i32),
         ("rejoin_grace", _f64), ("t0", _f64), ("k", ctypes.c_int64), ("overruns", _u32),
         ("have_ref", ctypes.c_bool), ("have_gain", ctypes.c_bool), ("ref_x", _f64),
         ("gain_k_fb", _f64), ("ref_sigma", _i32), ("ref_alive", _i32), ("gain_alive", _i32),
@@ -418,7 +418,7 @@ class CLoop:
         c.io = ctypes.addressof(fast._g)
         c.leader = ctypes.addressof(leader.struct)
         c.n, c.m_steps = roster.N, roster.M
-        c.period, c.spin = clock.pacer.period, clock.pacer.spin
+        c.period, c.spin, c.guard = clock.pacer.period, clock.pacer.spin, clock.guard
         c.n_followers, c.topology, c.quantised = out.N, out.topology, float(out.quantised)
         c.lost_after, c.rejoin_after = live.lost_after, live.rejoin_after
         c.rejoin_grace = rejoin_grace

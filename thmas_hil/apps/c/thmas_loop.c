@@ -217,8 +217,8 @@ thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
     loop->t_leader = thmas_loop_now() - t0;
     loop->late = pace(loop);
     loop->began = thmas_loop_now();
-    /* (DeadlineBudget: until the next step is due) */
-    const double due = loop->t0 + (double)(loop->k + 1) * loop->period;
+    /* (RealTime.budget: until the guard before the next step is due) */
+    const double due = loop->t0 + (double)(loop->k + 1) * loop->period - loop->guard;
     loop->deadline = due > loop->began ? due : loop->began;
     const int32_t sigma = loop->st.sigma ? loop->st.sigma : loop->st.ctx_sigma;
     plan(loop, loop->st.x_leader, sigma, loop->st.k_fb);

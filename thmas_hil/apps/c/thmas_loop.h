@@ -93,6 +93,8 @@ typedef struct {
     thmas_leader_t *leader;
     int32_t n, m_steps;
     double period, spin;          /* the pacer's period and spin (s) */
+    double guard;                 /* answers are waited for until this long before the next
+                                     step is due (s: RealTime.guard) */
     double n_followers, topology; /* GAIN's fixed values */
     double quantised;
     int32_t lost_after, rejoin_after;
