@@ -278,8 +278,13 @@ def test_a_flood_of_well_formed_states_is_accounted_for() -> None:
         side.close()
 
 
-@pytest.mark.parametrize(("seed", "halt_at"), [(5, None), (6, None), (7, 13)])
-def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int, halt_at: int | None) -> None:
+@pytest.mark.parametrize(
+    ("seed", "halt_at", "stale"),
+    [(5, None, False), (6, None, False), (7, 13, False), (8, None, True)],
+)
+def test_a_run_in_stretches_equals_the_python_gateway_s_run(
+    seed: int, halt_at: int | None, stale: bool
+) -> None:
     """A whole run (Gateway.run): the C loop's stretches, up to each period boundary, their
     steps handed off to the reader's thread, against the Python gateway's run, both fed the
     same answers of every module for every step ahead (each step ends at its last answer, so
@@ -287,7 +292,9 @@ def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int, halt_at: 
     events, and every step's telemetry, in order and equal but for its timing figures. With
     ``halt_at``, a frame on the gateway's own ID in that step's answers halts the run there
     (``on_foreign_frame: stop``), in the middle of a stretch: the steps before it are all
-    delivered."""
+    delivered. With ``stale``, answers of the step before come first in most steps: those whose
+    rejection is reported (the first, those at a boundary) come back to Python, the others are
+    rejected in C."""
     n, steps = 5, 30
     sides, seen = [], []
     for impl in ("python", "c"):
@@ -304,6 +311,8 @@ def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int, halt_at: 
         for k in range(steps):
             if k == halt_at:
                 feed.send(forged)
+            if stale and k % 3 != 2:
+                feed.send(pack(boards.state(1 + k % n, k - 1, jump=0)))
             for m in range(1, n + 1):
                 feed.send(pack(boards.state(m, k)))
         traj = gw.run(steps)
@@ -312,7 +321,10 @@ def test_a_run_in_stretches_equals_the_python_gateway_s_run(seed: int, halt_at: 
         seen.append((traj, telemetry))
     try:
         (py, _, py_feed), (c, _, c_feed) = sides
-        assert c.loop is not None and c.loop.whole >= (halt_at or steps) - 1 and py.loop is None
+        assert c.loop is not None and py.loop is None
+        # (back to Python for step 0, and with stale answers for the first and each boundary's)
+        assert c.loop.whole >= (halt_at or steps) - 1 - stale * (1 + steps // c.M)
+        assert c.fast is not None and (c.fast._g.stale_total > 0) == stale
         (a, ta), (b, tb) = seen[1], seen[0]
         # (and the final states, read by finish)
         assert len(ta) == len(tb) == (halt_at or steps) + 1
@@ -476,8 +488,9 @@ def test_the_reader_delivers_a_stretch_s_steps_alone() -> None:
     delivered: list[int] = []
     reader = Reader(lambda steps: delivered.extend(t.k for t, *_ in steps))
     counters = dict.fromkeys(
-        ("rx_frames", "tx_frames", "late_steps", "overruns", "loop_us", "start_error_us"), 0
-    )
+        ("rx_frames", "tx_frames", "stale_states", "rejected", "late_steps", "overruns",
+         "loop_us", "start_error_us"), 0,
+    )  # fmt: skip
     reader.follow(Handed(ring, 0, 0, (1, 2, 3, 4), counters, 1e-3, stretch=1))  # type: ignore[arg-type]
     reader.ended(10)
     reader.close()

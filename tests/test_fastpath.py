@@ -30,7 +30,7 @@ from thmas_hil.assembly import hil_rig
 from thmas_hil.config import BusSpec
 from thmas_hil.errors import ProtocolError, ThmasError
 from thmas_hil.link.messages import Level
-from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.codec import Codec, Rejected, RejectReason
 from thmas_hil.protocol.frames import (
     GATEWAY_SENDS,
     Frame,
@@ -46,6 +46,9 @@ from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.transport.canbus import kernel_filters
 from thmas_hil.transport.pairbus import PairBus, pack, pair
+
+#: the steps of a period (where the gateway reports each reason of rejection again)
+M = 10
 
 
 class DrainedBudget:
@@ -91,22 +94,34 @@ class Side:
         sender = Sender(self.bus, self.codec, 1, self.counters, self.emit,
                         fast.send if fast is not None else None)  # fmt: skip
         topology = resolve(system(self.n, True, "bidirectional-ring", False, [0.0] * self.n))
-        self.out = out = Broadcaster(sender, self.n, 10, topology.topology, True)
-        self.roster = Roster(self.n, 10, 3, 2, out, self.emit)
-        self.guard = RxGuard(
-            self.codec, on_reject=lambda r: self.emit(Level.WARNING, "rej", str(r))
-        )
+        self.out = out = Broadcaster(sender, self.n, M, topology.topology, True)
+        self.roster = Roster(self.n, M, 3, 2, out, self.emit)
+        self.k = 0
+        self.guard = RxGuard(self.codec, on_reject=self.rejected)
         own = frozenset(self.codec.ids(*GATEWAY_SENDS))
         self.listener = Listener(
             self.bus, self.guard, own, self.roster, out, self.counters, self.emit,
             rejoin_grace=0.002, stop_on_foreign=False, fast=fast,
+            stale_unreported=self.stale_unreported,
         )  # fmt: skip
         assert (self.listener.fast is not None) == self.fast
 
     def emit(self, level: Level, kind: str, text: str, **data: object) -> None:
         self.events.append((level, kind, text))
 
+    def rejected(self, r: Rejected) -> None:
+        """As the gateway reports rejections: the first of each reason, then those at a
+        period boundary, and the stale ones counted (Gateway._on_reject)."""
+        self.counters.stale_states += r.reason == RejectReason.STALE_STEP
+        if self.guard.counts[r.reason] == 1 or self.k % M == 0:
+            self.emit(Level.WARNING, "rej", str(r))
+
+    def stale_unreported(self, k: int) -> bool:
+        """Gateway.stale_unreported, for :meth:`rejected`."""
+        return self.guard.counts[RejectReason.STALE_STEP] > 0 and k % M != 0
+
     def step(self, k: int, datagrams: list[bytes]) -> set[int]:
+        self.k = k
         for d in datagrams:
             self.feed.send(d)
         budget = DrainedBudget(self.bus, self.listener.fast)
@@ -129,6 +144,7 @@ class Side:
             "faults": dict(r.faults),
             "alive": sorted(r.liveness.alive),
             "counts": dict(g.counts),
+            "recent": list(g.recent),
             "accepted": g.accepted,
             "alive_gaps": g.alive_gaps,
             "tracking": g.tracking(State),
@@ -224,6 +240,71 @@ def test_heartbeats_that_change_nothing_are_taken_in_c() -> None:
             assert in_python == {0: first, 2: [0x702], 3: [0x702]}.get(k, []), f"k = {k}"
         assert c.guard.accepted == 5 * n + 5 * n
         assert c.counters.rx_frames == 10 * n
+    finally:
+        py.close()
+        c.close()
+
+
+def test_a_state_whose_alive_counter_skips_a_few_is_taken_in_c() -> None:
+    """A module whose frames were lost on the way (or whose answer of the step before came
+    late, rejected as stale) skips alive counts: the guard takes a gap of up to half the
+    counter's range and counts it, so C takes it too; a longer one comes back."""
+    n = 4
+    codec = Codec(n, 0)
+    py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
+    boards = Boards(codec, n, random.Random(4))
+    in_python: list[int] = []
+    take = c.listener.take
+
+    def counted(msg: can.Message, k: int) -> int | None:
+        in_python.append(msg.arbitration_id)
+        return take(msg, k)
+
+    c.listener.take = counted  # type: ignore[method-assign]
+    try:
+        for k, jump in enumerate([1, 1, 3, 8, 9, 1]):
+            frames = [pack(boards.state(m, k, jump=jump)) for m in range(1, n + 1)]
+            in_python.clear()
+            assert c.step(k, frames) == py.step(k, frames), f"k = {k}"
+            assert c.seen() == py.seen(), f"k = {k}"
+            # (k = 0: each module's first; k = 4: a gap of 9 is stale, and the next resyncs)
+            assert len(in_python) == (n if k in (0, 4, 5) else 0), f"k = {k}"
+        assert c.guard.alive_gaps == (2 + 7) * n
+    finally:
+        py.close()
+        c.close()
+
+
+def test_stale_states_whose_rejection_says_nothing_are_rejected_in_c() -> None:
+    """An answer that comes after its step's time (a STATE of the step before) is rejected as
+    stale. The first of the run, and every one at a period boundary, is reported: those come
+    back to the Python path; the others are rejected in C, counted and kept in the guard's
+    history as the Python path keeps them."""
+    n = 4
+    codec = Codec(n, 0)
+    py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
+    boards = Boards(codec, n, random.Random(3))
+    in_python: list[int] = []
+    take = c.listener.take
+
+    def counted(msg: can.Message, k: int) -> int | None:
+        in_python.append(msg.arbitration_id)
+        return take(msg, k)
+
+    c.listener.take = counted  # type: ignore[method-assign]
+    try:
+        for k in range(2 * M + 1):
+            late = [pack(boards.state(m, k - 1, jump=0)) for m in range(1, n + 1)] if k else []
+            frames = late + [pack(boards.state(m, k)) for m in range(1, n + 1)]
+            in_python.clear()
+            assert c.step(k, frames) == py.step(k, frames) == set(range(1, n + 1))
+            assert c.seen() == py.seen(), f"k = {k}"
+            stale_in_python = {0: 0, 1: 1, M: n, 2 * M: n}.get(k, 0)
+            assert len(in_python) == stale_in_python + (n if k == 0 else 0), f"k = {k}"
+        assert c.guard.counts[RejectReason.STALE_STEP] == 2 * M * n
+        assert c.counters.stale_states == 2 * M * n
+        assert c.listener.fast is not None and c.listener.fast._g.stale_total == 2 * M * n - 9
+        assert len(c.events) == 1 + 2 * n  # (the first, and those at the boundaries k = M, 2M)
     finally:
         py.close()
         c.close()

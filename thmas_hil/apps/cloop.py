@@ -32,6 +32,7 @@ from thmas_hil.apps.listen import Listener
 from thmas_hil.apps.roster import Roster
 from thmas_hil.apps.sender import BusCounters
 from thmas_hil.link.messages import StepTelemetry
+from thmas_hil.protocol.codec import RejectReason
 from thmas_hil.protocol.frames import Frame, Gain, Reference, Sync
 
 _i32, _f64, _u16, _u32 = ctypes.c_int32, ctypes.c_double, ctypes.c_uint16, ctypes.c_uint32
@@ -48,7 +49,8 @@ class _Record(ctypes.Structure):
         ("sent_at", _f64), ("heard", _f64), ("handed", _f64), ("wall", _f64),
         ("x_leader_heard", _f64), ("sigma", _i32), ("ctx_sigma", _i32), ("rx_frames", _u32),
         ("tx_frames", _u32), ("syncs", _u32), ("malformed", _u32), ("overruns", _u32),
-        ("clipped", ctypes.c_uint8), ("late_step", ctypes.c_uint8), ("n_active", _u16),
+        ("stale", _u32), ("clipped", ctypes.c_uint8), ("late_step", ctypes.c_uint8),
+        ("n_active", _u16),
         ("active", ctypes.c_uint8 * _MODULES), ("answered", ctypes.c_uint64 * 2),
         ("x", _f64 * _MODULES), ("n_prev", ctypes.c_int8 * _MODULES),
         ("stretch", ctypes.c_uint64),
@@ -80,20 +82,22 @@ class _Loop(ctypes.Structure):
         ("rejoin_grace", _f64), ("t0", _f64), ("k", ctypes.c_int64), ("overruns", _u32),
         ("have_ref", ctypes.c_bool), ("have_gain", ctypes.c_bool), ("ref_x", _f64),
         ("gain_k_fb", _f64), ("ref_sigma", _i32), ("ref_alive", _i32), ("gain_alive", _i32),
-        ("decision", DecisionStruct), ("has_decision", ctypes.c_bool),
+        ("stale_counted", ctypes.c_bool), ("decision", DecisionStruct),
+        ("has_decision", ctypes.c_bool),
         ("ahead", DecisionStruct), ("ahead_has", ctypes.c_bool), ("ahead_k", ctypes.c_int64),
         ("back", _i32), ("stretch", _u32),
         ("alive", ctypes.c_void_p), ("misses", ctypes.c_void_p), ("streak", ctypes.c_void_p),
         ("st", StepStruct), ("late", _f64), ("t_leader", _f64), ("began", _f64),
         ("sent_at", _f64), ("heard", _f64), ("plan", _Plan * (2 + (_MODULES + 39) // 40)),
         ("n_plan", _u16), ("sent", _u16), ("syncs", _u32), ("rx_frames", _u32),
-        ("malformed", _u32), ("taken", _u16 * (2 * _MODULES)), ("n_taken", _u16),
-        ("n_heartbeats", _u32),
+        ("malformed", _u32), ("stale", _u32), ("taken", _u16 * (2 * _MODULES)), ("n_taken", _u16),
+        ("n_heartbeats", _u32), ("n_gaps", _u32),
         ("answered", ctypes.c_uint64 * 2), ("waiting", ctypes.c_uint64 * 2),
         ("lost", ctypes.c_uint64 * 2), ("deadline", _f64), ("grace", ctypes.c_bool),
         ("overdue", _i32), ("io_end", ctypes.c_int), ("done", _u32), ("accepted", _u32),
-        ("heartbeats", _u32), ("rx", _u32), ("tx", _u32), ("syncs_done", _u32),
-        ("malformed_done", _u32), ("late_steps", _u32), ("touched", ctypes.c_uint64 * 2),
+        ("heartbeats", _u32), ("gaps", _u32), ("rx", _u32), ("tx", _u32), ("syncs_done", _u32),
+        ("malformed_done", _u32), ("stale_done", _u32), ("late_steps", _u32),
+        ("touched", ctypes.c_uint64 * 2),
         ("said", _Said * SAID), ("n_said", _u32), ("last_clipped", ctypes.c_bool),
     ]  # fmt: skip
 
@@ -197,6 +201,8 @@ class Handed:
         # Gateway._timed, after its telemetry) how late it began, its timing gauges
         c0 = self.counters
         rx = (c0["rx_frames"] + np.cumsum(r["rx_frames"], dtype=np.int64)).tolist()
+        stale = np.cumsum(r["stale"], dtype=np.int64)  # (rejected in C: Gateway._on_reject's)
+        stales, rejected = (c0["stale_states"] + stale).tolist(), (c0["rejected"] + stale).tolist()
         tx = (c0["tx_frames"] + np.cumsum(r["tx_frames"], dtype=np.int64)).tolist()
         starts = np.concatenate([[0], np.cumsum(late > self.period)[:-1]])
         lates = (c0["late_steps"] + np.cumsum(r["late_step"], dtype=np.int64) + starts).tolist()
@@ -207,15 +213,16 @@ class Handed:
         ks, sigmas = r["k"].tolist(), r["sigma"].tolist()
         if self.count:
             self.after = c0 | {
-                "rx_frames": rx[-1], "tx_frames": tx[-1],
-                "late_steps": lates[-1] + int(late[-1] > self.period),
+                "rx_frames": rx[-1], "tx_frames": tx[-1], "stale_states": stales[-1],
+                "rejected": rejected[-1], "late_steps": lates[-1] + int(late[-1] > self.period),
                 "overruns": int(r["overruns"][-1]),
                 "loop_us": int(np.round(loop_s[-1] * 1e6)),
                 "start_error_us": int(np.round(late[-1] * 1e6)),
             }  # fmt: skip
         for j, (k, xj, wall) in enumerate(zip(ks, x, r["wall"].tolist(), strict=True)):
             active = r["active"][j, : r["n_active"][j]] + 1
-            counters = c0 | {"rx_frames": rx[j], "tx_frames": tx[j], "late_steps": lates[j],
+            counters = c0 | {"rx_frames": rx[j], "tx_frames": tx[j], "stale_states": stales[j],
+                             "rejected": rejected[j], "late_steps": lates[j],
                              "overruns": over[j], "loop_us": int(loop_us[j]),
                              "start_error_us": int(start_us[j])}  # fmt: skip
             yield StepTelemetry(
@@ -500,6 +507,7 @@ class CLoop:
         if gain is not None:
             c.gain_k_fb = gain
         self.fast.mirror()
+        self._stale_counted()
         self._c_sent = None
         alive = tuple(i + 1 for i in self.leader.available)
         base = self.counters.as_dict() | {"rejected": self.listener.guard.rejected}
@@ -550,9 +558,15 @@ class CLoop:
             )
             out.syncs += c.syncs_done + (c.syncs if now else 0)
             out.sync_sent_at = c.sent_at
-            self.fast.took(_modules(c.touched), int(c.accepted), int(c.heartbeats))
+            self.fast.took(_modules(c.touched), int(c.accepted), int(c.heartbeats), int(c.gaps))
             self.fast.ended(c.io_end, c.malformed_done + (c.malformed if now else 0))
+            self.counters.stale_states += self.fast.stale()
         return Stretch(ran, k + done)
+
+    def _stale_counted(self) -> None:
+        """Whether the guard has rejected a STATE of another step (Gateway.stale_unreported's
+        half that C does not know)."""
+        self._c.stale_counted = self.listener.guard.counts[RejectReason.STALE_STEP] > 0
 
     def _finish(self, k: int, why: int, say: Say) -> Ran:
         """Step k, which came back from C (``why``), on the Python path to its hand-off."""
@@ -562,7 +576,8 @@ class CLoop:
         say(k, st.clipped, st.ctx.sigma, st.sigma)
         while True:
             taken = c.taken[: c.n_taken]
-            self.fast.took(taken, len(taken), int(c.n_heartbeats))
+            self.fast.took(taken, len(taken), int(c.n_heartbeats), int(c.n_gaps))
+            self.counters.stale_states += self.fast.stale()  # (before a frame Python takes)
             if why == SEND:
                 self._send_rest()
             elif why == BACK:
@@ -570,6 +585,7 @@ class CLoop:
             else:
                 break
             self.fast.mirror()
+            self._stale_counted()
             why = self._lib.thmas_loop_collect(self._p)
         if c.waiting[0] or c.waiting[1]:
             self.counters.late_steps += 1

@@ -1,8 +1,9 @@
 """The gateway's frames in C where they are most of its step (``apps/c/thmas_gateway.c``,
 through ctypes; ``gateway.impl: c``). In: a module's STATE of the step, every check of
-:class:`~thmas_hil.protocol.rx.RxGuard` passed, its alive counter one on, from an operational
-module, and a heartbeat saying operational from a module the roster has operational, taken
-without a Python object per frame; every other frame comes back, in arrival order, to
+:class:`~thmas_hil.protocol.rx.RxGuard` passed, its alive counter on by one or by a gap the
+guard takes, from an operational module; a heartbeat saying operational from a module the
+roster has operational; and (where its rejection would go unreported) a STATE of another step:
+taken without a Python object per frame; every other frame comes back, in arrival order, to
 :meth:`~thmas_hil.apps.listen.Listener.take`. Out: SYNC, REF and GAIN packed, sealed
 and written in one call; a value outside the DBC or a frame the socket does not take at once
 goes to :class:`~thmas_hil.apps.sender.Sender`'s Python path. The Python path stays the
@@ -32,9 +33,9 @@ from thmas_hil.algorithm.cleader import SOURCE as LEADER_SOURCE
 from thmas_hil.apps.roster import Roster
 from thmas_hil.native import CFLAGS, SANITIZE, build
 from thmas_hil.protocol.bustime import RoundTrip
-from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.protocol.frames import Frame, Gain, NmtState, Reference, State, Sync
-from thmas_hil.protocol.rx import RxGuard
+from thmas_hil.protocol.rx import RxGuard, stale
 from thmas_hil.transport.pairbus import PairBus, unpack
 
 SOURCE = Path(__file__).parent / "c"
@@ -42,6 +43,7 @@ MODULES = 128
 QUEUE = 256
 RAW = 72
 NONE = 0xFF
+STALE_LOG = 64
 
 
 class Why(enum.IntEnum):
@@ -54,6 +56,11 @@ class Why(enum.IntEnum):
     LIMIT = 4
     CLOSED = 5
     ERROR = 6
+
+
+class _Stale(ctypes.Structure):
+    _fields_ = [("can_id", ctypes.c_uint32), ("module", ctypes.c_uint16), ("k", ctypes.c_uint16),
+                ("expected", ctypes.c_uint16), ("data", ctypes.c_uint8 * 8)]  # fmt: skip
 
 
 class _Gateway(ctypes.Structure):
@@ -72,6 +79,7 @@ class _Gateway(ctypes.Structure):
         ("last", ctypes.c_uint8 * MODULES),
         ("candidate", ctypes.c_uint8 * MODULES),
         ("operational", ctypes.c_bool * MODULES),
+        ("stale_quiet", ctypes.c_bool),
         ("queue", (ctypes.c_uint8 * RAW) * QUEUE),
         ("size", ctypes.c_uint8 * QUEUE),
         ("head", ctypes.c_uint16),
@@ -80,8 +88,12 @@ class _Gateway(ctypes.Structure):
         ("answered", ctypes.c_uint16 * MODULES),
         ("n_answered", ctypes.c_uint16),
         ("n_heartbeats", ctypes.c_uint16),
+        ("n_stale", ctypes.c_uint16),
+        ("alive_gaps", ctypes.c_uint32),
         ("back", ctypes.c_uint8 * RAW),
         ("back_size", ctypes.c_uint8),
+        ("stale_total", ctypes.c_uint32),
+        ("stale_log", _Stale * STALE_LOG),
     ]
 
 
@@ -123,17 +135,18 @@ def library() -> ctypes.CDLL:
 @dataclass
 class Taken:
     """What one take did: why it returned, the modules that answered in C (a frame each), the
-    heartbeats it took, the frame handed back."""
+    heartbeats it took, the STATEs of other steps it rejected, the frame handed back."""
 
     why: Why
     answered: list[int]
     heartbeats: int
+    stale: int
     back: can.Message | None
 
     @property
     def frames(self) -> int:
         """Frames the take consumed: those taken in C and the one handed back."""
-        return len(self.answered) + self.heartbeats + (self.back is not None)
+        return len(self.answered) + self.heartbeats + self.stale + (self.back is not None)
 
 
 def _bits(modules: set[int]) -> "ctypes.Array[ctypes.c_uint64]":
@@ -172,6 +185,7 @@ class FastPath:
                 if i < 2048:
                     self._g.keep[i // 8] |= 1 << (i % 8)
         self._seen = self._nmt_seen = -1
+        self._stale_seen = 0
         #: the other end of the socket pair is gone (the Python path takes over: it knows)
         self.closed = False
         #: a STATE packed and unpacked by this path's codec (the loop's floor in real time)
@@ -219,19 +233,23 @@ class FastPath:
         return bool(sent == 0)
 
     def take(
-        self, k_wire: int, waiting: set[int], want: set[int], timeout: float, limit: int
-    ) -> Taken:
+        self, k_wire: int, waiting: set[int], want: set[int], timeout: float, limit: int,
+        quiet: bool = False,
+    ) -> Taken:  # fmt: skip
         """Frames of step ``k_wire`` until a reason to stop (:class:`Why`): what the Python
-        path would have taken of them, taken; the first it would have to decide handed back."""
+        path would have taken of them, taken; the first it would have to decide handed back.
+        ``quiet``: the rejection of a STATE of another step would go unreported (C rejects
+        it itself, :meth:`stale`)."""
         self.mirror()
+        self._g.stale_quiet = quiet
         why = Why(self._lib.thmas_gateway_take(self._p, k_wire, _bits(waiting),
                                               _bits(want), timeout, limit))  # fmt: skip
         c = self._g
         answered = list(c.answered[: c.n_answered])
-        self.took(answered, len(answered), c.n_heartbeats)
+        self.took(answered, len(answered), c.n_heartbeats, c.alive_gaps)
         self.ended(why, c.malformed)
         back = self.back() if why == Why.HAND_BACK else None
-        return Taken(why, answered, c.n_heartbeats, back)
+        return Taken(why, answered, c.n_heartbeats, self.stale(), back)
 
     def mirror(self) -> None:
         """The guard's alive-counter tracking of STATE and the roster's NMT states, where the
@@ -247,14 +265,28 @@ class FastPath:
                 self._g.operational[m] = self.roster.nmt.get(m) == NmtState.OPERATIONAL
             self._nmt_seen = self.roster.nmt_version
 
-    def took(self, modules: Iterable[int], count: int, heartbeats: int) -> None:
-        """``count`` STATEs taken in C, of these modules (each at least once), and
-        ``heartbeats``: into the guard's tracking (each one's last alive counter), what it
-        accepted and the answers."""
+    def took(self, modules: Iterable[int], count: int, heartbeats: int, gaps: int) -> None:
+        """``count`` STATEs taken in C, of these modules (each at least once), skipping
+        ``gaps`` alive counts, and ``heartbeats``: into the guard's tracking (each one's last
+        alive counter), what it accepted and the answers."""
         if count:
-            self.guard.taken_states({m: self._g.last[m] for m in modules}, count)
+            self.guard.taken_states({m: self._g.last[m] for m in modules}, count, gaps)
             self.roster.answers += count
         self.guard.accepted += heartbeats
+
+    def stale(self) -> int:
+        """The STATEs of other steps C took since the last look, rejected into the guard as
+        its check rejects them (:meth:`RxGuard.rejected_elsewhere`); how many."""
+        total = int(self._g.stale_total)
+        n = (total - self._stale_seen) & 0xFFFFFFFF
+        if n:
+            log = self._g.stale_log
+            last = [log[i % STALE_LOG] for i in range(total - min(n, STALE_LOG), total)]
+            self.guard.rejected_elsewhere(RejectReason.STALE_STEP, n, [
+                stale(e.can_id, bytes(e.data), e.module, e.k, e.expected) for e in last
+            ])  # fmt: skip
+            self._stale_seen = total
+        return n
 
     def ended(self, why: int, malformed: int) -> None:
         """How a read in C ended: the other end gone, datagrams that were no frame."""

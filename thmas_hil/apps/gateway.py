@@ -135,7 +135,7 @@ class Gateway:
         self.listener = Listener(
             bus, self.guard, own, self.roster, self.out, self.counters, self.emit,
             rejoin_grace=gw.rejoin_grace, stop_on_foreign=gw.on_foreign_frame == "stop",
-            fast=self.fast,
+            fast=self.fast, stale_unreported=self.stale_unreported,
         )  # fmt: skip
         self.listener.halting = lambda: self.halted is not None
         self.collector = TrajectoryCollector(
@@ -213,6 +213,12 @@ class Gateway:
             self.events.append(ev)
             for hook in self.event_hooks:
                 hook(ev)
+
+    def stale_unreported(self, k: int) -> bool:
+        """Whether :meth:`_on_reject` would say nothing of a STATE of another step rejected
+        at step k (one was rejected already, and k is no period boundary): the receive path in
+        C then rejects it itself."""
+        return self.guard.counts[RejectReason.STALE_STEP] > 0 and k % self.M != 0
 
     def _on_reject(self, r: Rejected) -> None:
         if r.reason == RejectReason.STALE_STEP:

@@ -42,6 +42,7 @@ class Listener:
         rejoin_grace: float,
         stop_on_foreign: bool,
         fast: FastPath | None = None,
+        stale_unreported: Callable[[int], bool] = lambda k: False,
     ) -> None:
         self.bus = bus
         self.guard = guard
@@ -54,6 +55,9 @@ class Listener:
         self.stop_on_foreign = stop_on_foreign
         #: the common case in C (gateway.impl: c), where the bus has a socket it can read
         self.fast = fast
+        #: whether the rejection of a STATE of another step at step k would go unreported
+        #: (the guard's ``on_reject`` would say nothing of it): C then rejects it itself
+        self.stale_unreported = stale_unreported
         if fast is not None:
             fast.bind(guard, roster)
         #: whether a halt was asked for already (the run is ending: it is not asked twice)
@@ -92,9 +96,11 @@ class Listener:
             if self.fast is not None and not self.fast.closed:
                 expired = budget.expired
                 got = self.fast.take(k % K_MODULO, waiting, waiting | (lost - answered), wait,
-                                     overdue + 1 if expired else BATCH)  # fmt: skip
+                                     overdue + 1 if expired else BATCH,
+                                     self.stale_unreported(k))  # fmt: skip
                 budget.waited(wait, time.perf_counter() - now)
-                self.counters.rx_frames += len(got.answered) + got.heartbeats
+                self.counters.rx_frames += len(got.answered) + got.heartbeats + got.stale
+                self.counters.stale_states += got.stale
                 answered.update(got.answered)
                 waiting.difference_update(got.answered)
                 if expired:  # (the first frame was counted above)

@@ -22,6 +22,18 @@ NO_STEP = -1
 MAX_ALIVE_GAP = ALIVE_MODULO // 2
 
 
+def stale(arbitration_id: int, data: bytes, module: int, k: int, step: int) -> Rejected:
+    """The rejection of module ``module``'s STATE for step ``k`` while ``step`` is on the wire
+    (or :data:`NO_STEP`)."""
+    expected = f"expected {step}" if step != NO_STEP else "before the first SYNC"
+    return Rejected(
+        RejectReason.STALE_STEP,
+        arbitration_id,
+        data,
+        f"STATE of module {module} for step {k}, {expected}",
+    )
+
+
 class RxGuard:
     """Decodes received frames and drops the bad ones, counting each kind."""
 
@@ -72,15 +84,7 @@ class RxGuard:
             return None
         frame = decoded
         if step is not None and isinstance(frame, State) and frame.k != step:
-            expected = f"expected {step}" if step != NO_STEP else "before the first SYNC"
-            self.reject(
-                Rejected(
-                    RejectReason.STALE_STEP,
-                    msg.arbitration_id,
-                    bytes(msg.data),
-                    f"STATE of module {frame.module} for step {frame.k}, {expected}",
-                )
-            )
+            self.reject(stale(msg.arbitration_id, bytes(msg.data), frame.module, frame.k, step))
             return None
         alive = getattr(frame, "alive", None)
         if isinstance(frame, State):
@@ -113,6 +117,14 @@ class RxGuard:
         if self.on_reject is not None:
             self.on_reject(rejected)
 
+    def rejected_elsewhere(self, reason: RejectReason, count: int, last: list[Rejected]) -> None:
+        """``count`` frames rejected for ``reason`` by the same checks elsewhere
+        (:mod:`thmas_hil.apps.fastpath`), where the ``on_reject`` callback would have said
+        nothing of them: counted, the ``last`` of them (the latest at most) kept in the
+        history."""
+        self.counts[reason] += count
+        self.recent.extend(last)
+
     def forget(self, cls: type, module: int) -> None:
         """Restart alive tracking of one sender (e.g. after it rebooted)."""
         self._alive.pop((cls, module), None)
@@ -127,14 +139,16 @@ class RxGuard:
             {m: a for (c, m), a in self._candidate.items() if c is cls},
         )
 
-    def taken_states(self, alive: dict[int, int], count: int) -> None:
+    def taken_states(self, alive: dict[int, int], count: int, gaps: int) -> None:
         """``count`` STATE frames that passed every check elsewhere
-        (:mod:`thmas_hil.apps.fastpath`), each with its alive counter exactly one on and no
-        resynchronisation pending, the last of each module with ``alive[module]``: what
-        :meth:`check` would have done with them."""
+        (:mod:`thmas_hil.apps.fastpath`), each with its alive counter on by 1 to
+        :data:`MAX_ALIVE_GAP` and no resynchronisation pending (``gaps``: the counts they
+        skipped), the last of each module with ``alive[module]``: what :meth:`check` would
+        have done with them."""
         for m, a in alive.items():
             self._alive[(State, m)] = a
         self.accepted += count
+        self.alive_gaps += gaps
 
     def describe(self) -> str:
         """``accepted A, rejected R (reason n, ...)`` for reports."""

@@ -22,6 +22,7 @@
 #define ERR_FLAG 0x20000000u
 #define CLASSIC_SIZE 16u
 #define FD_SIZE 72u
+#define MAX_ALIVE_GAP (THMAS_ALIVE_MODULO / 2u) /* rx.MAX_ALIVE_GAP */
 
 uint32_t thmas_gateway_sizeof(void)
 {
@@ -64,11 +65,10 @@ static bool finite(float v)
     return v == v && v - v == 0.0f;
 }
 
-/* the module whose STATE this frame is and may be taken here (0: hand it back): the checks
-   of codec.decode (format, ID, length, CRC, ranges), RxGuard.check (the step; the alive
-   counter exactly one on) and Roster.on_state (operational) */
-static uint16_t state_taken(thmas_gateway_t *l, const uint8_t *raw, uint8_t size, uint16_t k_wire,
-                            struct thmas_state_t *s)
+/* the module whose STATE this frame is, every check of codec.decode passed (format, ID,
+   length, CRC, ranges; 0: none) */
+static uint16_t state_decoded(const thmas_gateway_t *l, const uint8_t *raw, uint8_t size,
+                              struct thmas_state_t *s)
 {
     const uint32_t can_id = le32(raw);
     if (can_id & (EFF_FLAG | RTR_FLAG | ERR_FLAG)) {
@@ -87,15 +87,36 @@ static uint16_t state_taken(thmas_gateway_t *l, const uint8_t *raw, uint8_t size
     }
     (void)thmas_state_unpack(s, data, THMAS_STATE_LENGTH);
     if (!finite(s->x) || !thmas_state_x_is_in_range(s->x) || s->n_applied < -1 ||
-        s->n_applied > 1 || s->k != k_wire || !s->operational) {
+        s->n_applied > 1) {
         return 0;
     }
-    const uint16_t module = (uint16_t)rel;
-    if (l->last[module] == THMAS_LISTEN_NONE || l->candidate[module] != THMAS_LISTEN_NONE ||
-        s->alive != (uint8_t)((l->last[module] + 1u) % THMAS_ALIVE_MODULO)) {
-        return 0;
+    return (uint16_t)rel;
+}
+
+/* how far a decoded STATE of `module`, taken here as its answer, moves the alive counter on
+   (0: it is not taken here): RxGuard.check's checks (the step; on by 1 .. MAX_ALIVE_GAP, no
+   resynchronisation pending) and Roster.on_state's (operational) */
+static uint32_t state_taken(const thmas_gateway_t *l, uint16_t module,
+                            const struct thmas_state_t *s, uint16_t k_wire)
+{
+    if (s->k != k_wire || !s->operational || l->last[module] == THMAS_LISTEN_NONE ||
+        l->candidate[module] != THMAS_LISTEN_NONE) {
+        return 0u;
     }
-    return module;
+    const uint32_t on = (s->alive + THMAS_ALIVE_MODULO - l->last[module]) % THMAS_ALIVE_MODULO;
+    return on <= MAX_ALIVE_GAP ? on : 0u;
+}
+
+/* a STATE of another step, rejected as RxGuard.check rejects it (counted, logged) */
+static void stale_taken(thmas_gateway_t *l, const uint8_t *raw, uint16_t module,
+                        const struct thmas_state_t *s, uint16_t k_wire)
+{
+    thmas_stale_t *e = &l->stale_log[l->stale_total % THMAS_STALE_LOG];
+    e->can_id = le32(raw);
+    e->module = module, e->k = s->k, e->expected = k_wire;
+    memcpy(e->data, raw + 8, sizeof e->data);
+    l->stale_total++;
+    l->n_stale++;
 }
 
 /* whether this frame is a module's heartbeat saying operational (codec.decode's checks: a
@@ -175,6 +196,8 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
     l->malformed = 0u;
     l->n_answered = 0u;
     l->n_heartbeats = 0u;
+    l->n_stale = 0u;
+    l->alive_gaps = 0u;
     l->back_size = 0u;
     if (empty(want)) {
         return THMAS_LISTEN_DONE;
@@ -207,12 +230,18 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
             continue;
         }
         struct thmas_state_t s;
-        const uint16_t module = state_taken(l, raw, size, k_wire, &s);
-        if (module == 0u) {
+        const uint16_t module = state_decoded(l, raw, size, &s);
+        const bool stale = module != 0u && s.k != k_wire && l->stale_quiet;
+        const uint32_t on = module != 0u && !stale ? state_taken(l, module, &s, k_wire) : 0u;
+        const bool taken = on != 0u;
+        if (stale) {
+            stale_taken(l, raw, module, &s, k_wire);
+        } else if (!taken) {
             memcpy(l->back, raw, size);
             l->back_size = size;
         } else {
             l->last[module] = s.alive;
+            l->alive_gaps += on - 1u;
             l->x[module - 1u] = (double)s.x;
             l->n_prev[module - 1u] = s.n_applied;
             l->answered[l->n_answered++] = module;
@@ -222,7 +251,7 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
         l->head = (uint16_t)((l->head + 1u) % THMAS_LISTEN_QUEUE);
         l->count--;
         handled++;
-        if (module == 0u) {
+        if (!taken && !stale) {
             return THMAS_GATEWAY_HAND_BACK;
         }
         if (empty(want)) {

@@ -4,11 +4,15 @@
  *
  * In: the listener of thmas_hil/apps/listen.py takes the common frame here, a module's STATE
  * of the step in progress that passes every check of RxGuard.accept (format, ID, length, E2E
- * CRC, DBC ranges, finite x, the step) and whose alive counter follows its last one by
- * exactly one (no gap, no pending resynchronisation), from an operational module. Its effect is
+ * CRC, DBC ranges, finite x, the step) and whose alive counter is on from its last one by one
+ * or by a gap that the guard takes (at most MAX_ALIVE_GAP, no pending resynchronisation: the
+ * counts skipped are counted), from an operational module. Its effect is
  * the Python path's: x_i and the input applied written into the roster's arrays, the module
  * answered. So is a module's heartbeat saying operational when the roster has it operational
  * (CiA 301's, every heartbeat time: the Python path's only effect is to count it accepted).
+ * And, while `stale_quiet` says its rejection would not be reported, a STATE of another step
+ * that passes every check of codec.decode (an answer that came after its step's time): the
+ * Python path rejects it as stale, counted and kept in the guard's history, which C logs.
  * Every other frame (another kind, a rejected or unusual STATE, a heartbeat that changes the
  * module's NMT state, a frame of a module whose counter tracking starts again) is handed back,
  * unread, in arrival order, for the Python path to take as it takes every frame: the
@@ -30,6 +34,7 @@
 #define THMAS_LISTEN_QUEUE 256u
 #define THMAS_LISTEN_RAW 72u /* struct canfd_frame */
 #define THMAS_LISTEN_NONE 0xFFu
+#define THMAS_STALE_LOG 64u /* RxGuard's history */
 
 /* Why thmas_gateway_take returned. */
 typedef enum {
@@ -41,6 +46,14 @@ typedef enum {
     THMAS_LISTEN_CLOSED,      /* the other end of a socket pair is gone */
     THMAS_LISTEN_ERROR,       /* the socket failed (errno): for the caller's own read to say */
 } thmas_listen_why_t;
+
+/* a STATE of another step taken here (RxGuard's Rejected, STALE_STEP): its ID and data, its
+   module and step, and the step expected (k mod 4096) */
+typedef struct {
+    uint32_t can_id;
+    uint16_t module, k, expected;
+    uint8_t data[8];
+} thmas_stale_t;
 
 typedef struct {
     /* configuration */
@@ -59,6 +72,9 @@ typedef struct {
     uint8_t candidate[THMAS_LISTEN_MODULES];
     /* whether the roster has each module operational (its NMT state as last heard), mirrored */
     bool operational[THMAS_LISTEN_MODULES];
+    /* whether a STATE of another step is taken here (the caller's: its rejection would go
+       unreported, Gateway.stale_unreported) rather than handed back */
+    bool stale_quiet;
     /* frames read but not taken, in arrival order */
     uint8_t queue[THMAS_LISTEN_QUEUE][THMAS_LISTEN_RAW];
     uint8_t size[THMAS_LISTEN_QUEUE];
@@ -69,8 +85,14 @@ typedef struct {
     uint16_t answered[THMAS_LISTEN_MODULES];
     uint16_t n_answered;
     uint16_t n_heartbeats;
+    uint16_t n_stale;     /* STATEs of another step taken */
+    uint32_t alive_gaps;  /* alive counts skipped by the STATEs taken (RxGuard.alive_gaps) */
     uint8_t back[THMAS_LISTEN_RAW];
     uint8_t back_size;
+    /* every STATE of another step taken here, over the handle's life: how many (modulo 2**32),
+       the last THMAS_STALE_LOG of them at stale_log[i % THMAS_STALE_LOG] */
+    uint32_t stale_total;
+    thmas_stale_t stale_log[THMAS_STALE_LOG];
 } thmas_gateway_t;
 
 /* What a send did: written, or refused by the socket (errno set) or for a value outside the

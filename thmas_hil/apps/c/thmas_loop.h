@@ -57,6 +57,7 @@ typedef struct {
     double x_leader_heard;
     int32_t sigma, ctx_sigma;
     uint32_t rx_frames, tx_frames, syncs, malformed, overruns; /* (overruns: the pacer's) */
+    uint32_t stale; /* STATEs of another step taken (rejected) */
     uint8_t clipped, late_step; /* sigma clipped to the followers available; a module waited
                                    for until the deadline */
     uint16_t n_active;
@@ -108,6 +109,9 @@ typedef struct {
     double ref_x, gain_k_fb;
     int32_t ref_sigma;
     int32_t ref_alive, gain_alive;
+    /* ... and whether the receive guard has rejected a STATE of another step: a step that is
+       no period boundary then takes them in C (Gateway.stale_unreported) */
+    bool stale_counted;
     /* the decision for a stretch's first step when it is a period boundary (Python's) */
     thmas_decision_t decision;
     bool has_decision;
@@ -131,22 +135,24 @@ typedef struct {
     double late, t_leader, began, sent_at, heard;
     thmas_plan_t plan[2 + (THMAS_LISTEN_MODULES + 39) / 40];
     uint16_t n_plan, sent;
-    uint32_t syncs, rx_frames, malformed;
+    uint32_t syncs, rx_frames, malformed, stale;
     /* the modules whose STATE C took since Python last looked, in order (a take adds at most
        THMAS_LISTEN_MODULES: past that many, Python looks first) */
     uint16_t taken[2 * THMAS_LISTEN_MODULES];
     uint16_t n_taken;
     uint32_t n_heartbeats; /* heartbeats C took since Python last looked */
+    uint32_t n_gaps;       /* alive counts their STATEs skipped (RxGuard.alive_gaps) */
     uint64_t answered[2], waiting[2], lost[2];
     double deadline;
     bool grace;
     int32_t overdue;
     thmas_listen_why_t io_end; /* why the last take returned */
     /* the stretch: its steps done in C, the modules whose STATEs they took and how many,
-       the heartbeats they took, their frames in and out, SYNCs, datagrams that were none,
-       and late steps (a module waited for until the deadline, and begun later than a
+       the heartbeats they took, the alive counts skipped, their frames in and out, SYNCs, datagrams that were none,
+       STATEs of other steps, and late steps (a module waited for until the deadline, and begun later than a
        period: one each) */
-    uint32_t done, accepted, heartbeats, rx, tx, syncs_done, malformed_done, late_steps;
+    uint32_t done, accepted, heartbeats, gaps, rx, tx, syncs_done, malformed_done, stale_done;
+    uint32_t late_steps;
     uint64_t touched[2];
     /* ... and what Roster.say_schedule is told of them: the first one's schedule, then each
        where sigma's clipping changed (at a boundary; a stretch whose list is full ends at
