@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.board_scripts import Boards, drained, filled, system
-from thmas_hil import config
+from thmas_hil import config, native
 from thmas_hil.apps import fastpath
 from thmas_hil.apps.broadcast import Broadcaster
 from thmas_hil.apps.fastpath import FastPath
@@ -471,3 +471,18 @@ def test_without_a_c_compiler_the_gateway_says_so_and_runs_the_python_path(
         traj = rig.gateway.run(30)
     assert traj.steps == 30 and rig.gateway.answers > 0
     assert [e.text for e in rig.gateway.events if e.kind == "gateway_impl"] == [said]
+
+
+def test_a_c_part_that_does_not_compile_says_the_compilers_error_in_its_first_line(
+    tmp_path: Path,
+) -> None:
+    """What the gateway's one-line warning keeps (the message's first line) is the
+    compiler's error, not only that the build failed."""
+    src = tmp_path / "broken.c"
+    src.write_text("int f(void) { return undeclared; }\n")
+    with pytest.raises(ThmasError) as e:
+        native.build(tmp_path / "libbroken.so", native.CFLAGS, [src], [])
+    first = str(e.value).splitlines()[0]
+    assert first.startswith("building libbroken-") and "failed: " in first
+    assert "error" in first and "undeclared" in first
+    assert not list(tmp_path.glob("libbroken*.so"))  # nothing half-built left in place

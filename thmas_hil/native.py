@@ -48,6 +48,9 @@ def build(
     except OSError as e:
         raise ThmasError(f"cannot build {target.name}: {cc}: {e}") from None
     if done.returncode != 0:
-        raise ThmasError(f"building {target.name} failed:\n{done.stderr.strip()}")
+        # the first line (what a one-line warning keeps) carries the compiler's first error
+        said = done.stderr.strip().splitlines() or [f"{cc} exited with {done.returncode}"]
+        first = next((line for line in said if "error" in line), said[0])
+        raise ThmasError(f"building {target.name} failed: {first}\n" + "\n".join(said))
     tmp.replace(target)
     return target

@@ -223,7 +223,8 @@ class Gateway:
     def _on_reject(self, r: Rejected) -> None:
         if r.reason == RejectReason.STALE_STEP:
             self.counters.stale_states += 1
-        # reported at most once per reason per M steps, counted always (guard.counts)
+        # reported the first time of each reason and at a period boundary (k = mM, where the
+        # supervisor looks), counted always (guard.counts)
         if self.guard.counts[r.reason] == 1 or self.k % self.M == 0:
             self.emit(Level.WARNING, "frame_rejected", str(r), reason=r.reason.value)
 
