@@ -200,6 +200,20 @@ def test_the_c_path_takes_the_common_case_itself() -> None:
         c.close()
 
 
+def handed_back(side: Side) -> list[int]:
+    """The IDs of the frames that ``side``'s Python path takes (those its C hands back), in
+    order, as they come."""
+    ids: list[int] = []
+    take = side.listener.take
+
+    def counted(msg: can.Message, k: int) -> int | None:
+        ids.append(msg.arbitration_id)
+        return take(msg, k)
+
+    side.listener.take = counted  # type: ignore[method-assign]
+    return ids
+
+
 def test_heartbeats_that_change_nothing_are_taken_in_c() -> None:
     """CiA 301 heartbeats come from every module each heartbeat time: one saying operational
     from a module the roster has operational is taken in C (counted, as the Python path
@@ -208,14 +222,7 @@ def test_heartbeats_that_change_nothing_are_taken_in_c() -> None:
     codec = Codec(n, 0)
     py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
     boards = Boards(codec, n, random.Random(2))
-    in_python: list[int] = []
-    take = c.listener.take
-
-    def counted(msg: can.Message, k: int) -> int | None:
-        in_python.append(msg.arbitration_id)
-        return take(msg, k)
-
-    c.listener.take = counted  # type: ignore[method-assign]
+    in_python = handed_back(c)
 
     def beat(m: int, state: NmtState) -> bytes:
         return pack(codec.encode(Heartbeat(module=m, state=state)))
@@ -253,14 +260,7 @@ def test_a_state_whose_alive_counter_skips_a_few_is_taken_in_c() -> None:
     codec = Codec(n, 0)
     py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
     boards = Boards(codec, n, random.Random(4))
-    in_python: list[int] = []
-    take = c.listener.take
-
-    def counted(msg: can.Message, k: int) -> int | None:
-        in_python.append(msg.arbitration_id)
-        return take(msg, k)
-
-    c.listener.take = counted  # type: ignore[method-assign]
+    in_python = handed_back(c)
     try:
         for k, jump in enumerate([1, 1, 3, 8, 9, 1]):
             frames = [pack(boards.state(m, k, jump=jump)) for m in range(1, n + 1)]
@@ -284,14 +284,7 @@ def test_stale_states_whose_rejection_says_nothing_are_rejected_in_c() -> None:
     codec = Codec(n, 0)
     py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
     boards = Boards(codec, n, random.Random(3))
-    in_python: list[int] = []
-    take = c.listener.take
-
-    def counted(msg: can.Message, k: int) -> int | None:
-        in_python.append(msg.arbitration_id)
-        return take(msg, k)
-
-    c.listener.take = counted  # type: ignore[method-assign]
+    in_python = handed_back(c)
     try:
         for k in range(2 * M + 1):
             late = [pack(boards.state(m, k - 1, jump=0)) for m in range(1, n + 1)] if k else []

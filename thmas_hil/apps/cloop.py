@@ -96,7 +96,7 @@ class _Loop(ctypes.Structure):
         ("lost", ctypes.c_uint64 * 2), ("deadline", _f64), ("grace", ctypes.c_bool),
         ("overdue", _i32), ("io_end", ctypes.c_int), ("done", _u32), ("accepted", _u32),
         ("heartbeats", _u32), ("gaps", _u32), ("rx", _u32), ("tx", _u32), ("syncs_done", _u32),
-        ("malformed_done", _u32), ("stale_done", _u32), ("late_steps", _u32),
+        ("malformed_done", _u32), ("late_steps", _u32),
         ("touched", ctypes.c_uint64 * 2),
         ("said", _Said * SAID), ("n_said", _u32), ("last_clipped", ctypes.c_bool),
     ]  # fmt: skip

@@ -126,10 +126,16 @@ static bool heartbeat_taken(const thmas_gateway_t *l, const uint8_t *raw, uint8_
 {
     const uint32_t can_id = le32(raw);
     const uint32_t rel = can_id - l->id_offset - THMAS_HEARTBEAT_FRAME_ID;
-    return !(can_id & (EFF_FLAG | RTR_FLAG | ERR_FLAG)) &&
-           can_id >= (uint32_t)l->id_offset + THMAS_HEARTBEAT_FRAME_ID + 1u &&
-           rel <= l->n_modules && size == CLASSIC_SIZE && raw[4] == THMAS_HEARTBEAT_LENGTH &&
+    return !(can_id & (EFF_FLAG | RTR_FLAG | ERR_FLAG)) && rel != 0u && rel <= l->n_modules &&
+           size == CLASSIC_SIZE && raw[4] == THMAS_HEARTBEAT_LENGTH &&
            raw[8] == THMAS_HEARTBEAT_STATE_OPERATIONAL_CHOICE && l->operational[rel];
+}
+
+/* the queue's first frame is done with */
+static void next(thmas_gateway_t *l)
+{
+    l->head = (uint16_t)((l->head + 1u) % THMAS_LISTEN_QUEUE);
+    l->count--;
 }
 
 /* whether a datagram is a frame as SocketCAN gives it (pairbus.unpack) */
@@ -224,8 +230,7 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
         if (size == 0u || beat) {
             l->malformed += size == 0u;
             l->n_heartbeats += beat;
-            l->head = (uint16_t)((l->head + 1u) % THMAS_LISTEN_QUEUE);
-            l->count--;
+            next(l);
             handled += beat;
             continue;
         }
@@ -248,8 +253,7 @@ thmas_listen_why_t thmas_gateway_take(thmas_gateway_t *l, uint16_t k_wire, uint6
             clear(waiting, module);
             clear(want, module);
         }
-        l->head = (uint16_t)((l->head + 1u) % THMAS_LISTEN_QUEUE);
-        l->count--;
+        next(l);
         handled++;
         if (!taken && !stale) {
             return THMAS_GATEWAY_HAND_BACK;

@@ -164,7 +164,8 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
         const thmas_listen_why_t why = thmas_gateway_take(
             io, k_wire, waiting, want, wait, expired ? (uint32_t)loop->overdue + 1u : BATCH);
         loop->io_end = why;
-        loop->rx_frames += (uint32_t)io->n_answered + io->n_heartbeats + io->n_stale;
+        const uint32_t in_c = (uint32_t)io->n_answered + io->n_heartbeats + io->n_stale;
+        loop->rx_frames += in_c;
         loop->n_heartbeats += io->n_heartbeats;
         loop->n_gaps += io->alive_gaps;
         loop->stale += io->n_stale;
@@ -174,8 +175,7 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
             loop->taken[loop->n_taken++] = io->answered[j];
         }
         loop->waiting[0] = waiting[0], loop->waiting[1] = waiting[1];
-        const uint32_t frames = (uint32_t)io->n_answered + io->n_heartbeats + io->n_stale +
-                                (why == THMAS_GATEWAY_HAND_BACK ? 1u : 0u);
+        const uint32_t frames = in_c + (why == THMAS_GATEWAY_HAND_BACK ? 1u : 0u);
         if (expired) {
             loop->overdue -= frames > 1u ? (int32_t)(frames - 1u) : 0;
         }
@@ -226,8 +226,7 @@ thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
     const int32_t sigma = loop->st.sigma ? loop->st.sigma : loop->st.ctx_sigma;
     plan(loop, loop->st.x_leader, sigma, loop->st.k_fb);
     loop->sent = 0, loop->syncs = 0, loop->rx_frames = 0, loop->malformed = 0, loop->n_taken = 0;
-    loop->stale = 0;
-    loop->n_heartbeats = 0, loop->n_gaps = 0;
+    loop->stale = 0, loop->n_heartbeats = 0, loop->n_gaps = 0;
     memset(loop->answered, 0, sizeof loop->answered);
     memset(loop->waiting, 0, sizeof loop->waiting);
     memset(loop->lost, 0, sizeof loop->lost);
@@ -262,7 +261,7 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
     loop->accepted += loop->n_taken, loop->heartbeats += loop->n_heartbeats;
     loop->gaps += loop->n_gaps;
     loop->rx += loop->rx_frames, loop->tx += loop->n_plan, loop->syncs_done += loop->syncs;
-    loop->malformed_done += loop->malformed, loop->stale_done += loop->stale;
+    loop->malformed_done += loop->malformed;
     const bool late_step = !none(loop->waiting);
     loop->late_steps += (uint32_t)late_step + (uint32_t)(loop->late > loop->period);
     const bool clipped = loop->st.sigma < loop->st.ctx_sigma;
@@ -304,9 +303,8 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
 thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t steps)
 {
     loop->done = 0, loop->accepted = 0, loop->heartbeats = 0, loop->gaps = 0;
-    loop->rx = 0, loop->tx = 0;
-    loop->syncs_done = 0;
-    loop->malformed_done = 0, loop->stale_done = 0, loop->late_steps = 0;
+    loop->rx = 0, loop->tx = 0, loop->syncs_done = 0;
+    loop->malformed_done = 0, loop->late_steps = 0;
     loop->n_said = 0;
     loop->stretch++;
     memset(loop->touched, 0, sizeof loop->touched);

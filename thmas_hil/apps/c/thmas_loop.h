@@ -148,11 +148,10 @@ typedef struct {
     int32_t overdue;
     thmas_listen_why_t io_end; /* why the last take returned */
     /* the stretch: its steps done in C, the modules whose STATEs they took and how many,
-       the heartbeats they took, the alive counts skipped, their frames in and out, SYNCs, datagrams that were none,
-       STATEs of other steps, and late steps (a module waited for until the deadline, and begun later than a
-       period: one each) */
-    uint32_t done, accepted, heartbeats, gaps, rx, tx, syncs_done, malformed_done, stale_done;
-    uint32_t late_steps;
+       the heartbeats they took, the alive counts skipped, their frames in and out, SYNCs,
+       datagrams that were none, and late steps (a module waited for until the deadline, and
+       begun later than a period: one each; STATEs of other steps: each record's stale) */
+    uint32_t done, accepted, heartbeats, gaps, rx, tx, syncs_done, malformed_done, late_steps;
     uint64_t touched[2];
     /* ... and what Roster.say_schedule is told of them: the first one's schedule, then each
        where sigma's clipping changed (at a boundary; a stretch whose list is full ends at
