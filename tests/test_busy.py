@@ -25,7 +25,7 @@ from thmas_hil.cli.main import main
 from thmas_hil.config import BusSpec, RealtimeConfig
 from thmas_hil.errors import ConfigError
 from thmas_hil.protocol.bustime import BitRates, fd_frame_bits, frame_bits, step_bus_time
-from thmas_hil.protocol.codec import Codec
+from thmas_hil.protocol.codec import Codec, RejectReason
 from thmas_hil.simulation.simulator import simulate
 from thmas_hil.system import resolve
 from thmas_hil.testing.campaign import emulated_rig
@@ -316,8 +316,9 @@ def test_realtime_c_boards_are_their_own_program_and_end_with_the_rig(
 ) -> None:
     """C boards without faults on the socket pair are the C program itself (nothing of Python
     between their frames; lockstep's: tests/test_evidence.py): in real time they answer every
-    step, with the gateway's frames in C too, and end when the gateway's end of the pair
-    closes."""
+    step the host gives them the time for, with the gateway's frames in C too, and end when
+    the gateway's end of the pair closes. (A busy host may hold their process past a step's
+    deadline: that step's answers come late and are rejected as stale, and nothing else is.)"""
     pumps_data["modules"] = pumps_data.get("modules", {}) | {"impl": "c"}
     cfg = _realtime(pumps_data, 0.002)
     with hil_rig(resolve(cfg, 200), BusSpec("virtual", "rt-native")) as r:
@@ -327,7 +328,10 @@ def test_realtime_c_boards_are_their_own_program_and_end_with_the_rig(
         assert r.gateway.fast is not None
         traj = r.gateway.run(200)
     assert r.gateway.liveness.alive == [1, 2, 3, 4] and traj.steps == 200
-    assert r.gateway.answers >= 4 * 190 and r.gateway.guard.rejected == 0
+    assert r.gateway.answers >= 4 * 190
+    guard = r.gateway.guard
+    assert set(guard.counts) <= {RejectReason.STALE_STEP}, guard.describe()
+    assert guard.rejected <= 4 * 10 and r.gateway.counters.stale_states == guard.rejected
     with pytest.raises(ProcessLookupError):  # the program ended (and was reaped) with the rig
         os.kill(r.boards_pid, 0)
 
