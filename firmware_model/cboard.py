@@ -244,13 +244,16 @@ def socketcan_command(
     iface: str | None = None,
     socket: int | None = None,
     rig: tuple[int, int] | None = None,
+    sync: tuple[float, float] | None = None,
 ) -> list[str]:
     """The program and its arguments for boards ``ids`` (a contiguous range) of ``cfg``,
     driving ``plant`` (the resolved system's), on SocketCAN interface ``iface`` or on the
     inherited ``socket`` (a descriptor of SocketCAN's frame layout, such as one end of a rig's
     socket pair); ``rig``: the inherited descriptor of the gateway's
     :meth:`~thmas_hil.transport.evidence.RackProgress.in_file` and the gateway's process id
-    (the boards keep time as a rig's, :mod:`firmware_model.rack`)."""
+    (the boards keep time as a rig's, :mod:`firmware_model.rack`); ``sync``: in a real-time
+    rig, the gateway's period and its pacer's spin (s; the boards spin for each SYNC when it
+    is due, as the program's header says)."""
     if ids != list(range(ids[0], ids[-1] + 1)):
         raise ThmasError(f"--ids {ids}: the C board program takes a contiguous range, e.g. 1-4")
     mc = cfg.modules
@@ -263,6 +266,8 @@ def socketcan_command(
             "--heartbeat", repr(mc.heartbeat)]  # fmt: skip
     if rig is not None:
         args += ["--progress", str(rig[0]), "--gateway", str(rig[1])]
+    if sync is not None:
+        args += ["--sync-period", repr(sync[0]), "--sync-spin", repr(sync[1])]
     return args + (["--autostart"] if mc.autostart else []) + (["--fd"] if cfg.can.fd else [])
 
 

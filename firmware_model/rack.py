@@ -576,19 +576,21 @@ def rack_process(
 
 @contextmanager
 def native_process(
-    cfg: Config, plant: Plant, sock: socket.socket, priority: int | None, *, linked: bool
-) -> Iterator[tuple[int, BoardsEvidence | None]]:
+    cfg: Config, plant: Plant, sock: socket.socket, priority: int | None, *, linked: bool,
+    sync: tuple[float, float] | None = None,
+) -> Iterator[tuple[int, BoardsEvidence | None]]:  # fmt: skip
     """Every board of ``cfg`` (driving ``plant``) in C as their own program
     (``firmware_model/c/host``: the core, nothing of Python between their frames) on ``sock``,
     one end of a socket pair whose other end is the gateway's, at SCHED_FIFO ``priority`` where
     permitted; yields the program's process id once the boards are powered on (boot-up sent)
     and, when ``linked`` (a rig whose gateway is this process), the evidence of their progress
-    (they keep time as :class:`ModuleRack` does in a rig; unlinked, as boards on a bus do).
+    (they keep time as :class:`ModuleRack` does in a rig; unlinked, as boards on a bus do);
+    ``sync``: in real time, the gateway's period and spin (:func:`socketcan_command`).
     They end when the gateway's end is closed."""
     ids = list(range(1, cfg.system.N + 1))
     progress, shared = RackProgress.in_file() if linked else (None, None)
     rig = None if shared is None else (shared, os.getpid())
-    command = socketcan_command(cfg, plant, ids, socket=sock.fileno(), rig=rig)
+    command = socketcan_command(cfg, plant, ids, socket=sock.fileno(), rig=rig, sync=sync)
     inherited = (sock.fileno(),) if shared is None else (sock.fileno(), shared)
     proc = subprocess.Popen(
         command, pass_fds=inherited, stdin=subprocess.DEVNULL,

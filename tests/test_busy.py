@@ -4,6 +4,7 @@ practice does it (and put back), a period that cannot carry its frames is refuse
 unchanged, and long runs keep their memory bounded."""
 
 import gc
+import math
 import os
 import socket
 import time
@@ -254,6 +255,22 @@ def test_a_real_time_step_waits_for_its_answers_until_a_fifth_of_the_period_is_l
     assert getattr(budget, "deadline", None) == 100.0 + 8 * period - 0.2 * period
 
 
+@pytest.mark.parametrize("period", [1e-3, 250e-6])
+def test_a_real_time_step_polls_for_its_answers_for_the_pacers_spin(period: float) -> None:
+    """For the pacer's spin after the frames went out the answers are polled for (a wait of
+    0), not slept for: a thread woken by a frame runs tens of microseconds after it came on
+    this kind of machine, as long as twelve answers take. Then the wait is to the deadline."""
+    clock = RealTime(period, RealtimeConfig(priority=None, lock_memory=False))
+    now = time.perf_counter()
+    clock.pacer.t0, clock.pacer.k = now + 100.0, 0  # (the deadline: 100 s from now, less guard)
+    polled = clock.budget(now + 50.0, 1, lambda: 0)  # (sent 50 s on: polled until then + spin)
+    assert polled.next_wait(10.0) == 0.0 and not polled.expired
+    assert getattr(polled, "polled", None) == now + 50.0 + clock.pacer.spin
+    waits = clock.budget(now - 1.0, 1, lambda: 0)  # (sent a second ago: its spin is over)
+    assert waits.next_wait(10.0) == 10.0
+    assert 99.0 < waits.next_wait(math.inf) <= 100.0 - clock.guard
+
+
 def test_realtime_thread_is_set_up_and_put_back() -> None:
     """SCHED_FIFO, mlockall and the frozen GC where permitted (said when not), all undone."""
     before = os.sched_getscheduler(0), gc.isenabled()
@@ -325,6 +342,9 @@ def test_realtime_c_boards_are_their_own_program_and_end_with_the_rig(
         assert r.rack is None and r.boards_pid is not None
         comm = Path(f"/proc/{r.boards_pid}/comm").read_text().strip()
         assert comm.startswith("thmas_board_soc"), comm
+        argv = Path(f"/proc/{r.boards_pid}/cmdline").read_text().split("\0")
+        i = argv.index("--sync-period")  # (they spin for each SYNC as the pacer for a step)
+        assert argv[i : i + 4] == ["--sync-period", "0.002", "--sync-spin", repr(200e-6)]
         assert r.gateway.fast is not None
         traj = r.gateway.run(200)
     assert r.gateway.liveness.alive == [1, 2, 3, 4] and traj.steps == 200

@@ -473,18 +473,18 @@ def test_a_whole_rig_frozen_twice_loses_nothing(tmp_path: Path, impl: str) -> No
 
 @contextmanager
 def native_rig(
-    pumps_data: dict[str, Any], gateway: int
+    pumps_data: dict[str, Any], gateway: int, sync: tuple[float, float] | None = None
 ) -> Iterator[tuple[PairBus, subprocess.Popen[str], RackProgress, list[str]]]:
     """The four C boards of ``pumps_data`` as their own program (0.2 s watchdog, autostart) in
-    a rig whose gateway is process ``gateway``, and this end of their socket pair; when the
-    block ends (the pair closed), what the program said of each module, in ``said``."""
+    a rig whose gateway is process ``gateway`` (``sync``: a real-time rig's period and spin),
+    and this end of their socket pair; when the block ends (the pair closed), what the program
+    said of each module, in ``said``."""
     pumps_data["modules"] = {"watchdog": 0.2, "autostart": True, "impl": "c"}
     cfg = config.parse(pumps_data)
     mine, theirs = pair()
     progress, shared = RackProgress.in_file()
-    cmd = socketcan_command(
-        cfg, plant_for(cfg), [1, 2, 3, 4], socket=theirs.fileno(), rig=(shared, gateway)
-    )
+    ids, rig = [1, 2, 3, 4], (shared, gateway)
+    cmd = socketcan_command(cfg, plant_for(cfg), ids, socket=theirs.fileno(), rig=rig, sync=sync)
     proc = subprocess.Popen(
         cmd, pass_fds=(theirs.fileno(), shared), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         text=True,
@@ -564,6 +564,33 @@ def test_c_boards_in_a_rig_report_progress_and_trip_only_when_the_gateway_halts(
         stand_in.kill()
         stand_in.wait()
     assert [line.endswith("watchdog trips 1") for line in said] == [True] * 4, said
+
+
+def test_c_boards_of_a_real_time_rig_answer_each_sync_early_late_or_on_time(
+    pumps_data: dict[str, Any],
+) -> None:
+    """In a real-time rig (``--sync-period``, ``--sync-spin``) the C boards spin for each SYNC
+    from the spin before it is due to the spin after: a SYNC in that window, one before it and
+    one after it (the gateway late, or a step skipped) are each answered by every board, and a
+    frame that is no SYNC is taken while they sleep until the window; no watchdog trips."""
+    period, spin = 0.05, 0.01
+    with native_rig(pumps_data, os.getpid(), sync=(period, spin)) as (bus, proc, _, said):
+        codec = Codec(4)
+        for frame in HELLO:
+            bus.send(codec.encode(frame))
+
+        def answered(k: int) -> Callable[[list[Any]], bool]:
+            return lambda got: _states(got, k) == {1, 2, 3, 4}
+
+        for k, after in enumerate((0.0, period, period - 3 * spin, period + 3 * spin, 0.0)):
+            time.sleep(after)  # (from the last SYNC's answers: the next is due a period on)
+            bus.send(codec.encode(Sync(0, k, 0b1111)))
+            _until(bus, codec, answered(k))
+        bus.send(codec.encode(Reference(12.0, 0, 4, 2)))  # (taken asleep: no SYNC is due)
+        bus.send(codec.encode(Sync(0, 5, 0b1111)))
+        _until(bus, codec, answered(5))
+        assert proc.poll() is None
+    assert [line.endswith("nmt 5 watchdog trips 0") for line in said] == [True] * 4, said
 
 
 @contextmanager

@@ -190,6 +190,14 @@ def test_the_socketcan_program_builds_and_says_what_it_needs() -> None:
         ("--progress", "x", "--gateway", "1"): "--progress x: not a descriptor",
         ("--progress", "0", "--gateway", "-5"): "--gateway -5: not a process id",
         ("--progress", "0", "--gateway", "1"): "--progress 0: no memory file of 5 doubles",
+        # a real-time rig's SYNC period and spin
+        ("--sync-period", "0.001"): "--sync-period and --sync-spin go together",
+        ("--sync-spin", "0.0002"): "--sync-period and --sync-spin go together",
+        ("--sync-period", "0.001", "--sync-spin", "0.0006"): "the spin at most half the period",
+        ("--sync-period", "1ms", "--sync-spin", "0.0002"): "--sync-period 1ms: not a time",
+        ("--sync-period", "nan", "--sync-spin", "0.0002"): "--sync-period nan: not a time",
+        ("--sync-period", "0.001", "--sync-spin", "-1"): "--sync-spin -1: not a time",
+        ("--sync-period", "2", "--sync-spin", "0.0002"): "--sync-period 2: not a time",
     }
     for extra, says in rig.items():
         wrong = subprocess.run(

@@ -27,8 +27,10 @@ from firmware_model.rack import (
     rig_boards,
 )
 from thmas_hil.algorithm.plant import Plant
+from thmas_hil.apps.clock import period_of
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
+from thmas_hil.apps.pacing import spin
 from thmas_hil.apps.realtime import below
 from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import BusError, ConfigError
@@ -136,6 +138,8 @@ def hil_rig(
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
     priority = below(rt.priority, 1) if mode == "realtime" else None
+    # ... and spinning for each SYNC when it is due, as the gateway's pacer for each step
+    sync = (period_of(cfg), spin(period_of(cfg))) if mode == "realtime" else None
     if log is not None and paired:
         raise BusError(
             "--log with the boards in a process of their own on a virtual bus: the trace "
@@ -144,8 +148,8 @@ def hil_rig(
     with ExitStack() as stack:
         handle, rack, pid, evidence = _attach_boards(
             stack, system, bus, modules=modules and boards, paired=paired, native=native,
-            log=log, priority=priority, linked=linked, stop=stop, filtered=filtered,
-            bus_kwargs=bus_kwargs,
+            log=log, priority=priority, sync=sync, linked=linked, stop=stop,
+            filtered=filtered, bus_kwargs=bus_kwargs,
         )  # fmt: skip
         if wrap is not None:
             handle = wrap(handle)
@@ -165,6 +169,7 @@ def _attach_boards(
     native: bool,
     log: Output | None,
     priority: int | None,
+    sync: tuple[float, float] | None,
     linked: bool,
     stop: Callable[[], bool],
     filtered: bool,
@@ -172,7 +177,8 @@ def _attach_boards(
 ) -> tuple[can.BusABC, ModuleRack | None, int | None, BoardsEvidence | None]:
     """The gateway's bus handle, the trace (``log``) and the emulated boards (``modules``: in
     a thread, in a process, or none): on a virtual bus a process reaches the gateway through a
-    socket pair, and ``native`` C boards there are their own program. Returns the handle, the
+    socket pair, and ``native`` C boards there are their own program (in real time spinning
+    for each SYNC of ``sync``: the period and spin). Returns the handle, the
     boards' rack (in a thread), their process and their evidence. (The boards set their handle
     up for CAN FD from their own settings.)"""
     codec = system.codec
@@ -194,9 +200,9 @@ def _attach_boards(
         return handle, None, None, None
     if native:
         assert isinstance(reach, socket.socket)
-        pid, evidence = stack.enter_context(
-            native_process(system.config, system.plant, reach, priority, linked=linked)
-        )
+        program = native_process(system.config, system.plant, reach, priority, linked=linked,
+                                 sync=sync)  # fmt: skip
+        pid, evidence = stack.enter_context(program)
         stack.callback(mine.shutdown, socket.SHUT_WR)  # (the boards end with it)
         return handle, None, pid, evidence
     boards = rack_spec(system.config, range(1, system.N + 1), system.plant)

@@ -3,15 +3,19 @@
  * gateway's loop makes it with its boards in a process of their own: one frame sent, N frames
  * back from the other process, nothing else done (no checks, no law, no Python). Both sides
  * at SCHED_FIFO (the boards one below) where permitted, memory locked, paced by
- * clock_nanosleep every period: what the gateway's send + collect could cost at best here.
+ * clock_nanosleep every period, and waiting as a real-time rig does (SPIN_US: the pacer's
+ * spin): the answers polled for, not slept for, for the spin after the frame went out, the
+ * boards spinning for each frame from the spin before it is due (a period after the last) to
+ * the spin after. What the gateway's send + collect could cost at best here.
  *
- *   pair_floor N STEPS PERIOD_US PRIORITY
+ *   pair_floor N STEPS PERIOD_US PRIORITY SPIN_US
  *
  * prints one line: "round trip p50 A us, p99 B us, max C us (N frames back, STEPS steps); O
  * overruns": an overrun is a step whose wake-up and round trip ended after the next step was due,
  * as the gateway's pacer counts them (the least a step of send + collect overruns here).
  */
 #define _GNU_SOURCE
+#include <poll.h>
 #include <sched.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -49,18 +53,29 @@ static double now_s(void)
     return seconds(t);
 }
 
+/* poll for up to `s` seconds, to the microsecond */
+static int poll_for(struct pollfd *p, double s)
+{
+    const long ns = (long)(s * 1e9);
+    const struct timespec t = {.tv_sec = ns / 1000000000L, .tv_nsec = ns % 1000000000L};
+    return ppoll(p, 1, &t, NULL);
+}
+
 int main(int argc, char **argv)
 {
-    if (argc != 5) {
-        fprintf(stderr, "usage: pair_floor N STEPS PERIOD_US PRIORITY\n");
+    if (argc != 6) {
+        fprintf(stderr, "usage: pair_floor N STEPS PERIOD_US PRIORITY SPIN_US\n");
         return 2;
     }
     int n = atoi(argv[1]), steps = atoi(argv[2]), period_us = atoi(argv[3]);
-    int priority = atoi(argv[4]);
-    if (n < 1 || n > 127 || steps < 1 || period_us < 10 || priority < 2 || priority > 99) {
-        fprintf(stderr, "pair_floor: N 1..127, STEPS >= 1, PERIOD_US >= 10, PRIORITY 2..99\n");
+    int priority = atoi(argv[4]), spin_us = atoi(argv[5]);
+    if (n < 1 || n > 127 || steps < 1 || period_us < 10 || priority < 2 || priority > 99 ||
+        spin_us < 0 || 2 * spin_us > period_us) {
+        fprintf(stderr, "pair_floor: N 1..127, STEPS >= 1, PERIOD_US >= 10, PRIORITY 2..99, "
+                        "SPIN_US 0..PERIOD_US / 2\n");
         return 2;
     }
+    const double spin = spin_us * 1e-6;
     int sv[2];
     if (socketpair(AF_UNIX, SOCK_SEQPACKET, 0, sv) != 0) {
         perror("pair_floor: socketpair");
@@ -71,7 +86,19 @@ int main(int argc, char **argv)
     if (boards == 0) { /* the boards: each frame in, N frames out, until the pair closes */
         close(sv[0]);
         realtime(priority - 1);
-        while (recv(sv[1], frame, sizeof frame, 0) > 0) {
+        for (double due = 0.0;;) {
+            struct pollfd p = {sv[1], POLLIN, 0};
+            if (due > 0.0 && spin > 0.0) { /* asleep until the spin before it, then spinning */
+                const double from = due - spin - now_s();
+                if (from <= 0.0 || poll_for(&p, from) == 0) {
+                    while (poll(&p, 1, 0) == 0 && now_s() < due + spin) {
+                    }
+                }
+            }
+            if (recv(sv[1], frame, sizeof frame, 0) <= 0) {
+                break;
+            }
+            due = now_s() + period_us * 1e-6;
             for (int i = 0; i < n; i++) {
                 if (send(sv[1], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
                     return 1;
@@ -104,8 +131,15 @@ int main(int argc, char **argv)
         if (send(sv[0], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
             return 1;
         }
-        for (int i = 0; i < n; i++) {
-            if (recv(sv[0], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
+        for (int i = 0; i < n; i++) { /* polled for until the spin after t0, then asleep */
+            ssize_t got;
+            while ((got = recv(sv[0], frame, sizeof frame, MSG_DONTWAIT)) < 0 &&
+                   now_s() < t0 + spin) {
+            }
+            if (got < 0) {
+                got = recv(sv[0], frame, sizeof frame, 0);
+            }
+            if (got != (ssize_t)sizeof frame) {
                 return 1;
             }
         }

@@ -104,17 +104,20 @@ class ChargedBudget:
 
 
 class DeadlineBudget:
-    """Real time's budget: until a deadline (:meth:`RealTime.budget`), by the wall clock."""
+    """Real time's budget: until a deadline (:meth:`RealTime.budget`), by the wall clock;
+    until ``polled`` the answers are polled for, not waited for asleep."""
 
-    def __init__(self, deadline: float) -> None:
+    def __init__(self, deadline: float, polled: float = -math.inf) -> None:
         self.deadline = deadline
+        self.polled = polled
 
     @property
     def expired(self) -> bool:
         return time.perf_counter() >= self.deadline
 
     def next_wait(self, cap: float) -> float:
-        return max(min(self.deadline - time.perf_counter(), cap), 0.0)
+        now = time.perf_counter()
+        return 0.0 if now < self.polled else max(min(self.deadline - now, cap), 0.0)
 
     def waited(self, asked: float, elapsed: float) -> None:
         pass
@@ -255,8 +258,10 @@ class RealTime:
         return min(M, max(1, math.ceil(AHEAD / self.pacer.period - 1e-9)))
 
     def budget(self, sent_at: float, syncs: int, heard: Callable[[], int]) -> Budget:
-        """Until :attr:`guard` before the next step is due (now, if that has passed)."""
-        return DeadlineBudget(self.pacer.deadline() - self.guard)
+        """Until :attr:`guard` before the next step is due (now, if that has passed); for the
+        pacer's spin after ``sent_at`` the answers are polled for (a thread woken by a frame
+        runs tens of microseconds after it came here, as long as twelve answers take)."""
+        return DeadlineBudget(self.pacer.deadline() - self.guard, sent_at + self.pacer.spin)
 
     def report(self) -> TimingReport:
         """Start error, loop time per step and overruns."""
@@ -290,5 +295,10 @@ def clock_for(
         return Lockstep(gw.step_timeout, cfg.modules.watchdog / 4, boards)
     key = "gateway.period" if gw.period else "system.Ts"
     configured = BitRates(cfg.can.bitrate, cfg.can.data_bitrate)
-    return RealTime.checked(gw.period or cfg.system.Ts, key, gw.realtime, codec, cfg.system.N,
-                            rates, configured, trip)  # fmt: skip
+    return RealTime.checked(period_of(cfg), key, gw.realtime, codec, cfg.system.N, rates,
+                            configured, trip)  # fmt: skip
+
+
+def period_of(cfg: Config) -> float:
+    """The real-time period of ``cfg``'s gateway (s): ``gateway.period``, else ``system.Ts``."""
+    return cfg.gateway.period or cfg.system.Ts

@@ -30,6 +30,12 @@ KEEP = 1 << 17
 PHASES = ("leader", "send", "collect", "hand-off")
 
 
+def spin(period: float) -> float:
+    """How much of a wait for a step (or for what a step sends) is spent spinning at
+    ``period`` (s): :data:`SPIN`, at most :data:`SPIN_SHARE` of the period."""
+    return min(SPIN, SPIN_SHARE * period)
+
+
 @dataclass(frozen=True)
 class Spread:
     """p50 / p99 / max of a time (s)."""
@@ -175,7 +181,7 @@ class Pacer:
     @property
     def spin(self) -> float:
         """How much of each wait is spent spinning (s)."""
-        return min(SPIN, SPIN_SHARE * self.period)
+        return spin(self.period)
 
     def tidy(self, now: float) -> bool:
         """The housekeeping, if there is time for it before the next step (``now``: the

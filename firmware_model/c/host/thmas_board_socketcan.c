@@ -10,6 +10,7 @@
  *       [--i-ac A --omega W --ts T --phase P --scale S]   (MMC: w(k) = (w + A sin(W k T + P)) S)
  *       [--duration S]
  *       [--progress FD --gateway PID]   (in a rig: see below)
+ *       [--sync-period P --sync-spin S]   (in a real-time rig: see below)
  *
  * The plant is eq. (2): x(k+1) = x(k) + |w(k)| applied, as thmas_hil/algorithm/plant.py.
  * Boards on one socket hear each other as separate nodes would (their frames are handed to
@@ -21,7 +22,14 @@
  * there, and their time leaves out this program's own stalls and the silences of a gateway
  * that has not halted; a SYNC that a later one of the next step waiting in the same queue
  * supersedes is skipped.
+ *
+ * In a real-time rig (--sync-period: the gateway's period, --sync-spin: its pacer's spin) the
+ * boards expect each next SYNC a period after the last one came, and from the spin before it
+ * is due to the spin after, they wait for it spinning, as the pacer waits for a step, not
+ * asleep: a process that sleeps until a frame comes runs tens of microseconds after it here (a
+ * board's interrupt, a few), and the gateway's step waits that long for every answer.
  */
+#define _GNU_SOURCE /* ppoll */
 #include <errno.h>
 #include <linux/can.h>
 #include <linux/can/raw.h>
@@ -70,6 +78,9 @@ static volatile double *progress;
 static long gateway = -1;
 static double excused, accounted, asked, max_age;
 static double epoch; /* the boards' time 0 (monotonic s) */
+/* in a real-time rig: the SYNCs' period, the spin around each, when the next is due (0: none
+   came yet) */
+static double sync_period, sync_spin, sync_due;
 
 static double now_s(void)
 {
@@ -253,6 +264,39 @@ static int take_frame(thmas_frame_t *f)
     return 1;
 }
 
+/* whether a frame is there within `wait` s (asleep until one comes, to the microsecond) */
+static bool sleep_for(struct pollfd *pfd, double wait)
+{
+    const long ns = (long)(wait * 1e9);
+    const struct timespec t = {.tv_sec = ns / 1000000000L, .tv_nsec = ns % 1000000000L};
+    return ppoll(pfd, 1, &t, NULL) > 0;
+}
+
+/* whether a frame is there by `until` (monotonic s), looked for without sleeping */
+static bool spin_until(struct pollfd *pfd, double until)
+{
+    do {
+        if (poll(pfd, 1, 0) > 0) {
+            return true;
+        }
+    } while (now_s() < until);
+    return false;
+}
+
+/* the wait for the next frame, from `now`: spinning while a SYNC is due (sync_due within the
+   spin), else asleep up to TICK, and no longer than until the spin before the next SYNC */
+static bool wait_frame(struct pollfd *pfd, double now)
+{
+    if (sync_due > 0.0 && now >= sync_due - sync_spin && now < sync_due + sync_spin) {
+        return spin_until(pfd, sync_due + sync_spin);
+    }
+    double wait = TICK;
+    if (sync_due > 0.0 && now < sync_due - sync_spin) {
+        wait = fmin(wait, sync_due - sync_spin - now);
+    }
+    return sleep_for(pfd, wait);
+}
+
 static int parse_list(const char *text, double *out, int max)
 {
     int n = 0;
@@ -312,7 +356,7 @@ static void usage(void)
                     "--x0 X1,X2,... "
                     "--w W [--offset O] [--watchdog S] [--heartbeat S] [--autostart] [--fd] "
                     "[--i-ac A --omega W --ts T --phase P --scale S] [--duration S] "
-                    "[--progress FD --gateway PID]\n");
+                    "[--progress FD --gateway PID] [--sync-period P --sync-spin S]\n");
 }
 
 int main(int argc, char **argv)
@@ -372,6 +416,15 @@ int main(int argc, char **argv)
         else if (!strcmp(a, "--phase")) gain.phase = strtod(v, NULL);
         else if (!strcmp(a, "--scale")) gain.scale = strtod(v, NULL);
         else if (!strcmp(a, "--duration")) duration = strtod(v, NULL);
+        else if (!strcmp(a, "--sync-period") || !strcmp(a, "--sync-spin")) {
+            char *end;
+            double value = strtod(v, &end);
+            if (*v == '\0' || *end != '\0' || !(value > 0.0 && value <= 1.0)) {
+                fprintf(stderr, "thmas_board_socketcan: %s %s: not a time in (0, 1] s\n", a, v);
+                return 2;
+            }
+            *(a[7] == 'p' ? &sync_period : &sync_spin) = value;
+        }
         else {
             fprintf(stderr, "thmas_board_socketcan: unknown option %s\n", a);
             usage();
@@ -384,6 +437,11 @@ int main(int argc, char **argv)
                         "within 1..N, "
                         "--x0 with N values, --offset with N + offset <= 127 (CANopen "
                         "node-IDs)\n");
+        return 2;
+    }
+    if ((sync_period > 0.0) != (sync_spin > 0.0) || sync_spin > sync_period / 2.0) {
+        fprintf(stderr, "thmas_board_socketcan: --sync-period and --sync-spin go together, the "
+                        "spin at most half the period\n");
         return 2;
     }
     if ((progress_fd < 0) != (gateway < 0)) {
@@ -457,7 +515,9 @@ int main(int argc, char **argv)
         unsigned got = 0;
         struct pollfd pfd = {sock, POLLIN, 0};
         asked = TICK; /* a wait this long is no stall of our own */
-        if (poll(&pfd, 1, (int)(TICK * 1000.0)) > 0) {
+        double came = 0.0;
+        if (wait_frame(&pfd, began)) {
+            came = now_s();
             drained = false;
             for (unsigned taken = 0; taken < most; taken++) {
                 double t = now_s();
@@ -476,11 +536,14 @@ int main(int argc, char **argv)
         }
         double at = boards_time();
         unsigned syncs = 0; /* (those superseded count as handled, as far as the gateway goes) */
+        for (unsigned i = 0; i < got; i++) {
+            syncs += batch[i].id == THMAS_SYNC_FRAME_ID + offset;
+        }
         if (progress != NULL) {
-            for (unsigned i = 0; i < got; i++) {
-                syncs += batch[i].id == THMAS_SYNC_FRAME_ID + offset;
-            }
             supersede(batch, &got, syncs, n_segments);
+        }
+        if (syncs > 0u && sync_period > 0.0) {
+            sync_due = came + sync_period;
         }
         for (unsigned i = 0; i < got; i++) {
             deliver(&batch[i], 0, at);

@@ -124,8 +124,9 @@ static bool send_plan(thmas_loop_t *loop)
 }
 
 /* Listener.collect with the real-time clock's DeadlineBudget (keepalive: none): takes in C
-   until every live module answered (then a grace for the lost), or the deadline; once it
-   passed, the frames already received are still taken (2N + 16 of them at most) */
+   until every live module answered (then a grace for the lost), or the deadline, polling
+   without a wait for the pacer's spin after the frames went out; once the deadline passed,
+   the frames already received are still taken (2N + 16 of them at most) */
 static thmas_step_why_t answers(thmas_loop_t *loop)
 {
     thmas_gateway_t *io = loop->io;
@@ -149,7 +150,7 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
                 break;
             }
             loop->overdue--;
-        } else {
+        } else if (thmas_loop_now() >= loop->sent_at + loop->spin) { /* (else polled for) */
             const double w = loop->deadline - thmas_loop_now();
             wait = w > 0.0 ? w : 0.0;
         }
