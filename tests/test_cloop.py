@@ -174,12 +174,12 @@ def test_a_clean_step_is_c_s_alone() -> None:
         for k in range(8):
             side.step(beats + [pack(boards.state(m, k)) for m in range(1, n + 1)])
         assert side.gw.liveness.alive == list(range(1, n + 1))
-        assert side.gw.guard.version == n  # only each module's first STATE was the Python path's
+        assert side.gw.guard.version == 0  # no STATE was the Python path's, nor any first one
         assert side.gw.answers == 8 * n
         assert side.gw.guard.accepted == 2 * 8 * n and side.gw.counters.rx_frames == 2 * 8 * n
         loop = side.gw.loop
-        # (boundaries too; at k = 0 each first STATE came back: the alive counter is learnt,
-        # and each first heartbeat: the module's NMT state is)
+        # (boundaries too; at k = 0 each first heartbeat came back: the module's NMT state is
+        # learnt)
         assert loop is not None and (loop.began, loop.whole) == (8, 7)
         assert loop.ended["a frame or error for Python"] == 1
         assert {loop.ended[f"frame 0x{0x700 + m:03X} handed back"] for m in range(1, n + 1)} == {1}
@@ -199,7 +199,7 @@ def test_the_c_step_waits_for_the_answers_as_the_python_step_does() -> None:
         side.step([pack(boards.state(m, 0)) for m in range(1, n + 1)])
         side.step([pack(boards.state(m, 1)) for m in (1, 3)])  # (module 2 silent: waited for)
         loop, clock = side.gw.loop, side.gw.clock
-        assert loop is not None and isinstance(clock, RealTime) and loop.whole == 1
+        assert loop is not None and isinstance(clock, RealTime) and loop.whole == 2
         c = loop._c
         assert c.k == 2 and c.guard == clock.guard == 0.2 * clock.pacer.period
         assert c.deadline == max(c.t0 + c.k * c.period - c.guard, c.began)
@@ -386,13 +386,10 @@ def test_a_stretch_runs_past_a_boundary_decided_ahead() -> None:
         assert loop is not None
         handed: list[Any] = []
         c.gw._steps(steps, handed.append)  # (one stretch: from k = 2 past 4, up to 8)
-        # (k = 0 came back: its STATEs learnt; steps 0, 1, then one stretch)
-        assert c.gw.k == 8 and loop.whole == 1 + 6 and loop.stretches == 3
-        # why each stretch ended: k = 0 for its STATEs, the first of each module's (the Python
-        # path learns their alive counters), k = 1 when its one step was done, then boundary 8
-        assert loop.ended == {"a frame or error for Python": 1, "paused": 1, "boundary": 1} | {
-            f"frame 0x{0x180 + m:03X} handed back": 1 for m in range(1, n + 1)
-        }
+        # (steps 0 and 1 whole in C, each module's first STATE too; then one stretch)
+        assert c.gw.k == 8 and loop.whole == 2 + 6 and loop.stretches == 3
+        # why each stretch ended: k = 0 and 1 when their one step was done, then boundary 8
+        assert loop.ended == {"paused": 2, "boundary": 1}
         for steps_handed in handed:
             c.gw._deliver(steps_handed)  # (which decides boundary 8)
         for k in range(8, steps):

@@ -182,19 +182,20 @@ def test_the_c_receive_path_takes_what_the_python_path_takes(
 
 
 def test_the_c_path_takes_the_common_case_itself() -> None:
-    """A clean step goes through C alone (none handed back), and the gateway's view is the
-    Python path's."""
+    """A clean step goes through C alone (none handed back, the first STATE of each module
+    too: its alive tracking's first), and the gateway's view is the Python path's."""
     n = 12
     codec = Codec(n, 0)
     py, c = Side(codec, n, fast=False), Side(codec, n, fast=True)
     boards = Boards(codec, n, random.Random(1))
+    back = handed_back(c)
     try:
         for k in range(3):
             frames = [pack(boards.state(m, k)) for m in range(1, n + 1)]
             assert c.step(k, frames) == py.step(k, frames) == set(range(1, n + 1))
         assert c.seen() == py.seen()
-        assert c.guard.accepted == 3 * n
-        assert c.guard.version == n  # the first STATE of each module: the Python path's
+        assert c.guard.accepted == 3 * n and c.guard.alive_gaps == py.guard.alive_gaps == 0
+        assert back == [] and c.guard.version == 0 < py.guard.version
     finally:
         py.close()
         c.close()
@@ -242,8 +243,7 @@ def test_heartbeats_that_change_nothing_are_taken_in_c() -> None:
             assert c.step(k, beats + frames) == py.step(k, beats + frames) == set(range(1, 5))
             assert c.seen() == py.seen(), f"k = {k}"
             assert c.sent() == py.sent(), f"k = {k}"  # (k = 2: NMT START to module 2)
-            # (k = 0: the first STATE of each module too: its alive tracking begins)
-            first = [0x701, 0x702, 0x703, 0x704, 0x181, 0x182, 0x183, 0x184]
+            first = [0x701, 0x702, 0x703, 0x704]  # (the STATEs after them: taken in C)
             assert in_python == {0: first, 2: [0x702], 3: [0x702]}.get(k, []), f"k = {k}"
         assert c.guard.accepted == 5 * n + 5 * n
         assert c.counters.rx_frames == 10 * n
@@ -267,8 +267,8 @@ def test_a_state_whose_alive_counter_skips_a_few_is_taken_in_c() -> None:
             in_python.clear()
             assert c.step(k, frames) == py.step(k, frames), f"k = {k}"
             assert c.seen() == py.seen(), f"k = {k}"
-            # (k = 0: each module's first; k = 4: a gap of 9 is stale, and the next resyncs)
-            assert len(in_python) == (n if k in (0, 4, 5) else 0), f"k = {k}"
+            # (k = 4: a gap of 9 is stale, and the next resyncs)
+            assert len(in_python) == (n if k in (4, 5) else 0), f"k = {k}"
         assert c.guard.alive_gaps == (2 + 7) * n
     finally:
         py.close()
@@ -293,7 +293,7 @@ def test_stale_states_whose_rejection_says_nothing_are_rejected_in_c() -> None:
             assert c.step(k, frames) == py.step(k, frames) == set(range(1, n + 1))
             assert c.seen() == py.seen(), f"k = {k}"
             stale_in_python = {0: 0, 1: 1, M: n, 2 * M: n}.get(k, 0)
-            assert len(in_python) == stale_in_python + (n if k == 0 else 0), f"k = {k}"
+            assert len(in_python) == stale_in_python, f"k = {k}"
         assert c.guard.counts[RejectReason.STALE_STEP] == 2 * M * n
         assert c.counters.stale_states == 2 * M * n
         assert c.listener.fast is not None and c.listener.fast._g.stale_total == 2 * M * n - 9

@@ -95,13 +95,16 @@ static uint16_t state_decoded(const thmas_gateway_t *l, const uint8_t *raw, uint
 
 /* how far a decoded STATE of `module`, taken here as its answer, moves the alive counter on
    (0: it is not taken here): RxGuard.check's checks (the step; on by 1 .. MAX_ALIVE_GAP, no
-   resynchronisation pending) and Roster.on_state's (operational) */
+   resynchronisation pending; the first since the tracking started again counts as on by 1)
+   and Roster.on_state's (operational) */
 static uint32_t state_taken(const thmas_gateway_t *l, uint16_t module,
                             const struct thmas_state_t *s, uint16_t k_wire)
 {
-    if (s->k != k_wire || !s->operational || l->last[module] == THMAS_LISTEN_NONE ||
-        l->candidate[module] != THMAS_LISTEN_NONE) {
+    if (s->k != k_wire || !s->operational || l->candidate[module] != THMAS_LISTEN_NONE) {
         return 0u;
+    }
+    if (l->last[module] == THMAS_LISTEN_NONE) {
+        return 1u; /* (no gap to count: RxGuard.check takes it as the tracking's first) */
     }
     const uint32_t on = (s->alive + THMAS_ALIVE_MODULO - l->last[module]) % THMAS_ALIVE_MODULO;
     return on <= MAX_ALIVE_GAP ? on : 0u;

@@ -6,7 +6,8 @@
  * of the step in progress that passes every check of RxGuard.accept (format, ID, length, E2E
  * CRC, DBC ranges, finite x, the step) and whose alive counter is on from its last one by one
  * or by a gap that the guard takes (at most MAX_ALIVE_GAP, no pending resynchronisation: the
- * counts skipped are counted), from an operational module. Its effect is
+ * counts skipped are counted), or is the first since its tracking started again (a module
+ * back, or booted), from an operational module. Its effect is
  * the Python path's: x_i and the input applied written into the roster's arrays, the module
  * answered. So is a module's heartbeat saying operational when the roster has it operational
  * (CiA 301's, every heartbeat time: the Python path's only effect is to count it accepted).
@@ -14,7 +15,7 @@
  * that passes every check of codec.decode (an answer that came after its step's time): the
  * Python path rejects it as stale, counted and kept in the guard's history, which C logs.
  * Every other frame (another kind, a rejected or unusual STATE, a heartbeat that changes the
- * module's NMT state, a frame of a module whose counter tracking starts again) is handed back,
+ * module's NMT state) is handed back,
  * unread, in arrival order, for the Python path to take as it takes every frame: the
  * reference stays one, and C only ever does what it would have done.
  *
