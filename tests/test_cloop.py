@@ -402,6 +402,55 @@ def test_a_stretch_runs_past_a_boundary_decided_ahead() -> None:
             side.close()
 
 
+@pytest.mark.parametrize("silent", [(2,), (1, 2, 3, 4)])
+def test_a_module_lost_and_back_in_a_stretch_is_c_s(silent: tuple[int, ...]) -> None:
+    """Modules that went silent are lost (three steps), and once they answer again (two) they
+    are back, in the middle of a stretch: C takes both as the Python gateway does (their
+    events, nobody to schedule while all are lost, the leader scheduling over the modules
+    alive from the next step on, the alive tracking of those back starting again: module 2's
+    first STATE then, its counter on by 12, is taken), and the stretch goes on, nothing handed
+    back (fails when C comes back for them, forgets no counter, or keeps the leader's
+    followers as they were)."""
+    n = 4
+    sides = [Side(_config(n, False, impl, 5, 12)) for impl in ("python", "c")]
+    py, c = sides
+    boards = Boards(c.gw.codec, n, random.Random(5))
+    heard = [m for m in range(1, n + 1) if m not in silent]
+    answers = [[pack(boards.state(m, k)) for m in heard] for k in range(3)]
+    for k in range(3, 8):  # (the silent ones first: the live ones' answers end the step)
+        back = [pack(boards.state(m, k, jump=12 if (k, m) == (5, 2) else 1)) for m in silent]
+        answers.append(back + [pack(boards.state(m, k)) for m in heard])
+    try:
+        for k in range(8):
+            py.step(answers[k])
+        for k in range(3):  # (module 2 waited for, then lost after step 2)
+            c.step(answers[k])
+        for k in range(3, 8):
+            for d in answers[k]:
+                c.feed.send(d)
+        loop = c.gw.loop
+        assert loop is not None
+        handed: list[Any] = []
+        c.gw._steps(12, handed.append)  # (one stretch: from k = 3 past 4, to boundary 8)
+        for steps_handed in handed:
+            c.gw._deliver(steps_handed)
+        assert c.gw.k == 8 and loop.whole == 3 + 5
+        assert loop.ended == {"paused": 3, "boundary": 1}
+        changes = [(e.k, e.kind) for e in py.gw.events if e.kind.startswith(("module_", "no_"))]
+        nobody = [(3, "no_module_alive")] if len(silent) == n else []
+        assert changes == [(2, "module_lost")] * len(silent) + nobody + [
+            (4, "module_rejoined")
+        ] * len(silent)
+        assert c.sent() == py.sent()
+        assert c.seen() == py.seen()
+        assert c.gw.liveness.alive == [1, 2, 3, 4] and c.gw.leader.available == (0, 1, 2, 3)
+        assert not c.gw.guard.counts
+    finally:
+        for side in sides:
+            side.finish()
+            side.close()
+
+
 @pytest.mark.parametrize("how", ["stop", "signal"])
 def test_a_run_in_c_comes_back_for_a_stop_or_a_signal(how: str) -> None:
     """A run in C with nothing to come back for (the modules silent, lost at once: each step
@@ -488,7 +537,7 @@ def test_the_reader_delivers_a_stretch_s_steps_alone() -> None:
         ("rx_frames", "tx_frames", "stale_states", "rejected", "late_steps", "overruns",
          "loop_us", "start_error_us"), 0,
     )  # fmt: skip
-    reader.follow(Handed(ring, 0, 0, (1, 2, 3, 4), counters, 1e-3, stretch=1))  # type: ignore[arg-type]
+    reader.follow(Handed(ring, 0, 0, counters, 1e-3, stretch=1))  # type: ignore[arg-type]
     reader.ended(10)
     reader.close()
     reader.check()

@@ -152,6 +152,10 @@ class CLeader:
             raise SchedulerError(f"followers {list(available)}: not all of 0..{self._n - 1}")
         self._available = available
 
+    def took_available(self) -> None:
+        """The followers available as a loop in C set them (thmas_leader_available)."""
+        self._available = tuple(self._c.av[: self._c.n_av])
+
     def _decision(self, decision: Decision | None) -> "ctypes._Pointer[DecisionStruct] | None":
         if decision is None:
             return None

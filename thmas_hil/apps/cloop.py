@@ -6,8 +6,10 @@ step, the wait for the period, REF / GAIN / SYNC and the answers, and its record
 (the hand-off) that :class:`Handed` turns into telemetry, on that thread, while C goes on. The
 Python objects' state is mirrored in and out around the stretch. Whatever is not the common
 case comes back to the Python path at the point of the step where it arises (a frame to send
-with retries, a frame to decide, a module lost or back), so each step is the one the Python
-path would have run: tests/test_cloop.py proves them equal frame for frame.
+with retries, a frame to decide), so each step is the one the Python path would have run; a
+module lost or back is C's (the liveness, the leader's followers, the alive tracking), its
+events said after the stretch in the order of the steps: tests/test_cloop.py proves them
+equal frame for frame.
 """
 
 import ctypes
@@ -17,7 +19,7 @@ import signal
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cache
 
@@ -52,8 +54,8 @@ class _Record(ctypes.Structure):
         ("stale", _u32), ("clipped", ctypes.c_uint8), ("late_step", ctypes.c_uint8),
         ("n_active", _u16),
         ("active", ctypes.c_uint8 * _MODULES), ("answered", ctypes.c_uint64 * 2),
-        ("x", _f64 * _MODULES), ("n_prev", ctypes.c_int8 * _MODULES),
-        ("stretch", ctypes.c_uint64),
+        ("alive", ctypes.c_uint64 * 2), ("x", _f64 * _MODULES),
+        ("n_prev", ctypes.c_int8 * _MODULES), ("stretch", ctypes.c_uint64),
     ]  # fmt: skip
 
 
@@ -63,11 +65,20 @@ RECORDS = 4096
 
 class _Said(ctypes.Structure):
     _fields_ = [("k", ctypes.c_int64), ("ctx_sigma", _i32), ("sigma", _i32),
-                ("clipped", ctypes.c_bool)]  # fmt: skip
+                ("clipped", ctypes.c_bool), ("nobody", ctypes.c_bool)]  # fmt: skip
 
 
 #: what a stretch says to Roster.say_schedule at most (THMAS_SAID)
 SAID = 64
+
+
+class _Changed(ctypes.Structure):
+    _fields_ = [("k", ctypes.c_int64), ("lost", ctypes.c_uint64 * 2),
+                ("back", ctypes.c_uint64 * 2)]  # fmt: skip
+
+
+#: the modules lost or back a stretch logs at most (THMAS_CHANGED)
+CHANGED = 64
 
 
 class _Ring(ctypes.Structure):
@@ -99,6 +110,8 @@ class _Loop(ctypes.Structure):
         ("malformed_done", _u32), ("late_steps", _u32),
         ("touched", ctypes.c_uint64 * 2),
         ("said", _Said * SAID), ("n_said", _u32), ("last_clipped", ctypes.c_bool),
+        ("last_nobody", ctypes.c_bool), ("nobody", ctypes.c_bool),
+        ("changed", _Changed * CHANGED), ("n_changed", _u32),
     ]  # fmt: skip
 
 
@@ -106,7 +119,7 @@ class _Loop(ctypes.Structure):
 DONE, SEND, BACK, ALIVE, PAUSE = range(5)
 #: what a step that came back part-way was back for (:attr:`CLoop.ended`)
 _CAME_BACK = {SEND: "a frame the socket did not take", BACK: "a frame or error for Python",
-              ALIVE: "a module lost or back"}  # fmt: skip
+              ALIVE: "a module lost or back, the stretch's log full"}  # fmt: skip
 _PLAN_REF, _PLAN_GAIN = 1, 2
 
 
@@ -131,7 +144,7 @@ def _lib() -> ctypes.CDLL:
     return lib
 
 
-def _modules(words: "ctypes.Array[ctypes.c_uint64]") -> set[int]:
+def _modules(words: "Sequence[int] | ctypes.Array[ctypes.c_uint64]") -> set[int]:
     out = set()
     for w in range(2):
         bits = int(words[w])
@@ -164,15 +177,15 @@ Delivered = tuple[StepTelemetry, float, float, tuple[float, ...]]
 
 class Handed:
     """Steps done in C, as their records in the hand-off hold them (``count`` from ``start``),
-    with what their telemetry takes that stayed as it was while they ran: the modules alive,
-    the counters before the first (and the guard's rejections) and the period."""
+    with what their telemetry takes that stayed as it was while they ran: the counters before
+    the first (and the guard's rejections) and the period."""
 
     def __init__(
-        self, loop: "CLoop", start: int, count: int, alive: tuple[int, ...],
-        counters: dict[str, int], period: float, stretch: int = 0,
+        self, loop: "CLoop", start: int, count: int, counters: dict[str, int], period: float,
+        stretch: int = 0,
     ) -> None:  # fmt: skip
         self.loop, self.start, self.count = loop, start, count
-        self.alive, self.counters, self.period = alive, counters, period
+        self.counters, self.period = counters, period
         #: the stretch they are of (the C loop's count of its calls)
         self.stretch = stretch
         #: the counters before the step after these (once they are delivered)
@@ -181,7 +194,7 @@ class Handed:
     def then(self, count: int) -> "Handed":
         """The ``count`` steps handed off after these (delivered first), in the same stretch."""
         start = (self.start + self.count) & 0xFFFFFFFF
-        return Handed(self.loop, start, count, self.alive, self.after, self.period, self.stretch)
+        return Handed(self.loop, start, count, self.after, self.period, self.stretch)
 
     def __iter__(self) -> Iterator["Delivered"]:
         """Each step's telemetry (Gateway._telemetry's), how late it began, its loop time and
@@ -211,6 +224,8 @@ class Handed:
         loop_us = np.where(before < 0, c0["loop_us"], np.round(loop_s * 1e6)[before]).tolist()
         start_us = np.where(before < 0, c0["start_error_us"], np.round(late * 1e6)[before])
         ks, sigmas = r["k"].tolist(), r["sigma"].tolist()
+        words = r["alive"].tolist()  # (the modules alive after each step: a tuple per change)
+        alive = {w: tuple(sorted(_modules(w))) for w in set(map(tuple, words))}
         if self.count:
             self.after = c0 | {
                 "rx_frames": rx[-1], "tx_frames": tx[-1], "stale_states": stales[-1],
@@ -227,7 +242,7 @@ class Handed:
                              "start_error_us": int(start_us[j])}  # fmt: skip
             yield StepTelemetry(
                 k=k, m=k // M, sigma=sigmas[j], x_leader=float(r["x_leader_heard"][j]), x=xj,
-                n_prev=n_prev[j], active=tuple(active.tolist()), alive=self.alive,
+                n_prev=n_prev[j], active=tuple(active.tolist()), alive=alive[tuple(words[j])],
                 wall=wall, counters=counters,
             ), float(late[j]), float(loop_s[j]), tuple(phases[j])  # fmt: skip
 
@@ -241,7 +256,8 @@ class Stretch:
     k: int
 
 
-Say = Callable[[int, bool, int, int], None]
+Say = Callable[[int, bool, bool, int, int], None]
+Changed = Callable[[int, list[int], list[int]], None]
 Hand = Callable[[Iterable[Delivered]], object]
 
 
@@ -448,6 +464,7 @@ class CLoop:
         #: called back, or a step that came back part-way (why, and the frame handed back)
         self.ended: Counter[str] = Counter()
         self._c_sent: int | None = None  # (this step's frames C sent, when Python sent some)
+        self._changes_said = 0  # (the modules lost or back C logged, said so far)
 
     @property
     def dropped(self) -> int:
@@ -484,16 +501,18 @@ class CLoop:
             fill_decision(self._c.decision, decision)
 
     def run(
-        self, k: int, decision: Decision | None, steps: int, say: Say, hand: Hand,
-        reader: "Reader | None" = None,
+        self, k: int, decision: Decision | None, steps: int, say: Say, changed: Changed,
+        hand: Hand, reader: "Reader | None" = None,
     ) -> Stretch:  # fmt: skip
         """Steps from k on in C, at most ``steps`` and not past a period boundary whose
         decision was not offered (:meth:`offer`) nor once called back (:meth:`call_back`),
-        ``decision`` the higher layer's when k = mM; ``say(k, clipped, sigma, scheduled)``
-        (Roster.say_schedule) for each step C began, where the Python path says it; the
-        steps done in C to ``hand`` (one :class:`Handed`, if any), before the step that came
-        back is finished; or, with a ``reader``, to it as they are handed off
-        (:meth:`Reader.follow`: a stretch may be longer than the ring)."""
+        ``decision`` the higher layer's when k = mM; ``say(k, nobody, clipped, sigma,
+        scheduled)`` (Roster.say_schedule) for each step C began, where the Python path says
+        it, and ``changed(k, lost, back)`` (Gateway._changed) after each step's answers that
+        C found a module lost or back in, in their order; the steps done in C to ``hand``
+        (one :class:`Handed`, if any), before the step that came back is finished; or, with a
+        ``reader``, to it as they are handed off (:meth:`Reader.follow`: a stretch may be
+        longer than the ring)."""
         c, out = self._c, self.out
         pacer = self.clock.pacer
         assert pacer.k == k, f"the pacer is at {pacer.k}, the step at {k}"
@@ -509,16 +528,17 @@ class CLoop:
         self.fast.mirror()
         self._stale_counted()
         self._c_sent = None
-        alive = tuple(i + 1 for i in self.leader.available)
         base = self.counters.as_dict() | {"rejected": self.listener.guard.rejected}
         start, c.done = self._ring.head, 0
         why, ran = PAUSE, None
         following = reader is not None  # (until the reader is told where the stretch ended)
         if reader is not None:
             stretch = (c.stretch + 1) & 0xFFFFFFFF  # (the one it begins)
-            reader.follow(Handed(self, start, 0, alive, base, c.period, stretch))
+            reader.follow(Handed(self, start, 0, base, c.period, stretch))
+        self._changes_said = 0  # (C's log of them begins again)
         try:
             why = self._lib.thmas_loop_run(self._p, self._pr, steps)
+            self.leader.took_available()  # (C's, as the modules lost or back left them)
             if reader is not None:  # (before the step in progress: delivered even if it halts)
                 reader.ended(self.head)
                 following = False
@@ -529,18 +549,17 @@ class CLoop:
             count = (self._ring.head - start) & 0xFFFFFFFF
             if count < done:  # (the reader fell behind: said in the verdict)
                 self.counters.handoff_dropped = self.dropped
-            for e in c.said[: c.n_said]:  # (the first step's schedule, and its changes)
-                say(e.k, e.clipped, e.ctx_sigma, e.sigma)
+            self._said(say, changed, c.said[: c.n_said])
             self.counters.late_steps += c.late_steps  # (Gateway._timed's, of the steps C did)
             if count:
                 last = self.records[(start + count - 1) % RECORDS]
                 self.counters.loop_us = round((last["handed"] - last["began"]) * 1e6)
                 self.counters.start_error_us = round(float(last["late"]) * 1e6)
             if count and reader is None:  # (likewise)
-                hand(Handed(self, start, count, alive, base, c.period))
+                hand(Handed(self, start, count, base, c.period))
             if why != PAUSE:
                 self.ended[_CAME_BACK[why]] += 1
-                ran = self._finish(k + done, why, say)
+                ran = self._finish(k + done, why, say, changed)
             else:
                 self.ended["boundary" if (k + done) % self.M == 0 else "paused"] += 1
         finally:  # (a halt on a frame taken in Python ends the step: what C did is counted)
@@ -568,12 +587,29 @@ class CLoop:
         half that C does not know)."""
         self._c.stale_counted = self.listener.guard.counts[RejectReason.STALE_STEP] > 0
 
-    def _finish(self, k: int, why: int, say: Say) -> Ran:
+    def _said(self, say: Say, changed: Changed, schedules: Sequence[_Said]) -> None:
+        """What C's steps say, in their order: ``schedules`` (a step's, at its start: the
+        first one's and each change of sigma's clipping) and the modules lost or back that C
+        logged since this was last called (after a step's answers: their events, the alive
+        tracking of those back started again)."""
+        c = self._c
+        changes = c.changed[self._changes_said : c.n_changed]
+        self._changes_said = c.n_changed
+        said = [(e.k, 0, j) for j, e in enumerate(schedules)]
+        for k, after, j in sorted(said + [(e.k, 1, j) for j, e in enumerate(changes)]):
+            if after:
+                e = changes[j]
+                changed(k, sorted(_modules(e.lost)), sorted(_modules(e.back)))
+            else:
+                s = schedules[j]
+                say(k, s.nobody, s.clipped, s.ctx_sigma, s.sigma)
+
+    def _finish(self, k: int, why: int, say: Say, changed: Changed) -> Ran:
         """Step k, which came back from C (``why``), on the Python path to its hand-off."""
         c = self._c
         st = self.leader.result(c.st, k)
         # (said where the Python path says it: before anything of the step is taken)
-        say(k, st.clipped, st.ctx.sigma, st.sigma)
+        say(k, not self.leader.available, st.clipped, st.ctx.sigma, st.sigma)
         while True:
             taken = c.taken[: c.n_taken]
             self.fast.took(taken, len(taken), int(c.n_heartbeats), int(c.n_gaps))
@@ -587,6 +623,7 @@ class CLoop:
             self.fast.mirror()
             self._stale_counted()
             why = self._lib.thmas_loop_collect(self._p)
+        self._said(say, changed, [])  # (C took the step's answers: a module lost or back?)
         if c.waiting[0] or c.waiting[1]:
             self.counters.late_steps += 1
         answered = _modules(c.answered)

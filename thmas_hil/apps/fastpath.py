@@ -269,8 +269,9 @@ class FastPath:
         """``count`` STATEs taken in C, of these modules (each at least once), skipping
         ``gaps`` alive counts, and ``heartbeats``: into the guard's tracking (each one's last
         alive counter), what it accepted and the answers."""
-        if count:
-            self.guard.taken_states({m: self._g.last[m] for m in modules}, count, gaps)
+        if count:  # (a module C took and then forgot, back in Phi: the guard forgot it too)
+            last = {m: self._g.last[m] for m in modules}
+            self.guard.taken_states({m: a for m, a in last.items() if a != NONE}, count, gaps)
             self.roster.answers += count
         self.guard.accepted += heartbeats
 

@@ -256,7 +256,7 @@ class Gateway:
             hand(self._handoff(self._step(k)))
             return
         decision = self._due(k) if k % self.M == 0 else None
-        stretch = self.loop.run(k, decision, most, self._say, hand, self._reader)
+        stretch = self.loop.run(k, decision, most, self._say, self._changed, hand, self._reader)
         self.k = stretch.k
         with self._deciding:  # (the boundaries C went past with the decisions offered it)
             for b in [b for b in self._decided if b <= stretch.k - (stretch.ran is None)]:
@@ -264,10 +264,10 @@ class Gateway:
         if stretch.ran is not None:
             hand(self._handoff(stretch.ran))
 
-    def _say(self, k: int, clipped: bool, sigma: int, scheduled: int) -> None:
+    def _say(self, k: int, nobody: bool, clipped: bool, sigma: int, scheduled: int) -> None:
         """Roster.say_schedule for step k (C's)."""
         self.k = k
-        self.roster.say_schedule(not self.leader.available, clipped, sigma, scheduled)
+        self.roster.say_schedule(nobody, clipped, sigma, scheduled)
 
     def _handoff(self, ran: Ran) -> list[Delivered]:
         """Step k from its answers on: who is alive, its telemetry, its timing."""
@@ -377,9 +377,17 @@ class Gateway:
     def _alive(self, answered: set[int]) -> None:
         """Who is alive after this step's answers; the schedule runs over them from the next
         step on."""
-        lost, back = self.roster.update(answered)
+        lost, back = self.roster.liveness.update(answered)
         if lost or back:
             self.leader.set_available([i - 1 for i in self.roster.liveness.alive])
+        self._changed(self.k, lost, back)
+
+    def _changed(self, k: int, lost: list[int], back: list[int]) -> None:
+        """The modules lost and back after step k's answers (the liveness and the leader's
+        followers updated: here, or by the loop in C): their events; the alive tracking of
+        each one back starts again."""
+        self.k = k
+        self.roster.report(lost, back)
         for i in back:
             self.guard.forget(State, i)
 

@@ -119,6 +119,11 @@ class Roster:
         """One step's answers into the liveness (an event for each module lost or back);
         the modules newly lost and those back (their alive counter tracking starts again)."""
         lost, back = self.liveness.update(answered)
+        self.report(lost, back)
+        return lost, back
+
+    def report(self, lost: list[int], back: list[int]) -> None:
+        """The events of modules newly lost and of those back (the liveness updated)."""
         for i in lost:
             self.emit(
                 Level.WARNING,
@@ -133,7 +138,6 @@ class Roster:
                 f"module {i} answered {self.liveness.rejoin_after} steps: back in Phi",
                 module=i,
             )
-        return lost, back
 
     def reported(self, answered: set[int]) -> NDArray[np.float64]:
         """x_i as heard this step; NaN for the modules that did not answer."""

@@ -123,6 +123,8 @@ static bool send_plan(thmas_loop_t *loop)
     return true;
 }
 
+static thmas_step_why_t alive(thmas_loop_t *loop);
+
 /* Listener.collect with the real-time clock's DeadlineBudget (keepalive: none): takes in C
    until every live module answered (then a grace for the lost), or the deadline, polling
    without a wait for the pacer's spin after the frames went out; once the deadline passed,
@@ -191,14 +193,29 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
         }
     }
     loop->heard = thmas_loop_now();
-    /* Liveness.update: the step's answers into the streaks, unless one is lost or back */
+    return alive(loop);
+}
+
+/* Gateway._alive: the step's answers into the liveness (Liveness.update), and when a module is
+   lost or back, the followers the leader schedules from the next step on (Leader.
+   set_available) and the alive tracking of those back started again (RxGuard.forget), the
+   change logged for the roster's events; ALIVE (nothing changed) when the log is full */
+static thmas_step_why_t alive(thmas_loop_t *loop)
+{
+    uint64_t lost[2] = {0}, back[2] = {0};
     for (int32_t i = 1; i <= loop->n; i++) {
         const bool answered = has(loop->answered, i);
         if (answered ? !loop->alive[i] && loop->streak[i] + 1 >= loop->rejoin_after
                      : loop->alive[i] && loop->misses[i] + 1 >= loop->lost_after) {
-            return THMAS_STEP_ALIVE;
+            put(loop->alive[i] ? lost : back, i);
         }
     }
+    const bool changed = !none(lost) || !none(back);
+    if (changed && loop->n_changed == THMAS_CHANGED) {
+        return THMAS_STEP_ALIVE;
+    }
+    int32_t av[THMAS_LISTEN_MODULES];
+    int32_t n_av = 0;
     for (int32_t i = 1; i <= loop->n; i++) {
         if (has(loop->answered, i)) {
             loop->misses[i] = 0;
@@ -207,6 +224,19 @@ static thmas_step_why_t answers(thmas_loop_t *loop)
             loop->streak[i] = 0;
             loop->misses[i] += loop->misses[i] < LIVENESS_CAP;
         }
+        loop->alive[i] = (uint8_t)(has(back, i) || (loop->alive[i] && !has(lost, i)));
+        if (loop->alive[i]) {
+            av[n_av++] = i - 1;
+        }
+        if (has(back, i)) {
+            loop->io->last[i] = THMAS_LISTEN_NONE, loop->io->candidate[i] = THMAS_LISTEN_NONE;
+        }
+    }
+    if (changed) {
+        (void)thmas_leader_available(loop->leader, av, n_av); /* (ascending, all followers) */
+        thmas_changed_t *c = &loop->changed[loop->n_changed++];
+        c->k = loop->k;
+        memcpy(c->lost, lost, sizeof lost), memcpy(c->back, back, sizeof back);
     }
     return THMAS_STEP_DONE;
 }
@@ -215,6 +245,7 @@ thmas_step_why_t thmas_loop_step(thmas_loop_t *loop)
 {
     /* Gateway._step: the leader's step, the period, the frames out, the answers */
     const double t0 = thmas_loop_now();
+    loop->nobody = loop->leader->n_av == 0;
     const bool boundary = loop->k % loop->m_steps == 0 && loop->has_decision;
     thmas_leader_step(loop->leader, loop->k, boundary ? &loop->decision : NULL, loop->io->x,
                       &loop->st);
@@ -266,11 +297,12 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
     const bool late_step = !none(loop->waiting);
     loop->late_steps += (uint32_t)late_step + (uint32_t)(loop->late > loop->period);
     const bool clipped = loop->st.sigma < loop->st.ctx_sigma;
-    if ((loop->done == 0 || clipped != loop->last_clipped) && loop->n_said < THMAS_SAID) {
+    const bool changed = clipped != loop->last_clipped || loop->nobody != loop->last_nobody;
+    if ((loop->done == 0 || changed) && loop->n_said < THMAS_SAID) {
         loop->said[loop->n_said++] =
-            (thmas_said_t){loop->k, loop->st.ctx_sigma, loop->st.sigma, clipped};
+            (thmas_said_t){loop->k, loop->st.ctx_sigma, loop->st.sigma, clipped, loop->nobody};
     }
-    loop->last_clipped = clipped;
+    loop->last_clipped = clipped, loop->last_nobody = loop->nobody;
     const uint32_t tail = __atomic_load_n(&ring->tail, __ATOMIC_ACQUIRE);
     if (ring->head - tail >= THMAS_RING_RECORDS) {
         ring->dropped++;
@@ -291,6 +323,12 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
         r->active[j] = (uint8_t)st->active[j];
     }
     r->answered[0] = loop->answered[0], r->answered[1] = loop->answered[1];
+    memset(r->alive, 0, sizeof r->alive);
+    for (int32_t i = 1; i <= loop->n; i++) {
+        if (loop->alive[i]) {
+            put(r->alive, i);
+        }
+    }
     memcpy(r->x, loop->io->x, (size_t)loop->n * sizeof r->x[0]);
     memcpy(r->n_prev, loop->io->n_prev, (size_t)loop->n * sizeof r->n_prev[0]);
     struct timespec wall;
@@ -306,16 +344,18 @@ thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t
     loop->done = 0, loop->accepted = 0, loop->heartbeats = 0, loop->gaps = 0;
     loop->rx = 0, loop->tx = 0, loop->syncs_done = 0;
     loop->malformed_done = 0, loop->late_steps = 0;
-    loop->n_said = 0;
+    loop->n_said = 0, loop->n_changed = 0;
     loop->stretch++;
     memset(loop->touched, 0, sizeof loop->touched);
     for (uint32_t s = 0; s < steps; s++) {
         if (s > 0 && __atomic_exchange_n(&loop->back, 0, __ATOMIC_ACQ_REL)) {
             break;
         }
+        if (s > 0 && loop->n_said == THMAS_SAID) {
+            break; /* (what Roster.say_schedule is told: the list is full) */
+        }
         if (s > 0 && loop->k % loop->m_steps == 0) {
-            if (__atomic_load_n(&loop->ahead_k, __ATOMIC_ACQUIRE) != loop->k ||
-                loop->n_said == THMAS_SAID) {
+            if (__atomic_load_n(&loop->ahead_k, __ATOMIC_ACQUIRE) != loop->k) {
                 break; /* (not decided yet, or with actions for Python to send) */
             }
             loop->decision = loop->ahead, loop->has_decision = loop->ahead_has;

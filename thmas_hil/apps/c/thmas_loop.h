@@ -16,9 +16,9 @@
  * of the step where it arises: a frame the socket does not take at once is sent by
  * Python's sender, then thmas_loop_collect goes on; a frame the C take hands back is taken by
  * Python's listener (thmas_loop_answer if it answered), then thmas_loop_collect goes on; when
- * a module is lost or back, Python's roster updates the liveness. The liveness streaks are the
- * roster's own arrays; the pacer's and the broadcaster's state is mirrored in and out around
- * C's steps (apps/cloop.py).
+ * a module is lost or back, C updates the liveness and the leader's followers available and
+ * logs the change for Python's roster to report. The liveness streaks and flags are the roster's own arrays; the pacer's
+ * and the broadcaster's state is mirrored in and out around C's steps (apps/cloop.py).
  *
  * POSIX (clock_gettime, clock_nanosleep); no heap.
  */
@@ -36,7 +36,8 @@ typedef enum {
     THMAS_STEP_SEND,     /* plan[sent] was not taken at once: Python sends plan[sent ..] */
     THMAS_STEP_BACK,     /* a frame for the Python path in io->back (io_end HAND_BACK), a
                             socket error (ERROR) or STATEs taken to account for (LIMIT) */
-    THMAS_STEP_ALIVE,    /* the answers are in, and a module is lost or back: Python's */
+    THMAS_STEP_ALIVE,    /* the answers are in, and a module is lost or back while the
+                            stretch's log of such changes is full */
     THMAS_STEP_PAUSE,    /* (thmas_loop_run) the stretch is over: the next step is Python's
                             to begin (a period boundary, or the steps asked for are done) */
 } thmas_step_why_t;
@@ -63,6 +64,7 @@ typedef struct {
     uint16_t n_active;
     uint8_t active[THMAS_LISTEN_MODULES];
     uint64_t answered[2];
+    uint64_t alive[2]; /* the modules alive after its answers (Gateway._alive) */
     double x[THMAS_LISTEN_MODULES];  /* x_i as last heard (i = module - 1) */
     int8_t n_prev[THMAS_LISTEN_MODULES];
     uint64_t stretch; /* the stretch it is of (loop->stretch; 64 bits: no padding) */
@@ -83,10 +85,18 @@ typedef struct {
 typedef struct {
     int64_t k;
     int32_t ctx_sigma, sigma;
-    bool clipped;
+    bool clipped, nobody; /* (nobody: no follower was available to schedule) */
 } thmas_said_t;
 
 #define THMAS_SAID 64u
+
+/* the modules lost and those back after a step's answers (Roster.update's events) */
+typedef struct {
+    int64_t k;
+    uint64_t lost[2], back[2];
+} thmas_changed_t;
+
+#define THMAS_CHANGED 64u
 
 typedef struct {
     /* configuration */
@@ -154,11 +164,18 @@ typedef struct {
     uint32_t done, accepted, heartbeats, gaps, rx, tx, syncs_done, malformed_done, late_steps;
     uint64_t touched[2];
     /* ... and what Roster.say_schedule is told of them: the first one's schedule, then each
-       where sigma's clipping changed (at a boundary; a stretch whose list is full ends at
-       the next) */
+       where sigma's clipping or whether nobody was available changed (a stretch whose list
+       is full ends before its next step) */
     thmas_said_t said[THMAS_SAID];
     uint32_t n_said;
-    bool last_clipped;
+    bool last_clipped, last_nobody;
+    bool nobody; /* the step's leader had no follower available (Roster.say_schedule's) */
+    /* ... and the modules lost or back after each of its steps' answers, in order (in C the
+       leader schedules over those alive from the next step on, and the tracking of the alive
+       counter starts again for each one back, as Gateway._alive does; a step whose change
+       finds the list full comes back as ALIVE) */
+    thmas_changed_t changed[THMAS_CHANGED];
+    uint32_t n_changed;
 } thmas_loop_t;
 
 uint32_t thmas_loop_sizeof(void);
