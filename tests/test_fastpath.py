@@ -126,7 +126,8 @@ class Side:
             self.feed.send(d)
         budget = DrainedBudget(self.bus, self.listener.fast)
         answered = self.listener.collect(k, budget, keepalive=1e9)
-        _, back = self.roster.update(answered)
+        lost, back = self.roster.liveness.update(answered)
+        self.roster.report(lost, back)
         for i in back:
             self.guard.forget(State, i)
         return answered

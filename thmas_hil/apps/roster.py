@@ -115,15 +115,9 @@ class Roster:
                 module=module,
             )
 
-    def update(self, answered: set[int]) -> tuple[list[int], list[int]]:
-        """One step's answers into the liveness (an event for each module lost or back);
-        the modules newly lost and those back (their alive counter tracking starts again)."""
-        lost, back = self.liveness.update(answered)
-        self.report(lost, back)
-        return lost, back
-
     def report(self, lost: list[int], back: list[int]) -> None:
-        """The events of modules newly lost and of those back (the liveness updated)."""
+        """The events of the modules newly lost and of those back, once a step's answers
+        went into the liveness (here, or in C)."""
         for i in lost:
             self.emit(
                 Level.WARNING,
