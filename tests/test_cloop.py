@@ -21,7 +21,7 @@ from unittest import mock
 import can
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from tests.board_scripts import Boards, drained, filled
@@ -131,6 +131,9 @@ class Side:
     steps=st.integers(1, 14),
     stop=st.booleans(),
 )
+# (a module back in the step that came back to Python: the telemetry's alive, and the decision
+# taken ahead on it, is C's)
+@example(seed=542, n=3, fd=False, steps=9, stop=False)
 def test_the_c_step_runs_the_python_gateway_s_step(
     seed: int, n: int, fd: bool, steps: int, stop: bool
 ) -> None:

@@ -538,7 +538,6 @@ class CLoop:
         self._changes_said = 0  # (C's log of them begins again)
         try:
             why = self._lib.thmas_loop_run(self._p, self._pr, steps)
-            self.leader.took_available()  # (C's, as the modules lost or back left them)
             if reader is not None:  # (before the step in progress: delivered even if it halts)
                 reader.ended(self.head)
                 following = False
@@ -591,8 +590,9 @@ class CLoop:
         """What C's steps say, in their order: ``schedules`` (a step's, at its start: the
         first one's and each change of sigma's clipping) and the modules lost or back that C
         logged since this was last called (after a step's answers: their events, the alive
-        tracking of those back started again)."""
+        tracking of those back started again); the leader's followers as C left them."""
         c = self._c
+        self.leader.took_available()
         changes = c.changed[self._changes_said : c.n_changed]
         self._changes_said = c.n_changed
         said = [(e.k, 0, j) for j, e in enumerate(schedules)]
