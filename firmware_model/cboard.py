@@ -251,9 +251,9 @@ def socketcan_command(
     inherited ``socket`` (a descriptor of SocketCAN's frame layout, such as one end of a rig's
     socket pair); ``rig``: the inherited descriptor of the gateway's
     :meth:`~thmas_hil.transport.evidence.RackProgress.in_file` and the gateway's process id
-    (the boards keep time as a rig's, :mod:`firmware_model.rack`); ``sync``: in a real-time
-    rig, the gateway's period and its pacer's spin (s; the boards spin for each SYNC when it
-    is due, as the program's header says)."""
+    (the boards keep time as a rig's, :mod:`firmware_model.rack`); ``sync``: in a rig, the
+    gateway's period (0 in lockstep) and its pacer's spin (s; the boards spin for each SYNC
+    when it is due, as the program's header says)."""
     if ids != list(range(ids[0], ids[-1] + 1)):
         raise ThmasError(f"--ids {ids}: the C board program takes a contiguous range, e.g. 1-4")
     mc = cfg.modules

@@ -585,7 +585,7 @@ def native_process(
     permitted; yields the program's process id once the boards are powered on (boot-up sent)
     and, when ``linked`` (a rig whose gateway is this process), the evidence of their progress
     (they keep time as :class:`ModuleRack` does in a rig; unlinked, as boards on a bus do);
-    ``sync``: in real time, the gateway's period and spin (:func:`socketcan_command`).
+    ``sync``: the gateway's period (0 in lockstep) and spin (:func:`socketcan_command`).
     They end when the gateway's end is closed."""
     ids = list(range(1, cfg.system.N + 1))
     progress, shared = RackProgress.in_file() if linked else (None, None)

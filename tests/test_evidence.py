@@ -29,6 +29,7 @@ from firmware_model.cboard import socketcan_command
 from firmware_model.rack import ModuleRack, RigLink, rack_process, rack_spec, thread_link
 from tests.conftest import ROOT, children
 from thmas_hil import config
+from thmas_hil.apps.pacing import SPIN
 from thmas_hil.assembly import hil_rig
 from thmas_hil.config import BusSpec
 from thmas_hil.protocol.codec import Codec, RejectReason
@@ -304,10 +305,12 @@ def test_a_halted_boards_process_is_lost_and_rejoins(
     pumps_data["gateway"] = {"step_timeout": 0.2}
     pumps_data["modules"] = {"impl": impl}
     stopped = threading.Event()
+    argv: list[bytes] = []
 
     def freeze(t: Any) -> None:
         if t.k == 100 and not stopped.is_set():
             boards = boards_process()
+            argv.extend(_cmdline(boards).split(b"\0"))
             os.kill(boards, signal.SIGSTOP)
             stopped.set()
             threading.Timer(3.0, os.kill, (boards, signal.SIGCONT)).start()
@@ -328,6 +331,9 @@ def test_a_halted_boards_process_is_lost_and_rejoins(
     assert result.failure is None and result.lost_by_recorder == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["faults"]["module_lost"] == 4
+    if impl == "c":  # (in lockstep they spin for each SYNC once they answered the last)
+        i = argv.index(b"--sync-period")
+        assert argv[i : i + 4] == [b"--sync-period", b"0.0", b"--sync-spin", repr(SPIN).encode()]
 
 
 def test_process_halted_reads_proc() -> None:
@@ -566,14 +572,16 @@ def test_c_boards_in_a_rig_report_progress_and_trip_only_when_the_gateway_halts(
     assert [line.endswith("watchdog trips 1") for line in said] == [True] * 4, said
 
 
-def test_c_boards_of_a_real_time_rig_answer_each_sync_early_late_or_on_time(
-    pumps_data: dict[str, Any],
+@pytest.mark.parametrize("period", [0.05, 0.0])
+def test_c_boards_of_a_rig_answer_each_sync_early_late_or_on_time(
+    pumps_data: dict[str, Any], period: float
 ) -> None:
-    """In a real-time rig (``--sync-period``, ``--sync-spin``) the C boards spin for each SYNC
-    from the spin before it is due to the spin after: a SYNC in that window, one before it and
-    one after it (the gateway late, or a step skipped) are each answered by every board, and a
-    frame that is no SYNC is taken while they sleep until the window; no watchdog trips."""
-    period, spin = 0.05, 0.01
+    """In a rig (``--sync-period``, ``--sync-spin``) the C boards spin for each SYNC from the
+    spin before it is due (a period after the last came; in lockstep, period 0, once they
+    answered it) to the spin after: a SYNC in that window, one before it and one after it (the
+    gateway late, or a step skipped) are each answered by every board, and a frame that is no
+    SYNC is taken while they sleep until the window; no watchdog trips."""
+    spin = 0.01
     with native_rig(pumps_data, os.getpid(), sync=(period, spin)) as (bus, proc, _, said):
         codec = Codec(4)
         for frame in HELLO:
@@ -583,7 +591,7 @@ def test_c_boards_of_a_real_time_rig_answer_each_sync_early_late_or_on_time(
             return lambda got: _states(got, k) == {1, 2, 3, 4}
 
         for k, after in enumerate((0.0, period, period - 3 * spin, period + 3 * spin, 0.0)):
-            time.sleep(after)  # (from the last SYNC's answers: the next is due a period on)
+            time.sleep(max(after, 0.0))  # (from the last answers: the next is due a period on)
             bus.send(codec.encode(Sync(0, k, 0b1111)))
             _until(bus, codec, answered(k))
         bus.send(codec.encode(Reference(12.0, 0, 4, 2)))  # (taken asleep: no SYNC is due)

@@ -193,7 +193,8 @@ def test_the_socketcan_program_builds_and_says_what_it_needs() -> None:
         # a real-time rig's SYNC period and spin
         ("--sync-period", "0.001"): "--sync-period and --sync-spin go together",
         ("--sync-spin", "0.0002"): "--sync-period and --sync-spin go together",
-        ("--sync-period", "0.001", "--sync-spin", "0.0006"): "the spin at most half the period",
+        ("--sync-period", "0.001", "--sync-spin", "0.0006"): "the spin at most half a period",
+        ("--sync-period", "0", "--sync-spin", "0"): "--sync-spin 0: not a time in (0, 1] s",
         ("--sync-period", "1ms", "--sync-spin", "0.0002"): "--sync-period 1ms: not a time",
         ("--sync-period", "nan", "--sync-spin", "0.0002"): "--sync-period nan: not a time",
         ("--sync-period", "0.001", "--sync-spin", "-1"): "--sync-spin -1: not a time",

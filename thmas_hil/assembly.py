@@ -30,7 +30,7 @@ from thmas_hil.algorithm.plant import Plant
 from thmas_hil.apps.clock import period_of
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
-from thmas_hil.apps.pacing import spin
+from thmas_hil.apps.pacing import SPIN, spin
 from thmas_hil.apps.realtime import below
 from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import BusError, ConfigError
@@ -138,8 +138,9 @@ def hil_rig(
     # boards in real time just below the loop's own priority (they stand for hardware)
     rt = cfg.gateway.realtime
     priority = below(rt.priority, 1) if mode == "realtime" else None
-    # ... and spinning for each SYNC when it is due, as the gateway's pacer for each step
-    sync = (period_of(cfg), spin(period_of(cfg))) if mode == "realtime" else None
+    # ... spinning for each SYNC when it is due, as the gateway's pacer for each step (in
+    # lockstep at once after their answers)
+    sync = (period_of(cfg), spin(period_of(cfg))) if mode == "realtime" else (0.0, SPIN)
     if log is not None and paired:
         raise BusError(
             "--log with the boards in a process of their own on a virtual bus: the trace "
@@ -169,7 +170,7 @@ def _attach_boards(
     native: bool,
     log: Output | None,
     priority: int | None,
-    sync: tuple[float, float] | None,
+    sync: tuple[float, float],
     linked: bool,
     stop: Callable[[], bool],
     filtered: bool,
@@ -177,8 +178,8 @@ def _attach_boards(
 ) -> tuple[can.BusABC, ModuleRack | None, int | None, BoardsEvidence | None]:
     """The gateway's bus handle, the trace (``log``) and the emulated boards (``modules``: in
     a thread, in a process, or none): on a virtual bus a process reaches the gateway through a
-    socket pair, and ``native`` C boards there are their own program (in real time spinning
-    for each SYNC of ``sync``: the period and spin). Returns the handle, the
+    socket pair, and ``native`` C boards there are their own program (spinning for each SYNC
+    of ``sync``: the period, 0 in lockstep, and the spin). Returns the handle, the
     boards' rack (in a thread), their process and their evidence. (The boards set their handle
     up for CAN FD from their own settings.)"""
     codec = system.codec

@@ -10,7 +10,7 @@
  *       [--i-ac A --omega W --ts T --phase P --scale S]   (MMC: w(k) = (w + A sin(W k T + P)) S)
  *       [--duration S]
  *       [--progress FD --gateway PID]   (in a rig: see below)
- *       [--sync-period P --sync-spin S]   (in a real-time rig: see below)
+ *       [--sync-period P --sync-spin S]   (in a rig: see below)
  *
  * The plant is eq. (2): x(k+1) = x(k) + |w(k)| applied, as thmas_hil/algorithm/plant.py.
  * Boards on one socket hear each other as separate nodes would (their frames are handed to
@@ -23,11 +23,12 @@
  * that has not halted; a SYNC that a later one of the next step waiting in the same queue
  * supersedes is skipped.
  *
- * In a real-time rig (--sync-period: the gateway's period, --sync-spin: its pacer's spin) the
- * boards expect each next SYNC a period after the last one came, and from the spin before it
- * is due to the spin after, they wait for it spinning, as the pacer waits for a step, not
- * asleep: a process that sleeps until a frame comes runs tens of microseconds after it here (a
- * board's interrupt, a few), and the gateway's step waits that long for every answer.
+ * In a rig (--sync-period: the gateway's period, --sync-spin: its pacer's spin) the boards
+ * expect each next SYNC a period after the last one came (in lockstep, period 0: as soon as
+ * they answered it), and from the spin before it is due to the spin after, they wait for it
+ * spinning, as the pacer waits for a step, not asleep: a process that sleeps until a frame
+ * comes runs tens of microseconds after it here (a board's interrupt, a few), and the
+ * gateway's step waits that long for every answer.
  */
 #define _GNU_SOURCE /* ppoll */
 #include <errno.h>
@@ -78,8 +79,8 @@ static volatile double *progress;
 static long gateway = -1;
 static double excused, accounted, asked, max_age;
 static double epoch; /* the boards' time 0 (monotonic s) */
-/* in a real-time rig: the SYNCs' period, the spin around each, when the next is due (0: none
-   came yet) */
+/* in a rig: the SYNCs' period (0: lockstep's), the spin around each, when the next is due
+   (0: none came yet) */
 static double sync_period, sync_spin, sync_due;
 
 static double now_s(void)
@@ -367,6 +368,7 @@ int main(int argc, char **argv)
     double watchdog = 0.5, heartbeat = 1.0, duration = -1.0;
     bool autostart = false, fd = false;
     static double x0[THMAS_MAX_MODULES];
+    unsigned sync_given = 0u; /* (1: --sync-period, 2: --sync-spin) */
     int nx = -1;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
@@ -419,11 +421,15 @@ int main(int argc, char **argv)
         else if (!strcmp(a, "--sync-period") || !strcmp(a, "--sync-spin")) {
             char *end;
             double value = strtod(v, &end);
-            if (*v == '\0' || *end != '\0' || !(value > 0.0 && value <= 1.0)) {
-                fprintf(stderr, "thmas_board_socketcan: %s %s: not a time in (0, 1] s\n", a, v);
+            const bool period = a[7] == 'p'; /* (0: lockstep's, the next SYNC at once) */
+            if (*v == '\0' || *end != '\0' || !(value >= 0.0 && value <= 1.0) ||
+                (!period && value == 0.0)) {
+                fprintf(stderr, "thmas_board_socketcan: %s %s: not a time in %s1] s\n", a, v,
+                        period ? "[0, " : "(0, ");
                 return 2;
             }
-            *(a[7] == 'p' ? &sync_period : &sync_spin) = value;
+            *(period ? &sync_period : &sync_spin) = value;
+            sync_given |= period ? 1u : 2u;
         }
         else {
             fprintf(stderr, "thmas_board_socketcan: unknown option %s\n", a);
@@ -439,9 +445,10 @@ int main(int argc, char **argv)
                         "node-IDs)\n");
         return 2;
     }
-    if ((sync_period > 0.0) != (sync_spin > 0.0) || sync_spin > sync_period / 2.0) {
+    if ((sync_given != 0u && sync_given != 3u) ||
+        (sync_period > 0.0 && sync_spin > sync_period / 2.0)) {
         fprintf(stderr, "thmas_board_socketcan: --sync-period and --sync-spin go together, the "
-                        "spin at most half the period\n");
+                        "spin at most half a period other than 0\n");
         return 2;
     }
     if ((progress_fd < 0) != (gateway < 0)) {
@@ -542,12 +549,12 @@ int main(int argc, char **argv)
         if (progress != NULL) {
             supersede(batch, &got, syncs, n_segments);
         }
-        if (syncs > 0u && sync_period > 0.0) {
-            sync_due = came + sync_period;
-        }
         for (unsigned i = 0; i < got; i++) {
             deliver(&batch[i], 0, at);
             drain(at);
+        }
+        if (syncs > 0u && sync_spin > 0.0) { /* (in lockstep the next comes once answered) */
+            sync_due = sync_period > 0.0 ? came + sync_period : now_s();
         }
         double now = now_s();
         if (now >= next_tick) {
