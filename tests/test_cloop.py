@@ -412,40 +412,45 @@ def test_a_module_lost_and_back_in_a_stretch_is_c_s(silent: tuple[int, ...]) -> 
     events, nobody to schedule while all are lost, the leader scheduling over the modules
     alive from the next step on, the alive tracking of those back starting again: module 2's
     first STATE then, its counter on by 12, is taken), and the stretch goes on, nothing handed
-    back (fails when C comes back for them, forgets no counter, or keeps the leader's
-    followers as they were)."""
+    back, to the next period boundary, where the roster says them (fails when C comes back for
+    them, forgets no counter, keeps the leader's followers as they were, or goes on past the
+    boundary with the changes unsaid)."""
     n = 4
     sides = [Side(_config(n, False, impl, 5, 12)) for impl in ("python", "c")]
     py, c = sides
     boards = Boards(c.gw.codec, n, random.Random(5))
     heard = [m for m in range(1, n + 1) if m not in silent]
-    answers = [[pack(boards.state(m, k)) for m in heard] for k in range(3)]
-    for k in range(3, 8):  # (the silent ones first: the live ones' answers end the step)
-        back = [pack(boards.state(m, k, jump=12 if (k, m) == (5, 2) else 1)) for m in silent]
+    answers = [[pack(boards.state(m, k)) for m in heard] for k in range(5)]
+    for k in range(5, 8):  # (the silent ones first: the live ones' answers end the step)
+        back = [pack(boards.state(m, k, jump=12 if (k, m) == (7, 2) else 1)) for m in silent]
         answers.append(back + [pack(boards.state(m, k)) for m in heard])
     try:
         for k in range(8):
             py.step(answers[k])
-        for k in range(3):  # (module 2 waited for, then lost after step 2)
+        for k in range(5):  # (the silent ones waited for, then lost after step 2)
             c.step(answers[k])
-        for k in range(3, 8):
+        for k in range(5, 8):
             for d in answers[k]:
                 c.feed.send(d)
         loop = c.gw.loop
         assert loop is not None
+        loop.offer(8, None)  # (as if decided ahead: C would go on past it but for the change)
         handed: list[Any] = []
-        c.gw._steps(12, handed.append)  # (one stretch: from k = 3 past 4, to boundary 8)
+        c.gw._steps(12, handed.append)  # (one stretch: from k = 5 to boundary 8)
         for steps_handed in handed:
             c.gw._deliver(steps_handed)
-        assert c.gw.k == 8 and loop.whole == 3 + 5
-        assert loop.ended == {"paused": 3, "boundary": 1}
+        assert c.gw.k == 8 and loop.whole == 5 + 3
+        assert loop.ended == {"paused": 4, "boundary": 2}  # (k = 3 ends at boundary 4)
         changes = [(e.k, e.kind) for e in py.gw.events if e.kind.startswith(("module_", "no_"))]
         nobody = [(3, "no_module_alive")] if len(silent) == n else []
         assert changes == [(2, "module_lost")] * len(silent) + nobody + [
-            (4, "module_rejoined")
+            (6, "module_rejoined")
         ] * len(silent)
         assert c.sent() == py.sent()
-        assert c.seen() == py.seen()
+        seen, expected = c.seen(), py.seen()  # (the events in the order of their steps: the
+        # decisions taken ahead are said as the steps are delivered, the changes after them)
+        assert sorted(seen.pop("events"), key=lambda e: e[0]) == expected.pop("events")
+        assert seen == expected
         assert c.gw.liveness.alive == [1, 2, 3, 4] and c.gw.leader.available == (0, 1, 2, 3)
         assert not c.gw.guard.counts
     finally:

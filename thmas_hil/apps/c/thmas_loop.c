@@ -355,8 +355,10 @@ thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t
             break; /* (what Roster.say_schedule is told: the list is full) */
         }
         if (s > 0 && loop->k % loop->m_steps == 0) {
-            if (__atomic_load_n(&loop->ahead_k, __ATOMIC_ACQUIRE) != loop->k) {
-                break; /* (not decided yet, or with actions for Python to send) */
+            if (__atomic_load_n(&loop->ahead_k, __ATOMIC_ACQUIRE) != loop->k ||
+                loop->n_changed > 0u) {
+                break; /* (not decided yet, or with actions for Python to send; or modules
+                          lost or back to say: at the latest a period after their step) */
             }
             loop->decision = loop->ahead, loop->has_decision = loop->ahead_has;
         }

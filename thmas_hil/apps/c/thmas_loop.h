@@ -172,8 +172,9 @@ typedef struct {
     bool nobody; /* the step's leader had no follower available (Roster.say_schedule's) */
     /* ... and the modules lost or back after each of its steps' answers, in order (in C the
        leader schedules over those alive from the next step on, and the tracking of the alive
-       counter starts again for each one back, as Gateway._alive does; a step whose change
-       finds the list full comes back as ALIVE) */
+       counter starts again for each one back, as Gateway._alive does; a stretch with a
+       change ends at the next period boundary, so that the roster says it within a period;
+       a step whose change finds the list full comes back as ALIVE) */
     thmas_changed_t changed[THMAS_CHANGED];
     uint32_t n_changed;
 } thmas_loop_t;
