@@ -117,7 +117,7 @@ class Roster:
 
     def report(self, lost: list[int], back: list[int]) -> None:
         """The events of the modules newly lost and of those back, once a step's answers
-        went into the liveness (here, or in C)."""
+        went into the liveness (the gateway's step, or the loop's in C)."""
         for i in lost:
             self.emit(
                 Level.WARNING,

@@ -17,8 +17,9 @@
  * Python's sender, then thmas_loop_collect goes on; a frame the C take hands back is taken by
  * Python's listener (thmas_loop_answer if it answered), then thmas_loop_collect goes on; when
  * a module is lost or back, C updates the liveness and the leader's followers available and
- * logs the change for Python's roster to report. The liveness streaks and flags are the roster's own arrays; the pacer's
- * and the broadcaster's state is mirrored in and out around C's steps (apps/cloop.py).
+ * logs the change for Python's roster to report. The liveness streaks and flags are the
+ * roster's own arrays; the pacer's and the broadcaster's state is mirrored in and out around
+ * C's steps (apps/cloop.py).
  *
  * POSIX (clock_gettime, clock_nanosleep); no heap.
  */
@@ -90,7 +91,7 @@ typedef struct {
 
 #define THMAS_SAID 64u
 
-/* the modules lost and those back after a step's answers (Roster.update's events) */
+/* the modules lost and those back after a step's answers (Roster.report's events) */
 typedef struct {
     int64_t k;
     uint64_t lost[2], back[2];
