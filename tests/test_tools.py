@@ -55,6 +55,9 @@ def test_the_hil_benchmark_runs_to_its_end() -> None:
     floors = re.findall(r"floor of send \+ collect\): round trip p50 [\d.]+ us.*; \d+ overruns$",
                         done.stdout, re.M)  # fmt: skip
     assert len(floors) == 3, done.stdout
+    lockstep = re.findall(r"\(lockstep's floor, N = 12\): round trip p50 [\d.]+ us.*; "
+                          r"\d+ frames/s$", done.stdout, re.M)  # fmt: skip
+    assert len(lockstep) == 1, done.stdout
     # lockstep with the C boards in their own process: with either gateway, for N = 4, 12, 48
     beside = re.findall(r"^\s+(?:4|12|48)\s+process\s+c\s+(?:python|c)\s", done.stdout, re.M)
     assert len(beside) == 6, done.stdout

@@ -30,7 +30,7 @@ from thmas_hil.algorithm.plant import Plant
 from thmas_hil.apps.clock import period_of
 from thmas_hil.apps.commands import CommandSource
 from thmas_hil.apps.gateway import Gateway
-from thmas_hil.apps.pacing import SPIN, spin
+from thmas_hil.apps.pacing import sync_wait
 from thmas_hil.apps.realtime import below
 from thmas_hil.config import BusSpec, Config
 from thmas_hil.errors import BusError, ConfigError
@@ -140,7 +140,7 @@ def hil_rig(
     priority = below(rt.priority, 1) if mode == "realtime" else None
     # ... spinning for each SYNC when it is due, as the gateway's pacer for each step (in
     # lockstep at once after their answers)
-    sync = (period_of(cfg), spin(period_of(cfg))) if mode == "realtime" else (0.0, SPIN)
+    sync = sync_wait(period_of(cfg) if mode == "realtime" else None)
     if log is not None and paired:
         raise BusError(
             "--log with the boards in a process of their own on a virtual bus: the trace "

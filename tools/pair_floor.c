@@ -6,13 +6,16 @@
  * clock_nanosleep every period, and waiting as a real-time rig does (SPIN_US: the pacer's
  * spin): the answers polled for, not slept for, for the spin after the frame went out, the
  * boards spinning for each frame from the spin before it is due (a period after the last) to
- * the spin after. What the gateway's send + collect could cost at best here.
+ * the spin after. What the gateway's send + collect could cost at best here. PERIOD_US 0 is
+ * lockstep's: each step at once after the last, the boards spinning for the spin after they
+ * answered; PRIORITY 0: no real time (lockstep's rig runs without).
  *
  *   pair_floor N STEPS PERIOD_US PRIORITY SPIN_US
  *
  * prints one line: "round trip p50 A us, p99 B us, max C us (N frames back, STEPS steps); O
  * overruns": an overrun is a step whose wake-up and round trip ended after the next step was due,
- * as the gateway's pacer counts them (the least a step of send + collect overruns here).
+ * as the gateway's pacer counts them (the least a step of send + collect overruns here); at
+ * PERIOD_US 0, "...; F frames/s" instead (frames out and back, all of the run's).
  */
 #define _GNU_SOURCE
 #include <poll.h>
@@ -69,10 +72,11 @@ int main(int argc, char **argv)
     }
     int n = atoi(argv[1]), steps = atoi(argv[2]), period_us = atoi(argv[3]);
     int priority = atoi(argv[4]), spin_us = atoi(argv[5]);
-    if (n < 1 || n > 127 || steps < 1 || period_us < 10 || priority < 2 || priority > 99 ||
-        spin_us < 0 || 2 * spin_us > period_us) {
-        fprintf(stderr, "pair_floor: N 1..127, STEPS >= 1, PERIOD_US >= 10, PRIORITY 2..99, "
-                        "SPIN_US 0..PERIOD_US / 2\n");
+    if (n < 1 || n > 127 || steps < 1 || (period_us != 0 && period_us < 10) ||
+        (priority != 0 && (priority < 2 || priority > 99)) || spin_us < 0 ||
+        spin_us > 1000000 || (period_us != 0 && 2 * spin_us > period_us)) {
+        fprintf(stderr, "pair_floor: N 1..127, STEPS >= 1, PERIOD_US 0 or >= 10, PRIORITY 0 "
+                        "or 2..99, SPIN_US 0..PERIOD_US / 2 (0..1000000 at PERIOD_US 0)\n");
         return 2;
     }
     const double spin = spin_us * 1e-6;
@@ -85,7 +89,9 @@ int main(int argc, char **argv)
     pid_t boards = fork();
     if (boards == 0) { /* the boards: each frame in, N frames out, until the pair closes */
         close(sv[0]);
-        realtime(priority - 1);
+        if (priority != 0) {
+            realtime(priority - 1);
+        }
         for (double due = 0.0;;) {
             struct pollfd p = {sv[1], POLLIN, 0};
             if (due > 0.0 && spin > 0.0) { /* asleep until the spin before it, then spinning */
@@ -108,14 +114,16 @@ int main(int argc, char **argv)
         return 0;
     }
     close(sv[1]);
-    realtime(priority);
+    if (priority != 0) {
+        realtime(priority);
+    }
     double *trip = calloc((size_t)steps, sizeof *trip);
     if (trip == NULL) {
         return 1;
     }
     struct timespec due;
     clock_gettime(CLOCK_MONOTONIC, &due);
-    const double period = period_us * 1e-6;
+    const double period = period_us * 1e-6, began = now_s();
     int overruns = 0;
     for (int k = 0; k < steps; k++) {
         due.tv_nsec += (long)period_us * 1000L;
@@ -123,9 +131,11 @@ int main(int argc, char **argv)
             due.tv_nsec -= 1000000000L;
             due.tv_sec++;
         }
-        clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &due, NULL);
+        if (period_us != 0) {
+            clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &due, NULL);
+        }
         double t0 = now_s();
-        if (t0 - seconds(due) > period) {
+        if (period_us != 0 && t0 - seconds(due) > period) {
             clock_gettime(CLOCK_MONOTONIC, &due); /* as the pacer: start afresh, not rush */
         }
         if (send(sv[0], frame, sizeof frame, 0) != (ssize_t)sizeof frame) {
@@ -149,12 +159,17 @@ int main(int argc, char **argv)
             overruns++;
         }
     }
+    const double took = now_s() - began;
     close(sv[0]);
     waitpid(boards, NULL, 0);
     qsort(trip, (size_t)steps, sizeof *trip, by_value);
-    printf("round trip p50 %.1f us, p99 %.1f us, max %.1f us (%d frames back, %d steps); "
-           "%d overruns\n",
-           trip[steps / 2], trip[(int)(0.99 * (steps - 1))], trip[steps - 1], n, steps, overruns);
+    printf("round trip p50 %.1f us, p99 %.1f us, max %.1f us (%d frames back, %d steps); ",
+           trip[steps / 2], trip[(int)(0.99 * (steps - 1))], trip[steps - 1], n, steps);
+    if (period_us == 0) {
+        printf("%.0f frames/s\n", (double)steps * (n + 1) / took);
+    } else {
+        printf("%d overruns\n", overruns);
+    }
     free(trip);
     return 0;
 }

@@ -36,6 +36,13 @@ def spin(period: float) -> float:
     return min(SPIN, SPIN_SHARE * period)
 
 
+def sync_wait(period: float | None) -> tuple[float, float]:
+    """How emulated boards wait for each SYNC in a rig whose gateway keeps ``period`` (s;
+    ``None``: lockstep): the period after the last SYNC it is due (0: as soon as they have
+    answered it) and the spin around it (s)."""
+    return (0.0, SPIN) if period is None else (period, spin(period))
+
+
 @dataclass(frozen=True)
 class Spread:
     """p50 / p99 / max of a time (s)."""
