@@ -365,6 +365,23 @@ def _comparable(t: StepTelemetry) -> dict[str, Any]:
     return d
 
 
+def _stepped_then_queued(
+    py: Side, c: Side, answers: list[list[bytes]], stepped: int, queued: int
+) -> CLoop:
+    """The Python gateway steps through every step's ``answers``; the C one through the first
+    ``stepped`` (a stretch each), and the answers of the steps up to ``queued`` are queued for
+    it, for a stretch of those steps; its loop."""
+    for datagrams in answers:
+        py.step(datagrams)
+    for datagrams in answers[:stepped]:
+        c.step(datagrams)
+    for datagrams in answers[stepped:queued]:
+        for d in datagrams:
+            c.feed.send(d)
+    assert c.gw.loop is not None
+    return c.gw.loop
+
+
 def test_a_stretch_runs_past_a_boundary_decided_ahead() -> None:
     """In real time a boundary b is decided once step b - ahead is delivered, and offered to
     the C loop: a stretch then goes on past b with it, and stops before the next boundary not
@@ -378,15 +395,8 @@ def test_a_stretch_runs_past_a_boundary_decided_ahead() -> None:
     boards = Boards(c.gw.codec, n, random.Random(11))
     answers = [[pack(boards.state(m, k)) for m in range(1, n + 1)] for k in range(steps)]
     try:
-        for k in range(steps):
-            py.step(answers[k])
-        for k in range(2):  # (the delivery of step 1 decides boundary 4: offered to C)
-            c.step(answers[k])
-        for k in range(2, 8):
-            for d in answers[k]:
-                c.feed.send(d)
-        loop = c.gw.loop
-        assert loop is not None
+        # (the delivery of step 1 decides boundary 4: offered to C)
+        loop = _stepped_then_queued(py, c, answers, 2, 8)
         handed: list[Any] = []
         c.gw._steps(steps, handed.append)  # (one stretch: from k = 2 past 4, up to 8)
         # (steps 0 and 1 whole in C, each module's first STATE too; then one stretch)
@@ -425,15 +435,8 @@ def test_a_module_lost_and_back_in_a_stretch_is_c_s(silent: tuple[int, ...]) -> 
         back = [pack(boards.state(m, k, jump=12 if (k, m) == (7, 2) else 1)) for m in silent]
         answers.append(back + [pack(boards.state(m, k)) for m in heard])
     try:
-        for k in range(8):
-            py.step(answers[k])
-        for k in range(5):  # (the silent ones waited for, then lost after step 2)
-            c.step(answers[k])
-        for k in range(5, 8):
-            for d in answers[k]:
-                c.feed.send(d)
-        loop = c.gw.loop
-        assert loop is not None
+        # (the silent ones waited for, then lost after step 2)
+        loop = _stepped_then_queued(py, c, answers, 5, 8)
         loop.offer(8, None)  # (as if decided ahead: C would go on past it but for the change)
         handed: list[Any] = []
         c.gw._steps(12, handed.append)  # (one stretch: from k = 5 to boundary 8)

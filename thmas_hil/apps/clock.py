@@ -107,7 +107,7 @@ class DeadlineBudget:
     """Real time's budget: until a deadline (:meth:`RealTime.budget`), by the wall clock;
     until ``polled`` the answers are polled for, not waited for asleep."""
 
-    def __init__(self, deadline: float, polled: float = -math.inf) -> None:
+    def __init__(self, deadline: float, polled: float) -> None:
         self.deadline = deadline
         self.polled = polled
 

@@ -225,7 +225,7 @@ static thmas_step_why_t alive(thmas_loop_t *loop)
             loop->misses[i] += loop->misses[i] < LIVENESS_CAP;
         }
         loop->alive[i] = (uint8_t)(has(back, i) || (loop->alive[i] && !has(lost, i)));
-        if (loop->alive[i]) {
+        if (changed && loop->alive[i]) { /* (the leader's followers: only when they change) */
             av[n_av++] = i - 1;
         }
         if (has(back, i)) {
