@@ -7,6 +7,7 @@ trajectory bit for bit, the events and the counters. A step's datagrams are queu
 begins, and both paths take the frames already received even once the period is over, so how
 fast the host is changes nothing but the timing figures."""
 
+import ctypes
 import dataclasses
 import functools
 import math
@@ -15,6 +16,7 @@ import random
 import signal
 import socket
 import threading
+import warnings
 from typing import Any
 from unittest import mock
 
@@ -186,6 +188,27 @@ def test_a_clean_step_is_c_s_alone() -> None:
         assert loop is not None and (loop.began, loop.whole) == (8, 7)
         assert loop.ended["a frame or error for Python"] == 1
         assert {loop.ended[f"frame 0x{0x700 + m:03X} handed back"] for m in range(1, n + 1)} == {1}
+    finally:
+        side.finish()
+        side.close()
+
+
+def test_the_hand_off_is_read_in_the_record_s_own_layout() -> None:
+    """numpy reads the ring as C writes it: each field at the Structure's offset, one record
+    per Structure's size, and no warning on the way (ctypes' PEP 3118 format of a padded
+    Structure made numpy guess its layout, and say so, at every C gateway's start)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        side = Side(_config(4, False, "c", 1, 2))
+    try:
+        loop = side.gw.loop
+        assert loop is not None
+        dtype = loop.records.dtype
+        assert dtype.itemsize == ctypes.sizeof(_Record)
+        for name, *_ in _Record._fields_:
+            assert dtype.fields[name][1] == getattr(_Record, name).offset, name
+        loop._ring.records[3].k, loop._ring.records[3].x[2] = 77, 1.5
+        assert (loop.records["k"][3], loop.records["x"][3][2]) == (77, 1.5)
     finally:
         side.finish()
         side.close()
@@ -523,7 +546,7 @@ class _RingOfTwoStretches:
     N, M = 4, 10
 
     def __init__(self) -> None:
-        self.records = np.zeros(RECORDS, dtype=np.ctypeslib.as_array(_Record()).dtype)
+        self.records = np.zeros(RECORDS, dtype=np.dtype(_Record))
         self.records["k"][:15] = np.arange(15)
         self.records["stretch"][:15] = [1] * 10 + [2] * 5
         self.head = 15

@@ -62,6 +62,12 @@ def test_the_hil_benchmark_runs_to_its_end() -> None:
     beside = re.findall(r"^\s+(?:4|12|48)\s+process\s+c\s+(?:python|c)\s", done.stdout, re.M)
     assert len(beside) == 6, done.stdout
     assert "the longest step: leader" in done.stdout
+    # the C gateway's loop time against its goal and the socket pair's round trip beside it
+    # (at 250 us the C loop may be refused too)
+    goals = re.findall(r"^    loop time p99 [\d.]+ us \(goal < 100 us; the socket pair's own "
+                       r"round trip in this run: p99 [\d.]+ us\)$", done.stdout, re.M)  # fmt: skip
+    assert len(goals) == rows.count("timing: real time"), done.stdout
+    assert "numpy" not in done.stderr and "Warning" not in done.stderr, done.stderr[-3000:]
 
 
 def test_a_terminated_load_stops_its_load_and_its_command() -> None:

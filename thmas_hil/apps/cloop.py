@@ -453,8 +453,9 @@ class CLoop:
         self._offered = DecisionStruct()
         self._ring = _Ring()
         self._pr = ctypes.pointer(self._ring)
-        #: the hand-off's records, as numpy sees them (read by :class:`Handed`)
-        self.records = np.ctypeslib.as_array(self._ring.records)
+        #: the hand-off's records, as numpy sees them (read by :class:`Handed`; the layout is
+        #: the Structure's, not the PEP 3118 format ctypes gives for it, which numpy warns of)
+        self.records = np.frombuffer(self._ring.records, dtype=np.dtype(_Record))
         #: steps C began, those it ran whole (nothing came back to the Python path), and the
         #: calls into C (each a stretch; a run that never comes back to Python makes one)
         self.began = 0
