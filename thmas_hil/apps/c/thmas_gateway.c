@@ -158,8 +158,10 @@ static bool kept(const thmas_gateway_t *l, const uint8_t *raw)
     return !(can_id & EFF_FLAG) && id < 2048u && ((l->keep[id / 8u] >> (id % 8u)) & 1u);
 }
 
-/* read what the socket holds into the queue (waiting up to timeout s when it is empty): why
-   nothing more can be read (THMAS_LISTEN_NOTHING: all is read) */
+/* read what the socket holds into the queue (waiting up to timeout s when it is empty), up to
+   AT_ONCE datagrams a system call (recvmmsg: one call, not two, for the frame that came while
+   the take was polling): why nothing more can be read (THMAS_LISTEN_NOTHING: all is read) */
+#define AT_ONCE 32u
 static thmas_listen_why_t fill(thmas_gateway_t *l, double timeout)
 {
     if (l->count == 0u && timeout > 0.0) {
@@ -172,29 +174,47 @@ static thmas_listen_why_t fill(thmas_gateway_t *l, double timeout)
             return THMAS_LISTEN_NOTHING; /* (EINTR too: the caller's signal handlers run) */
         }
     }
+    uint8_t buf[AT_ONCE][THMAS_LISTEN_RAW + 1u]; /* (one byte more: a longer one is no frame) */
+    struct iovec io[AT_ONCE];
+    struct mmsghdr m[AT_ONCE];
     while (l->count < THMAS_LISTEN_QUEUE) {
-        uint8_t buf[THMAS_LISTEN_RAW + 1u];
-        ssize_t got = recv(l->fd, buf, sizeof buf, MSG_DONTWAIT);
+        const unsigned room = THMAS_LISTEN_QUEUE - l->count;
+        const unsigned asked = room < AT_ONCE ? room : AT_ONCE;
+        memset(m, 0, asked * sizeof m[0]);
+        for (unsigned i = 0; i < asked; i++) {
+            io[i] = (struct iovec){.iov_base = buf[i], .iov_len = sizeof buf[i]};
+            m[i].msg_hdr.msg_iov = &io[i];
+            m[i].msg_hdr.msg_iovlen = 1;
+        }
+        const int got = recvmmsg(l->fd, m, asked, MSG_DONTWAIT, NULL);
         if (got < 0) {
             return errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR
                        ? THMAS_LISTEN_NOTHING
                        : THMAS_LISTEN_ERROR;
         }
-        if (got == 0) {
-            return THMAS_LISTEN_CLOSED;
+        for (int i = 0; i < got; i++) {
+            const ssize_t size = (ssize_t)m[i].msg_len;
+            if (size == 0) {
+                return THMAS_LISTEN_CLOSED; /* (what a socket pair reads once its other end
+                                               is gone, every time it is read) */
+            }
+            const bool frame = a_frame(buf[i], size);
+            if (frame && !kept(l, buf[i])) {
+                continue;
+            }
+            /* (a datagram that is no frame waits in its place, size 0: it is counted when the
+               take reaches it, as PairBus.recv counts it when the Python path reads that far) */
+            uint16_t slot = (uint16_t)((l->head + l->count) % THMAS_LISTEN_QUEUE);
+            if (frame) {
+                memcpy(l->queue[slot], buf[i], (size_t)size);
+            }
+            l->size[slot] = frame ? (uint8_t)size : 0u;
+            l->count++;
         }
-        const bool frame = a_frame(buf, got);
-        if (frame && !kept(l, buf)) {
-            continue;
+        if ((unsigned)got < asked) {
+            return THMAS_LISTEN_NOTHING; /* (the socket emptied; an error after the datagrams
+                                            read is the next call's) */
         }
-        /* (a datagram that is no frame waits in its place, size 0: it is counted when the
-           take reaches it, as PairBus.recv counts it when the Python path reads that far) */
-        uint16_t slot = (uint16_t)((l->head + l->count) % THMAS_LISTEN_QUEUE);
-        if (frame) {
-            memcpy(l->queue[slot], buf, (size_t)got);
-        }
-        l->size[slot] = frame ? (uint8_t)got : 0u;
-        l->count++;
     }
     return THMAS_LISTEN_NOTHING;
 }
