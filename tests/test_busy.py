@@ -241,6 +241,19 @@ def test_the_pacer_spins_the_last_200_us_or_a_fifth_of_a_shorter_period(
     assert 0.0 <= late <= 1e-6 and pacer.overruns == 0 and pacer.k == 2
 
 
+def test_the_pace_begins_with_the_first_step(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Step 0 begins when it is waited for, however long after the pacer was made: before
+    it no step did not fit, so it is neither late nor an overrun; step 1 is due a period
+    after it."""
+    fake = FakeTime()
+    monkeypatch.setattr("thmas_hil.apps.pacing.time", fake)
+    pacer = Pacer(1e-3, t0=0.0)
+    fake.t = 5.0  # (the run's set-up took 5 s)
+    late = pacer.wait()  # (the fake clock moves 1 us a reading)
+    assert 0.0 <= late <= 2e-6 and pacer.overruns == 0 and pacer.t0 == pytest.approx(5.0)
+    assert pacer.deadline() == pytest.approx(5.001)
+
+
 @pytest.mark.parametrize("period", [2e-3, 1e-3, 250e-6])
 def test_a_real_time_step_waits_for_its_answers_until_a_fifth_of_the_period_is_left(
     period: float,

@@ -16,6 +16,7 @@ import random
 import signal
 import socket
 import threading
+import time
 import warnings
 from typing import Any
 from unittest import mock
@@ -209,6 +210,28 @@ def test_the_hand_off_is_read_in_the_record_s_own_layout() -> None:
             assert dtype.fields[name][1] == getattr(_Record, name).offset, name
         loop._ring.records[3].k, loop._ring.records[3].x[2] = 77, 1.5
         assert (loop.records["k"][3], loop.records["x"][3][2]) == (77, 1.5)
+    finally:
+        side.finish()
+        side.close()
+
+
+@pytest.mark.parametrize("impl", ["python", "c"])
+def test_the_pace_begins_with_the_first_step_in_either_gateway(impl: str) -> None:
+    """However long after the gateway was made its run begins, step 0 is on time: the pace
+    begins with it (Pacer.wait, pace in C), it is no overrun (before it no step did not
+    fit), and step 1 is due a period after it."""
+    n = 3
+    side = Side(_config(n, False, impl, 1, 4))
+    boards = Boards(side.gw.codec, n, random.Random(1))
+    try:
+        clock = side.gw.clock
+        assert isinstance(clock, RealTime)
+        time.sleep(0.05)  # (25 periods)
+        before = time.perf_counter()
+        side.step([pack(boards.state(m, 0)) for m in range(1, n + 1)])
+        assert side.gw.loop is None or side.gw.loop.whole == 1  # (in C, with impl c)
+        assert clock.overruns == 0 and clock.pacer.k == 1
+        assert before <= clock.pacer.t0 <= time.perf_counter()
     finally:
         side.finish()
         side.close()

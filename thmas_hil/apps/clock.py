@@ -238,10 +238,9 @@ class RealTime:
         return self.pacer.overruns
 
     def enter(self) -> list[str]:
-        """The loop thread made real time (what was done, or refused), the pace from now."""
-        notes = self.thread.enter()
-        self.pacer.t0 = time.perf_counter()
-        return notes
+        """The loop thread made real time (what was done, or refused); the pace begins with
+        the first step (:meth:`Pacer.wait`)."""
+        return self.thread.enter()
 
     def leave(self) -> None:
         self.thread.leave()

@@ -153,7 +153,8 @@ class StepTimes:
 
 @dataclass
 class Pacer:
-    """Starts step k at t0 + k * period; a step that starts late is an overrun."""
+    """Starts step k at t0 + k * period, t0 when step 0 began; a step that starts late is an
+    overrun."""
 
     period: float
     #: run in the slack of a wait (e.g. a garbage collection), when there is time for it
@@ -170,7 +171,9 @@ class Pacer:
         target = self.deadline()
         spin = self.spin
         now = time.perf_counter()
-        if now > target:  # the last step's work did not fit in its period
+        if self.k == 0:  # the pace begins with the first step (before it, no step was late)
+            self.t0 = target = now
+        elif now > target:  # the last step's work did not fit in its period
             self.overruns += 1
         if self.tidy(now):
             now = time.perf_counter()

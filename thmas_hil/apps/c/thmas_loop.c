@@ -41,12 +41,16 @@ static bool none(const uint64_t *set)
     return set[0] == 0u && set[1] == 0u;
 }
 
-/* Pacer.wait: sleep, then spin, to t0 + k * period; an overrun when the last step's work did
-   not fit; a step later than a period starts the pace afresh. How late it began (s). */
+/* Pacer.wait: sleep, then spin, to t0 + k * period (the pace begins with step 0); an overrun
+   when the last step's work did not fit; a step later than a period starts the pace afresh.
+   How late it began (s). */
 static double pace(thmas_loop_t *loop)
 {
-    const double target = loop->t0 + (double)loop->k * loop->period;
     double now = thmas_loop_now();
+    if (loop->k == 0) {
+        loop->t0 = now;
+    }
+    const double target = loop->t0 + (double)loop->k * loop->period;
     if (now > target) {
         loop->overruns++;
     }
