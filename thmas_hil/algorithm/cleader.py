@@ -131,12 +131,13 @@ class CLeader:
         self._out = StepStruct()
         self._po = ctypes.pointer(self._out)
         self._actives: dict[int, NDArray[np.int32]] = {}
-        self._available: tuple[int, ...] = tuple(range(n))
         self._ctx: StepContext | None = None
 
     @property
     def available(self) -> tuple[int, ...]:
-        return self._available
+        """The followers scheduled over (0-based, ascending), as the C leader holds them: set
+        here, or by a loop in C that steps it (thmas_leader_available)."""
+        return tuple(self._c.av[: self._c.n_av])
 
     def set_available(self, followers: Sequence[int]) -> None:
         """Schedule over these followers (0-based) from now on; none: schedule nobody.
@@ -150,11 +151,6 @@ class CLeader:
         av = np.array(available, dtype=np.int32)
         if not self._lib.thmas_leader_available(self._p, av.ctypes.data, av.size):
             raise SchedulerError(f"followers {list(available)}: not all of 0..{self._n - 1}")
-        self._available = available
-
-    def took_available(self) -> None:
-        """The followers available as a loop in C set them (thmas_leader_available)."""
-        self._available = tuple(self._c.av[: self._c.n_av])
 
     def _decision(self, decision: Decision | None) -> "ctypes._Pointer[DecisionStruct] | None":
         if decision is None:

@@ -591,9 +591,8 @@ class CLoop:
         """What C's steps say, in their order: ``schedules`` (a step's, at its start: the
         first one's and each change of sigma's clipping) and the modules lost or back that C
         logged since this was last called (after a step's answers: their events, the alive
-        tracking of those back started again); the leader's followers as C left them."""
+        tracking of those back started again)."""
         c = self._c
-        self.leader.took_available()
         changes = c.changed[self._changes_said : c.n_changed]
         self._changes_said = c.n_changed
         said = [(e.k, 0, j) for j, e in enumerate(schedules)]
