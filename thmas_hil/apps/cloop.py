@@ -112,6 +112,7 @@ class _Loop(ctypes.Structure):
         ("said", _Said * SAID), ("n_said", _u32), ("last_clipped", ctypes.c_bool),
         ("last_nobody", ctypes.c_bool), ("nobody", ctypes.c_bool),
         ("changed", _Changed * CHANGED), ("n_changed", _u32),
+        ("alive_bits", ctypes.c_uint64 * 2),
     ]  # fmt: skip
 
 

@@ -238,6 +238,9 @@ static thmas_step_why_t alive(thmas_loop_t *loop)
     }
     if (changed) {
         (void)thmas_leader_available(loop->leader, av, n_av); /* (ascending, all followers) */
+        for (unsigned w = 0; w < 2u; w++) {
+            loop->alive_bits[w] = (loop->alive_bits[w] & ~lost[w]) | back[w];
+        }
         thmas_changed_t *c = &loop->changed[loop->n_changed++];
         c->k = loop->k;
         memcpy(c->lost, lost, sizeof lost), memcpy(c->back, back, sizeof back);
@@ -327,12 +330,7 @@ static void hand_off(thmas_loop_t *loop, thmas_ring_t *ring)
         r->active[j] = (uint8_t)st->active[j];
     }
     r->answered[0] = loop->answered[0], r->answered[1] = loop->answered[1];
-    memset(r->alive, 0, sizeof r->alive);
-    for (int32_t i = 1; i <= loop->n; i++) {
-        if (loop->alive[i]) {
-            put(r->alive, i);
-        }
-    }
+    memcpy(r->alive, loop->alive_bits, sizeof r->alive);
     memcpy(r->x, loop->io->x, (size_t)loop->n * sizeof r->x[0]);
     memcpy(r->n_prev, loop->io->n_prev, (size_t)loop->n * sizeof r->n_prev[0]);
     struct timespec wall;
@@ -351,6 +349,13 @@ thmas_step_why_t thmas_loop_run(thmas_loop_t *loop, thmas_ring_t *ring, uint32_t
     loop->n_said = 0, loop->n_changed = 0;
     loop->stretch++;
     memset(loop->touched, 0, sizeof loop->touched);
+    memset(loop->alive_bits, 0, sizeof loop->alive_bits); /* (Python's steps may have changed
+                                                             the flags since the last stretch) */
+    for (int32_t i = 1; i <= loop->n; i++) {
+        if (loop->alive[i]) {
+            put(loop->alive_bits, i);
+        }
+    }
     for (uint32_t s = 0; s < steps; s++) {
         if (s > 0 && __atomic_exchange_n(&loop->back, 0, __ATOMIC_ACQ_REL)) {
             break;

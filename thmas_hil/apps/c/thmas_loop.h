@@ -178,6 +178,9 @@ typedef struct {
        a step whose change finds the list full comes back as ALIVE) */
     thmas_changed_t changed[THMAS_CHANGED];
     uint32_t n_changed;
+    /* ... and the modules alive as a set (the liveness flags' at the stretch's start, then as
+       each change leaves them): what each step's record says */
+    uint64_t alive_bits[2];
 } thmas_loop_t;
 
 uint32_t thmas_loop_sizeof(void);
