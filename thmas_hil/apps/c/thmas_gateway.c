@@ -177,15 +177,15 @@ static thmas_listen_why_t fill(thmas_gateway_t *l, double timeout)
     uint8_t buf[AT_ONCE][THMAS_LISTEN_RAW + 1u]; /* (one byte more: a longer one is no frame) */
     struct iovec io[AT_ONCE];
     struct mmsghdr m[AT_ONCE];
+    memset(m, 0, sizeof m); /* (set once: recvmmsg only writes each one's length and flags) */
+    for (unsigned i = 0; i < AT_ONCE; i++) {
+        io[i] = (struct iovec){.iov_base = buf[i], .iov_len = sizeof buf[i]};
+        m[i].msg_hdr.msg_iov = &io[i];
+        m[i].msg_hdr.msg_iovlen = 1;
+    }
     while (l->count < THMAS_LISTEN_QUEUE) {
         const unsigned room = THMAS_LISTEN_QUEUE - l->count;
         const unsigned asked = room < AT_ONCE ? room : AT_ONCE;
-        memset(m, 0, asked * sizeof m[0]);
-        for (unsigned i = 0; i < asked; i++) {
-            io[i] = (struct iovec){.iov_base = buf[i], .iov_len = sizeof buf[i]};
-            m[i].msg_hdr.msg_iov = &io[i];
-            m[i].msg_hdr.msg_iovlen = 1;
-        }
         const int got = recvmmsg(l->fd, m, asked, MSG_DONTWAIT, NULL);
         if (got < 0) {
             return errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR
